@@ -1,0 +1,23 @@
+"""Batched, differentiable open-loop generalized Nash game solver.
+
+Layers: ``dynamics`` (batched models with closed-form derivatives), ``costs`` and
+``constraints`` (stage terms), ``game`` (the ``TrajectoryGame`` description), ``solve`` (the
+interior-point solver), ``implicit`` (gradients by the implicit function theorem) and
+``multi_hypothesis`` (the contingency game used to plan against a belief).
+"""
+from .constraints import ConstraintTerm, Linear, SmoothMax, box, half_plane
+from .costs import CollisionHinge, ControlEffort, CostTerm, Tracking, goal_tracking, speed_tracking
+from .dynamics import DoubleIntegrator, Dynamics, KinematicBicycle, LinearDynamics, ProductDynamics
+from .game import Body, Player, PlayerSpec, SharedControls, TrajectoryGame
+from .parameters import ParameterBlock, ParameterLayout
+from .result import GameSolution, SolverOptions, Status, WarmStart
+from .interior_point import shift_warm_start, solve
+from .terms import Remap, Var, us, xs
+
+__all__ = [
+    "Body", "CollisionHinge", "ConstraintTerm", "ControlEffort", "CostTerm", "DoubleIntegrator", "Dynamics",
+    "GameSolution", "KinematicBicycle", "Linear", "LinearDynamics", "ParameterBlock", "ParameterLayout", "Player",
+    "PlayerSpec", "ProductDynamics", "Remap", "SharedControls", "SmoothMax", "SolverOptions", "Status",
+    "TrajectoryGame", "Tracking", "Var", "WarmStart", "box", "goal_tracking", "half_plane", "shift_warm_start",
+    "solve", "speed_tracking", "us", "xs",
+]

@@ -1,0 +1,429 @@
+"""Linearization of the open-loop Nash KKT conditions in the shooting formulation.
+
+For free controls ``U: (B, M)`` and constraint multipliers ``lam: (B, T, nc)`` this module
+evaluates, batched over the B games,
+
+- the game gradient ``G(U, lam)``: row ``j`` is ``d L_{owner(j)} / d U_j`` with the player's
+  Lagrangian ``L_p = J_p - sum lam . c`` over the constraints the player owns;
+- the constraint values ``c(U)`` and, on request, the condensed Newton matrix
+  ``K = dG/dU + A_own^T diag(lam / s) A``  (``A = dc/dU``).
+
+Everything is built from per-stage pieces batched over ``(B, T)``:
+
+- rollouts ``x^b_t`` and dynamics Jacobians ``A_t, B_t`` per body (bodies with the same model
+  are stacked into one batch);
+- sensitivities ``S_{t+1} = A_t S_t + B_t E_t`` (``S_t = dx_t / du``, ``E_t`` selects
+  ``u_t``), so that the stage variables move as ``W_t = [S_{t+1}; E_t]``. ``W`` is never
+  materialized: products with its selection part ``E`` are scatters;
+- per player the stage gradient ``q_t`` and Hessian ``Q_t`` of the Lagrangian over the few
+  stage variables it touches (its *support*), with the barrier term ``C^T D C`` folded in;
+- the rollout curvature ``sum_t W'_t^T (sum_k p_{t+1,k} d2 f_k) W'_t`` with the costate
+  ``p_{t+1} = q_{x,t} + A_{t+1}^T p_{t+2}`` and ``W'_t = [S_t; E_t]``, on the dynamics'
+  ``hessian_support`` only;
+- the blocks ``sum_t W^b_t[rows]^T Q_t[rows, cols] W^b'_t[cols]`` (one batched matmul for the
+  state rows, scatters for the control rows), added into K at the bodies' control indices.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from .game import GameStructure
+
+Tensor = torch.Tensor
+
+
+class _Cache:
+    """Device copies of the structure's index lists, made once per (structure, device)."""
+
+    def __init__(self, device):
+        self.device = device
+        self._t: dict = {}
+
+    def __call__(self, key, values) -> Tensor:
+        """Index tensor for ``key``; ``values`` (a list, or a callable making one) on a miss."""
+        t = self._t.get(key)
+        if t is None:
+            t = self._t[key] = torch.as_tensor(values() if callable(values) else values, dtype=torch.long, device=self.device)
+        return t
+
+
+def _cache(struct: GameStructure, device) -> _Cache:
+    key = ("assembly-cache", str(device))
+    c = struct._device_cache.get(key)
+    if c is None:
+        c = struct._device_cache[key] = _Cache(device)
+    return c
+
+
+@dataclass
+class Rollout:
+    xs: list[Tensor]  # per body (B, T+1, n_b)
+    us: list[Tensor]  # per body (B, T, m_b)
+
+
+def body_controls(struct: GameStructure, U: Tensor) -> list[Tensor]:
+    B, T = U.shape[0], struct.T
+    cache = _cache(struct, U.device)
+    return [U[:, cache(("ctrl", b), struct.ctrl_index[b])].view(B, T, struct.m[b]) for b in range(len(struct.m))]
+
+
+def rollout(struct: GameStructure, x0: Tensor, U: Tensor) -> Rollout:
+    """Per-body state trajectories from joint initial states ``x0: (B, n_total)``."""
+    us = body_controls(struct, U)
+    xs: list[Tensor | None] = [None] * len(us)
+    B = x0.shape[0]
+    for group in struct.groups:
+        dyn = struct.dynamics[group[0]]
+        x = torch.cat([x0[:, struct.xoff[b] : struct.xoff[b + 1]] for b in group], 0)
+        u = torch.cat([us[b] for b in group], 0)
+        traj = dyn.rollout(x, u)
+        for j, b in enumerate(group):
+            xs[b] = traj[j * B : (j + 1) * B]
+    return Rollout(xs, us)  # type: ignore[arg-type]
+
+
+def joint_states(struct: GameStructure, ro: Rollout) -> Tensor:
+    return torch.cat(ro.xs, -1)
+
+
+def joint_controls(struct: GameStructure, ro: Rollout) -> Tensor:
+    return torch.cat(ro.us, -1)
+
+
+def stage_vector(struct: GameStructure, ro: Rollout) -> Tensor:
+    """Joint stage vectors ``z_t = (x^b_{t+1}, u^b_t)_b``: ``(B, T, D)``."""
+    return torch.cat([torch.cat((ro.xs[b][:, 1:], ro.us[b]), -1) for b in range(len(struct.n))], -1)
+
+
+@dataclass
+class Linearization:
+    G: Tensor  # (B, M)
+    c: Tensor  # (B, T, nc)
+    S: list[Tensor]  # per body (B, T+1, n_b, T m_b): S_t = dx_t / du^b
+    A: list[Tensor]  # per body stage dynamics Jacobians (B, T, n_b, n_b)
+    jac: dict  # nonlinear constraint entry -> Jacobian (B, T, size, k_in)
+    q: list[Tensor]  # per player stage gradient of the Lagrangian over its support (B, T, d_p)
+    Q: list[Tensor] | None  # per player stage Hessian of the Lagrangian incl. barrier (B, T, d_p, d_p)
+    rollout: Rollout
+    rows: dict = field(default_factory=dict)  # cache of gathered sensitivity rows
+
+    def state_rows(self, b: int, rows: tuple[int, ...], prev: bool = False) -> Tensor:
+        """``S_{t+1}[rows]`` (or ``S_t[rows]`` if ``prev``) for ``t = 0..T-1``: ``(B, T, r, Tm)``."""
+        key = (b, rows, prev)
+        out = self.rows.get(key)
+        if out is None:
+            S = self.S[b][:, :-1] if prev else self.S[b][:, 1:]
+            lo, hi = rows[0], rows[-1] + 1
+            out = S[:, :, lo:hi] if hi - lo == len(rows) else S[:, :, list(rows)]
+            self.rows[key] = out = out.contiguous()
+        return out
+
+    def subset(self, idx: Tensor) -> "Linearization":
+        """The same linearization restricted to the batch rows ``idx``."""
+        ro = Rollout([x[idx] for x in self.rollout.xs], [u[idx] for u in self.rollout.us])
+        return Linearization(
+            self.G[idx], self.c[idx], [s[idx] for s in self.S], [a[idx] for a in self.A],
+            {k: j[idx] for k, j in self.jac.items()}, [q[idx] for q in self.q],
+            None if self.Q is None else [Q[idx] for Q in self.Q], ro, {k: v[idx] for k, v in self.rows.items()},
+        )
+
+    def detached(self) -> "Linearization":
+        """Sensitivities and constraint Jacobians held constant (for the implicit backward)."""
+        return Linearization(self.G, self.c, [s.detach() for s in self.S], self.A,
+                             {k: j.detach() for k, j in self.jac.items()}, self.q, self.Q, self.rollout)
+
+
+def _sensitivities(struct, ro: Rollout):
+    """Per body: S ``(B, T+1, n, Tm)`` and the stage Jacobians ``A_t: (B, T, n, n)``."""
+    T = struct.T
+    S_all, A_all = [None] * len(struct.n), [None] * len(struct.n)
+    B = ro.xs[0].shape[0]
+    for group in struct.groups:
+        dyn = struct.dynamics[group[0]]
+        n, m = dyn.state_dim, dyn.control_dim
+        x = torch.cat([ro.xs[b] for b in group], 0)
+        u = torch.cat([ro.us[b] for b in group], 0)
+        A, Bm = dyn.jacobians(x[:, :T], u)  # (GB, T, n, n), (GB, T, n, m)
+        S = x.new_empty(x.shape[0], T + 1, n, T * m)
+        S[:, 0] = 0.0
+        for t in range(T):
+            S[:, t + 1, :, (t + 1) * m :] = 0.0  # causality: x_{t+1} does not depend on u_{t+1..}
+            if t > 0:
+                S[:, t + 1, :, : t * m] = torch.einsum("bij,bjk->bik", A[:, t], S[:, t, :, : t * m])
+            S[:, t + 1, :, t * m : (t + 1) * m] = Bm[:, t]
+        for j, b in enumerate(group):
+            S_all[b], A_all[b] = S[j * B : (j + 1) * B], A[j * B : (j + 1) * B]
+    return S_all, A_all
+
+
+def constraint_values(struct: GameStructure, z: Tensor, theta: Tensor):
+    """Per-stage constraint values ``(B, T, nc)`` and the Jacobians of the nonlinear entries.
+
+    Linear entries are one matrix product over the stage vector; the Jacobians are a dict
+    ``entry index -> (B, T, size, k_in)`` for the nonlinear entries only.
+    """
+    cache = _cache(struct, z.device)
+    c = z @ struct.const("linear_A", struct.linear_A, z).T + struct.const("linear_b", struct.linear_b, z)
+    jacs = {}
+    for ei in struct.nonlinear:
+        e = struct.constraints[ei]
+        ce, J = e.term.evaluate(z[..., cache(("cin", ei), e.inputs)], theta)
+        c = torch.cat((c[..., : e.offset], ce, c[..., e.offset + e.term.size :]), -1)
+        jacs[ei] = J
+    return c, jacs
+
+
+def _split(local: list[int], n: int) -> tuple[tuple[int, ...], tuple[int, ...], int]:
+    """Local stage indices -> (state rows, control rows relative to u, number of state rows)."""
+    xr = tuple(i for i in local if i < n)
+    ur = tuple(i - n for i in local if i >= n)
+    return xr, ur, len(xr)
+
+
+def block_product(Sr: Tensor | None, ur, Sc: Tensor | None, uc, Q: Tensor, mr: int, mc: int, out: Tensor) -> None:
+    """``out += sum_t [Sr_t; E_t[ur]]^T Q_t [Sc_t; E_t[uc]]``.
+
+    ``Sr: (B, T, xr, T mr)`` state-row sensitivities (``None`` if no state rows), ``ur`` the
+    control rows (indices into ``u``); likewise for the columns. ``Q: (B, T, xr+|ur|, xc+|uc|)``.
+    ``out: (B, T mr, T mc)``.
+    """
+    B, T = Q.shape[:2]
+    nxr = 0 if Sr is None else Sr.shape[2]
+    nxc = 0 if Sc is None else Sc.shape[2]
+    if nxc:
+        # one batch of small products for the state columns: rows of Q times S_c
+        P = torch.einsum("btij,btjk->btik", Q[:, :, :, :nxc], Sc)  # (B, T, xr + |ur|, Tmc)
+        if nxr:
+            out += Sr.reshape(B, T * nxr, -1).transpose(1, 2) @ P[:, :, :nxr].reshape(B, T * nxr, -1)
+        if ur:
+            _add_rows(out.view(B, T, mr, T * mc), P[:, :, nxr:], ur, mr)
+    if nxr and uc:
+        X = torch.einsum("btji,btjk->bitk", Sr, Q[:, :, :nxr, nxc:])  # (B, Tmr, T, |uc|): column block t
+        _add_cols(out.view(B, T * mr, T, mc), X, uc, mc)
+    if ur and uc:
+        diag = torch.diagonal(out.view(B, T, mr, T, mc), dim1=1, dim2=3)  # (B, mr, mc, T) view
+        Quu = Q[:, :, nxr:, nxc:].permute(0, 2, 3, 1)
+        if len(ur) == mr and len(uc) == mc:
+            diag += Quu
+        else:
+            for i, r in enumerate(ur):
+                for j, c in enumerate(uc):
+                    diag[:, r, c] += Quu[:, i, j]
+
+
+def _add_cols(out4: Tensor, X: Tensor, uc, mc: int) -> None:
+    if len(uc) == mc:
+        out4 += X
+    else:
+        for j, c in enumerate(uc):
+            out4[..., c] += X[..., j]
+
+
+def _add_rows(out4: Tensor, Y: Tensor, ur, mr: int) -> None:
+    if len(ur) == mr:
+        out4 += Y
+    else:
+        for i, r in enumerate(ur):
+            out4[:, :, r] += Y[:, :, i]
+
+
+def evaluate(
+    struct: GameStructure,
+    x0: Tensor,
+    theta: Tensor,
+    U: Tensor,
+    lam: Tensor,
+    s: Tensor | None = None,
+    hessians: bool = True,
+) -> Linearization:
+    """Gradient ``G``, constraints ``c`` and the per-stage pieces of the Newton matrix.
+
+    Shapes: ``x0: (B, n_total)``, ``theta: (B, p)``, ``U: (B, M)``, ``lam, s: (B, T, nc)``.
+    With ``hessians`` (and ``s``) the players' stage Hessians ``Q`` (with the barrier term
+    ``C^T diag(lam / s) C``) are kept for ``newton_matrix``.
+    """
+    B, T, M = U.shape[0], struct.T, struct.M
+    cache = _cache(struct, U.device)
+    ro = rollout(struct, x0, U)
+    S, Astage = _sensitivities(struct, ro)
+    z = stage_vector(struct, ro)
+    c, jacs = constraint_values(struct, z, theta)
+    hessians = hessians and s is not None
+    D = lam / s if hessians else None
+    lin = Linearization(U.new_zeros(B, M), c, S, Astage, jacs, [], [] if hessians else None, ro)
+
+    for pi, ps in enumerate(struct.players):
+        d = len(ps.support)
+        q = z.new_zeros(B, T, d)
+        Q = z.new_zeros(B, T, d * d) if hessians else None
+        for pl in ps.costs:
+            pos = cache(("pos", pi, id(pl)), pl.positions)
+            _, g, H = pl.term.derivatives(z[..., cache(("in", id(pl)), pl.inputs)], theta)
+            q.index_add_(2, pos, g)
+            if hessians:
+                Q.index_add_(2, cache(("qpos", pi, id(pl)), lambda: _flat(pl.positions, d)), H.reshape(B, T, -1))
+        # linear constraints, all at once
+        q = q - lam @ struct.const(("lin_A", pi), ps.lin_A, z)
+        if hessians:
+            Q = Q + D @ struct.const(("lin_AA", pi), ps.lin_AA, z)
+        for ei, positions in ps.constraints:  # nonlinear ones
+            e = struct.constraints[ei]
+            J = jacs[ei]
+            sl = slice(e.offset, e.offset + e.term.size)
+            le = lam[..., sl]
+            q.index_add_(2, cache(("pos", pi, "c", ei), positions), -(J * le[..., None]).sum(-2))
+            if hessians:
+                H = torch.einsum("btck,btc,btcl->btkl", J, D[..., sl], J)
+                H = H - e.term.contract_hessian(z[..., cache(("cin", ei), e.inputs)], theta, le)
+                Q.index_add_(2, cache(("qpos", pi, "c", ei), lambda: _flat(positions, d)), H.reshape(B, T, -1))
+        lin.q.append(q)
+        if hessians:
+            lin.Q.append(Q.view(B, T, d, d))
+        _project_player(struct, cache, pi, q, lin, lin.G)
+    return lin
+
+
+def newton_matrix(struct: GameStructure, lin: Linearization) -> Tensor:
+    """The condensed Newton matrix ``K: (B, M, M)`` from an ``evaluate(..., hessians=True)``."""
+    if lin.Q is None:
+        raise ValueError("newton_matrix needs a linearization evaluated with hessians=True and slacks")
+    B, T, M = lin.G.shape[0], struct.T, struct.M
+    cache = _cache(struct, lin.G.device)
+    K = lin.G.new_zeros(B, M, M)
+    for pi, ps in enumerate(struct.players):
+        Q = lin.Q[pi]
+        for blk_i, blk in enumerate(ps.blocks):
+            if not blk.rows_pos:
+                continue
+            br, bc = blk.row_body, blk.col_body
+            xr, ur, _ = _split(blk.rows_local, struct.n[br])
+            xc, uc, _ = _split(blk.cols_local, struct.n[bc])
+            Qb = Q[:, :, cache(("rp", pi, blk_i), blk.rows_pos)][:, :, :, cache(("cp", pi, blk_i), blk.cols_pos)]
+            with _KBlock(struct, K, br, bc) as out:
+                block_product(lin.state_rows(br, xr) if xr else None, ur, lin.state_rows(bc, xc) if xc else None, uc,
+                              Qb, struct.m[br], struct.m[bc], out)
+        for b in ps.own_bodies:
+            if struct.dynamics[b].is_linear:
+                continue
+            with _KBlock(struct, K, b, b) as out:
+                _rollout_curvature(struct, cache, pi, b, lin.q[pi], lin, lin.A[b], out)
+    return K
+
+
+class _KBlock:
+    """The block of K for (rows of body b, columns of body b2), to accumulate into.
+
+    A view of K when both bodies' controls are contiguous unknowns (every game without shared
+    controls); otherwise a buffer that is scattered into K on exit.
+    """
+
+    def __init__(self, struct: GameStructure, K: Tensor, b: int, b2: int):
+        self.struct, self.K, self.b, self.b2 = struct, K, b, b2
+        r, c = struct.ctrl_range[b], struct.ctrl_range[b2]
+        self.view = K[:, r[0] : r[1], c[0] : c[1]] if (r and c) else None
+
+    def __enter__(self) -> Tensor:
+        if self.view is not None:
+            return self.view
+        st = self.struct
+        self.buf = self.K.new_zeros(self.K.shape[0], st.T * st.m[self.b], st.T * st.m[self.b2])
+        return self.buf
+
+    def __exit__(self, *exc):
+        if self.view is None and exc[0] is None:
+            B, M = self.K.shape[0], self.struct.M
+            idx = self.struct.index(("kflat", self.b, self.b2), self.K.device)
+            self.K.view(B, M * M).index_add_(1, idx, self.buf.reshape(B, -1))
+        return False
+
+
+def _flat(positions: list[int], d: int) -> list[int]:
+    return [i * d + j for i in positions for j in positions]
+
+
+def _project_player(struct, cache, pi, q: Tensor, lin: Linearization, out: Tensor) -> None:
+    """``out[:, own controls] += sum_t W_t^T q_t`` for the player's own bodies."""
+    B, T = q.shape[:2]
+    ps = struct.players[pi]
+    for b in ps.own_bodies:
+        tpos, tloc = ps.own_touched[b]
+        if not tpos:
+            continue
+        xr, ur, nx = _split(tloc, struct.n[b])
+        g = q[:, :, cache(("tpos", pi, b), tpos)]
+        m = struct.m[b]
+        Gb = q.new_zeros(B, T, m)
+        if ur:
+            _add_rows(Gb[..., None], g[..., nx:, None], ur, m)
+        Gb = Gb.reshape(B, T * m)
+        if nx:
+            Sr = lin.state_rows(b, xr)
+            Gb = Gb + (Sr.reshape(B, T * nx, -1).transpose(1, 2) @ g[..., :nx].reshape(B, T * nx, 1)).squeeze(-1)
+        out.index_add_(1, cache(("ctrl", b), struct.ctrl_index[b]), Gb)
+
+
+def _rollout_curvature(struct, cache, pi, b, q: Tensor, lin: Linearization, Astage: Tensor, out: Tensor) -> None:
+    """``out += sum_t W'_t^T (sum_k p_{t+1,k} d2 f_k(x_t, u_t)) W'_t`` for body ``b`` of player ``pi``."""
+    B, T = q.shape[:2]
+    n, m = struct.n[b], struct.m[b]
+    ps = struct.players[pi]
+    tpos, tloc = ps.own_touched[b]
+    gx = q.new_zeros(B, T, n)
+    xl = [i for i in tloc if i < n]
+    if xl:
+        gx[:, :, cache(("txl", pi, b), xl)] = q[:, :, cache(("txp", pi, b), [p for p, i in zip(tpos, tloc) if i < n])]
+    P = torch.empty_like(gx)
+    P[:, T - 1] = gx[:, T - 1]
+    AT = Astage.transpose(-1, -2)
+    for t in range(T - 2, -1, -1):
+        P[:, t] = gx[:, t] + (AT[:, t + 1] @ P[:, t + 1, :, None]).squeeze(-1)
+    dyn = struct.dynamics[b]
+    R = dyn.contract_hessian(lin.rollout.xs[b][:, :T], lin.rollout.us[b], P)  # (B, T, h, h)
+    xr, ur, _ = _split(list(dyn.hessian_support), n)
+    Sp = lin.state_rows(b, xr, prev=True) if xr else None
+    block_product(Sp, ur, Sp, ur, R, m, m, out)
+
+
+def project(struct: GameStructure, lin: Linearization, stage_vectors: list[Tensor]) -> Tensor:
+    """``sum_t W_t^T v_t`` into the unknowns, for per-player support vectors ``v_p: (B, T, d_p)``."""
+    B = stage_vectors[0].shape[0]
+    out = stage_vectors[0].new_zeros(B, struct.M)
+    cache = _cache(struct, out.device)
+    for pi, v in enumerate(stage_vectors):
+        _project_player(struct, cache, pi, v, lin, out)
+    return out
+
+
+def constraint_transpose(struct: GameStructure, lin: Linearization, v: Tensor) -> list[Tensor]:
+    """Per player, the support vector ``sum over owned constraints of C^T v`` (``v: (B, T, nc)``)."""
+    cache = _cache(struct, v.device)
+    out = []
+    for pi, ps in enumerate(struct.players):
+        acc = v @ struct.const(("lin_A", pi), ps.lin_A, v)
+        for ei, positions in ps.constraints:
+            e = struct.constraints[ei]
+            J = lin.jac[ei]
+            acc.index_add_(2, cache(("pos", pi, "c", ei), positions), (J * v[..., e.offset : e.offset + e.term.size, None]).sum(-2))
+        out.append(acc)
+    return out
+
+
+def constraint_jvp(struct: GameStructure, lin: Linearization, dU: Tensor) -> Tensor:
+    """``A dU`` as ``(B, T, nc)``: the first-order change of the constraints."""
+    B, T = dU.shape[0], struct.T
+    cache = _cache(struct, dU.device)
+    parts = []
+    for b in range(len(struct.n)):
+        du = dU[:, cache(("ctrl", b), struct.ctrl_index[b])]
+        S = lin.S[b][:, 1:]
+        dx = torch.bmm(S.reshape(B, T * struct.n[b], -1), du[..., None]).view(B, T, struct.n[b])
+        parts += [dx, du.view(B, T, struct.m[b])]
+    dz = torch.cat(parts, -1)
+    dc = dz @ struct.const("linear_A", struct.linear_A, dz).T
+    for ei in struct.nonlinear:
+        e = struct.constraints[ei]
+        dce = (lin.jac[ei] @ dz[..., cache(("cin", ei), e.inputs), None]).squeeze(-1)
+        dc = torch.cat((dc[..., : e.offset], dce, dc[..., e.offset + e.term.size :]), -1)
+    return dc

@@ -1,0 +1,291 @@
+"""Batched discrete-time dynamics with closed-form derivatives.
+
+Every model maps a batch of states ``x: (..., n)`` and controls ``u: (..., m)`` to next states
+``x_next: (..., n)``. Besides ``step`` each model provides, in closed form and batched over all
+leading dimensions,
+
+- ``jacobians(x, u) -> (A, B)`` with ``A = df/dx: (..., n, n)`` and ``B = df/du: (..., n, m)``;
+- ``contract_hessian(x, u, p) -> (..., n+m, n+m)``, the curvature ``sum_k p_k d^2 f_k / dw^2`` of
+  the dynamics contracted with a costate ``p: (..., n)``, over ``w = (x, u)``.
+
+The solver needs these second derivatives for the curvature of the shooting formulation; they
+are written out by hand because generic nested autodiff over a rollout is orders of magnitude
+slower (see ``../shared/design/solver-notes.md``). The simulator in ``envs/`` uses the same
+``step`` function, so there is one model of the world.
+
+Bounds: ``state_lower/upper`` and ``control_lower/upper`` are tuples whose lengths must match
+the dimensions (checked at construction); ``inf`` entries mean unbounded. The game turns finite
+bounds into box constraints on x_1..x_T and u_0..u_{T-1}.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import torch
+
+Tensor = torch.Tensor
+
+
+def _bounds(values: Sequence[float] | None, dim: int, name: str, default: float) -> tuple[float, ...]:
+    if values is None:
+        return (default,) * dim
+    values = tuple(float(v) for v in values)
+    if len(values) != dim:
+        raise ValueError(f"{name} has {len(values)} entries but the dimension is {dim}")
+    if any(math.isnan(v) for v in values):
+        raise ValueError(f"{name} contains NaN: {values}")
+    return values
+
+
+class Dynamics:
+    """Base class: a time-invariant discrete-time system x' = f(x, u) with box bounds."""
+
+    state_dim: int
+    control_dim: int
+    is_linear: bool = False
+    #: names of the state and control components, for documentation and rendering
+    state_names: tuple[str, ...] = ()
+    control_names: tuple[str, ...] = ()
+
+    def _init_bounds(self, state_lower, state_upper, control_lower, control_upper) -> None:
+        n, m = self.state_dim, self.control_dim
+        self.state_lower = _bounds(state_lower, n, "state_lower", -math.inf)
+        self.state_upper = _bounds(state_upper, n, "state_upper", math.inf)
+        self.control_lower = _bounds(control_lower, m, "control_lower", -math.inf)
+        self.control_upper = _bounds(control_upper, m, "control_upper", math.inf)
+        for lo, hi, name in (
+            (self.state_lower, self.state_upper, "state"),
+            (self.control_lower, self.control_upper, "control"),
+        ):
+            if any(a > b for a, b in zip(lo, hi)):
+                raise ValueError(f"{name} lower bound exceeds upper bound: {lo} > {hi}")
+
+    def step(self, x: Tensor, u: Tensor) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:  # pragma: no cover
+        raise NotImplementedError
+
+    #: indices into ``w = (x, u)`` of the variables that enter ``f`` nonlinearly; the
+    #: contracted Hessian is zero outside this block and is returned on it only
+    hessian_support: tuple[int, ...] = ()
+
+    def contract_hessian(self, x: Tensor, u: Tensor, p: Tensor) -> Tensor:
+        """``sum_k p_k d^2 f_k/dw^2`` on ``hessian_support``: ``(..., h, h)``; empty if linear."""
+        h = len(self.hessian_support)
+        return x.new_zeros(x.shape[:-1] + (h, h))
+
+    def clip_control(self, u: Tensor) -> Tensor:
+        lo = u.new_tensor(self.control_lower)
+        hi = u.new_tensor(self.control_upper)
+        return torch.maximum(torch.minimum(u, hi), lo)
+
+    def rollout(self, x0: Tensor, us: Tensor) -> Tensor:
+        """States ``(..., T+1, n)`` from ``x0: (..., n)`` under controls ``us: (..., T, m)``."""
+        xs = [x0]
+        for t in range(us.shape[-2]):
+            xs.append(self.step(xs[-1], us[..., t, :]))
+        return torch.stack(xs, dim=-2)
+
+    def _key(self) -> tuple:
+        """Hashable description: equal keys mean interchangeable models (batched together)."""
+        return (type(self).__name__, self.state_dim, self.control_dim)
+
+
+class KinematicBicycle(Dynamics):
+    """Kinematic bicycle with the "reverse Euler" update of the reference implementation.
+
+    State ``(px, py, v, th)``: position [scaled length units], longitudinal speed [units/s] and
+    heading [rad]; control ``(a, phi)``: acceleration [units/s^2] and steering angle [rad].
+    With wheelbase ``l`` and step ``dt``::
+
+        v'  = v + a dt
+        th' = th + (v / l) tan(phi) dt       (uses the speed before the update)
+        px' = px + cos(th') v' dt            (uses the updated heading and speed)
+        py' = py + sin(th') v' dt
+    """
+
+    state_dim = 4
+    control_dim = 2
+    state_names = ("px", "py", "v", "th")
+    control_names = ("a", "phi")
+
+    def __init__(
+        self,
+        dt: float = 0.1,
+        wheelbase: float = 0.1,
+        state_lower=None,
+        state_upper=None,
+        control_lower=None,
+        control_upper=None,
+    ) -> None:
+        if dt <= 0 or wheelbase <= 0:
+            raise ValueError(f"dt and wheelbase must be positive, got dt={dt}, wheelbase={wheelbase}")
+        self.dt = float(dt)
+        self.wheelbase = float(wheelbase)
+        self._init_bounds(state_lower, state_upper, control_lower, control_upper)
+
+    def _key(self) -> tuple:
+        return super()._key() + (self.dt, self.wheelbase)
+
+    def step(self, x: Tensor, u: Tensor) -> Tensor:
+        px, py, v, th = x.unbind(-1)
+        a, phi = u.unbind(-1)
+        dt, l = self.dt, self.wheelbase
+        v1 = v + a * dt
+        th1 = th + (v / l) * torch.tan(phi) * dt
+        return torch.stack((px + torch.cos(th1) * v1 * dt, py + torch.sin(th1) * v1 * dt, v1, th1), -1)
+
+    #: (v, th, a, phi): px and py enter the update linearly
+    hessian_support = (2, 3, 4, 5)
+
+    def _parts(self, x: Tensor, u: Tensor):
+        """Speed and heading updates and their gradients over ``w = (px, py, v, th, a, phi)``."""
+        v, th = x[..., 2], x[..., 3]
+        a, phi = u.unbind(-1)
+        dt, l = self.dt, self.wheelbase
+        k = torch.tan(phi)
+        sec2 = 1.0 + k * k
+        v1 = v + a * dt
+        th1 = th + (v / l) * k * dt
+        z, o = torch.zeros_like(v), torch.ones_like(v)
+        gth = torch.stack((z, z, dt / l * k, o, z, dt / l * v * sec2), -1)
+        gv = torch.stack((z, z, o, z, dt * o, z), -1)
+        return v, k, sec2, v1, torch.cos(th1), torch.sin(th1), gth, gv
+
+    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        _, _, _, v1, c, s, gth, gv = self._parts(x, u)
+        dt = self.dt
+        gpx = dt * (c[..., None] * gv - (v1 * s)[..., None] * gth)
+        gpy = dt * (s[..., None] * gv + (v1 * c)[..., None] * gth)
+        gpx[..., 0] += 1.0
+        gpy[..., 1] += 1.0
+        J = torch.stack((gpx, gpy, gv, gth), -2)  # rows px', py', v', th'
+        return J[..., :4], J[..., 4:]
+
+    def contract_hessian(self, x: Tensor, u: Tensor, p: Tensor) -> Tensor:
+        v, k, sec2, v1, c, s, gth, gv = self._parts(x, u)
+        dt, l = self.dt, self.wheelbase
+        sup = list(self.hessian_support)
+        gth, gv = gth[..., sup], gv[..., sup]  # over (v, th, a, phi)
+        # Hessian of th' = th + dt/l v tan(phi): d2/dv dphi = dt/l sec2, d2/dphi2 = 2 dt/l v tan sec2
+        hth = x.new_zeros(x.shape[:-1] + (4, 4))
+        hth[..., 0, 3] = hth[..., 3, 0] = dt / l * sec2
+        hth[..., 3, 3] = dt / l * v * 2.0 * k * sec2
+        outer_vt = gv[..., :, None] * gth[..., None, :]
+        sym_vt = outer_vt + outer_vt.transpose(-1, -2)
+        outer_tt = gth[..., :, None] * gth[..., None, :]
+        # px' = px + dt v' cos th',  py' = py + dt v' sin th'
+        ppx, ppy, pth = p[..., 0], p[..., 1], p[..., 3]
+        a_ = (dt * (c * ppy - s * ppx))[..., None, None]  # weight of sym(gv, gth)
+        b_ = (-dt * v1 * (c * ppx + s * ppy))[..., None, None]  # weight of gth gth'
+        h_ = (dt * v1 * (c * ppy - s * ppx) + pth)[..., None, None]  # weight of hess(th')
+        return a_ * sym_vt + b_ * outer_tt + h_ * hth
+
+
+class LinearDynamics(Dynamics):
+    """Time-invariant linear system ``x' = A x + B u``."""
+
+    is_linear = True
+
+    def __init__(self, A, B, state_lower=None, state_upper=None, control_lower=None, control_upper=None):
+        A = torch.as_tensor(A, dtype=torch.float64)
+        B = torch.as_tensor(B, dtype=torch.float64)
+        if A.ndim != 2 or A.shape[0] != A.shape[1]:
+            raise ValueError(f"A must be square (n, n), got shape {tuple(A.shape)}")
+        if B.ndim != 2 or B.shape[0] != A.shape[0]:
+            raise ValueError(f"B must be (n, m) with n = {A.shape[0]}, got shape {tuple(B.shape)}")
+        self.A, self.B = A, B
+        self.state_dim, self.control_dim = A.shape[0], B.shape[1]
+        self._init_bounds(state_lower, state_upper, control_lower, control_upper)
+
+    def _key(self) -> tuple:
+        return super()._key() + (tuple(self.A.flatten().tolist()), tuple(self.B.flatten().tolist()))
+
+    def _mats(self, x: Tensor):
+        return self.A.to(dtype=x.dtype, device=x.device), self.B.to(dtype=x.dtype, device=x.device)
+
+    def step(self, x: Tensor, u: Tensor) -> Tensor:
+        A, B = self._mats(x)
+        return x @ A.T + u @ B.T
+
+    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        A, B = self._mats(x)
+        shape = x.shape[:-1]
+        return A.expand(shape + A.shape), B.expand(shape + B.shape)
+
+
+class DoubleIntegrator(LinearDynamics):
+    """Double integrator in ``dim`` (1 or 2) spatial dimensions, exact zero-order-hold update.
+
+    State ``(p, v)`` for ``dim = 1`` and ``(px, py, vx, vy)`` for ``dim = 2`` [m, m/s];
+    control: acceleration [m/s^2] per axis. ``p' = p + v dt + a dt^2 / 2``, ``v' = v + a dt``.
+    """
+
+    def __init__(self, dim: int = 1, dt: float = 0.1, **bounds):
+        if dim not in (1, 2):
+            raise ValueError(f"dim must be 1 or 2, got {dim}")
+        if dt <= 0:
+            raise ValueError(f"dt must be positive, got {dt}")
+        eye = torch.eye(dim, dtype=torch.float64)
+        zero = torch.zeros(dim, dim, dtype=torch.float64)
+        A = torch.cat((torch.cat((eye, dt * eye), 1), torch.cat((zero, eye), 1)), 0)
+        B = torch.cat((0.5 * dt * dt * eye, dt * eye), 0)
+        self.dim, self.dt = dim, float(dt)
+        super().__init__(A, B, **bounds)
+        self.state_names = ("p", "v") if dim == 1 else ("px", "py", "vx", "vy")
+        self.control_names = ("a",) if dim == 1 else ("ax", "ay")
+
+
+@dataclass(frozen=True)
+class ProductDynamics:
+    """Joint dynamics of independent subsystems; joint state and control are concatenations.
+
+    ``step(x, u)`` with ``x: (..., sum n_i)`` and ``u: (..., sum m_i)``. The solver uses the
+    subsystems directly; this joint view is what simulators step.
+    """
+
+    subsystems: tuple[Dynamics, ...]
+    state_offsets: tuple[int, ...] = field(init=False)
+    control_offsets: tuple[int, ...] = field(init=False)
+
+    def __post_init__(self):
+        if not self.subsystems:
+            raise ValueError("ProductDynamics needs at least one subsystem")
+        so, co = [0], [0]
+        for d in self.subsystems:
+            so.append(so[-1] + d.state_dim)
+            co.append(co[-1] + d.control_dim)
+        object.__setattr__(self, "state_offsets", tuple(so))
+        object.__setattr__(self, "control_offsets", tuple(co))
+
+    @property
+    def state_dim(self) -> int:
+        return self.state_offsets[-1]
+
+    @property
+    def control_dim(self) -> int:
+        return self.control_offsets[-1]
+
+    def split_state(self, x: Tensor) -> list[Tensor]:
+        o = self.state_offsets
+        return [x[..., o[i] : o[i + 1]] for i in range(len(self.subsystems))]
+
+    def split_control(self, u: Tensor) -> list[Tensor]:
+        o = self.control_offsets
+        return [u[..., o[i] : o[i + 1]] for i in range(len(self.subsystems))]
+
+    def step(self, x: Tensor, u: Tensor) -> Tensor:
+        if x.shape[-1] != self.state_dim or u.shape[-1] != self.control_dim:
+            raise ValueError(
+                f"expected state (..., {self.state_dim}) and control (..., {self.control_dim}), "
+                f"got {tuple(x.shape)} and {tuple(u.shape)}"
+            )
+        parts = [d.step(xi, ui) for d, xi, ui in zip(self.subsystems, self.split_state(x), self.split_control(u))]
+        return torch.cat(parts, -1)
+
+    def clip_control(self, u: Tensor) -> Tensor:
+        parts = [d.clip_control(ui) for d, ui in zip(self.subsystems, self.split_control(u))]
+        return torch.cat(parts, -1)

@@ -1,0 +1,120 @@
+"""Solver options and the batched solution record."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from enum import IntEnum
+
+import torch
+
+Tensor = torch.Tensor
+
+
+class Status(IntEnum):
+    """Per-instance outcome of a solve."""
+
+    CONVERGED = 0
+    #: the first attempt failed (e.g. from a poor warm start) and the cold retry converged
+    CONVERGED_AFTER_RETRY = 1
+    #: iteration limit reached on every attempt; the returned iterate is the last one
+    MAX_ITERATIONS = 2
+    #: NaN/inf or a singular Newton matrix that regularization did not cure
+    NUMERICAL_FAILURE = 3
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Interior-point options. Residuals are infinity norms of the KKT conditions.
+
+    Attributes:
+        tol: convergence tolerance on max(|G|, |c - s|, s * lam) per instance.
+        max_iter: iteration limit of one attempt.
+        mu_init: initial barrier parameter of a cold start.
+        mu_init_warm: initial barrier parameter of a warm start (small, so warm starts stay warm).
+        slack_floor: initial slacks are max(c(U0), slack_floor).
+        multiplier_floor: warm-started multipliers are clamped below at this value.
+        tau: fraction-to-the-boundary factor.
+        barrier: "mehrotra" (predictor-corrector, adaptive mu) or "monotone" (mu shrinks by
+            ``mu_decrease`` whenever the barrier problem is solved to ``10 mu``).
+        mu_decrease: factor of the monotone rule.
+        retry: retry unconverged instances once from a cold start, with the barrier rule
+            ``retry_barrier``, initial barrier ``retry_mu_init`` and ``retry_max_iter`` iterations
+            (the monotone rule is slower but gets through most instances on which the
+            predictor-corrector stalls).
+        regularization: diagonal added to the Newton matrix of instances whose LU is singular.
+    """
+
+    tol: float = 1e-6
+    max_iter: int = 50
+    mu_init: float = 0.2
+    mu_init_warm: float = 1e-4
+    slack_floor: float = 0.1
+    multiplier_floor: float = 1e-8
+    tau: float = 0.995
+    barrier: str = "mehrotra"
+    mu_decrease: float = 0.2
+    retry: bool = True
+    retry_barrier: str = "monotone"
+    retry_mu_init: float = 0.1
+    retry_max_iter: int = 100
+    regularization: float = 1e-8
+
+    def __post_init__(self):
+        if self.barrier not in ("mehrotra", "monotone"):
+            raise ValueError(f"barrier must be 'mehrotra' or 'monotone', got {self.barrier!r}")
+        if not 0 < self.tau < 1:
+            raise ValueError(f"tau must be in (0, 1), got {self.tau}")
+        if self.tol <= 0 or self.max_iter < 1:
+            raise ValueError(f"tol must be positive and max_iter >= 1, got {self.tol}, {self.max_iter}")
+
+    def replace(self, **changes) -> "SolverOptions":
+        """A copy with ``changes``; unknown option names raise ``ValueError``."""
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = set(changes) - names
+        if unknown:
+            raise ValueError(f"unknown solver options {sorted(unknown)}; options are {sorted(names)}")
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
+class WarmStart:
+    """An initial iterate: free controls ``U (B, M)``, slacks and multipliers ``(B, T, nc)``."""
+
+    U: Tensor
+    slacks: Tensor | None = None
+    multipliers: Tensor | None = None
+
+
+@dataclass
+class GameSolution:
+    """Batched solve result.
+
+    Attributes:
+        states: ``(B, T+1, n_total)`` joint states ``x_0 .. x_T`` (bodies concatenated).
+        controls: ``(B, T, m_total)`` joint controls ``u_0 .. u_{T-1}``.
+        unknowns: ``(B, M)`` free controls (what the solver iterates on).
+        slacks, multipliers: ``(B, T, nc)`` constraint slacks and multipliers.
+        converged: ``(B,)`` bool; ``status``: ``(B,)`` ``Status`` codes.
+        iterations: ``(B,)`` Newton iterations over all attempts.
+        residual: ``(B,)`` final KKT residual.
+    """
+
+    states: Tensor
+    controls: Tensor
+    unknowns: Tensor
+    slacks: Tensor
+    multipliers: Tensor
+    converged: Tensor
+    status: Tensor
+    iterations: Tensor
+    residual: Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.states.shape[0]
+
+    def warm_start(self) -> WarmStart:
+        return WarmStart(self.unknowns.detach(), self.slacks.detach(), self.multipliers.detach())
+
+    def status_counts(self) -> dict[str, int]:
+        return {s.name: int((self.status == s).sum()) for s in Status}
