@@ -101,7 +101,7 @@ def stage_vector(struct: GameStructure, ro: Rollout) -> Tensor:
 class Linearization:
     G: Tensor  # (B, M)
     c: Tensor  # (B, T, nc)
-    S: list[Tensor]  # per body (B, T+1, n_b, T m_b): S_t = dx_t / du^b
+    S: list[Tensor]  # per body (B, T, n_b, T m_b): S[:, t] = dx_{t+1} / du^b
     A: list[Tensor]  # per body stage dynamics Jacobians (B, T, n_b, n_b)
     jac: dict  # nonlinear constraint entry -> Jacobian (B, T, size, k_in)
     q: list[Tensor]  # per player stage gradient of the Lagrangian over its support (B, T, d_p)
@@ -114,9 +114,11 @@ class Linearization:
         key = (b, rows, prev)
         out = self.rows.get(key)
         if out is None:
-            S = self.S[b][:, :-1] if prev else self.S[b][:, 1:]
+            S = self.S[b]
             lo, hi = rows[0], rows[-1] + 1
             out = S[:, :, lo:hi] if hi - lo == len(rows) else S[:, :, list(rows)]
+            if prev:  # S_t = S_{(t-1)+1}, with S_0 = 0
+                out = torch.cat((torch.zeros_like(out[:, :1]), out[:, :-1]), 1)
             self.rows[key] = out = out.contiguous()
         return out
 
@@ -136,7 +138,7 @@ class Linearization:
 
 
 def _sensitivities(struct, ro: Rollout):
-    """Per body: S ``(B, T+1, n, Tm)`` and the stage Jacobians ``A_t: (B, T, n, n)``."""
+    """Per body: S ``(B, T, n, Tm)`` (``dx_{t+1}/du``) and the stage Jacobians ``A_t: (B, T, n, n)``."""
     T = struct.T
     S_all, A_all = [None] * len(struct.n), [None] * len(struct.n)
     B = ro.xs[0].shape[0]
@@ -146,13 +148,7 @@ def _sensitivities(struct, ro: Rollout):
         x = torch.cat([ro.xs[b] for b in group], 0)
         u = torch.cat([ro.us[b] for b in group], 0)
         A, Bm = dyn.jacobians(x[:, :T], u)  # (GB, T, n, n), (GB, T, n, m)
-        S = x.new_empty(x.shape[0], T + 1, n, T * m)
-        S[:, 0] = 0.0
-        for t in range(T):
-            S[:, t + 1, :, (t + 1) * m :] = 0.0  # causality: x_{t+1} does not depend on u_{t+1..}
-            if t > 0:
-                S[:, t + 1, :, : t * m] = torch.einsum("bij,bjk->bik", A[:, t], S[:, t, :, : t * m])
-            S[:, t + 1, :, t * m : (t + 1) * m] = Bm[:, t]
+        S = dyn.sensitivities(A, Bm)
         for j, b in enumerate(group):
             S_all[b], A_all[b] = S[j * B : (j + 1) * B], A[j * B : (j + 1) * B]
     return S_all, A_all
@@ -237,12 +233,13 @@ def evaluate(
     lam: Tensor,
     s: Tensor | None = None,
     hessians: bool = True,
+    D: Tensor | None = None,
 ) -> Linearization:
     """Gradient ``G``, constraints ``c`` and the per-stage pieces of the Newton matrix.
 
     Shapes: ``x0: (B, n_total)``, ``theta: (B, p)``, ``U: (B, M)``, ``lam, s: (B, T, nc)``.
     With ``hessians`` (and ``s``) the players' stage Hessians ``Q`` (with the barrier term
-    ``C^T diag(lam / s) C``) are kept for ``newton_matrix``.
+    ``C^T diag(D) C``, ``D = lam / s`` unless given) are kept for ``newton_matrix``.
     """
     B, T, M = U.shape[0], struct.T, struct.M
     cache = _cache(struct, U.device)
@@ -250,8 +247,9 @@ def evaluate(
     S, Astage = _sensitivities(struct, ro)
     z = stage_vector(struct, ro)
     c, jacs = constraint_values(struct, z, theta)
-    hessians = hessians and s is not None
-    D = lam / s if hessians else None
+    hessians = hessians and (s is not None or D is not None)
+    if hessians and D is None:
+        D = lam / s
     lin = Linearization(U.new_zeros(B, M), c, S, Astage, jacs, [], [] if hessians else None, ro)
 
     for pi, ps in enumerate(struct.players):
@@ -374,12 +372,8 @@ def _rollout_curvature(struct, cache, pi, b, q: Tensor, lin: Linearization, Asta
     xl = [i for i in tloc if i < n]
     if xl:
         gx[:, :, cache(("txl", pi, b), xl)] = q[:, :, cache(("txp", pi, b), [p for p, i in zip(tpos, tloc) if i < n])]
-    P = torch.empty_like(gx)
-    P[:, T - 1] = gx[:, T - 1]
-    AT = Astage.transpose(-1, -2)
-    for t in range(T - 2, -1, -1):
-        P[:, t] = gx[:, t] + (AT[:, t + 1] @ P[:, t + 1, :, None]).squeeze(-1)
     dyn = struct.dynamics[b]
+    P = dyn.costates(Astage, gx)
     R = dyn.contract_hessian(lin.rollout.xs[b][:, :T], lin.rollout.us[b], P)  # (B, T, h, h)
     xr, ur, _ = _split(list(dyn.hessian_support), n)
     Sp = lin.state_rows(b, xr, prev=True) if xr else None
@@ -417,8 +411,7 @@ def constraint_jvp(struct: GameStructure, lin: Linearization, dU: Tensor) -> Ten
     parts = []
     for b in range(len(struct.n)):
         du = dU[:, cache(("ctrl", b), struct.ctrl_index[b])]
-        S = lin.S[b][:, 1:]
-        dx = torch.bmm(S.reshape(B, T * struct.n[b], -1), du[..., None]).view(B, T, struct.n[b])
+        dx = torch.bmm(lin.S[b].reshape(B, T * struct.n[b], -1), du[..., None]).view(B, T, struct.n[b])
         parts += [dx, du.view(B, T, struct.m[b])]
     dz = torch.cat(parts, -1)
     dc = dz @ struct.const("linear_A", struct.linear_A, dz).T
@@ -427,3 +420,37 @@ def constraint_jvp(struct: GameStructure, lin: Linearization, dU: Tensor) -> Ten
         dce = (lin.jac[ei] @ dz[..., cache(("cin", ei), e.inputs), None]).squeeze(-1)
         dc = torch.cat((dc[..., : e.offset], dce, dc[..., e.offset + e.term.size :]), -1)
     return dc
+
+
+def player_costs(struct: GameStructure, x0: Tensor, theta: Tensor, U: Tensor, per_stage: bool = False) -> Tensor:
+    """Every player's cost ``J_p``: ``(B, N)``, or ``(B, T, N)`` stage by stage."""
+    ro = rollout(struct, x0, U)
+    z = stage_vector(struct, ro)
+    cache = _cache(struct, U.device)
+    out = []
+    for ps in struct.players:
+        J = z.new_zeros(z.shape[:2])
+        for pl in ps.costs:
+            J = J + pl.term.value(z[..., cache(("in", id(pl)), pl.inputs)], theta)
+        out.append(J)
+    J = torch.stack(out, -1)
+    return J if per_stage else J.sum(1)
+
+
+def constraint_jacobian(struct: GameStructure, lin: Linearization) -> Tensor:
+    """``A = dc/dU`` as ``(B, T, nc, M)``."""
+    B, T, M = lin.G.shape[0], struct.T, struct.M
+    cache = _cache(struct, lin.G.device)
+    dz = lin.G.new_zeros(B, T, struct.D, M)
+    for b in range(len(struct.n)):
+        n, m, o = struct.n[b], struct.m[b], struct.zoff[b]
+        ci = cache(("ctrl", b), struct.ctrl_index[b])
+        dz[:, :, o : o + n].index_add_(3, ci, lin.S[b])
+        sel = torch.eye(T * m, dtype=dz.dtype, device=dz.device).view(T, m, T * m)
+        dz[:, :, o + n : o + n + m].index_add_(3, ci, sel.expand(B, T, m, T * m))
+    A = torch.einsum("cd,btdj->btcj", struct.const("linear_A", struct.linear_A, dz), dz)
+    for ei in struct.nonlinear:
+        e = struct.constraints[ei]
+        Ae = lin.jac[ei] @ dz[:, :, cache(("cin", ei), e.inputs)]
+        A = torch.cat((A[:, :, : e.offset], Ae, A[:, :, e.offset + e.term.size :]), 2)
+    return A

@@ -10,6 +10,7 @@ Terms:
 - ``Tracking``: ``w ||y - theta[target]||^2`` (goal positions, reference speeds);
   ``goal_tracking`` and ``speed_tracking`` build the usual cases.
 - ``ControlEffort``: ``w ||u||^2``.
+- ``RelativeTracking``: ``w ||y_a - y_b - theta[offset]||^2`` (formations, following at a gap).
 - ``CollisionHinge``: ``w max(0, d - ||p_a - p_b||_eps)^3`` with the smoothed distance
   ``||x||_eps = sqrt(x'x + eps)``; twice continuously differentiable.
 """
@@ -94,6 +95,29 @@ class ControlEffort(CostTerm):
         k = y.shape[-1]
         H = 2.0 * torch.eye(k, dtype=y.dtype, device=y.device).expand(y.shape[:-1] + (k, k))
         return (y * y).sum(-1), 2.0 * y, H
+
+
+@dataclass(frozen=True)
+class RelativeTracking(CostTerm):
+    """``w ||y_a - y_b - theta[offset]||^2`` for equally long variable tuples ``a`` and ``b``."""
+
+    a: tuple[Var, ...] = vars_field(default=())
+    b: tuple[Var, ...] = vars_field(default=())
+    offset: tuple[int, ...] = theta_field(default=())
+
+    def __post_init__(self):
+        if not self.a or len(self.a) != len(self.b) or len(self.offset) != len(self.a):
+            raise ValueError("RelativeTracking needs tuples a, b and offset of one common length")
+
+    def inputs(self):
+        return self.a + self.b
+
+    def _raw(self, y, theta):
+        k = len(self.a)
+        e = y[..., :k] - y[..., k:] - gather_theta(theta, self.offset)
+        eye = torch.eye(k, dtype=y.dtype, device=y.device)
+        H = 2.0 * torch.cat((torch.cat((eye, -eye), 1), torch.cat((-eye, eye), 1)), 0)
+        return (e * e).sum(-1), 2.0 * torch.cat((e, -e), -1), H.expand(y.shape[:-1] + H.shape)
 
 
 @dataclass(frozen=True)

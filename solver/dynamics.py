@@ -39,6 +39,13 @@ def _bounds(values: Sequence[float] | None, dim: int, name: str, default: float)
     return values
 
 
+def _placed(B: Tensor) -> Tensor:
+    """``(..., T, n, m)`` -> ``(..., T, n, T m)``: ``B_t`` in column block ``t`` of row block ``t``."""
+    *lead, T, n, m = B.shape
+    eye = torch.eye(T, dtype=B.dtype, device=B.device)
+    return (eye[:, None, :, None] * B[..., :, :, None, :]).reshape(*lead, T, n, T * m)
+
+
 class Dynamics:
     """Base class: a time-invariant discrete-time system x' = f(x, u) with box bounds."""
 
@@ -93,6 +100,64 @@ class Dynamics:
         """Hashable description: equal keys mean interchangeable models (batched together)."""
         return (type(self).__name__, self.state_dim, self.control_dim)
 
+    #: If ``df/dx`` has a unit diagonal and is triangular in this order of the state components
+    #: (``x'_i`` depends on ``x_j``, ``j != i``, only for ``j`` earlier in the order), the
+    #: sensitivities and costates are cumulative sums, one component at a time, instead of
+    #: loops over time. ``None``: generic loops.
+    triangular_order: tuple[int, ...] | None = None
+
+    def sensitivities(self, A: Tensor, B: Tensor) -> Tensor:
+        """``S_{t+1} = dx_{t+1} / du`` for ``t = 0..T-1``: ``(..., T, n, T m)`` from the stage
+        Jacobians ``A: (..., T, n, n)``, ``B: (..., T, n, m)``, by ``S_{t+1} = A_t S_t + B_t E_t``
+        (``E_t`` selects ``u_t``; ``S_0 = 0``)."""
+        *lead, T, n, m = B.shape
+        if self.triangular_order is not None:
+            # S_{t+1}[i] = sum_{s<=t} B_s[i] E_s + sum_{s<t} sum_j A_s[i, j] S_s[j]  (j earlier in the order)
+            tril = torch.tril(torch.ones(T, T, dtype=B.dtype, device=B.device))[:, :, None]  # (t, s, 1)
+            inplace = not torch.is_grad_enabled()
+            out = B.new_empty(*lead, T, n, T * m) if inplace else None
+            rows: list[Tensor | None] = [None] * n
+            for k, i in enumerate(self.triangular_order):
+                direct = (tril * B[..., None, :, i, :]).reshape(*lead, T, T * m)  # (..., t, s m)
+                coupled = self.triangular_order[:k]
+                if coupled:
+                    c = sum(A[..., 1:, i, j, None] * rows[j][..., :-1, :] for j in coupled)  # stages 1..T-1
+                    c = torch.cumsum(c, -2)
+                    direct = torch.cat((direct[..., :1, :], direct[..., 1:, :] + c), -2)
+                if inplace:
+                    out[..., :, i, :] = direct
+                    rows[i] = out[..., :, i, :]
+                else:
+                    rows[i] = direct
+            return out if inplace else torch.stack(rows, -2)  # type: ignore[arg-type]
+        placed = _placed(B)  # B_t E_t: (..., T, n, T m)
+        Ss = [placed[..., 0, :, :]]
+        for t in range(1, T):
+            Ss.append(placed[..., t, :, :] + A[..., t, :, :] @ Ss[-1])
+        return torch.stack(Ss, -3)
+
+    def costates(self, A: Tensor, g: Tensor) -> Tensor:
+        """Costates ``p_t`` of ``x_{t+1}``, ``t = 0..T-1``: ``(..., T, n)``, from the stage
+        Jacobians ``A: (..., T, n, n)`` and the direct gradients ``g: (..., T, n)`` by
+        ``p_{T-1} = g_{T-1}``, ``p_t = g_t + A_{t+1}^T p_{t+1}``."""
+        T, n = g.shape[-2], g.shape[-1]
+        if self.triangular_order is not None:
+            cols: list[Tensor | None] = [None] * n
+            order = self.triangular_order[::-1]
+            for jn, j in enumerate(order):
+                inc = g[..., :, j]
+                for i in order[:jn]:  # components that depend on x_j
+                    coupling = A[..., 1:, i, j] * cols[i][..., 1:]
+                    inc = inc + torch.cat((coupling, torch.zeros_like(inc[..., :1])), -1)
+                cols[j] = torch.flip(torch.cumsum(torch.flip(inc, (-1,)), -1), (-1,))
+            return torch.stack(cols, -1)  # type: ignore[arg-type]
+        P = torch.empty_like(g)
+        P[..., T - 1, :] = g[..., T - 1, :]
+        AT = A.transpose(-1, -2)
+        for t in range(T - 2, -1, -1):
+            P[..., t, :] = g[..., t, :] + (AT[..., t + 1, :, :] @ P[..., t + 1, :, None]).squeeze(-1)
+        return P
+
 
 class KinematicBicycle(Dynamics):
     """Kinematic bicycle with the "reverse Euler" update of the reference implementation.
@@ -140,6 +205,22 @@ class KinematicBicycle(Dynamics):
 
     #: (v, th, a, phi): px and py enter the update linearly
     hessian_support = (2, 3, 4, 5)
+    #: v' needs v; th' needs th, v; px', py' need themselves, v, th
+    triangular_order = (2, 3, 0, 1)
+
+    def rollout(self, x0: Tensor, us: Tensor) -> Tensor:
+        """All states at once: each update uses only quantities computed before it (speed, then
+        heading from the pre-update speed, then position from the new speed and heading), so
+        the trajectory is a chain of cumulative sums rather than a loop over time."""
+        dt, l = self.dt, self.wheelbase
+        px0, py0, v0, th0 = (x0[..., i : i + 1] for i in range(4))
+        a, phi = us[..., 0], us[..., 1]
+        v = torch.cat((v0, v0 + dt * torch.cumsum(a, -1)), -1)  # v_0 .. v_T
+        th = torch.cat((th0, th0 + (dt / l) * torch.cumsum(v[..., :-1] * torch.tan(phi), -1)), -1)
+        step = dt * v[..., 1:]
+        px = torch.cat((px0, px0 + torch.cumsum(torch.cos(th[..., 1:]) * step, -1)), -1)
+        py = torch.cat((py0, py0 + torch.cumsum(torch.sin(th[..., 1:]) * step, -1)), -1)
+        return torch.stack((px, py, v, th), -1)
 
     def _parts(self, x: Tensor, u: Tensor):
         """Speed and heading updates and their gradients over ``w = (px, py, v, th, a, phi)``."""
@@ -211,6 +292,23 @@ class LinearDynamics(Dynamics):
         A, B = self._mats(x)
         return x @ A.T + u @ B.T
 
+    def rollout(self, x0: Tensor, us: Tensor) -> Tensor:
+        """``x_t = A^t x0 + sum_s A^{t-1-s} B u_s`` for all t in a few batched products."""
+        A, B = self._mats(x0)
+        T = us.shape[-2]
+        powers = [torch.eye(self.state_dim, dtype=A.dtype, device=A.device)]
+        for _ in range(T):
+            powers.append(A @ powers[-1])
+        P = torch.stack(powers)  # (T+1, n, n)
+        free = torch.einsum("tij,...j->...ti", P, x0)
+        # forced response: x_{t+1} gets sum_{s<=t} A^{t-s} B u_s
+        Bu = us @ B.T  # (..., T, n)
+        idx = torch.arange(T, device=A.device)
+        lag = (idx[:, None] - idx[None, :]).clamp(min=0)  # (t, s)
+        G = P[lag] * (idx[:, None] >= idx[None, :])[..., None, None].to(A.dtype)  # (T, T, n, n)
+        forced = torch.einsum("tsij,...sj->...ti", G, Bu)
+        return torch.cat((free[..., :1, :], free[..., 1:, :] + forced), -2)
+
     def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         A, B = self._mats(x)
         shape = x.shape[:-1]
@@ -235,6 +333,7 @@ class DoubleIntegrator(LinearDynamics):
         B = torch.cat((0.5 * dt * dt * eye, dt * eye), 0)
         self.dim, self.dt = dim, float(dt)
         super().__init__(A, B, **bounds)
+        self.triangular_order = tuple(range(dim, 2 * dim)) + tuple(range(dim))  # velocities, then positions
         self.state_names = ("p", "v") if dim == 1 else ("px", "py", "vx", "vy")
         self.control_names = ("a",) if dim == 1 else ("ax", "ay")
 

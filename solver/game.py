@@ -315,7 +315,7 @@ class GameStructure:
             if ei not in self.nonlinear:
                 rows = slice(e.offset, e.offset + e.term.size)
                 lin_A[rows] = self.linear_A[rows][:, support]
-        lin_AA = (lin_A[:, :, None] * lin_A[:, None, :]).reshape(self.nc_stage, -1)
+        lin_AA = (lin_A[:, :, None] * lin_A[:, None, :]).reshape(self.nc_stage, len(support) ** 2)
         # couplings: for each term, which (own body, other body) variable pairs it links
         pair_rows: dict[tuple[int, int], set[int]] = {}
         pair_cols: dict[tuple[int, int], set[int]] = {}

@@ -1,25 +1,32 @@
 """Implicit gradients of the equilibrium with respect to ``theta`` and ``x0``.
 
 At a solution ``(U*, s*, lam*)`` of the barrier-perturbed KKT system (barrier ``mu`` at its
-final, tiny value), eliminating ``ds`` and ``dlam`` exactly as in the forward Newton step gives
+final, tiny value) the perturbation equations are
 
-    K dU = -(dPhi/dtheta) dtheta,   Phi(theta, x0) = G(U*, lam*; theta, x0) + A*^T D* c(U*; theta, x0)
+    H dU - A^T dlam = -G_theta dtheta,    A dU - ds = -c_theta dtheta,    lam ds + s dlam = 0.
 
-with ``K = dG/dU + A^T D A`` the condensed Newton matrix at the solution, ``D = lam / s`` and
-``A*`` held fixed. The vector-Jacobian product of an upstream gradient ``g = dL/dU*`` is
+The constraint rows are split by how active they are. Rows with ``lam <= s`` (inactive or
+weakly active) are condensed as in the forward Newton step, ``dlam = -D (A dU + c_theta)`` with
+``D = lam / s <= 1``; rows with ``lam > s`` (active) keep their multiplier, with
+``ds = -E dlam``, ``E = s / lam < 1``. This gives the well-conditioned system
 
-    v = K^{-T} g   (one ``lu_solve(..., adjoint=True)`` with the LU stored by the forward pass)
-    dL/dtheta = -v^T dPhi/dtheta,   dL/dx0 = -v^T dPhi/dx0   (one autograd call through Phi)
+    [ K_D   -A_E^T ] [ dU     ]      [ Phi_theta   ]     K_D = H + A_D^T D A_D,
+    [ A_E    E     ] [ dlam_E ] = -  [ c_E,theta   ],    Phi = G + A_D^T D c_D  (A held fixed)
 
-Behaviour at constraints: a strongly active constraint (``lam >> s``) has a huge ``D`` and
-its linearization is held fixed, so the solution slides along it; an inactive one
-(``lam << s``) is ignored. A weakly active constraint (both near zero, ``lam ~ s ~ sqrt(mu)``)
-gets a smooth blend of the two one-sided derivatives: these are the derivatives of the
-barrier-smoothed solution, exact for it and within O(sqrt(mu)) of a one-sided derivative of
+which is algebraically the same as the condensed one but avoids its ``lam / s ~ 1e12`` entries
+at active constraints (with them, the condensed solve loses about 4 digits here). The
+vector-Jacobian product of an upstream ``g = dL/dU*`` solves ``J^T w = (g, 0)`` once and sets
+``dL/d(theta, x0) = -(w_U . dPhi + w_E . dc_E)``, one autograd call through ``Phi`` and ``c``.
+The backward costs about one Newton iteration (``K_D`` is assembled anew at the solution; the
+forward's factorization of the condensed matrix is not reused, because of that conditioning).
+
+Behaviour at constraints: strongly active ones keep the solution on them, inactive ones are
+ignored, weakly active ones (``lam ~ s ~ sqrt(mu)``) get a smooth blend: these are the exact
+derivatives of the barrier-smoothed solution, within O(sqrt(mu)) of a one-sided derivative of
 the unsmoothed one. ``tests/solver/test_gradients.py`` checks them with ``gradcheck``.
 
-Instances that did not converge get zero gradient (their factorization is not a solution's);
-callers see them in ``GameSolution.status`` and should mask them out of losses.
+Instances that did not converge get zero gradient; callers see them in
+``GameSolution.status`` and should mask them out of losses.
 """
 from __future__ import annotations
 
@@ -39,32 +46,59 @@ class _ImplicitSolution(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, gU):
-        game, theta, x0, U, s, lam, ok, factors = ctx.payload
+        game, theta, x0, U, s, lam, ok = ctx.payload
+        need_theta, need_x0 = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         st = game.structure
-        B = U.shape[0]
+        B, M, T, nc = U.shape[0], st.M, st.T, st.nc_stage
         g = torch.where(ok[:, None], gU.to(U.dtype), torch.zeros_like(gU, dtype=U.dtype))
-        v = torch.linalg.lu_solve(factors.LU, factors.pivots, g[..., None], adjoint=True).squeeze(-1)
-        v = torch.where(ok[:, None] & torch.isfinite(v), v, torch.zeros_like(v))
+        active = lam > s  # (B, NC)
+        D = torch.where(active, torch.zeros_like(s), lam / s)
+        with torch.no_grad():
+            lin0 = assembly.evaluate(st, x0.to(U.dtype), theta.to(U.dtype), U, lam.view(B, T, nc), s.view(B, T, nc),
+                                     D=D.view(B, T, nc))
+            K = assembly.newton_matrix(st, lin0)
+            nE = int(active.sum(-1).max()) if nc else 0
+            if nE:
+                # the active rows of each instance first, padded with decoupled unit rows
+                order = torch.argsort((~active).to(torch.int8), dim=-1, stable=True)[:, :nE]
+                valid = active.gather(1, order)
+                A = assembly.constraint_jacobian(st, lin0).reshape(B, st.NC, M)
+                AE = A.gather(1, order[..., None].expand(B, nE, M)) * valid[..., None]
+                E = torch.where(valid, (s / lam).gather(1, order), torch.ones_like(valid, dtype=U.dtype))
+                J = torch.cat((torch.cat((K, -AE.transpose(1, 2)), 2), torch.cat((AE, torch.diag_embed(E)), 2)), 1)
+                rhs = torch.cat((g, torch.zeros(B, nE, dtype=U.dtype, device=U.device)), 1)
+            else:
+                J, rhs = K, g
+            LU, piv, info = torch.linalg.lu_factor_ex(J)
+            w = torch.linalg.lu_solve(LU, piv, rhs[..., None], adjoint=True).squeeze(-1)
+            good = ok & (info == 0) & torch.isfinite(w).all(-1)
+            w = torch.where(good[:, None], w, torch.zeros_like(w))
+        wU = w[:, :M]
         with torch.enable_grad():
-            th = theta.detach().to(U.dtype).requires_grad_(ctx.needs_input_grad[0])
-            x = x0.detach().to(U.dtype).requires_grad_(ctx.needs_input_grad[1])
-            T, nc = st.T, st.nc_stage
+            th = theta.detach().to(U.dtype).requires_grad_(need_theta)
+            x = x0.detach().to(U.dtype).requires_grad_(need_x0)
             lin = assembly.evaluate(st, x, th, U, lam.view(B, T, nc), s.view(B, T, nc), hessians=False)
-            phi = lin.G
+            obj = (wU * lin.G).sum()
             if nc:
-                D = (lam / s).view(B, T, nc)
+                c = lin.c.reshape(B, st.NC)
                 fixed = lin.detached()
-                phi = phi + assembly.project(st, fixed, assembly.constraint_transpose(st, fixed, D * lin.c))
-            wrt = [t for t, need in ((th, ctx.needs_input_grad[0]), (x, ctx.needs_input_grad[1])) if need]
-            grads = torch.autograd.grad((v * phi).sum(), wrt, allow_unused=True)
-        grads = [torch.zeros_like(w) if gr is None else -gr for w, gr in zip(wrt, grads)]
-        out_theta = grads.pop(0).to(theta.dtype) if ctx.needs_input_grad[0] else None
-        out_x0 = grads.pop(0).to(x0.dtype) if ctx.needs_input_grad[1] else None
+                phi_c = assembly.project(st, fixed, assembly.constraint_transpose(st, fixed, (D * c).view(B, T, nc)))
+                obj = obj + (wU * phi_c).sum()
+                if nE:
+                    obj = obj + (w[:, M:] * (c.gather(1, order) * valid)).sum()
+            wrt = [t for t, need in ((th, need_theta), (x, need_x0)) if need]
+            grads = torch.autograd.grad(obj, wrt, allow_unused=True)
+        grads = [torch.zeros_like(t) if gr is None else -gr for t, gr in zip(wrt, grads)]
+        out_theta = grads.pop(0).to(theta.dtype) if need_theta else None
+        out_x0 = grads.pop(0).to(x0.dtype) if need_x0 else None
         return out_theta, out_x0, None, None
 
 
-def attach_implicit_gradients(game, theta, x0, U, s, lam, status, factors) -> Tensor:
-    """``U`` as a differentiable function of ``theta`` and ``x0`` (identity in the forward)."""
+def attach_implicit_gradients(game, theta: Tensor, x0: Tensor, U: Tensor, s: Tensor, lam: Tensor, status: Tensor) -> Tensor:
+    """``U`` as a differentiable function of ``theta`` and ``x0`` (identity in the forward).
+
+    ``s, lam: (B, NC)`` are the solution's slacks and multipliers.
+    """
     ok = status <= Status.CONVERGED_AFTER_RETRY
-    payload = (game, theta.detach(), x0.detach(), U, s, lam, ok, factors)
+    payload = (game, theta.detach().to(x0.device), x0.detach(), U, s, lam, ok)
     return _ImplicitSolution.apply(theta, x0, U, payload)

@@ -39,6 +39,21 @@ Tensor = torch.Tensor
 DEFAULT_OPTIONS = SolverOptions()
 
 
+def player_costs(game: TrajectoryGame, x0: Tensor, theta: Tensor, U: Tensor, per_stage: bool = False) -> Tensor:
+    """Costs ``(B, N)`` of every player for free controls ``U: (B, M)`` (e.g. ``solution.unknowns``)."""
+    check_inputs(game, x0, theta)
+    return assembly.player_costs(game.structure, x0.to(torch.float64), theta.to(x0.device, torch.float64),
+                                 U.to(torch.float64), per_stage)
+
+
+def constraint_values(game: TrajectoryGame, x0: Tensor, theta: Tensor, U: Tensor) -> Tensor:
+    """Constraint values ``(B, T, nc)`` (feasible where ``>= 0``) for free controls ``U``."""
+    check_inputs(game, x0, theta)
+    st = game.structure
+    ro = assembly.rollout(st, x0.to(torch.float64), U.to(torch.float64))
+    return assembly.constraint_values(st, assembly.stage_vector(st, ro), theta.to(x0.device, torch.float64))[0]
+
+
 def check_inputs(game: TrajectoryGame, x0: Tensor, theta: Tensor) -> None:
     n = game.structure.state_dim
     if not isinstance(x0, torch.Tensor):
@@ -83,17 +98,17 @@ def solve(
     if warm_start is not None:
         _check_warm(game, warm_start, x0.shape[0])
     with torch.no_grad():
-        U, s, lam, status, iters, res, factors = _solve_all(game, x0d, thd, warm_start, opts, needs_grad)
+        U, s, lam, status, iters, res = _solve_all(game, x0d, thd, warm_start, opts)
     if needs_grad:
-        U = attach_implicit_gradients(game, theta, x0, U, s, lam, status, factors)
+        U = attach_implicit_gradients(game, theta, x0, U, s, lam, status)
     ro = assembly.rollout(game.structure, x0.to(torch.float64), U)
     struct = game.structure
     return GameSolution(
         states=assembly.joint_states(struct, ro),
         controls=assembly.joint_controls(struct, ro),
         unknowns=U,
-        slacks=s.view(-1, struct.T, struct.nc_stage),
-        multipliers=lam.view(-1, struct.T, struct.nc_stage),
+        slacks=s.view(x0.shape[0], struct.T, struct.nc_stage),
+        multipliers=lam.view(x0.shape[0], struct.T, struct.nc_stage),
         converged=status <= Status.CONVERGED_AFTER_RETRY,
         status=status,
         iterations=iters,
@@ -106,7 +121,7 @@ def _check_warm(game, w: WarmStart, B: int) -> None:
     if w.U.shape != (B, st.M):
         raise ValueError(f"warm start U must have shape ({B}, {st.M}), got {tuple(w.U.shape)}")
     for name, v in (("slacks", w.slacks), ("multipliers", w.multipliers)):
-        if v is not None and v.reshape(B, -1).shape[1] != st.NC:
+        if v is not None and v.numel() != B * st.NC:
             raise ValueError(f"warm start {name} must have shape ({B}, {st.T}, {st.nc_stage}), got {tuple(v.shape)}")
 
 
@@ -130,7 +145,7 @@ def shift_warm_start(game: TrajectoryGame, previous: GameSolution | WarmStart, s
     def shift(v):
         if v is None:
             return None
-        return v.reshape(v.shape[0], T, -1)[:, idx].clone()
+        return v.reshape(v.shape[0], T, st.nc_stage)[:, idx].clone()
 
     return WarmStart(U, shift(w.slacks), shift(w.multipliers))
 
@@ -144,103 +159,85 @@ def _initial_iterate(game, x0, theta, warm: WarmStart | None, opts: SolverOption
         U = warm.U.detach().to(x0).clone()
     ro = assembly.rollout(st, x0, U)
     c, _ = assembly.constraint_values(st, assembly.stage_vector(st, ro), theta)
-    c = c.reshape(B, -1)
+    c = c.reshape(B, st.NC)
     if warm is not None and warm.slacks is not None and warm.multipliers is not None:
-        s = torch.maximum(c, warm.slacks.detach().to(x0).reshape(B, -1).clamp(min=opts.multiplier_floor))
+        s = torch.maximum(c, warm.slacks.detach().to(x0).reshape(B, st.NC).clamp(min=opts.multiplier_floor))
         s = s.clamp(min=mu0)
-        lam = warm.multipliers.detach().to(x0).reshape(B, -1).clamp(min=opts.multiplier_floor)
+        lam = warm.multipliers.detach().to(x0).reshape(B, st.NC).clamp(min=opts.multiplier_floor)
     else:
         s = c.clamp(min=opts.slack_floor)
         lam = mu0 / s
     return U, s, lam
 
 
-def _solve_all(game, x0, theta, warm, opts: SolverOptions, keep_factors: bool):
-    st = game.structure
-    B = x0.shape[0]
-    mu0 = opts.mu_init_warm if warm is not None else opts.mu_init
-    U, s, lam = _initial_iterate(game, x0, theta, warm, opts, mu0)
-    factors = _Factors(B, st.M, x0) if keep_factors else None
-    status = torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=x0.device)
-    iters = torch.zeros(B, dtype=torch.long, device=x0.device)
-    res = torch.full((B,), float("inf"), dtype=x0.dtype, device=x0.device)
-    all_idx = torch.arange(B, device=x0.device)
-    _iterate(game, x0, theta, U, s, lam, mu0, all_idx, opts, status, iters, res, factors, Status.CONVERGED)
-    if opts.retry:
-        failed = (status >= Status.MAX_ITERATIONS).nonzero().flatten()
-        if failed.numel():
-            ropts = opts.replace(barrier=opts.retry_barrier, mu_init=opts.retry_mu_init, max_iter=opts.retry_max_iter)
-            Uc, sc, lc = _initial_iterate(game, x0[failed], theta[failed], None, ropts, ropts.mu_init)
-            U[failed], s[failed], lam[failed] = Uc, sc, lc
-            status[failed] = int(Status.MAX_ITERATIONS)
-            iters_before = iters.clone()
-            iters[failed] = 0
-            _iterate(game, x0, theta, U, s, lam, ropts.mu_init, failed, ropts, status, iters, res, factors,
-                     Status.CONVERGED_AFTER_RETRY)
-            iters[failed] += iters_before[failed]
-    return U, s, lam, status, iters, res, factors
-
-
-class _Factors:
-    """LU factors of the Newton matrix at each instance's solution, for the implicit backward."""
-
-    def __init__(self, B, M, like):
-        self.LU = like.new_zeros(B, M, M)
-        self.pivots = torch.zeros(B, M, dtype=torch.int32, device=like.device)
-        self.D = None  # filled lazily: lam / s at the solution, (B, NC)
-
-    def store(self, idx, K):
-        LU, piv, info = torch.linalg.lu_factor_ex(K)
-        self.LU[idx], self.pivots[idx] = LU, piv
-        return info
-
-
-def _iterate(game, x0, theta, U, s, lam, mu0, idx, opts: SolverOptions, status, iters, res, factors, success: Status):
-    """Newton iterations on the instances ``idx``; the state tensors are updated in place."""
+def _solve_all(game, x0, theta, warm, opts: SolverOptions):
+    """Run the batch to completion. State per instance: iterate ``(U, s, lam)``, barrier ``mu``,
+    attempt (0: first, 1: cold retry), iterations of the attempt and a count of consecutive
+    stalled steps. An instance whose attempt stalls (``stall_steps`` steps shorter than
+    ``stall_alpha``) or reaches its iteration limit is restarted cold with the retry settings
+    *inside the same loop*, so retries share the batched iterations of the others."""
     st = game.structure
     T, nc = st.T, st.nc_stage
-    B = x0.shape[0]
-    mu = torch.full((B,), mu0, dtype=x0.dtype, device=x0.device)
-    for _ in range(opts.max_iter + 1):
+    B, dev = x0.shape[0], x0.device
+    mu0 = opts.mu_init_warm if warm is not None else opts.mu_init
+    U, s, lam = _initial_iterate(game, x0, theta, warm, opts, mu0)
+    mu = torch.full((B,), mu0, dtype=x0.dtype, device=dev)
+    status = torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=dev)
+    iters = torch.zeros(B, dtype=torch.long, device=dev)  # over all attempts
+    attempt_iters = torch.zeros(B, dtype=torch.long, device=dev)
+    attempt = torch.zeros(B, dtype=torch.long, device=dev)
+    stalled = torch.zeros(B, dtype=torch.long, device=dev)
+    res = torch.full((B,), float("inf"), dtype=x0.dtype, device=dev)
+    ropts = opts.replace(barrier=opts.retry_barrier)
+    idx = torch.arange(B, device=dev)
+    for _ in range(opts.max_iter + (opts.retry_max_iter if opts.retry else 0) + 2):
         if idx.numel() == 0:
             break
         sel = (lambda v: v) if idx.numel() == B else (lambda v: v[idx])
         Ua, sa, la = sel(U), sel(s), sel(lam)
         b = Ua.shape[0]
         lin = assembly.evaluate(st, sel(x0), sel(theta), Ua, la.view(b, T, nc), sa.view(b, T, nc))
-        rp = lin.c.reshape(b, -1) - sa
+        rp = lin.c.reshape(b, st.NC) - sa
         r = _residual(lin.G, rp, sa, la)
         res[idx] = r
         bad = ~torch.isfinite(r)
         done = (r <= opts.tol) & ~bad
-        status[idx[bad]] = int(Status.NUMERICAL_FAILURE)
-        status[idx[done]] = int(success)
-        step = ~(done | bad) & (sel(iters) < opts.max_iter)
-        want_k = (step | done) if factors is not None else step
-        if not want_k.any():
-            break
-        every = bool(want_k.all())
-        sub = lin if every else lin.subset(want_k)
-        K = assembly.newton_matrix(st, sub)
-        if factors is not None and done.any():
-            factors.store(idx[done], K[done[want_k]])
-        if not step.any():
-            break
-        on = step[want_k]
-        if not bool(on.all()):
-            K, sub = K[on], sub.subset(on)
-        gi = idx[step]
-        dU, ds, dl, mu_new, ok = _direction(st, sub, K, sa[step], la[step], rp[step], sel(mu)[step], opts)
-        alpha = _fraction_to_boundary(sa[step], ds, la[step], dl, opts.tau)[:, None]
-        U[gi], s[gi], lam[gi] = Ua[step] + alpha * dU, sa[step] + alpha * ds, la[step] + alpha * dl
-        mu[gi] = mu_new
-        iters[gi] += 1
-        status[gi[~ok]] = int(Status.NUMERICAL_FAILURE)
-        idx = gi[ok]
+        att = sel(attempt)
+        status[idx[done]] = torch.where(att[done] == 0, int(Status.CONVERGED), int(Status.CONVERGED_AFTER_RETRY))
+        limit = torch.where(att == 0, opts.max_iter, opts.retry_max_iter)
+        give_up = ~(done | bad) & ((sel(attempt_iters) >= limit) | (sel(stalled) >= opts.stall_steps))
+        restart = (give_up | bad) & (att == 0) if opts.retry else torch.zeros_like(done)
+        status[idx[bad & ~restart]] = int(Status.NUMERICAL_FAILURE)
+        if restart.any():
+            ri = idx[restart]
+            Uc, sc, lc = _initial_iterate(game, x0[ri], theta[ri], None, opts, opts.retry_mu_init)
+            U[ri], s[ri], lam[ri], mu[ri] = Uc, sc, lc, opts.retry_mu_init
+            attempt[ri], attempt_iters[ri], stalled[ri] = 1, 0, 0
+            status[ri] = int(Status.MAX_ITERATIONS)
+        step = ~(done | bad | give_up)
+        idx_next = idx[restart]
+        if step.any():
+            sub = lin if bool(step.all()) else lin.subset(step)
+            K = assembly.newton_matrix(st, sub)
+            gi = idx[step]
+            retrying = attempt[gi] == 1
+            dU, ds, dl, mu_new, ok = _direction(st, sub, K, sa[step], la[step], rp[step], sel(mu)[step], opts, ropts,
+                                                retrying)
+            alpha = _fraction_to_boundary(sa[step], ds, la[step], dl, opts.tau)[:, None]
+            U[gi], s[gi], lam[gi] = Ua[step] + alpha * dU, sa[step] + alpha * ds, la[step] + alpha * dl
+            mu[gi] = mu_new
+            iters[gi] += 1
+            attempt_iters[gi] += 1
+            stalled[gi] = torch.where(alpha[:, 0] < opts.stall_alpha, stalled[gi] + 1, 0)
+            status[gi[~ok]] = int(Status.NUMERICAL_FAILURE)
+            idx_next = torch.cat((gi[ok], idx_next))
+        idx = idx_next
+    return U, s, lam, status, iters, res
 
 
-def _direction(st, sub, K, s, lam, rp, mu, opts: SolverOptions):
-    """Newton direction from the linearization ``sub`` and its Newton matrix ``K``."""
+def _direction(st, sub, K, s, lam, rp, mu, opts: SolverOptions, ropts: SolverOptions, retrying: Tensor):
+    """Newton direction from the linearization ``sub`` and its Newton matrix ``K``; instances
+    flagged ``retrying`` use the retry's barrier rule."""
     LU, piv, info = torch.linalg.lu_factor_ex(K)
     sing = info != 0
     if sing.any():
@@ -250,7 +247,16 @@ def _direction(st, sub, K, s, lam, rp, mu, opts: SolverOptions):
         LU[sing], piv[sing] = LU2, piv2
         info = info.clone()
         info[sing] = info2
-    dU, ds, dl, mu_new = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts)
+    if retrying.any() and opts.barrier != ropts.barrier:
+        if retrying.all():
+            dU, ds, dl, mu_new = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, ropts)
+        else:
+            a = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts)
+            b = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, ropts)
+            pick = lambda x, y: torch.where(retrying.view(-1, *([1] * (x.ndim - 1))), y, x)  # noqa: E731
+            dU, ds, dl, mu_new = (pick(x, y) for x, y in zip(a, b))
+    else:
+        dU, ds, dl, mu_new = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts)
     ok = (info == 0) & torch.isfinite(dU).all(-1) & torch.isfinite(ds).all(-1) & torch.isfinite(dl).all(-1)
     zero = lambda v: torch.where(ok[:, None], v, torch.zeros_like(v))  # noqa: E731
     return zero(dU), zero(ds), zero(dl), torch.where(ok, mu_new, mu), ok
@@ -265,6 +271,8 @@ def _residual(G, rp, s, lam):
 
 def _fraction_to_boundary(s, ds, lam, dl, tau):
     """Largest step in (0, 1] keeping ``s + a ds >= (1 - tau) s`` and the same for ``lam``."""
+    if not s.shape[-1]:
+        return s.new_ones(s.shape[0])
     ratio = torch.cat((-ds / s, -dl / lam), -1)
     worst = ratio.amax(-1).clamp(min=0.0)
     return torch.where(worst > 0, torch.clamp(tau / worst, max=1.0), torch.ones_like(worst))
@@ -277,7 +285,7 @@ def _solve_direction(st, sub, G, LU, piv, s, lam, rp, target_mu, corr):
     At_rho = assembly.project(st, sub, assembly.constraint_transpose(st, sub, rho.view(b, T, nc)))
     rhs = -G + At_rho
     dU = torch.linalg.lu_solve(LU, piv, rhs[..., None]).squeeze(-1)
-    AdU = assembly.constraint_jvp(st, sub, dU).reshape(b, -1)
+    AdU = assembly.constraint_jvp(st, sub, dU).reshape(b, st.NC)
     ds = rp + AdU
     dl = rho - (lam / s) * AdU
     return dU, ds, dl
@@ -296,8 +304,8 @@ def _newton_step(st, sub, G, LU, piv, s, lam, rp, mu, opts: SolverOptions):
         return dU, ds, dl, target
     # monotone barrier: shrink mu once the barrier problem is solved to 10 mu
     dU, ds, dl = _solve_direction(st, sub, G, LU, piv, s, lam, rp, mu, 0.0)
-    r_mu = G.abs().amax(-1)
-    if s.shape[-1]:
-        r_mu = torch.maximum(r_mu, torch.maximum(rp.abs().amax(-1), (s * lam - mu[:, None]).abs().amax(-1)))
+    if not s.shape[-1]:
+        return dU, ds, dl, mu
+    r_mu = torch.maximum(G.abs().amax(-1), torch.maximum(rp.abs().amax(-1), (s * lam - mu[:, None]).abs().amax(-1)))
     mu_next = torch.where(r_mu <= 10 * mu, torch.clamp(opts.mu_decrease * mu, min=opts.tol / 10), mu)
     return dU, ds, dl, mu_next

@@ -28,7 +28,8 @@ class SolverOptions:
 
     Attributes:
         tol: convergence tolerance on max(|G|, |c - s|, s * lam) per instance.
-        max_iter: iteration limit of one attempt.
+        max_iter: iteration limit of the first attempt (the predictor-corrector converges in
+            6-9 iterations on the intersection; an instance still going at 25 has usually stalled).
         mu_init: initial barrier parameter of a cold start.
         mu_init_warm: initial barrier parameter of a warm start (small, so warm starts stay warm).
         slack_floor: initial slacks are max(c(U0), slack_floor).
@@ -40,12 +41,15 @@ class SolverOptions:
         retry: retry unconverged instances once from a cold start, with the barrier rule
             ``retry_barrier``, initial barrier ``retry_mu_init`` and ``retry_max_iter`` iterations
             (the monotone rule is slower but gets through most instances on which the
-            predictor-corrector stalls).
+            predictor-corrector stalls). The retry starts as soon as the first attempt stalls
+            or hits ``max_iter``, inside the same batched loop.
+        stall_alpha, stall_steps: an attempt has stalled after ``stall_steps`` consecutive
+            steps shorter than ``stall_alpha`` (the iterate is jammed against a bound).
         regularization: diagonal added to the Newton matrix of instances whose LU is singular.
     """
 
     tol: float = 1e-6
-    max_iter: int = 50
+    max_iter: int = 25
     mu_init: float = 0.2
     mu_init_warm: float = 1e-4
     slack_floor: float = 0.1
@@ -55,8 +59,10 @@ class SolverOptions:
     mu_decrease: float = 0.2
     retry: bool = True
     retry_barrier: str = "monotone"
-    retry_mu_init: float = 0.1
-    retry_max_iter: int = 100
+    retry_mu_init: float = 1.0
+    retry_max_iter: int = 40
+    stall_alpha: float = 1e-3
+    stall_steps: int = 3
     regularization: float = 1e-8
 
     def __post_init__(self):

@@ -25,6 +25,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from bayes_inverse.solver import (
     CollisionHinge,
     ControlEffort,
@@ -112,3 +114,63 @@ def make_intersection_game(cfg: IntersectionGameConfig = IntersectionGameConfig(
     robot = PlayerSpec("robot", bicycle(cfg), player_costs(cfg, 0, (1,), (0, 1)), (robot_lane,))
     human = PlayerSpec("human", bicycle(cfg), player_costs(cfg, 1, (0,), (2, 3)), (human_lane,))
     return TrajectoryGame.from_players(cfg.horizon, (robot, human), PARAMETERS)
+
+
+# -- reference distributions -----------------------------------------------------------------
+def robot_initial_y_range(g: IntersectionGeometry) -> tuple[float, float]:
+    """Robot start ``py ~ U(-ll/1.94, -ll/2.55)`` (reference)."""
+    return (-g.road_length / 1.94, -g.road_length / 2.55)
+
+
+def sample_initial_states(rng: np.random.Generator, batch: int, cfg: IntersectionGameConfig = IntersectionGameConfig()) -> np.ndarray:
+    """Joint initial states ``(B, 8)``: robot ``(lw/4, U(-ll/1.94, -ll/2.55), 0, pi/2)``,
+    human ``(-r, ll/2.5, 0, -pi/2)``."""
+    g = cfg.geometry
+    lo, hi = robot_initial_y_range(g)
+    x = np.zeros((batch, 8))
+    x[:, 0] = g.road_width / 4
+    x[:, 1] = rng.uniform(lo, hi, batch)
+    x[:, 3] = math.pi / 2
+    x[:, 4] = -g.vehicle_radius
+    x[:, 5] = g.road_length / 2.5
+    x[:, 7] = -math.pi / 2
+    return x
+
+
+def goal_modes(g: IntersectionGeometry) -> dict[str, tuple[tuple[float, float], tuple[float, float]]]:
+    """Mean and standard deviation of the human's goal under each mode (reference values)."""
+    h = g.lane_width
+    s_long, s_lat = h / 16, (h - 2 * g.vehicle_radius) / 6
+    return {
+        "left": ((1.5 * h, -0.5 * h), (s_long, s_lat)),
+        "straight": ((-0.5 * h, -1.5 * h), (s_lat, s_long)),
+    }
+
+
+def sample_human_goals(rng: np.random.Generator, batch: int, cfg: IntersectionGameConfig = IntersectionGameConfig(),
+                       left: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Goals ``(B, 2)`` from the equal-weight two-mode mixture and the mode flags ``left (B,)``.
+
+    Samples are clamped to ``x >= -(lw/2 - r)`` and ``y <= -r`` as in the reference.
+    """
+    g = cfg.geometry
+    modes = goal_modes(g)
+    if left is None:
+        left = rng.random(batch) < 0.5
+    mean = np.where(left[:, None], modes["left"][0], modes["straight"][0])
+    std = np.where(left[:, None], modes["left"][1], modes["straight"][1])
+    goal = mean + std * rng.standard_normal((batch, 2))
+    goal[:, 0] = np.maximum(goal[:, 0], -(g.lane_width - g.vehicle_radius))
+    goal[:, 1] = np.minimum(goal[:, 1], -g.vehicle_radius)
+    return goal, left
+
+
+def robot_goal(g: IntersectionGeometry) -> tuple[float, float]:
+    return (g.road_width / 4, g.road_length / 4)
+
+
+def sample_parameters(rng: np.random.Generator, batch: int, cfg: IntersectionGameConfig = IntersectionGameConfig()):
+    """``theta (B, 4)`` = (robot goal, human goal) and the human's mode flags."""
+    goal, left = sample_human_goals(rng, batch, cfg)
+    theta = np.concatenate((np.tile(robot_goal(cfg.geometry), (batch, 1)), goal), 1)
+    return theta, left

@@ -1,0 +1,125 @@
+"""Solver benchmark on the 2-player intersection game (reference parameters).
+
+Instances: half from the scenario's initial-state and goal distributions, half mid-episode
+states taken from closed-loop receding-horizon play (every player solving the game with the
+true goals, warm-started). Every timed solve is cold (zero controls), at tolerance 1e-6.
+
+Reports, per batch size B: forward solves per second and forward+backward solves per second
+(backward: gradient of the solution's states with respect to theta and x0), medians of
+repeats; the mean Newton iterations; and, on 1024 instances, the converged share and NaN
+check. Also the iterations of warm-started receding-horizon solves. The last line of the
+output is one JSON object with all figures.
+
+    python benchmarks/solver.py            # full run (a few minutes)
+    python benchmarks/solver.py --quick    # small batches, a few seconds
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from bayes_inverse.envs.scenarios.intersection_game import make_intersection_game, sample_initial_states, sample_parameters
+from bayes_inverse.solver import SolverOptions, shift_warm_start, solve
+
+
+def closed_loop_states(game, episodes: int, steps: int, rng: np.random.Generator):
+    """States and parameters of ``episodes`` closed-loop episodes at every step ``(E, steps, 8)``."""
+    x = torch.as_tensor(sample_initial_states(rng, episodes))
+    theta = torch.as_tensor(sample_parameters(rng, episodes)[0])
+    warm, xs, iters = None, [], []
+    for _ in range(steps):
+        sol = solve(game, x, theta, warm_start=warm)
+        iters.append(sol.iterations.double().mean().item())
+        xs.append(x)
+        x, warm = sol.states[:, 1], shift_warm_start(game, sol)
+    return torch.stack(xs, 1), theta, iters
+
+
+def instance_pool(game, n: int, rng: np.random.Generator):
+    episodes = max(8, n // 16)
+    states, theta, warm_iters = closed_loop_states(game, episodes, 60, rng)
+    t = torch.as_tensor(rng.integers(5, 60, n // 2))
+    e = torch.as_tensor(rng.integers(0, episodes, n // 2))
+    mid_x, mid_th = states[e, t], theta[e]
+    init_x = torch.as_tensor(sample_initial_states(rng, n - n // 2))
+    init_th = torch.as_tensor(sample_parameters(rng, n - n // 2)[0])
+    x, th = torch.cat((init_x, mid_x)), torch.cat((init_th, mid_th))
+    perm = torch.as_tensor(rng.permutation(n))
+    return x[perm], th[perm], warm_iters
+
+
+def time_it(fn, repeats: int) -> float:
+    fn()  # warm-up
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="batch sizes 1, 16 and 64, one repeat")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    game = make_intersection_game()
+    sizes = [1, 16, 64] if args.quick else [1, 16, 256, 512, 1024]
+    n_pool = max(sizes)
+    x_all, th_all, warm_iters = instance_pool(game, max(n_pool, 64 if args.quick else 1024), rng)
+    x_all, th_all = x_all.to(args.device), th_all.to(args.device)
+    opts = SolverOptions(tol=1e-6)
+    out = {"device": args.device, "machine": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
+           "torch": torch.__version__, "tol": opts.tol, "per_batch": {}}
+    for B in sizes:
+        x, th = x_all[:B], th_all[:B]
+        repeats = 7 if B <= 16 else 3
+        if args.quick:
+            repeats = 1
+        fwd = time_it(lambda: solve(game, x, th, options=opts), repeats)
+
+        def fwd_bwd():
+            tg, xg = th.clone().requires_grad_(), x.clone().requires_grad_()
+            sol = solve(game, xg, tg, options=opts)
+            (sol.states**2).sum().backward()
+
+        both = time_it(fwd_bwd, repeats)
+        sol = solve(game, x, th, options=opts)
+        out["per_batch"][str(B)] = {
+            "forward_solves_per_s": B / fwd,
+            "forward_backward_solves_per_s": B / both,
+            "backward_overhead": both / fwd - 1.0,
+            "mean_iterations": sol.iterations.double().mean().item(),
+        }
+        print(f"B={B:5d}  forward {B / fwd:8.1f}/s  fwd+bwd {B / both:8.1f}/s  "
+              f"backward +{100 * (both / fwd - 1):.0f}%  iterations {sol.iterations.double().mean():.2f}", flush=True)
+    n = x_all.shape[0]
+    sol = solve(game, x_all, th_all, options=opts)
+    tg = th_all.clone().requires_grad_()
+    gsol = solve(game, x_all, tg, options=opts)
+    (gsol.states**2).sum().backward()
+    out["converged_share"] = sol.converged.double().mean().item()
+    out["converged_first_attempt_share"] = (sol.status == 0).double().mean().item()
+    out["status_counts"] = sol.status_counts()
+    out["instances"] = n
+    out["nan_free"] = bool(torch.isfinite(sol.states).all() and torch.isfinite(tg.grad).all())
+    out["max_residual_converged"] = sol.residual[sol.converged].max().item()
+    out["warm_start_mean_iterations"] = float(np.mean(warm_iters))
+    out["best_forward_solves_per_s"] = max(v["forward_solves_per_s"] for v in out["per_batch"].values())
+    print(f"{n} instances: converged {100 * out['converged_share']:.2f}% "
+          f"(first attempt {100 * out['converged_first_attempt_share']:.2f}%), NaN-free {out['nan_free']}, "
+          f"warm-start iterations {out['warm_start_mean_iterations']:.2f}")
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
