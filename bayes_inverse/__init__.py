@@ -2,6 +2,12 @@
 
 Subpackages: ``bayes_inverse.solver`` (batched differentiable Nash solver), ``.envs``
 (driving scenarios, Gymnasium and PettingZoo environments), ``.inference`` (structured VAE and
-MLE baselines) and ``.agents`` (robot planners).
+MLE baselines) and ``.agents`` (robot planners). Importing the package registers the
+Gymnasium environments ``BayesInverse/Intersection-v0``, ``BayesInverse/Highway-v0`` and
+``BayesInverse/Intersection4-v0``.
 """
 __version__ = "0.1.0"
+
+from .envs.registration import register_environments as _register
+
+_register()

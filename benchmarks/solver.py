@@ -24,14 +24,17 @@ import time
 import numpy as np
 import torch
 
-from bayes_inverse.envs.scenarios.intersection_game import make_intersection_game, sample_initial_states, sample_parameters
+from bayes_inverse.envs.scenarios import IntersectionScenario
 from bayes_inverse.solver import SolverOptions, shift_warm_start, solve
+
+
+SCENARIO = IntersectionScenario()
 
 
 def closed_loop_states(game, episodes: int, steps: int, rng: np.random.Generator):
     """States and parameters of ``episodes`` closed-loop episodes at every step ``(E, steps, 8)``."""
-    x = torch.as_tensor(sample_initial_states(rng, episodes))
-    theta = torch.as_tensor(sample_parameters(rng, episodes)[0])
+    x = torch.as_tensor(SCENARIO.sample_initial_states(rng, episodes))
+    theta = torch.as_tensor(SCENARIO.sample_parameters(rng, episodes)[0])
     warm, xs, iters = None, [], []
     for _ in range(steps):
         sol = solve(game, x, theta, warm_start=warm)
@@ -47,8 +50,8 @@ def instance_pool(game, n: int, rng: np.random.Generator):
     t = torch.as_tensor(rng.integers(5, 60, n // 2))
     e = torch.as_tensor(rng.integers(0, episodes, n // 2))
     mid_x, mid_th = states[e, t], theta[e]
-    init_x = torch.as_tensor(sample_initial_states(rng, n - n // 2))
-    init_th = torch.as_tensor(sample_parameters(rng, n - n // 2)[0])
+    init_x = torch.as_tensor(SCENARIO.sample_initial_states(rng, n - n // 2))
+    init_th = torch.as_tensor(SCENARIO.sample_parameters(rng, n - n // 2)[0])
     x, th = torch.cat((init_x, mid_x)), torch.cat((init_th, mid_th))
     perm = torch.as_tensor(rng.permutation(n))
     return x[perm], th[perm], warm_iters
@@ -72,7 +75,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    game = make_intersection_game()
+    game = SCENARIO.game
     sizes = [1, 16, 64] if args.quick else [1, 16, 256, 512, 1024]
     n_pool = max(sizes)
     x_all, th_all, warm_iters = instance_pool(game, max(n_pool, 64 if args.quick else 1024), rng)

@@ -6,20 +6,20 @@ interior-point solver), ``implicit`` (gradients by the implicit function theorem
 ``multi_hypothesis`` (the contingency game used to plan against a belief).
 """
 from .constraints import ConstraintTerm, Linear, SmoothMax, box, half_plane
-from .costs import CollisionHinge, ControlEffort, CostTerm, RelativeTracking, Tracking, goal_tracking, speed_tracking
+from .costs import CollisionHinge, ControlEffort, CostTerm, GapHinge, RelativeTracking, Tracking, goal_tracking, speed_tracking
 from .dynamics import DoubleIntegrator, Dynamics, KinematicBicycle, LinearDynamics, ProductDynamics
 from .game import Body, Player, PlayerSpec, SharedControls, TrajectoryGame
 from .parameters import ParameterBlock, ParameterLayout
 from .result import GameSolution, SolverOptions, Status, WarmStart
-from .interior_point import constraint_values, player_costs, shift_warm_start, solve
+from .interior_point import constraint_values, player_costs, shift_warm_start, solve, stage_costs
 from .terms import Remap, Var, us, xs
 
 __all__ = [
     "Body", "CollisionHinge", "ConstraintTerm", "ControlEffort", "CostTerm", "DoubleIntegrator", "Dynamics",
-    "GameSolution", "KinematicBicycle", "Linear", "LinearDynamics", "ParameterBlock", "ParameterLayout", "Player",
+    "GameSolution", "GapHinge", "KinematicBicycle", "Linear", "LinearDynamics", "ParameterBlock", "ParameterLayout", "Player",
     "PlayerSpec", "ProductDynamics", "RelativeTracking", "Remap", "SharedControls", "SmoothMax", "SolverOptions", "Status",
     "TrajectoryGame", "Tracking", "Var", "WarmStart", "box", "goal_tracking", "half_plane", "shift_warm_start",
-    "solve", "speed_tracking", "us", "xs", "constraint_values", "player_costs",
+    "solve", "speed_tracking", "us", "xs", "constraint_values", "player_costs", "stage_costs",
 ]
 from .multi_hypothesis import MultiHypothesisGame, multi_hypothesis_game  # noqa: E402
 

@@ -422,18 +422,21 @@ def constraint_jvp(struct: GameStructure, lin: Linearization, dU: Tensor) -> Ten
     return dc
 
 
-def player_costs(struct: GameStructure, x0: Tensor, theta: Tensor, U: Tensor, per_stage: bool = False) -> Tensor:
-    """Every player's cost ``J_p``: ``(B, N)``, or ``(B, T, N)`` stage by stage."""
-    ro = rollout(struct, x0, U)
-    z = stage_vector(struct, ro)
-    cache = _cache(struct, U.device)
+def stage_player_costs(struct: GameStructure, z: Tensor, theta: Tensor) -> Tensor:
+    """Every player's stage costs ``(B, T, N)`` at stage vectors ``z: (B, T, D)``."""
+    cache = _cache(struct, z.device)
     out = []
     for ps in struct.players:
         J = z.new_zeros(z.shape[:2])
         for pl in ps.costs:
             J = J + pl.term.value(z[..., cache(("in", id(pl)), pl.inputs)], theta)
         out.append(J)
-    J = torch.stack(out, -1)
+    return torch.stack(out, -1)
+
+
+def player_costs(struct: GameStructure, x0: Tensor, theta: Tensor, U: Tensor, per_stage: bool = False) -> Tensor:
+    """Every player's cost ``J_p``: ``(B, N)``, or ``(B, T, N)`` stage by stage."""
+    J = stage_player_costs(struct, stage_vector(struct, rollout(struct, x0, U)), theta)
     return J if per_stage else J.sum(1)
 
 

@@ -13,6 +13,8 @@ Terms:
 - ``RelativeTracking``: ``w ||y_a - y_b - theta[offset]||^2`` (formations, following at a gap).
 - ``CollisionHinge``: ``w max(0, d - ||p_a - p_b||_eps)^3`` with the smoothed distance
   ``||x||_eps = sqrt(x'x + eps)``; twice continuously differentiable.
+- ``GapHinge``: ``w max(0, d - (y_front - y_rear))^3``, a one-sided headway cost for vehicles
+  in one lane (it keeps penalizing if the rear vehicle gets ahead).
 """
 from __future__ import annotations
 
@@ -154,4 +156,27 @@ class CollisionHinge(CostTerm):
         H_delta = 6.0 * h[..., None, None] * outer - 3.0 * (h * h / d)[..., None, None] * (eye - outer)
         g = torch.cat((g_delta, -g_delta), -1)
         H = torch.cat((torch.cat((H_delta, -H_delta), -1), torch.cat((-H_delta, H_delta), -1)), -2)
+        return h**3, g, H
+
+
+@dataclass(frozen=True)
+class GapHinge(CostTerm):
+    """``w max(0, distance - (front - rear))^3`` for two scalar state variables."""
+
+    front: tuple[Var, ...] = vars_field(default=())
+    rear: tuple[Var, ...] = vars_field(default=())
+    distance: float = 0.0
+
+    def __post_init__(self):
+        if len(self.front) != 1 or len(self.rear) != 1:
+            raise ValueError("GapHinge reads one front and one rear variable")
+
+    def inputs(self):
+        return self.front + self.rear
+
+    def _raw(self, y, theta):
+        h = torch.clamp(self.distance - (y[..., 0] - y[..., 1]), min=0.0)
+        sign = y.new_tensor([-1.0, 1.0])  # dh/dy
+        g = 3.0 * (h * h)[..., None] * sign
+        H = 6.0 * h[..., None, None] * (sign[:, None] * sign[None, :])
         return h**3, g, H

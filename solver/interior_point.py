@@ -46,6 +46,22 @@ def player_costs(game: TrajectoryGame, x0: Tensor, theta: Tensor, U: Tensor, per
                                  U.to(torch.float64), per_stage)
 
 
+def stage_costs(game: TrajectoryGame, x_next: Tensor, u: Tensor, theta: Tensor) -> Tensor:
+    """Every player's stage cost ``(B, N)`` of applying joint controls ``u: (B, m)`` and
+    reaching joint states ``x_next: (B, n)`` (what a simulator's reward is made of)."""
+    st = game.structure
+    if x_next.shape[-1] != st.state_dim or u.shape[-1] != st.control_dim:
+        raise ValueError(f"expected states (B, {st.state_dim}) and controls (B, {st.control_dim}), "
+                         f"got {tuple(x_next.shape)} and {tuple(u.shape)}")
+    ro = assembly.Rollout(
+        [torch.stack((x_next.new_zeros(x_next.shape[0], st.n[b]), x_next[:, st.xoff[b] : st.xoff[b + 1]]), 1)
+         for b in range(len(st.n))],
+        [u[:, None, st.uoff[b] : st.uoff[b + 1]] for b in range(len(st.n))],
+    )
+    z = assembly.stage_vector(st, ro)
+    return assembly.stage_player_costs(st, z, theta.to(z.dtype))[:, 0]
+
+
 def constraint_values(game: TrajectoryGame, x0: Tensor, theta: Tensor, U: Tensor) -> Tensor:
     """Constraint values ``(B, T, nc)`` (feasible where ``>= 0``) for free controls ``U``."""
     check_inputs(game, x0, theta)
@@ -120,6 +136,8 @@ def _check_warm(game, w: WarmStart, B: int) -> None:
     st = game.structure
     if w.U.shape != (B, st.M):
         raise ValueError(f"warm start U must have shape ({B}, {st.M}), got {tuple(w.U.shape)}")
+    if w.valid is not None and tuple(w.valid.shape) != (B,):
+        raise ValueError(f"warm start valid mask must have shape ({B},), got {tuple(w.valid.shape)}")
     for name, v in (("slacks", w.slacks), ("multipliers", w.multipliers)):
         if v is not None and v.numel() != B * st.NC:
             raise ValueError(f"warm start {name} must have shape ({B}, {st.T}, {st.nc_stage}), got {tuple(v.shape)}")
@@ -147,27 +165,35 @@ def shift_warm_start(game: TrajectoryGame, previous: GameSolution | WarmStart, s
             return None
         return v.reshape(v.shape[0], T, st.nc_stage)[:, idx].clone()
 
-    return WarmStart(U, shift(w.slacks), shift(w.multipliers))
+    return WarmStart(U, shift(w.slacks), shift(w.multipliers), w.valid)
 
 
-def _initial_iterate(game, x0, theta, warm: WarmStart | None, opts: SolverOptions, mu0: float):
+def _initial_iterate(game, x0, theta, warm: WarmStart | None, opts: SolverOptions, mu_cold: float):
+    """Initial ``(U, s, lam, mu)``. Cold rows: zero controls, ``s = max(c, slack_floor)``,
+    ``lam = mu / s``; warm rows (all of ``warm``, or those its ``valid`` mask selects): the
+    warm start's controls, slacks and multipliers clamped away from zero, small ``mu``."""
     st = game.structure
     B = x0.shape[0]
-    if warm is None:
-        U = x0.new_zeros(B, st.M)
-    else:
-        U = warm.U.detach().to(x0).clone()
+    rows = torch.zeros(B, dtype=torch.bool, device=x0.device)
+    U = x0.new_zeros(B, st.M)
+    if warm is not None:
+        rows = torch.ones_like(rows) if warm.valid is None else warm.valid.to(x0.device).bool()
+        U[rows] = warm.U.detach().to(x0)[rows]
     ro = assembly.rollout(st, x0, U)
     c, _ = assembly.constraint_values(st, assembly.stage_vector(st, ro), theta)
     c = c.reshape(B, st.NC)
-    if warm is not None and warm.slacks is not None and warm.multipliers is not None:
-        s = torch.maximum(c, warm.slacks.detach().to(x0).reshape(B, st.NC).clamp(min=opts.multiplier_floor))
-        s = s.clamp(min=mu0)
-        lam = warm.multipliers.detach().to(x0).reshape(B, st.NC).clamp(min=opts.multiplier_floor)
-    else:
-        s = c.clamp(min=opts.slack_floor)
-        lam = mu0 / s
-    return U, s, lam
+    s = c.clamp(min=opts.slack_floor)
+    lam = mu_cold / s
+    mu = torch.full((B,), mu_cold, dtype=x0.dtype, device=x0.device)
+    if warm is not None and warm.slacks is not None and warm.multipliers is not None and rows.any():
+        mu0 = opts.mu_init_warm
+        ws = warm.slacks.detach().to(x0).reshape(B, st.NC)[rows].clamp(min=opts.multiplier_floor)
+        s[rows] = torch.maximum(c[rows], ws).clamp(min=mu0)
+        lam[rows] = warm.multipliers.detach().to(x0).reshape(B, st.NC)[rows].clamp(min=opts.multiplier_floor)
+        mu[rows] = mu0
+    elif warm is not None and rows.any():
+        mu[rows] = opts.mu_init_warm
+    return U, s, lam, mu
 
 
 def _solve_all(game, x0, theta, warm, opts: SolverOptions):
@@ -179,9 +205,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
     st = game.structure
     T, nc = st.T, st.nc_stage
     B, dev = x0.shape[0], x0.device
-    mu0 = opts.mu_init_warm if warm is not None else opts.mu_init
-    U, s, lam = _initial_iterate(game, x0, theta, warm, opts, mu0)
-    mu = torch.full((B,), mu0, dtype=x0.dtype, device=dev)
+    U, s, lam, mu = _initial_iterate(game, x0, theta, warm, opts, opts.mu_init)
     status = torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)  # over all attempts
     attempt_iters = torch.zeros(B, dtype=torch.long, device=dev)
@@ -210,8 +234,8 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
         status[idx[bad & ~restart]] = int(Status.NUMERICAL_FAILURE)
         if restart.any():
             ri = idx[restart]
-            Uc, sc, lc = _initial_iterate(game, x0[ri], theta[ri], None, opts, opts.retry_mu_init)
-            U[ri], s[ri], lam[ri], mu[ri] = Uc, sc, lc, opts.retry_mu_init
+            Uc, sc, lc, mc = _initial_iterate(game, x0[ri], theta[ri], None, opts, opts.retry_mu_init)
+            U[ri], s[ri], lam[ri], mu[ri] = Uc, sc, lc, mc
             attempt[ri], attempt_iters[ri], stalled[ri] = 1, 0, 0
             status[ri] = int(Status.MAX_ITERATIONS)
         step = ~(done | bad | give_up)

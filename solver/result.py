@@ -84,11 +84,13 @@ class SolverOptions:
 
 @dataclass
 class WarmStart:
-    """An initial iterate: free controls ``U (B, M)``, slacks and multipliers ``(B, T, nc)``."""
+    """An initial iterate: free controls ``U (B, M)``, slacks and multipliers ``(B, T, nc)``;
+    rows where the optional mask ``valid (B,)`` is False start cold instead."""
 
     U: Tensor
     slacks: Tensor | None = None
     multipliers: Tensor | None = None
+    valid: Tensor | None = None
 
 
 @dataclass
@@ -119,8 +121,11 @@ class GameSolution:
     def batch_size(self) -> int:
         return self.states.shape[0]
 
-    def warm_start(self) -> WarmStart:
-        return WarmStart(self.unknowns.detach(), self.slacks.detach(), self.multipliers.detach())
+    def warm_start(self, only_converged: bool = True) -> WarmStart:
+        """This solution as an initial iterate; unconverged instances start cold unless
+        ``only_converged`` is False."""
+        valid = self.converged.clone() if only_converged else None
+        return WarmStart(self.unknowns.detach(), self.slacks.detach(), self.multipliers.detach(), valid)
 
     def status_counts(self) -> dict[str, int]:
         return {s.name: int((self.status == s).sum()) for s in Status}

@@ -2,23 +2,21 @@ import numpy as np
 import pytest
 import torch
 
-from bayes_inverse.envs.scenarios.intersection_game import (
-    make_intersection_game,
-    sample_initial_states,
-    sample_parameters,
-)
+from bayes_inverse.envs.scenarios import IntersectionScenario
+
+SCENARIO = IntersectionScenario()
 
 
 @pytest.fixture(scope="session")
 def intersection_game():
-    return make_intersection_game()
+    return SCENARIO.game
 
 
 def intersection_instances(batch: int, seed: int = 0):
     """Initial states and parameters ``(x0 (B, 8), theta (B, 4))`` from the reference distributions."""
     rng = np.random.default_rng(seed)
-    x0 = torch.as_tensor(sample_initial_states(rng, batch))
-    theta, _ = sample_parameters(rng, batch)
+    x0 = torch.as_tensor(SCENARIO.sample_initial_states(rng, batch))
+    theta, _ = SCENARIO.sample_parameters(rng, batch)
     return x0, torch.as_tensor(theta)
 
 

@@ -1,0 +1,23 @@
+"""Driving scenarios: the games they induce, priors, initial states, observations.
+
+``make_scenario(name)`` builds one of ``SCENARIOS``: "intersection" (the paper's 2-player
+planning experiment), "highway" (1-D, two double integrators) and "intersection4" (robot and
+three humans).
+"""
+from .base import ObservedComponent, Scenario
+from .highway import HighwayConfig, HighwayScenario
+from .intersection import IntersectionConfig, IntersectionScenario
+from .intersection4 import Intersection4Config, Intersection4Scenario
+
+SCENARIOS = {"intersection": IntersectionScenario, "highway": HighwayScenario, "intersection4": Intersection4Scenario}
+
+
+def make_scenario(name: str, **kwargs) -> Scenario:
+    try:
+        cls = SCENARIOS[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; scenarios are {sorted(SCENARIOS)}") from None
+    return cls(**kwargs)
+
+
+__all__ = ["HighwayConfig", "HighwayScenario", "Intersection4Config", "Intersection4Scenario", "IntersectionConfig", "IntersectionScenario", "ObservedComponent", "SCENARIOS", "Scenario", "make_scenario"]

@@ -1,4 +1,5 @@
-"""The 2-player intersection game of the paper's main experiment, with the reference numbers.
+"""Intersection geometry and games: the paper's 2-player game with the reference numbers, and
+the pieces the 4-player variant reuses (rotated copies of the reference human).
 
 Geometry in scaled units (not meters): road length ``ll = 2``, road width ``lw = 0.6`` (each
 lane ``lw / 2``), vehicle collision radius ``r = 0.08``; the roads cross at the origin. The
@@ -106,71 +107,74 @@ def player_costs(cfg: IntersectionGameConfig, me: int, others: tuple[int, ...], 
     return tuple(costs)
 
 
-def make_intersection_game(cfg: IntersectionGameConfig = IntersectionGameConfig()) -> TrajectoryGame:
-    g = cfg.geometry
-    r, half = g.vehicle_radius, g.lane_width
-    robot_lane = box(xs(0, 0)[0], r, half - r)
-    human_lane = SmoothMax(vars=xs(1, 0, 1), A=((-1.0, 0.0), (0.0, -1.0)), b=(-r, -r), sharpness=cfg.union_sharpness)
-    robot = PlayerSpec("robot", bicycle(cfg), player_costs(cfg, 0, (1,), (0, 1)), (robot_lane,))
-    human = PlayerSpec("human", bicycle(cfg), player_costs(cfg, 1, (0,), (2, 3)), (human_lane,))
-    return TrajectoryGame.from_players(cfg.horizon, (robot, human), PARAMETERS)
+def rotate(v, quarter_turns: int) -> tuple[float, float]:
+    """Rotate a 2-vector counterclockwise by ``quarter_turns * 90`` degrees (exactly)."""
+    x, y = v
+    for _ in range(quarter_turns % 4):
+        x, y = -y, x
+    return (x, y)
 
 
-# -- reference distributions -----------------------------------------------------------------
-def robot_initial_y_range(g: IntersectionGeometry) -> tuple[float, float]:
+@dataclass(frozen=True)
+class Approach:
+    """A human approaching the intersection: the reference human (from the north, turning left
+    or going straight) rotated counterclockwise by ``quarter_turns`` quarter turns. From the
+    north: 0; from the west: 1; from the south: 2; from the east: 3."""
+
+    name: str
+    quarter_turns: int
+
+    def initial_state(self, g: IntersectionGeometry) -> tuple[float, float, float, float]:
+        """Reference human start ``(-r, ll/2.5, 0, -pi/2)``, rotated."""
+        px, py = rotate((-g.vehicle_radius, g.road_length / 2.5), self.quarter_turns)
+        return (px, py, 0.0, -math.pi / 2 + self.quarter_turns * math.pi / 2)
+
+    def lane_union(self, g: IntersectionGeometry, body: int, sharpness: float) -> SmoothMax:
+        """In the incoming lane or in the lane after a left turn (walls shifted in by ``r``)."""
+        r = g.vehicle_radius
+        normals = tuple(rotate(a, self.quarter_turns) for a in ((-1.0, 0.0), (0.0, -1.0)))
+        return SmoothMax(vars=xs(body, 0, 1), A=normals, b=(-r, -r), sharpness=sharpness)
+
+    def goal_modes(self, g: IntersectionGeometry) -> dict[str, tuple[tuple[float, float], tuple[float, float]]]:
+        """Mean and standard deviation of the goal per mode (the reference values, rotated)."""
+        h = g.lane_width
+        s_long, s_lat = h / 16, (h - 2 * g.vehicle_radius) / 6
+        swap = self.quarter_turns % 2 == 1
+        modes = {"left": ((1.5 * h, -0.5 * h), (s_long, s_lat)), "straight": ((-0.5 * h, -1.5 * h), (s_lat, s_long))}
+        return {k: (rotate(m, self.quarter_turns), (s[1], s[0]) if swap else s) for k, (m, s) in modes.items()}
+
+    def goal_box(self, g: IntersectionGeometry) -> tuple[tuple[float, float], tuple[float, float]]:
+        """``(low, high)`` corners of the region the goal lives in: the reference decoder box
+        ``x in [-(lw/2 - r), lw]``, ``y in [-lw, -r]``, rotated."""
+        lo, hi = (-(g.lane_width - g.vehicle_radius), -g.road_width), (g.road_width, -g.vehicle_radius)
+        corners = [rotate(c, self.quarter_turns) for c in (lo, hi)]
+        return (tuple(min(c[i] for c in corners) for i in (0, 1)), tuple(max(c[i] for c in corners) for i in (0, 1)))
+
+    def clamp_goal(self, goal, g: IntersectionGeometry):
+        """The reference clamps samples to ``x >= -(lw/2 - r)``, ``y <= -r`` (rotated here)."""
+        lo, hi = self.goal_box(g)
+        return np.clip(goal, lo, hi)
+
+
+FROM_NORTH = Approach("from_north", 0)
+
+
+def robot_lane(g: IntersectionGeometry, body: int = 0):
+    """Northbound lane ``r <= px <= lw/2 - r``."""
+    return box(xs(body, 0)[0], g.vehicle_radius, g.lane_width - g.vehicle_radius)
+
+
+def robot_start_y_range(g: IntersectionGeometry) -> tuple[float, float]:
     """Robot start ``py ~ U(-ll/1.94, -ll/2.55)`` (reference)."""
     return (-g.road_length / 1.94, -g.road_length / 2.55)
-
-
-def sample_initial_states(rng: np.random.Generator, batch: int, cfg: IntersectionGameConfig = IntersectionGameConfig()) -> np.ndarray:
-    """Joint initial states ``(B, 8)``: robot ``(lw/4, U(-ll/1.94, -ll/2.55), 0, pi/2)``,
-    human ``(-r, ll/2.5, 0, -pi/2)``."""
-    g = cfg.geometry
-    lo, hi = robot_initial_y_range(g)
-    x = np.zeros((batch, 8))
-    x[:, 0] = g.road_width / 4
-    x[:, 1] = rng.uniform(lo, hi, batch)
-    x[:, 3] = math.pi / 2
-    x[:, 4] = -g.vehicle_radius
-    x[:, 5] = g.road_length / 2.5
-    x[:, 7] = -math.pi / 2
-    return x
-
-
-def goal_modes(g: IntersectionGeometry) -> dict[str, tuple[tuple[float, float], tuple[float, float]]]:
-    """Mean and standard deviation of the human's goal under each mode (reference values)."""
-    h = g.lane_width
-    s_long, s_lat = h / 16, (h - 2 * g.vehicle_radius) / 6
-    return {
-        "left": ((1.5 * h, -0.5 * h), (s_long, s_lat)),
-        "straight": ((-0.5 * h, -1.5 * h), (s_lat, s_long)),
-    }
-
-
-def sample_human_goals(rng: np.random.Generator, batch: int, cfg: IntersectionGameConfig = IntersectionGameConfig(),
-                       left: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Goals ``(B, 2)`` from the equal-weight two-mode mixture and the mode flags ``left (B,)``.
-
-    Samples are clamped to ``x >= -(lw/2 - r)`` and ``y <= -r`` as in the reference.
-    """
-    g = cfg.geometry
-    modes = goal_modes(g)
-    if left is None:
-        left = rng.random(batch) < 0.5
-    mean = np.where(left[:, None], modes["left"][0], modes["straight"][0])
-    std = np.where(left[:, None], modes["left"][1], modes["straight"][1])
-    goal = mean + std * rng.standard_normal((batch, 2))
-    goal[:, 0] = np.maximum(goal[:, 0], -(g.lane_width - g.vehicle_radius))
-    goal[:, 1] = np.minimum(goal[:, 1], -g.vehicle_radius)
-    return goal, left
 
 
 def robot_goal(g: IntersectionGeometry) -> tuple[float, float]:
     return (g.road_width / 4, g.road_length / 4)
 
 
-def sample_parameters(rng: np.random.Generator, batch: int, cfg: IntersectionGameConfig = IntersectionGameConfig()):
-    """``theta (B, 4)`` = (robot goal, human goal) and the human's mode flags."""
-    goal, left = sample_human_goals(rng, batch, cfg)
-    theta = np.concatenate((np.tile(robot_goal(cfg.geometry), (batch, 1)), goal), 1)
-    return theta, left
+def make_intersection_game(cfg: IntersectionGameConfig = IntersectionGameConfig()) -> TrajectoryGame:
+    g = cfg.geometry
+    robot = PlayerSpec("robot", bicycle(cfg), player_costs(cfg, 0, (1,), (0, 1)), (robot_lane(g),))
+    human = PlayerSpec("human", bicycle(cfg), player_costs(cfg, 1, (0,), (2, 3)), (FROM_NORTH.lane_union(g, 1, cfg.union_sharpness),))
+    return TrajectoryGame.from_players(cfg.horizon, (robot, human), PARAMETERS)

@@ -3,7 +3,7 @@ import pytest
 import torch
 from torch.autograd.functional import hessian, jacobian
 
-from bayes_inverse.solver import CollisionHinge, ControlEffort, RelativeTracking, SmoothMax, Tracking, box, half_plane
+from bayes_inverse.solver import CollisionHinge, ControlEffort, GapHinge, RelativeTracking, SmoothMax, Tracking, box, half_plane
 from bayes_inverse.solver.terms import Var, us, xs
 
 
@@ -44,6 +44,14 @@ def test_collision_hinge_inside_and_outside_the_threshold():
     assert v.item() == 0 and g.abs().max() == 0 and H.abs().max() == 0
     one_d = CollisionHinge(1.0, a=xs(0, 0), b=xs(1, 0), distance=2.0)
     _check_cost(one_d, torch.tensor([[[0.3, 1.2]], [[1.0, -0.4]]]), theta[:2])
+
+
+def test_gap_hinge_is_one_sided():
+    term = GapHinge(2.0, front=xs(0, 0), rear=xs(1, 0), distance=8.0)
+    theta = torch.zeros(3, 1)
+    _check_cost(term, torch.tensor([[[10.0, 5.0]], [[3.0, 4.0]], [[20.0, 14.0]]]), theta)
+    v = term.value(torch.tensor([[[30.0, 10.0], [10.0, 30.0]]]), theta[:1])
+    assert v[0, 0] == 0 and v[0, 1] == 2.0 * 28.0**3  # the rear vehicle ahead is penalized
 
 
 def test_constraint_terms():

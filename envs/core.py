@@ -1,0 +1,192 @@
+"""Batched simulation core: B episodes of one scenario advanced in lockstep.
+
+Every step, the *internal* players (by default the humans) act by model-predictive game play:
+the game is solved with the true parameters from the current joint state, warm-started from
+the previous step's solution shifted by one stage, and each internal player applies the first
+control of its equilibrium plan. The *external* players (by default the robot) take their
+controls from the caller. One batched solve per step serves all internal players of all B
+episodes. If the solve of an episode fails (see ``GameSolution.status``) its internal players
+apply the scenario's safe control instead (brake toward standstill, no steering) and the
+episode's ``fallbacks`` counter grows; the next solve of that episode starts cold.
+
+External controls are validated: wrong shape or NaN/inf raises ``ValueError``; values outside
+the control bounds are clipped to them (and counted in ``clipped``). The joint state follows the
+same dynamics the solver uses (``game.dynamics.step``). Rewards are minus each player's stage
+cost of the applied controls and the reached state. Episodes end by truncation after
+``scenario.episode_steps`` transitions; there are no terminal states (a collision is a fact in
+the record, ``min_distance``, not the end of the episode).
+
+Histories: ``states`` keeps every joint state of the episode ``(B, steps + 1, n)``, which
+observation windows and datasets are cut from.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from bayes_inverse.solver import SolverOptions, shift_warm_start, solve, stage_costs
+
+from .scenarios.base import Scenario
+
+Tensor = torch.Tensor
+
+
+@dataclass
+class StepResult:
+    rewards: Tensor  # (B, N): minus each player's stage cost
+    truncated: bool
+    solver_converged: Tensor  # (B,) bool: the internal players' solve of this step converged
+    solver_iterations: Tensor  # (B,)
+
+
+class BatchedSimulation:
+    """The simulation state of B episodes; see the module docstring.
+
+    Args:
+        scenario: the scenario.
+        batch_size: number of episodes B.
+        external: indices of the players whose controls the caller provides (default: the robot).
+        solver_options: options of the internal players' game solves.
+        device: torch device of the simulation.
+    """
+
+    def __init__(self, scenario: Scenario, batch_size: int, external: tuple[int, ...] | None = None,
+                 solver_options: SolverOptions | None = None, device: str | torch.device = "cpu"):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.scenario = scenario
+        self.game = scenario.game
+        self.B = batch_size
+        self.external = tuple(sorted(set((scenario.robot,) if external is None else external)))
+        for p in self.external:
+            if not 0 <= p < scenario.num_players:
+                raise ValueError(f"external player {p} is not a player of {scenario.name!r} (0..{scenario.num_players - 1})")
+        self.internal = tuple(p for p in range(scenario.num_players) if p not in self.external)
+        self.solver_options = solver_options or SolverOptions()
+        self.device = torch.device(device)
+        st = self.game.structure
+        self._lo = torch.tensor([v for d in self.game.dynamics.subsystems for v in d.control_lower], dtype=torch.float64, device=self.device)
+        self._hi = torch.tensor([v for d in self.game.dynamics.subsystems for v in d.control_upper], dtype=torch.float64, device=self.device)
+        self._uoff = st.uoff
+        self.t = 0
+        self.states: Tensor | None = None
+
+    # -- episode -----------------------------------------------------------------------------
+    def reset(self, rng: np.random.Generator, x0: np.ndarray | None = None, theta: np.ndarray | None = None,
+              modes: np.ndarray | None = None) -> None:
+        """Start B new episodes; initial states and parameters from the scenario unless given."""
+        sc, B = self.scenario, self.B
+        if theta is None:
+            theta_s, modes_s = sc.sample_parameters(rng, B)
+            theta, modes = theta_s, modes_s if modes is None else modes
+        theta = _checked(theta, (B, self.game.param_dim), "theta")
+        if x0 is None:
+            x0 = sc.sample_initial_states(rng, B, theta)
+        x0 = _checked(x0, (B, self.game.state_dim), "x0")
+        self.theta = torch.as_tensor(theta, dtype=torch.float64, device=self.device)
+        self.modes = torch.as_tensor(np.zeros(B, dtype=np.int64) if modes is None else modes, device=self.device)
+        steps = sc.episode_steps
+        self.states = torch.zeros(B, steps + 1, self.game.state_dim, dtype=torch.float64, device=self.device)
+        self.controls = torch.zeros(B, steps, self.game.control_dim, dtype=torch.float64, device=self.device)
+        self.states[:, 0] = torch.as_tensor(x0, dtype=torch.float64, device=self.device)
+        self.t = 0
+        self.warm = None
+        self.fallbacks = torch.zeros(B, dtype=torch.long, device=self.device)
+        self.clipped = torch.zeros(B, dtype=torch.long, device=self.device)
+        self.last_solution = None
+        self.min_distance = self.pair_distances(self.states[:, 0])
+
+    @property
+    def state(self) -> Tensor:
+        return self.states[:, self.t]
+
+    @property
+    def done(self) -> bool:
+        return self.t >= self.scenario.episode_steps
+
+    def pair_distances(self, x: Tensor) -> Tensor:
+        """Distances ``(B, N, N)`` between the players' positions (``inf`` on the diagonal)."""
+        p = self.scenario.positions(x)
+        d = (p[:, :, None] - p[:, None, :]).norm(dim=-1)
+        return d + torch.diag(torch.full((p.shape[1],), float("inf"), dtype=d.dtype, device=d.device))
+
+    # -- stepping ------------------------------------------------------------------------------
+    def internal_controls(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Joint controls ``(B, m)`` of the internal players (zeros elsewhere) from one batched
+        solve, with the converged mask and iterations."""
+        x = self.state
+        u = torch.zeros(self.B, self.game.control_dim, dtype=torch.float64, device=self.device)
+        if not self.internal:
+            ones = torch.ones(self.B, dtype=torch.bool, device=self.device)
+            return u, ones, torch.zeros(self.B, dtype=torch.long, device=self.device)
+        sol = solve(self.game, x, self.theta, warm_start=self.warm, options=self.solver_options)
+        ok = sol.converged
+        plan = sol.controls[:, 0]
+        safe = self.scenario.safe_controls(x)
+        for p in self.internal:
+            sl = slice(self._uoff[p], self._uoff[p + 1])
+            u[:, sl] = torch.where(ok[:, None], plan[:, sl], safe[:, sl])
+        self.last_solution = sol
+        self.warm = shift_warm_start(self.game, sol)  # unconverged instances start cold
+        return u, ok, sol.iterations
+
+    def step(self, external_controls: dict[int, Tensor | np.ndarray] | None = None) -> StepResult:
+        """Advance all B episodes by one step; ``external_controls[p]: (B, m_p)`` for each external player."""
+        if self.states is None:
+            raise RuntimeError("call reset() before step()")
+        if self.done:
+            raise RuntimeError(f"the episodes are over after {self.scenario.episode_steps} steps; call reset()")
+        external_controls = external_controls or {}
+        missing = set(self.external) - set(external_controls)
+        unknown = set(external_controls) - set(self.external)
+        if missing or unknown:
+            raise ValueError(f"step() needs controls for the external players {list(self.external)}; "
+                             f"missing {sorted(missing)}, not external {sorted(unknown)}")
+        u, ok, iters = self.internal_controls()
+        for p, a in external_controls.items():
+            sl = slice(self._uoff[p], self._uoff[p + 1])
+            a = _checked(a, (self.B, sl.stop - sl.start), f"controls of player {p} ({self.scenario.player_names[p]})")
+            a = torch.as_tensor(a, dtype=torch.float64, device=self.device)
+            lo, hi = self._lo[sl], self._hi[sl]
+            clipped = torch.maximum(torch.minimum(a, hi), lo)
+            self.clipped += (clipped != a).any(-1).long()
+            u[:, sl] = clipped
+        x_next = self.game.dynamics.step(self.state, u)
+        rewards = -stage_costs(self.game, x_next, u, self.theta)
+        self.fallbacks += (~ok).long()
+        self.controls[:, self.t] = u
+        self.t += 1
+        self.states[:, self.t] = x_next
+        self.min_distance = torch.minimum(self.min_distance, self.pair_distances(x_next))
+        return StepResult(rewards, self.done, ok, iters)
+
+    # -- observations ----------------------------------------------------------------------------
+    def window(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The fixed-lag buffer of inference at time t.
+
+        Returns ``features (B, W, F)`` of the states ``x_{t-W+1} .. x_t`` (front-padded with
+        ``x_0`` while ``t < W - 1``), the joint state just before the window ``x_{t-W}``
+        (``x_0`` while ``t < W``) and ``valid (B,)`` = ``min(t, W)``, the number of observed
+        transitions; the window is complete when ``valid == W``.
+        """
+        W, t = self.scenario.window, self.t
+        idx = torch.arange(t - W + 1, t + 1, device=self.device).clamp(min=0)
+        feats = self.scenario.observe(self.states[:, idx])
+        before = self.states[:, max(t - W, 0)]
+        valid = torch.full((self.B,), min(t, W), dtype=torch.long, device=self.device)
+        return feats, before, valid
+
+
+def _checked(v, shape: tuple[int, ...], name: str):
+    """``v`` as a float array of ``shape``; ``ValueError`` saying what was expected otherwise."""
+    arr = v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else np.asarray(v, dtype=np.float64)
+    if arr.shape != shape:
+        if arr.size == int(np.prod(shape)) and arr.ndim <= 1 and shape[0] == 1:
+            arr = arr.reshape(shape)
+        else:
+            raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr

@@ -1,0 +1,168 @@
+"""Gymnasium single-agent environments: the robot drives, the humans play games.
+
+Registered on ``import bayes_inverse`` as ``BayesInverse/Intersection-v0``,
+``BayesInverse/Highway-v0`` and ``BayesInverse/Intersection4-v0``; each also has a
+``vector_entry_point`` to the native batched environment (``vector_env.py``).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from bayes_inverse.solver import SolverOptions
+
+from .core import BatchedSimulation
+from .observation import ObservationLayout
+from .scenarios import make_scenario
+
+
+def robot_spaces(scenario, player: int | None = None) -> tuple[spaces.Box, spaces.Box]:
+    """Observation and action spaces of one player (default: the robot)."""
+    p = scenario.robot if player is None else player
+    layout = ObservationLayout.of(scenario)
+    dyn = scenario.game.dynamics.subsystems[p]
+    obs = spaces.Box(-np.inf, np.inf, shape=(layout.dim,), dtype=np.float32)
+    act = spaces.Box(np.array(dyn.control_lower, dtype=np.float32), np.array(dyn.control_upper, dtype=np.float32), dtype=np.float32)
+    return obs, act
+
+
+def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None) -> dict[str, Any]:
+    """Privileged truth of episode ``i``, under explicit names."""
+    sc = sim.scenario
+    r = sc.robot
+    info = {
+        "t": sim.t,
+        "true_parameters": sim.theta[i].cpu().numpy().copy(),
+        "hidden_parameters": sc.hidden(sim.theta[i]).cpu().numpy().copy(),
+        "mode": int(sim.modes[i]),
+        "mode_name": sc.mode_names[int(sim.modes[i])],
+        "min_distance": float(sim.min_distance[i, r].min()),
+        "min_pair_distance": sim.min_distance[i].cpu().numpy().copy(),
+        "human_fallbacks": int(sim.fallbacks[i]),
+        "clipped_actions": int(sim.clipped[i]),
+    }
+    if converged is not None:
+        info["human_solver_converged"] = bool(converged[i])
+        info["human_solver_iterations"] = int(iterations[i])
+    return info
+
+
+class BayesInverseEnv(gym.Env):
+    """A robot among game-playing humans (single agent: the robot).
+
+    ## Description
+    The humans act by model-predictive game play with their true (hidden) parameters: every
+    step they solve the scenario's game from the current state and apply the first control.
+    The robot is the agent. Scenarios: ``"intersection"`` (2-player, the paper's experiment),
+    ``"highway"`` (1-D, the human's desired speed is hidden) and ``"intersection4"`` (robot
+    and three humans).
+
+    ## Action Space
+    ``Box`` of the robot's controls within its bounds (bicycle: acceleration, steering angle;
+    highway: acceleration). Actions outside the bounds are clipped (counted in
+    ``info["clipped_actions"]``); a wrong shape or NaN raises ``ValueError``.
+
+    ## Observation Space
+    ``Box(float32)`` laid out as in ``ObservationLayout`` (``observation.py``): current joint
+    state, the window of observed features inference uses, the joint state before the window,
+    and the number of valid window steps. ``env.unwrapped.layout.split(obs)`` unpacks it.
+
+    ## Rewards
+    Minus the robot's stage cost of the step (goal or speed tracking, control effort, collision
+    hinge), evaluated with the robot's true parameters.
+
+    ## Starting State
+    The scenario's initial-state and parameter distributions; ``reset(options=...)`` accepts
+    ``x0``, ``theta`` and ``modes`` to fix them.
+
+    ## Episode End
+    No termination; truncation after the scenario's ``episode_steps`` (75 for the
+    intersections, 40 for the highway).
+
+    ## Info
+    Privileged truth only: ``true_parameters``, ``hidden_parameters``, ``mode``/``mode_name``,
+    ``min_distance`` (robot to the nearest other vehicle, over the episode so far),
+    ``min_pair_distance``, ``human_solver_converged``, ``human_solver_iterations``,
+    ``human_fallbacks`` (steps on which the humans' solve failed and they braked),
+    ``clipped_actions``.
+
+    ## Arguments
+    ``scenario`` (name), ``render_mode`` (``"human"`` or ``"rgb_array"``),
+    ``solver_options`` (``SolverOptions`` of the humans' solves), ``scenario_kwargs``.
+
+    ## Version History
+    v0: initial release.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+
+    def __init__(self, scenario: str = "intersection", render_mode: str | None = None,
+                 solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.scenario = make_scenario(scenario, **(scenario_kwargs or {}))
+        self.sim = BatchedSimulation(self.scenario, 1, solver_options=solver_options)
+        self.layout = ObservationLayout.of(self.scenario)
+        self.observation_space, self.action_space = robot_spaces(self.scenario)
+        self.render_mode = render_mode
+        self._renderer = None
+
+    def _obs(self) -> np.ndarray:
+        feats, before, valid = self.sim.window()
+        return self.layout.build(self.sim.state, feats, before, valid)[0]
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"x0", "theta", "modes"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; accepted: x0, theta, modes")
+        arr = lambda k: None if options.get(k) is None else np.asarray(options[k])[None]  # noqa: E731
+        self.sim.reset(self.np_random, x0=arr("x0"), theta=arr("theta"), modes=arr("modes"))
+        if self._renderer is not None:
+            self._renderer.clear()
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), episode_info(self.sim, 0)
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
+        res = self.sim.step({self.scenario.robot: a[None]})
+        reward = float(res.rewards[0, self.scenario.robot])
+        info = episode_info(self.sim, 0, res.solver_converged, res.solver_iterations)
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), reward, False, bool(res.truncated), info
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        from .rendering import EpisodeRenderer
+
+        if self._renderer is None:
+            self._renderer = EpisodeRenderer(self.scenario, interactive=self.render_mode == "human")
+        frame = self._renderer.draw(self.sim.states[0, : self.sim.t + 1].cpu().numpy(), self.sim.theta[0].cpu().numpy())
+        return frame if self.render_mode == "rgb_array" else None
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def intersection_env(**kwargs) -> BayesInverseEnv:
+    return BayesInverseEnv(scenario="intersection", **kwargs)
+
+
+def highway_env(**kwargs) -> BayesInverseEnv:
+    return BayesInverseEnv(scenario="highway", **kwargs)
+
+
+def intersection4_env(**kwargs) -> BayesInverseEnv:
+    return BayesInverseEnv(scenario="intersection4", **kwargs)

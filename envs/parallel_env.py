@@ -1,0 +1,118 @@
+"""PettingZoo parallel environments over the batched core (one episode).
+
+By default the robot is the only agent and the humans play the game internally, as in the
+Gymnasium environment. With ``external_humans=True`` the humans become agents too (their
+controls come from the caller, e.g. for multi-agent RL or custom human models) and nobody is
+driven by the solver. Every agent gets the same observation layout (``observation.py``) and the
+reward of its own stage cost. Versioned names: ``intersection_v0``, ``highway_v0``,
+``intersection4_v0`` (modules of the same names expose ``parallel_env`` and ``env``).
+"""
+from __future__ import annotations
+
+import functools
+import warnings
+
+import numpy as np
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+
+from bayes_inverse.solver import SolverOptions
+
+from .core import BatchedSimulation
+from .gym_env import episode_info, robot_spaces
+from .observation import ObservationLayout
+from .scenarios import make_scenario
+
+
+class BayesInverseParallelEnv(ParallelEnv):
+    metadata = {"render_modes": ["human", "rgb_array"], "name": "bayes_inverse_v0", "is_parallelizable": True, "render_fps": 10}
+
+    def __init__(self, scenario: str = "intersection", external_humans: bool = False, render_mode: str | None = None,
+                 solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.scenario = sc = make_scenario(scenario, **(scenario_kwargs or {}))
+        self.metadata = dict(self.metadata, name=f"{sc.name}_v{sc.version}")
+        external = tuple(range(sc.num_players)) if external_humans else (sc.robot,)
+        self.possible_agents = [sc.player_names[p] for p in external]
+        self._player = {sc.player_names[p]: p for p in external}
+        self.sim = BatchedSimulation(sc, 1, external=external, solver_options=solver_options)
+        self.layout = ObservationLayout.of(sc)
+        self.render_mode = render_mode
+        self.agents: list[str] = []
+        self._renderer = None
+        self._rng = None
+
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent):
+        return robot_spaces(self.scenario, self._player[agent])[0]
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent):
+        return robot_spaces(self.scenario, self._player[agent])[1]
+
+    def _observations(self):
+        feats, before, valid = self.sim.window()
+        obs = self.layout.build(self.sim.state, feats, before, valid)[0]
+        return {a: obs.copy() for a in self.agents}
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None or self._rng is None:
+            self._rng, _ = seeding.np_random(seed)
+        options = dict(options or {})
+        unknown = set(options) - {"x0", "theta", "modes"}
+        if unknown:  # PettingZoo's API test passes arbitrary options: ignore them, loudly
+            warnings.warn(f"ignoring unknown reset options {sorted(unknown)}; accepted: x0, theta, modes", stacklevel=2)
+        arr = lambda k: None if options.get(k) is None else np.asarray(options[k])[None]  # noqa: E731
+        self.sim.reset(self._rng, x0=arr("x0"), theta=arr("theta"), modes=arr("modes"))
+        self.agents = list(self.possible_agents)
+        info = episode_info(self.sim, 0)
+        if self.render_mode == "human":
+            self.render()
+        return self._observations(), {a: dict(info) for a in self.agents}
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise RuntimeError("the episode is over; call reset()")
+        missing = set(self.agents) - set(actions)
+        if missing:
+            raise ValueError(f"step() needs an action for every live agent; missing {sorted(missing)}")
+        controls = {}
+        for a in self.agents:
+            act = np.asarray(actions[a], dtype=np.float64)
+            shape = self.action_space(a).shape
+            if act.shape != shape:
+                raise ValueError(f"action of {a!r} must have shape {shape}, got {act.shape}")
+            controls[self._player[a]] = act[None]
+        res = self.sim.step(controls)
+        info = episode_info(self.sim, 0, res.solver_converged, res.solver_iterations)
+        rewards = {a: float(res.rewards[0, self._player[a]]) for a in self.agents}
+        truncated = bool(res.truncated)
+        obs = self._observations()
+        terminations = {a: False for a in self.agents}
+        truncations = {a: truncated for a in self.agents}
+        infos = {a: dict(info) for a in self.agents}
+        if truncated:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return obs, rewards, terminations, truncations, infos
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        from .rendering import EpisodeRenderer
+
+        if self._renderer is None:
+            self._renderer = EpisodeRenderer(self.scenario, interactive=self.render_mode == "human")
+        frame = self._renderer.draw(self.sim.states[0, : self.sim.t + 1].cpu().numpy(), self.sim.theta[0].cpu().numpy())
+        return frame if self.render_mode == "rgb_array" else None
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def state(self) -> np.ndarray:
+        """The global state: the current joint state of all players."""
+        return self.sim.state[0].cpu().numpy().astype(np.float32)

@@ -1,0 +1,194 @@
+"""What a driving scenario declares, and the pieces every scenario shares.
+
+A ``Scenario`` is the data the rest of the project reads instead of hard-coding roles:
+
+- the game it induces (``game``: players, dynamics, costs, constraints, parameter layout) and
+  which player is the robot (``robot``);
+- the hidden parameters (``hidden_keys``: blocks of the game's parameter layout the robot does
+  not know), their prior (``sample_parameters``) and their box (``hidden_low/high``, where
+  decoders and estimators stay);
+- the initial-state distribution (``sample_initial_states``);
+- what the robot observes of the players (``observed``: ``(player, state component)`` pairs per
+  time step) and over how many steps inference looks (``window``);
+- the episode length (``episode_steps`` transitions, so ``episode_steps + 1`` states);
+- a safe fallback control per player (``safe_controls``: used when a game solve fails).
+
+Seeding: samplers take a ``numpy.random.Generator``; nothing draws from global state.
+``config()`` is a JSON-able description that datasets and checkpoints store and check.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from bayes_inverse.solver import TrajectoryGame
+
+
+def jsonable(obj: Any) -> Any:
+    """Dataclasses, tuples and numbers -> plain JSON-able values."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    return obj
+
+
+@dataclass(frozen=True)
+class ObservedComponent:
+    player: int
+    component: int
+    name: str
+
+
+class Scenario:
+    """Base class; concrete scenarios set the attributes below in ``__init__``."""
+
+    name: str
+    version: int = 0
+    game: TrajectoryGame
+    robot: int
+    player_names: tuple[str, ...]
+    hidden_keys: tuple[str, ...]
+    hidden_low: np.ndarray
+    hidden_high: np.ndarray
+    mode_names: tuple[str, ...]
+    episode_steps: int
+    window: int
+    observed: tuple[ObservedComponent, ...]
+    settings: Any  # the scenario's frozen config dataclass
+
+    # -- derived ---------------------------------------------------------------------------
+    @property
+    def num_players(self) -> int:
+        return len(self.game.players)
+
+    @property
+    def humans(self) -> tuple[int, ...]:
+        return tuple(i for i in range(self.num_players) if i != self.robot)
+
+    @property
+    def state_dim(self) -> int:
+        return self.game.state_dim
+
+    @property
+    def hidden_indices(self) -> tuple[int, ...]:
+        return self.game.parameters.indices(self.hidden_keys)
+
+    @property
+    def hidden_dim(self) -> int:
+        return len(self.hidden_indices)
+
+    @property
+    def feature_dim(self) -> int:
+        return len(self.observed)
+
+    def state_slice(self, player: int) -> slice:
+        o = self.game.structure.xoff
+        return slice(o[player], o[player + 1])
+
+    def control_slice(self, player: int) -> slice:
+        o = self.game.structure.uoff
+        return slice(o[player], o[player + 1])
+
+    def positions(self, states):
+        """Player positions ``(..., N, d)`` of joint states ``(..., n)``: ``(px, py)`` of planar
+        models, ``p`` of 1-D ones."""
+        parts = []
+        for i, d in enumerate(self.game.dynamics.subsystems):
+            names = d.state_names
+            comps = [names.index(c) for c in ("px", "py") if c in names] or [names.index("p")]
+            o = self.game.structure.xoff[i]
+            parts.append(states[..., [o + c for c in comps]])
+        if isinstance(states, torch.Tensor):
+            return torch.stack(parts, -2)
+        return np.stack(parts, -2)
+
+    def observe(self, states):
+        """Observed features ``(..., F)`` of joint states ``(..., n)`` (numpy or torch)."""
+        idx = [self.game.structure.xoff[c.player] + c.component for c in self.observed]
+        return states[..., idx]
+
+    # -- to be provided ------------------------------------------------------------------------
+    def sample_initial_states(self, rng: np.random.Generator, batch: int, theta: np.ndarray | None = None) -> np.ndarray:  # pragma: no cover
+        """Joint initial states ``(B, n)`` (some scenarios make them depend on ``theta``)."""
+        raise NotImplementedError
+
+    def sample_episodes(self, rng: np.random.Generator, batch: int):
+        """``(x0 (B, n), theta (B, p), modes (B,))``: parameters first, then initial states."""
+        theta, modes = self.sample_parameters(rng, batch)
+        return self.sample_initial_states(rng, batch, theta), theta, modes
+
+    def sample_parameters(self, rng: np.random.Generator, batch: int) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+        """``theta (B, p)`` with the hidden entries drawn from the prior, and mode labels ``(B,)``."""
+        raise NotImplementedError
+
+    def safe_controls(self, states: torch.Tensor) -> torch.Tensor:
+        """Fallback joint controls ``(B, m)``: every player brakes toward standstill, no steering."""
+        out = []
+        for i, d in enumerate(self.game.dynamics.subsystems):
+            x = states[:, self.state_slice(i)]
+            out.append(_brake(d, x))
+        return torch.cat(out, -1)
+
+    # -- identity ------------------------------------------------------------------------------
+    def config(self) -> dict:
+        return {"scenario": self.name, "version": self.version, "settings": jsonable(self.settings)}
+
+    def check_config(self, config: dict, what: str = "data") -> None:
+        """Raise ``ValueError`` if ``config`` (as stored with a dataset or checkpoint) is not ours."""
+        mine = self.config()
+        if json.dumps(config, sort_keys=True) != json.dumps(mine, sort_keys=True):
+            theirs = config.get("scenario") if isinstance(config, dict) else None
+            diff = _diff(config, mine)
+            raise ValueError(
+                f"{what} was made for scenario {theirs!r} with a different configuration than {self.name!r} "
+                f"(differences: {diff[:5]})"
+            )
+
+    def hidden(self, theta):
+        """The hidden entries ``(..., h)`` of full parameter vectors ``(..., p)``."""
+        return theta[..., list(self.hidden_indices)]
+
+    def with_hidden(self, theta, hidden):
+        """Copy of ``theta`` with its hidden entries replaced by ``hidden`` (torch)."""
+        out = theta.clone()
+        out[..., list(self.hidden_indices)] = hidden.to(out.dtype)
+        return out
+
+
+def _brake(dynamics, x: torch.Tensor) -> torch.Tensor:
+    """Decelerate at the bound toward zero speed, other controls zero (bicycles, double integrators)."""
+    m = dynamics.control_dim
+    u = x.new_zeros(x.shape[0], m)
+    names = dynamics.state_names
+    ctrl = dynamics.control_names
+    lo, hi = dynamics.control_lower, dynamics.control_upper
+    if "v" in names and "a" in ctrl:  # bicycle / 1-D double integrator
+        v = x[:, names.index("v")]
+        j = ctrl.index("a")
+        dt = getattr(dynamics, "dt", 0.1)
+        u[:, j] = torch.clamp(-v / dt, min=lo[j], max=hi[j])
+    elif "vx" in names:  # planar double integrator
+        dt = getattr(dynamics, "dt", 0.1)
+        for axis, (vn, an) in enumerate((("vx", "ax"), ("vy", "ay"))):
+            j = ctrl.index(an)
+            u[:, j] = torch.clamp(-x[:, names.index(vn)] / dt, min=lo[j], max=hi[j])
+    return u
+
+
+def _diff(a: Any, b: Any, path: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{path}.{k}" if path else str(k))
+        return out
+    return [] if a == b else [f"{path}: {a!r} != {b!r}"]

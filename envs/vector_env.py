@@ -1,0 +1,111 @@
+"""The native batched Gymnasium environment: ``num_envs`` episodes in one simulation.
+
+``gymnasium.make_vec("BayesInverse/Intersection-v0", num_envs=B,
+vectorization_mode="vector_entry_point")`` returns this class: the humans of all B episodes
+are driven by one batched game solve per step. Spaces, rewards and info keys are those of the
+single-agent environment (``gym_env.py``), batched: observations ``(B, dim)``, actions
+``(B, m)``, rewards/terminations/truncations ``(B,)`` and every info entry an array of length B
+(with the ``_key`` masks Gymnasium vector environments use).
+
+All episodes have the same length, so they end together. Autoreset follows Gymnasium's
+default ``NEXT_STEP`` mode: the step after the one that truncated resets every episode,
+ignores the actions and returns the first observations with zero rewards.
+"""
+from __future__ import annotations
+
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from bayes_inverse.solver import SolverOptions
+
+from .core import BatchedSimulation
+from .gym_env import episode_info, robot_spaces
+from .observation import ObservationLayout
+from .scenarios import make_scenario
+
+
+class BayesInverseVectorEnv(VectorEnv):
+    metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, scenario: str = "intersection", render_mode: str | None = None,
+                 solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
+                 device: str = "cpu", max_episode_steps: int | None = None):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"the vector environment renders 'rgb_array' only, got {render_mode!r}")
+        self.scenario = make_scenario(scenario, **(scenario_kwargs or {}))
+        if max_episode_steps is not None and max_episode_steps != self.scenario.episode_steps:
+            raise ValueError(f"episodes of {scenario!r} have {self.scenario.episode_steps} steps; got max_episode_steps={max_episode_steps}")
+        self.num_envs = num_envs
+        self.sim = BatchedSimulation(self.scenario, num_envs, solver_options=solver_options, device=device)
+        self.layout = ObservationLayout.of(self.scenario)
+        self.single_observation_space, self.single_action_space = robot_spaces(self.scenario)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.render_mode = render_mode
+        self._needs_reset = False
+        self._renderer = None
+
+    def _obs(self) -> np.ndarray:
+        feats, before, valid = self.sim.window()
+        return self.layout.build(self.sim.state, feats, before, valid)
+
+    def _infos(self, converged=None, iterations=None) -> dict:
+        per = [episode_info(self.sim, i, converged, iterations) for i in range(self.num_envs)]
+        out = {}
+        for k in per[0]:
+            out[k] = np.stack([np.asarray(p[k]) for p in per])
+            out["_" + k] = np.ones(self.num_envs, dtype=bool)
+        return out
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"x0", "theta", "modes"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; accepted: x0, theta, modes")
+        self.sim.reset(self.np_random, x0=options.get("x0"), theta=options.get("theta"), modes=options.get("modes"))
+        self._needs_reset = False
+        return self._obs(), self._infos()
+
+    def step(self, actions):
+        B = self.num_envs
+        if self._needs_reset:
+            obs, infos = self.reset()
+            zeros = np.zeros(B)
+            return obs, zeros, np.zeros(B, dtype=bool), np.zeros(B, dtype=bool), infos
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"actions must have shape {self.action_space.shape}, got {a.shape}")
+        res = self.sim.step({self.scenario.robot: a})
+        rewards = res.rewards[:, self.scenario.robot].cpu().numpy()
+        truncated = np.full(B, bool(res.truncated))
+        self._needs_reset = bool(res.truncated)
+        return self._obs(), rewards, np.zeros(B, dtype=bool), truncated, self._infos(res.solver_converged, res.solver_iterations)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        from .rendering import EpisodeRenderer
+
+        if self._renderer is None:
+            self._renderer = EpisodeRenderer(self.scenario)
+        return tuple(self._renderer.draw(self.sim.states[i, : self.sim.t + 1].cpu().numpy(), self.sim.theta[i].cpu().numpy())
+                     for i in range(self.num_envs))
+
+    def close_extras(self, **kwargs):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def intersection_vector_env(num_envs: int = 1, **kwargs) -> BayesInverseVectorEnv:
+    return BayesInverseVectorEnv(num_envs, scenario="intersection", **kwargs)
+
+
+def highway_vector_env(num_envs: int = 1, **kwargs) -> BayesInverseVectorEnv:
+    return BayesInverseVectorEnv(num_envs, scenario="highway", **kwargs)
+
+
+def intersection4_vector_env(num_envs: int = 1, **kwargs) -> BayesInverseVectorEnv:
+    return BayesInverseVectorEnv(num_envs, scenario="intersection4", **kwargs)
