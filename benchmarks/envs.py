@@ -1,0 +1,93 @@
+"""Environment benchmark: step rates and dataset generation time.
+
+- single environment (``BayesInverse/Intersection-v0``, one episode, a game-solving human):
+  median step time over an episode with random robot actions;
+- native vector environment at B = 256 (``make_vec(..., vectorization_mode="vector_entry_point")``):
+  environment steps per second (B per call);
+- generation of the full intersection dataset (700 episodes, 42,700 windows) and of the
+  highway dataset (770 episodes, 20,020 windows): wall time.
+
+The last line of the output is one JSON object with all figures.
+
+    python benchmarks/envs.py            # full (a few minutes)
+    python benchmarks/envs.py --quick    # small sizes
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import bayes_inverse  # noqa: F401
+from bayes_inverse.envs import make_scenario
+from bayes_inverse.envs.datasets import generate_dataset
+
+
+def single_env_step_ms(env_id: str, seed: int) -> dict:
+    env = gym.make(env_id)
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    times, iters = [], []
+    done = False
+    while not done:
+        a = env.action_space.sample()
+        t = time.perf_counter()
+        _, _, term, trunc, info = env.step(a)
+        times.append(time.perf_counter() - t)
+        iters.append(info["human_solver_iterations"])
+        done = term or trunc
+    return {"median_step_ms": 1e3 * statistics.median(times), "p90_step_ms": 1e3 * float(np.percentile(times, 90)),
+            "mean_solver_iterations": float(np.mean(iters)), "steps": len(times)}
+
+
+def vector_env_rate(env_id: str, num_envs: int, steps: int, seed: int) -> dict:
+    venv = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point")
+    venv.reset(seed=seed)
+    venv.action_space.seed(seed)
+    venv.step(venv.action_space.sample())
+    t = time.perf_counter()
+    for _ in range(steps):
+        venv.step(venv.action_space.sample())
+    dt = time.perf_counter() - t
+    return {"num_envs": num_envs, "env_steps_per_s": num_envs * steps / dt, "calls_per_s": steps / dt}
+
+
+def dataset_time(name: str, episodes: int | None, seed: int) -> dict:
+    sc = make_scenario(name)
+    data, summary = generate_dataset(sc, episodes=episodes, seed=seed, progress=False)
+    with tempfile.TemporaryDirectory() as d:
+        t = time.perf_counter()
+        path = data.save(Path(d) / "data.npz")
+        summary["save_seconds"] = time.perf_counter() - t
+        summary["file_mb"] = path.stat().st_size / 1e6
+    return summary
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    out = {"single_env": {}, "vector_env": {}, "datasets": {}}
+    for env_id in ("BayesInverse/Intersection-v0", "BayesInverse/Highway-v0") + (() if args.quick else ("BayesInverse/Intersection4-v0",)):
+        out["single_env"][env_id] = r = single_env_step_ms(env_id, args.seed)
+        print(f"{env_id}: median step {r['median_step_ms']:.1f} ms (p90 {r['p90_step_ms']:.1f} ms)", flush=True)
+    B = 16 if args.quick else 256
+    for env_id in ("BayesInverse/Intersection-v0", "BayesInverse/Highway-v0"):
+        out["vector_env"][env_id] = r = vector_env_rate(env_id, B, 5 if args.quick else 20, args.seed)
+        print(f"{env_id} x{B}: {r['env_steps_per_s']:.0f} env steps/s", flush=True)
+    for name, episodes in (("intersection", 20 if args.quick else None), ("highway", 20 if args.quick else None)):
+        out["datasets"][name] = r = dataset_time(name, episodes, args.seed)
+        print(f"{name} dataset: {r['episodes']} episodes, {r['windows']} windows in {r['seconds']:.1f} s, "
+              f"{r['fallback_steps']} fallback steps", flush=True)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
