@@ -1,0 +1,15 @@
+"""Robot agents: the protocol, the registry, and the paper's planners.
+
+``make("B-PinE", scenario)`` builds a registered agent; ``available()`` lists them;
+``register(name, factory)`` and ``register_policy(name, policy)`` add your own. The paper's
+planners are registered on import: GT, B-PinE, B-MAP, R-MLE, BP-MLE, St-BP, and B-Cont
+(a contingency planner, beyond the paper).
+"""
+from .base import Agent, CallableAgent
+from .planners import PAPER_AGENTS, BayesContingency, BayesMAP, BayesPinE, GamePlanner, GroundTruth, PriorMLE, RandomMLE, StaticPrior
+from .registry import available, make, register, register_policy, unregister
+
+__all__ = [
+    "Agent", "BayesContingency", "BayesMAP", "BayesPinE", "CallableAgent", "GamePlanner", "GroundTruth", "PAPER_AGENTS",
+    "PriorMLE", "RandomMLE", "StaticPrior", "available", "make", "register", "register_policy", "unregister",
+]

@@ -34,7 +34,7 @@ from .scenarios import make_scenario
 from .scenarios.base import Scenario
 
 #: paper defaults: 700 intersection episodes (560 train), 20,000 highway windows
-DEFAULT_EPISODES = {"intersection": (700, 560), "highway": (770, 616), "intersection4": (300, 240)}
+DEFAULT_EPISODES = {"intersection": (700, 560), "highway": (770, 616), "intersection4": (150, 120)}
 FORMAT_VERSION = 1
 
 

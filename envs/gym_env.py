@@ -36,6 +36,7 @@ def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None
     info = {
         "t": sim.t,
         "true_parameters": sim.theta[i].cpu().numpy().copy(),
+        "known_parameters": _mask_hidden(sc, sim.theta[i].cpu().numpy()),
         "hidden_parameters": sc.hidden(sim.theta[i]).cpu().numpy().copy(),
         "mode": int(sim.modes[i]),
         "mode_name": sc.mode_names[int(sim.modes[i])],
@@ -48,6 +49,13 @@ def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None
         info["human_solver_converged"] = bool(converged[i])
         info["human_solver_iterations"] = int(iterations[i])
     return info
+
+
+def _mask_hidden(scenario, theta: np.ndarray) -> np.ndarray:
+    """What the robot knows of the parameters: ``theta`` with the hidden entries set to NaN."""
+    out = theta.copy()
+    out[list(scenario.hidden_indices)] = np.nan
+    return out
 
 
 class BayesInverseEnv(gym.Env):
@@ -83,7 +91,8 @@ class BayesInverseEnv(gym.Env):
     intersections, 40 for the highway).
 
     ## Info
-    Privileged truth only: ``true_parameters``, ``hidden_parameters``, ``mode``/``mode_name``,
+    ``known_parameters``: the parameters the robot knows (its own goal or reference speed), the
+    hidden entries NaN. Privileged truth: ``true_parameters``, ``hidden_parameters``, ``mode``/``mode_name``,
     ``min_distance`` (robot to the nearest other vehicle, over the episode so far),
     ``min_pair_distance``, ``human_solver_converged``, ``human_solver_iterations``,
     ``human_fallbacks`` (steps on which the humans' solve failed and they braked),

@@ -1,0 +1,65 @@
+"""The agent protocol: a batched robot policy over the vector environment.
+
+An agent acts on a batch of observations ``(B, D)`` (the layout of ``envs/observation.py``)
+and returns a batch of robot controls ``(B, m)``. ``reset(obs, info)`` starts B new episodes;
+``act(obs, info)`` is called once per step. ``info`` is the vector environment's info dict:
+agents may read ``known_parameters`` (the robot's own, non-hidden parameters; the hidden
+entries are NaN there); only the oracle reads ``true_parameters``.
+
+After every ``act`` an agent exposes ``last_step``: a dict of per-episode arrays, at least
+``fallback (B,)`` (the agent's own planning failed and it applied the safe control: brake,
+no steering); evaluation records it.
+
+``CallableAgent`` turns any per-instance policy ``f(obs_row) -> action`` into an agent (the
+call is made once per episode of the batch: a user's policy is opaque, so it cannot be
+batched for them).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+
+class Agent:
+    """Base class of batched robot agents."""
+
+    #: registry name, set by ``register``
+    name: str = "agent"
+
+    def __init__(self, scenario):
+        self.scenario = scenario
+        self.last_step: dict = {}
+
+    def reset(self, obs: np.ndarray, info: dict) -> None:
+        """Start ``len(obs)`` new episodes."""
+
+    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def action_dim(self) -> int:
+        return self.scenario.game.dynamics.subsystems[self.scenario.robot].control_dim
+
+
+class CallableAgent(Agent):
+    """A per-instance policy ``policy(obs_row (D,)) -> action (m,)`` (optionally
+    ``policy(obs_row, info_row)`` with ``pass_info=True``) as a batched agent."""
+
+    def __init__(self, scenario, policy: Callable, pass_info: bool = False, name: str = "callable"):
+        super().__init__(scenario)
+        if not callable(policy):
+            raise ValueError(f"policy must be callable, got {type(policy).__name__}")
+        self.policy, self.pass_info, self.name = policy, pass_info, name
+
+    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
+        B, m = len(obs), self.action_dim()
+        out = np.zeros((B, m), dtype=np.float32)
+        for i in range(B):
+            row = {k: v[i] for k, v in info.items() if not k.startswith("_")} if self.pass_info else None
+            a = self.policy(obs[i], row) if self.pass_info else self.policy(obs[i])
+            a = np.asarray(a, dtype=np.float32).reshape(-1)
+            if a.shape != (m,):
+                raise ValueError(f"policy {self.name!r} returned an action of shape {a.shape}, expected ({m},)")
+            out[i] = a
+        self.last_step = {"fallback": np.zeros(B, dtype=bool)}
+        return out

@@ -1,0 +1,230 @@
+"""The paper's planners: receding-horizon game play with an estimate of the hidden parameters.
+
+Every step each planner solves a game from the current joint state (one batched solve over
+all episodes, warm-started from its previous plan shifted by one stage) and applies the
+robot's first control. They differ in what they plan against:
+
+- ``GT`` (oracle): the true parameters.
+- ``B-PinE``: the VAE's posterior (1000 samples) clustered by k-means (k = 2) into weighted
+  hypotheses, planned against in a multi-hypothesis game whose robot plan is shared over the
+  whole horizon (planning in expectation). Before a full window exists: the learned prior.
+- ``B-MAP``: the centre of the heaviest cluster, in the ordinary game.
+- ``R-MLE`` / ``BP-MLE``: the MLE inverse game, 10 gradient steps per simulation step warm-
+  started from the previous estimate; the first guess uniform in the box or drawn from the
+  VAE's learned prior.
+- ``St-BP``: one sample of the learned prior at the first planning step, kept.
+- ``B-Cont`` (beyond the paper): like B-PinE with a branching time of 5 stages, i.e. a
+  contingency plan that commits only to its first 5 controls.
+
+As in the reference, every planner but B-PinE and B-Cont follows the ground-truth plan until
+the first full observation window exists (the first 15 steps). If a planner's solve fails for
+an episode, the robot brakes (the scenario's safe control) and ``last_step["fallback"]`` says
+so. Randomness (posterior samples, k-means seeding, initial guesses) comes from a generator
+seeded by ``seed`` at every ``reset``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from bayes_inverse.envs.observation import ObservationLayout
+from bayes_inverse.inference import load_pretrained
+from bayes_inverse.inference.belief import Belief, kmeans
+from bayes_inverse.inference.mle import MLEstimator
+from bayes_inverse.solver import SolverOptions, multi_hypothesis_game, shift_warm_start, solve
+
+from .base import Agent
+from .registry import register
+
+Tensor = torch.Tensor
+
+
+class GamePlanner(Agent):
+    """Shared machinery: observation parsing, the robot's game solve, warm starts, fallbacks."""
+
+    uses_gt_warmup = True
+
+    def __init__(self, scenario, seed: int = 0, solver_options: SolverOptions | None = None):
+        super().__init__(scenario)
+        self.layout = ObservationLayout.of(scenario)
+        self.seed = seed
+        self.solver_options = solver_options
+        self._warm = None
+        self._rs = scenario.control_slice(scenario.robot)
+
+    # -- helpers --------------------------------------------------------------------------
+    def parse(self, obs: np.ndarray) -> dict:
+        parts = self.layout.split(np.asarray(obs))
+        return {k: torch.as_tensor(np.asarray(v), dtype=torch.float64) for k, v in parts.items()}
+
+    def known(self, info: dict) -> Tensor:
+        k = torch.as_tensor(np.asarray(info["known_parameters"]), dtype=torch.float64)
+        return torch.nan_to_num(k, nan=0.0)
+
+    def truth(self, info: dict) -> Tensor:
+        return torch.as_tensor(np.asarray(info["true_parameters"]), dtype=torch.float64)
+
+    def reset(self, obs: np.ndarray, info: dict) -> None:
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self._warm = None
+        self.t = 0
+
+    def plan(self, x: Tensor, theta: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Robot controls ``(B, m)`` of the game with ``theta`` from ``x``, and the fallback mask."""
+        sol = solve(self.scenario.game, x, theta, warm_start=self._warm, options=self.solver_options)
+        self._warm = shift_warm_start(self.scenario.game, sol)
+        return self._apply(x, sol.controls[:, 0, self._rs], sol.converged)
+
+    def _apply(self, x: Tensor, u: Tensor, ok: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        safe = self.scenario.safe_controls(x)[:, self._rs]
+        u = torch.where(ok[:, None], u, safe)
+        return u.numpy().astype(np.float32), (~ok).numpy()
+
+    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
+        p = self.parse(obs)
+        warmup = self.uses_gt_warmup and bool((p["valid"] < self.scenario.window).all())
+        theta = self.truth(info) if warmup else self.estimate(p, info)
+        u, fb = self.plan(p["state"], theta)
+        self.last_step = {"fallback": fb, "gt_warmup": np.full(len(fb), warmup)}
+        self.t += 1
+        return u
+
+    def estimate(self, p: dict, info: dict) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class GroundTruth(GamePlanner):
+    def estimate(self, p, info):
+        return self.truth(info)
+
+
+class _Bayesian(GamePlanner):
+    """Planners that sample the VAE's belief."""
+
+    def __init__(self, scenario, model=None, num_samples: int = 1000, num_clusters: int = 2, **kw):
+        super().__init__(scenario, **kw)
+        self.model = model if model is not None else load_pretrained(scenario.name, scenario)
+        self.belief = Belief(self.model, num_samples)
+        self.num_clusters = num_clusters
+
+    def samples(self, p: dict) -> Tensor:
+        return self.belief.posterior_samples(p["window"], generator=self.generator, valid=p["valid"]).double()
+
+    def clusters(self, p: dict):
+        cl = kmeans(self.samples(p), self.num_clusters, generator=self.generator)
+        # a canonical order (by the first hidden coordinate) keeps hypotheses aligned across steps
+        order = cl.centers[..., 0].argsort(-1)
+        centers = cl.centers.gather(1, order[..., None].expand_as(cl.centers))
+        return centers, cl.weights.gather(1, order)
+
+
+class BayesMAP(_Bayesian):
+    def estimate(self, p, info):
+        centers, weights = self.clusters(p)
+        best = centers[torch.arange(len(centers)), weights.argmax(-1)]
+        return self.scenario.with_hidden(self.known(info), best)
+
+
+class BayesPinE(_Bayesian):
+    """Planning in expectation over the clustered posterior (a multi-hypothesis game)."""
+
+    uses_gt_warmup = False
+    branching_time: int | None = None  # None: the whole horizon
+
+    def __init__(self, scenario, branching_time: int | None = None, **kw):
+        super().__init__(scenario, **kw)
+        if branching_time is not None:
+            self.branching_time = branching_time
+        self.mh = multi_hypothesis_game(scenario.game, scenario.robot, self.num_clusters, self.branching_time)
+
+    def act(self, obs, info):
+        p = self.parse(obs)
+        centers, weights = self.clusters(p)
+        known = self.known(info)
+        K = self.num_clusters
+        thetas = self.scenario.with_hidden(known[:, None].expand(-1, K, -1), centers)
+        sol = solve(self.mh.game, self.mh.initial_states(p["state"]), self.mh.pack_parameters(thetas, weights),
+                    warm_start=self._warm, options=self.solver_options)
+        self._warm = shift_warm_start(self.mh.game, sol)
+        u, fb = self._apply(p["state"], self.mh.ego_controls(sol.controls)[:, 0], sol.converged)
+        self.last_step = {"fallback": fb, "gt_warmup": np.zeros(len(fb), dtype=bool),
+                          "belief_centers": centers.numpy(), "belief_weights": weights.numpy()}
+        self.t += 1
+        return u
+
+
+class BayesContingency(BayesPinE):
+    branching_time = 5
+
+
+class _MLE(GamePlanner):
+    def __init__(self, scenario, model=None, prediction_horizon: int | None = None, **kw):
+        super().__init__(scenario, **kw)
+        self.model = model
+        if prediction_horizon is None:  # the same observation model as the VAE's
+            if model is None:
+                try:
+                    model = load_pretrained(scenario.name, scenario)
+                except FileNotFoundError:
+                    model = None
+            prediction_horizon = model.config.prediction_horizon if model is not None else 0
+        self.mle = MLEstimator(scenario, prediction_horizon=prediction_horizon)
+        self._est = None
+        self._mle_warm = None
+
+    def reset(self, obs, info):
+        super().reset(obs, info)
+        self._est, self._mle_warm = None, None
+
+    def initial_guess(self, B: int) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def estimate(self, p, info):
+        known = self.known(info)
+        if self._est is None:
+            self._est = self.initial_guess(len(known))
+        self._est, _, self._mle_warm = self.mle.update(self._est, p["window"], p["before"], known, warm_start=self._mle_warm)
+        return self.scenario.with_hidden(known, self._est)
+
+
+class RandomMLE(_MLE):
+    def initial_guess(self, B):
+        return self.mle.uniform_guess(B, self.generator)
+
+
+class PriorMLE(_MLE):
+    def __init__(self, scenario, model=None, **kw):
+        model = model if model is not None else load_pretrained(scenario.name, scenario)
+        super().__init__(scenario, model=model, **kw)
+        self.belief = Belief(model)
+
+    def initial_guess(self, B):
+        return self.belief.prior_samples(1, self.generator, batch=B)[:, 0].double()
+
+
+class StaticPrior(GamePlanner):
+    def __init__(self, scenario, model=None, **kw):
+        super().__init__(scenario, **kw)
+        self.belief = Belief(model if model is not None else load_pretrained(scenario.name, scenario))
+        self._sample = None
+
+    def reset(self, obs, info):
+        super().reset(obs, info)
+        self._sample = None
+
+    def estimate(self, p, info):
+        known = self.known(info)
+        if self._sample is None:
+            self._sample = self.belief.prior_samples(1, self.generator, batch=len(known))[:, 0].double()
+        return self.scenario.with_hidden(known, self._sample)
+
+
+PAPER_AGENTS = ("GT", "B-PinE", "B-MAP", "R-MLE", "BP-MLE", "St-BP")
+
+register("GT", GroundTruth)
+register("B-PinE", BayesPinE)
+register("B-MAP", BayesMAP)
+register("R-MLE", RandomMLE)
+register("BP-MLE", PriorMLE)
+register("St-BP", StaticPrior)
+register("B-Cont", BayesContingency)

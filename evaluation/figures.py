@@ -1,0 +1,197 @@
+"""The paper's figures from evaluation runs (matplotlib, PNG, Agg backend).
+
+- ``qualitative``: trajectory and belief snapshots of one S1 trial for B-PinE and R-MLE
+  (the paper's qualitative figure): both vehicles' paths so far, the robot's belief (B-PinE:
+  cluster centres sized by weight; R-MLE: its point estimate) and the true human goal;
+- ``mle_landscape``: the negative observation log-likelihood (squared observation error)
+  over a grid of human goal positions at two time steps of that R-MLE trial;
+- ``boxplots``: minimum distance and robot cost minus GT cost per agent, per setting;
+- ``highway_study``: learned vs true prior of the desired speed, and posteriors of
+  informative (free) and uninformative (blocked) windows;
+- ``belief_evolution``: the 4-player intersection, the VAE's posterior samples of the three
+  humans' goals at three times of one ground-truth episode, with the inference rate.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _figure(w: float, h: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h))
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _roads(ax, scenario):
+    from matplotlib.patches import Rectangle
+
+    g = scenario.settings.game.geometry
+    half, L = g.road_width / 2, g.road_length / 2
+    ax.add_patch(Rectangle((-half, -L), 2 * half, 2 * L, color="#d0d0d0", zorder=0))
+    ax.add_patch(Rectangle((-L, -half), 2 * L, 2 * half, color="#d0d0d0", zorder=0))
+    ax.set_xlim(-0.7, 0.7)
+    ax.set_ylim(-1.05, 0.9)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def qualitative(scenario, runs: dict, trial: int, path: Path, times=(10, 25, 40)) -> Path:
+    """``runs[agent] = arrays`` of ``harness.load_arrays``; one row per agent in B-PinE, R-MLE."""
+    agents = [a for a in ("B-PinE", "R-MLE") if a in runs]
+    fig = _figure(3.2 * len(times), 3.4 * max(1, len(agents)))
+    for row, agent in enumerate(agents):
+        arr = runs[agent]
+        i = int(np.nonzero(arr["trials"] == trial)[0][0])
+        S = arr["states"][i]
+        goal = scenario.hidden(arr["theta"][i])
+        for col, t in enumerate(times):
+            ax = fig.add_subplot(len(agents), len(times), row * len(times) + col + 1)
+            _roads(ax, scenario)
+            ax.plot(S[: t + 1, 0], S[: t + 1, 1], color="#d62728", lw=2)
+            ax.plot(S[: t + 1, 4], S[: t + 1, 5], color="#2ca02c", lw=2)
+            ax.plot(*S[t, :2], "s", color="#d62728")
+            ax.plot(*S[t, 4:6], "s", color="#2ca02c")
+            ax.plot(*goal, "*", color="#2ca02c", ms=12, alpha=0.5)
+            if "belief_centers" in arr and t < arr["belief_centers"].shape[1]:
+                c, wts = arr["belief_centers"][i, t], arr["belief_weights"][i, t]
+                ax.scatter(c[:, 0], c[:, 1], s=20 + 300 * wts, color="#1f77b4", alpha=0.7, zorder=5)
+            if "estimates" in arr:
+                k = t - (arr["states"].shape[1] - 1 - arr["estimates"].shape[1])
+                if 0 <= k < arr["estimates"].shape[1]:
+                    ax.plot(*arr["estimates"][i, k], "P", color="#1f77b4", ms=10, zorder=5)
+            ax.set_title(f"{agent}, t = {t}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def mle_landscape(scenario, arrays: dict, trial: int, path: Path, times=(20, 35), horizon: int = 0, n: int = 31) -> Path:
+    """Squared observation error over a grid of goals, at two times of a trial (batched solves)."""
+    from bayes_inverse.inference.observation_model import predict_window
+
+    i = int(np.nonzero(arrays["trials"] == trial)[0][0])
+    S = torch.as_tensor(arrays["states"][i])
+    theta = torch.as_tensor(arrays["theta"][i])
+    lo, hi = scenario.hidden_low, scenario.hidden_high
+    xs, ys = np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n)
+    G = torch.as_tensor(np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2))
+    fig = _figure(4.2 * len(times), 3.8)
+    W = scenario.window
+    for col, t in enumerate(times):
+        window = scenario.observe(S[t - W + 1 : t + 1])
+        before = S[t - W].expand(len(G), -1)
+        with torch.no_grad():
+            pred, sol = predict_window(scenario, G, before, theta.expand(len(G), -1), horizon=horizon)
+        err = ((pred - window) ** 2).sum((-1, -2)).numpy().reshape(n, n)
+        err = np.where(sol.converged.numpy().reshape(n, n), err, np.nan)
+        ax = fig.add_subplot(1, len(times), col + 1)
+        im = ax.pcolormesh(xs, ys, np.log10(err + 1e-9), shading="auto", cmap="viridis")
+        fig.colorbar(im, ax=ax, label="log10 squared observation error")
+        ax.plot(*scenario.hidden(theta.numpy()), "*", color="white", ms=12)
+        ax.plot(*S[t, 4:6].numpy(), "s", color="#2ca02c")
+        ax.set_title(f"-log p(y | goal) up to a constant, t = {t}", fontsize=9)
+        ax.set_xlabel("goal x")
+        ax.set_ylabel("goal y")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def boxplots(records: dict, settings: np.ndarray | None, path: Path) -> Path:
+    groups = sorted(set(settings.tolist())) if settings is not None else ["all"]
+    agents = [a for a in records if a != "GT"] + (["GT"] if "GT" in records else [])
+    gt = {r["trial"]: r for r in records.get("GT", [])}
+    fig = _figure(4.0 * len(groups), 6.5)
+    for col, g in enumerate(groups):
+        sel = lambda recs: [r for r in recs if settings is None or (r["trial"] < len(settings) and settings[r["trial"]] == g)]  # noqa: E731
+        ax = fig.add_subplot(2, len(groups), col + 1)
+        ax.boxplot([[r["min_distance"] for r in sel(records[a])] for a in agents], showfliers=True)
+        ax.set_xticks(range(1, len(agents) + 1), agents, rotation=45, fontsize=7)
+        ax.set_title(f"{g}: minimum distance", fontsize=9)
+        ax = fig.add_subplot(2, len(groups), len(groups) + col + 1)
+        ax.boxplot([[r["robot_cost"] - gt[r["trial"]]["robot_cost"] for r in sel(records[a]) if r["trial"] in gt] for a in agents])
+        ax.set_xticks(range(1, len(agents) + 1), agents, rotation=45, fontsize=7)
+        ax.set_title(f"{g}: robot cost - GT cost", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def highway_study(model, data, path: Path, seed: int = 0) -> Path:
+    """Learned vs true prior, and posteriors of free and blocked windows of a highway dataset."""
+    from bayes_inverse.inference.belief import Belief
+
+    sc = model.scenario
+    g = torch.Generator().manual_seed(seed)
+    b = Belief(model, 5000)
+    learned = b.prior_samples(20000, g)[:, 0].numpy()
+    true = sc.sample_parameters(np.random.default_rng(seed), 20000)[0][:, 1]
+    fig = _figure(11, 3.6)
+    ax = fig.add_subplot(1, 3, 1)
+    bins = np.linspace(0, sc.settings.max_speed, 61)
+    ax.hist(true, bins=bins, density=True, color="grey", alpha=0.6, label="true prior")
+    ax.hist(learned, bins=bins, density=True, histtype="step", color="#1f77b4", lw=2, label="learned prior")
+    ax.set_xlabel("desired speed of the human [m/s]")
+    ax.legend(fontsize=8)
+    _, val = data.split()
+    late = val.start >= sc.window
+    blocked = val.theta[:, 0] < val.theta[:, 1] - 1.0
+    free = val.theta[:, 0] > val.theta[:, 1] + 1.0
+    for col, (mask, title) in enumerate(((free & late, "informative: the human drives freely"),
+                                         (blocked & late & (val.modes == 1), "uninformative: blocked by the robot"))):
+        ax = fig.add_subplot(1, 3, col + 2)
+        idx = np.nonzero(mask)[0][:3]
+        for k, j in enumerate(idx):
+            s = b.posterior_samples(torch.as_tensor(val.windows[j : j + 1]), generator=g)[0, :, 0].numpy()
+            color = f"C{k}"
+            ax.hist(s, bins=bins, density=True, histtype="step", color=color, lw=1.5)
+            ax.axvline(val.theta[j, 1], color=color, ls="--")
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("desired speed [m/s] (dashed: truth)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def belief_evolution(model, states: np.ndarray, theta: np.ndarray, path: Path, times=(15, 35, 55), seed: int = 0) -> dict:
+    """4-player: posterior samples of the humans' goals at three times of one episode; returns
+    the inference rate (posterior samples of all three humans per second, 1000 samples)."""
+    import time
+
+    from bayes_inverse.inference.belief import Belief
+
+    sc = model.scenario
+    b = Belief(model, 1000)
+    g = torch.Generator().manual_seed(seed)
+    W = sc.window
+    fig = _figure(3.6 * len(times), 3.6)
+    rates = []
+    for col, t in enumerate(times):
+        window = torch.as_tensor(sc.observe(states[t - W + 1 : t + 1]))[None]
+        t0 = time.perf_counter()
+        s = b.posterior_samples(window, generator=g)[0].numpy()
+        rates.append(1.0 / (time.perf_counter() - t0))
+        ax = fig.add_subplot(1, len(times), col + 1)
+        _roads(ax, sc)
+        ax.set_xlim(-0.9, 0.9)
+        ax.set_ylim(-0.9, 0.9)
+        for k in range(sc.num_players):
+            sl = sc.state_slice(k)
+            col_ = "#d62728" if k == sc.robot else "#2ca02c"
+            ax.plot(states[: t + 1, sl][:, 0], states[: t + 1, sl][:, 1], color=col_, lw=1.5)
+            ax.plot(*states[t, sl][:2], "s", color=col_)
+        for h in range(s.shape[1] // 2):
+            ax.scatter(s[:, 2 * h], s[:, 2 * h + 1], s=3, alpha=0.2, color=f"C{h}")
+        true = sc.hidden(theta).reshape(-1, 2)
+        ax.plot(true[:, 0], true[:, 1], "*", color="black", ms=9)
+        ax.set_title(f"t = {t}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return {"inference_rate_hz_median": float(np.median(rates))}

@@ -1,0 +1,126 @@
+"""The evaluation study: run agents over trials, then the tables and figures (``evaluate.py``'s core)."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bayes_inverse.agents import PAPER_AGENTS, available
+from bayes_inverse.envs import make_scenario
+
+from . import analysis, figures
+from .harness import TrialSpec, load_arrays, run_trials
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation settings.
+
+    Attributes:
+        scenario: scenario name (``intersection``, ``highway``, ``intersection4``).
+        agents: registered agent names (GT is added when settings or costs need it).
+        trials: trials per agent.
+        seed: seeds every chunk of trials (see ``harness``).
+        chunk_size: trials run in lockstep per chunk (and resumed per chunk).
+        backend: ``local`` or ``ray``.
+        figures: write the figures.
+    """
+
+    scenario: str = "intersection"
+    agents: tuple[str, ...] = PAPER_AGENTS
+    trials: int = 1500
+    seed: int = 0
+    chunk_size: int = 250
+    backend: str = "local"
+    figures: bool = True
+
+
+def run_study(cfg: EvalConfig, out: Path, progress: bool = True) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.json"
+    if cfg_path.exists():
+        stored = json.loads(cfg_path.read_text())
+        if stored != _jsonable(cfg):
+            raise ValueError(f"{out} holds a run with another configuration ({stored}); use a new --out")
+    cfg_path.write_text(json.dumps(_jsonable(cfg), indent=2))
+    unknown = [a for a in cfg.agents if a not in available()]
+    if unknown:
+        raise ValueError(f"unknown agents {unknown}; registered agents: {available()}")
+    agents = list(dict.fromkeys(("GT",) + tuple(cfg.agents)))
+    scenario = make_scenario(cfg.scenario)
+    records, timing = {}, {}
+    for agent in agents:
+        spec = TrialSpec(cfg.scenario, agent, cfg.trials, cfg.seed, cfg.chunk_size)
+        t = time.perf_counter()
+        records[agent] = run_trials(spec, out, backend=cfg.backend, progress=progress)
+        timing[agent] = time.perf_counter() - t
+    gt_arrays = load_arrays(out / "GT")
+    settings, threshold = None, None
+    if cfg.scenario == "intersection":
+        settings = analysis.intersection_settings(scenario, gt_arrays["states"], gt_arrays["modes"])
+        threshold = min(r["min_distance"] for r in records["GT"])
+    summary = analysis.summarize(records, settings, threshold)
+    analysis.write_tables(out, summary, threshold, cfg.scenario)
+    result = {"summary": summary, "collision_threshold": threshold, "seconds_this_session": timing}
+    if settings is not None:
+        result["settings_counts"] = {s: int((settings == s).sum()) for s in sorted(set(settings.tolist()))}
+    if cfg.figures:
+        result["figures"] = write_figures(cfg, scenario, out, records, settings)
+    (out / "result.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def write_figures(cfg: EvalConfig, scenario, out: Path, records: dict, settings) -> list[str]:
+    fig_dir = out / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    made = [str(figures.boxplots(records, settings, fig_dir / "boxplots.png"))]
+    if cfg.scenario == "intersection":
+        runs = {a: load_arrays(out / a) for a in ("B-PinE", "R-MLE") if (out / a).exists()}
+        s1 = np.nonzero(settings == "S1")[0]
+        trial = int(s1[0]) if len(s1) else 0
+        if runs:
+            made.append(str(figures.qualitative(scenario, runs, trial, fig_dir / "qualitative.png")))
+        if "R-MLE" in runs:
+            from bayes_inverse.inference import load_pretrained
+
+            horizon = load_pretrained("intersection", scenario).config.prediction_horizon
+            made.append(str(figures.mle_landscape(scenario, runs["R-MLE"], trial, fig_dir / "mle_landscape.png", horizon=horizon)))
+    if cfg.scenario in ("highway", "intersection4") or cfg.scenario == "intersection":
+        made += scenario_studies(cfg, fig_dir)
+    return made
+
+
+def scenario_studies(cfg: EvalConfig, fig_dir: Path) -> list[str]:
+    """The inference-only studies of the paper (highway priors/posteriors, 4-player beliefs)."""
+    from bayes_inverse.envs import BatchedSimulation
+    from bayes_inverse.envs.datasets import generate_dataset
+    from bayes_inverse.inference import load_pretrained
+
+    made = []
+    try:
+        hw = load_pretrained("highway")
+        data, _ = generate_dataset(hw.scenario, episodes=60, train_episodes=30, seed=cfg.seed + 7, progress=False)
+        made.append(str(figures.highway_study(hw, data, fig_dir / "highway_study.png", cfg.seed)))
+    except FileNotFoundError:
+        pass
+    try:
+        m4 = load_pretrained("intersection4")
+        sim = BatchedSimulation(m4.scenario, 1, external=())
+        sim.reset(np.random.default_rng(cfg.seed), modes=np.array([5]))
+        while not sim.done:
+            sim.step({})
+        rate = figures.belief_evolution(m4, sim.states[0].numpy(), sim.theta[0].numpy(), fig_dir / "belief_evolution_4p.png")
+        (fig_dir / "belief_evolution_4p.json").write_text(json.dumps(rate))
+        made.append(str(fig_dir / "belief_evolution_4p.png"))
+    except FileNotFoundError:
+        pass
+    return made
+
+
+def _jsonable(cfg: EvalConfig) -> dict:
+    d = dataclasses.asdict(cfg)
+    d["agents"] = list(cfg.agents)
+    return d

@@ -1,0 +1,108 @@
+"""Beliefs from a trained structured VAE: samples, clusters, MAP. No game is solved here.
+
+- prior samples: ``theta_h = d(z)``, ``z ~ N(0, I)``;
+- posterior samples for a batch of windows: ``z ~ q(z | y)`` then ``d(z)`` (1000 per window
+  by default); windows with fewer observed steps than the window needs (``valid < W``) get
+  prior samples instead;
+- ``kmeans``: batched k-means (k-means++ seeding, Lloyd iterations) over the samples of every
+  window at once, cluster weights = shares of samples;
+- MAP: the centre of the heaviest cluster (the paper's B-MAP).
+
+Randomness comes from an explicit ``torch.Generator``: same generator state, same samples.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .vae import StructuredVAE
+
+Tensor = torch.Tensor
+
+
+@dataclass
+class Clusters:
+    centers: Tensor  # (B, k, h)
+    weights: Tensor  # (B, k), rows sum to 1
+    labels: Tensor  # (B, S) cluster of every sample
+
+    def heaviest(self) -> Tensor:
+        """Centre of the heaviest cluster ``(B, h)``."""
+        i = self.weights.argmax(-1)
+        return self.centers[torch.arange(len(i)), i]
+
+
+class Belief:
+    """Sampling interface of a trained VAE (``model`` in eval mode; gradients off)."""
+
+    def __init__(self, model: StructuredVAE, num_samples: int = 1000):
+        self.model = model.eval()
+        self.num_samples = num_samples
+        self.scenario = model.scenario
+
+    @torch.no_grad()
+    def prior_samples(self, n: int | None = None, generator: torch.Generator | None = None, batch: int | None = None) -> Tensor:
+        """``(n, h)`` samples of the learned prior, or ``(batch, n, h)``."""
+        n = n or self.num_samples
+        shape = (n,) if batch is None else (batch, n)
+        z = torch.randn(*shape, self.model.config.latent_dim, generator=generator)
+        return self.model.decode(z)
+
+    @torch.no_grad()
+    def posterior_samples(self, windows: Tensor, n: int | None = None, generator: torch.Generator | None = None,
+                          valid: Tensor | None = None) -> Tensor:
+        """``(B, n, h)`` posterior samples for windows ``(B, W, F)``; rows with ``valid < W``
+        (too few observations) get prior samples."""
+        n = n or self.num_samples
+        windows = torch.as_tensor(windows, dtype=torch.float32)
+        mu, std = self.model.encode(windows)
+        eps = torch.randn(mu.shape[0], n, mu.shape[1], generator=generator)
+        z = mu[:, None] + std[:, None] * eps
+        if valid is not None:
+            short = torch.as_tensor(valid).reshape(-1) < self.scenario.window
+            z = torch.where(short[:, None, None], eps, z)  # prior: z = eps ~ N(0, I)
+        return self.model.decode(z)
+
+    def clusters(self, samples: Tensor, k: int = 2, generator: torch.Generator | None = None, iterations: int = 20) -> Clusters:
+        return kmeans(samples, k, generator=generator, iterations=iterations)
+
+    def map_estimate(self, samples: Tensor, k: int = 2, generator: torch.Generator | None = None) -> Tensor:
+        return self.clusters(samples, k, generator).heaviest()
+
+
+@torch.no_grad()
+def kmeans(x: Tensor, k: int, generator: torch.Generator | None = None, iterations: int = 20) -> Clusters:
+    """Batched k-means on ``x: (B, S, h)``: k-means++ seeding, then Lloyd iterations.
+
+    Empty clusters keep their previous centre (weight 0).
+    """
+    if x.ndim != 3:
+        raise ValueError(f"samples must have shape (B, S, h), got {tuple(x.shape)}")
+    B, S, h = x.shape
+    if not 1 <= k <= S:
+        raise ValueError(f"k must be in [1, {S}], got {k}")
+    ar = torch.arange(B)
+    first = torch.randint(0, S, (B,), generator=generator)
+    centers = [x[ar, first]]
+    d2 = ((x - centers[0][:, None]) ** 2).sum(-1)
+    for _ in range(1, k):
+        p = d2 / d2.sum(-1, keepdim=True).clamp(min=1e-30)
+        p = torch.where(torch.isfinite(p) & (p.sum(-1, keepdim=True) > 0), p, torch.full_like(p, 1.0 / S))
+        nxt = torch.multinomial(p, 1, generator=generator).squeeze(-1)
+        centers.append(x[ar, nxt])
+        d2 = torch.minimum(d2, ((x - centers[-1][:, None]) ** 2).sum(-1))
+    C = torch.stack(centers, 1)  # (B, k, h)
+    for _ in range(iterations):
+        labels = torch.cdist(x, C).argmin(-1)  # (B, S)
+        onehot = torch.nn.functional.one_hot(labels, k).to(x.dtype)  # (B, S, k)
+        counts = onehot.sum(1)  # (B, k)
+        sums = onehot.transpose(1, 2) @ x  # (B, k, h)
+        newC = torch.where(counts[..., None] > 0, sums / counts.clamp(min=1)[..., None], C)
+        if torch.allclose(newC, C):
+            C = newC
+            break
+        C = newC
+    labels = torch.cdist(x, C).argmin(-1)
+    weights = torch.nn.functional.one_hot(labels, k).to(x.dtype).mean(1)
+    return Clusters(C, weights, labels)

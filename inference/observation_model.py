@@ -1,0 +1,57 @@
+"""The observation model shared by the VAE and the MLE baselines.
+
+``predict_window`` solves the scenario's game from the state just before a window with the
+robot's known parameters and a candidate for the hidden ones, and returns what the robot
+would have observed: the features of the equilibrium states ``x_{k+1} .. x_{k+W}``.
+Gradients flow to the hidden parameters (and the known ones) through the solver's implicit
+derivatives.
+
+Prediction horizon: the observed windows come from receding-horizon play, re-planned every
+step, while the prediction is one open-loop plan. A plan whose horizon ends with the window
+brakes and turns toward its goal in its last steps, which the closed loop never does; a plan
+a few steps longer than the window matches the closed loop far better in its first ``W``
+steps. Measured on 256 held-out intersection windows at the true parameters: mean squared
+feature error 0.17 with a 15-step plan (median 1.1e-3), 0.029 with a 20-step plan (median
+1.1e-5). ``prediction_game(scenario, horizon)`` builds the scenario's game with another
+horizon (the stage costs and constraints are time-invariant, so it is the same game, longer).
+"""
+from __future__ import annotations
+
+import torch
+
+from bayes_inverse.solver import GameSolution, SolverOptions, TrajectoryGame, WarmStart, solve
+
+Tensor = torch.Tensor
+
+
+_GAMES: dict = {}
+
+
+def prediction_game(scenario, horizon: int = 0) -> TrajectoryGame:
+    """The scenario's game with horizon ``horizon`` (0: the scenario's own), cached."""
+    if not horizon or horizon == scenario.game.horizon:
+        return scenario.game
+    if horizon < scenario.window:
+        raise ValueError(f"the prediction horizon ({horizon}) must cover the window ({scenario.window})")
+    key = (id(scenario.game), horizon)
+    if key not in _GAMES:
+        g = scenario.game
+        _GAMES[key] = TrajectoryGame(horizon, g.bodies, g.players, g.parameters, g.shared_constraints, g.shared_controls)
+    return _GAMES[key]
+
+
+def predict_window(scenario, theta_hidden: Tensor, before: Tensor, theta_known: Tensor,
+                   warm_start: WarmStart | GameSolution | None = None,
+                   solver_options: SolverOptions | None = None, horizon: int = 0) -> tuple[Tensor, GameSolution]:
+    """Predicted window features ``(B, W, F)`` and the game solution.
+
+    ``theta_hidden (B, h)`` replaces the hidden entries of ``theta_known (B, p)``; the game
+    (``prediction_game(scenario, horizon)``) is solved from ``before (B, n)``.
+    """
+    theta = scenario.with_hidden(theta_known.to(torch.float64), theta_hidden.to(torch.float64))
+    game = prediction_game(scenario, horizon)
+    sol = solve(game, before.to(torch.float64), theta, warm_start=warm_start, options=solver_options)
+    W = scenario.window
+    if sol.states.shape[1] < W + 1:
+        raise ValueError(f"the game's horizon ({sol.states.shape[1] - 1}) is shorter than the window ({W})")
+    return scenario.observe(sol.states[:, 1 : W + 1]), sol

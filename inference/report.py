@@ -1,0 +1,193 @@
+"""Inference-quality report on held-out windows: the VAE against the MLE baselines.
+
+For a random subset of the validation windows of a dataset:
+
+- VAE: error of the posterior mean and of the MAP (centre of the heaviest k-means cluster)
+  against the true hidden parameters, and the negative log-likelihood of the truth under the
+  posterior (a Gaussian kernel density over the posterior samples, Scott's bandwidth);
+- R-MLE and BP-MLE: error of the estimate after ``mle_calls`` calls of the baseline
+  (``mle_calls * 10`` gradient steps) from a uniform or a learned-prior initial guess;
+- beyond the paper, on ``is_windows`` of them: a reference posterior by importance sampling
+  (``is_samples`` draws from the scenario's true prior, one batched game solve each, weights
+  from the same Gaussian observation model as the VAE's), and its distance to the VAE's
+  posterior (energy distance; error of the VAE's posterior mean against the reference's).
+
+Everything is broken down per mode and by how informative the window is: the window's
+position in the episode (early windows show little of a human's intent), and for the highway
+whether the human is blocked by the robot (``v_ref < v_des``) or drives freely.
+
+    python -m bayes_inverse.inference.report --model inference/checkpoints/intersection.pt \\
+        --dataset data/intersection.npz --out runs/report_intersection
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bayes_inverse.envs.datasets import WindowDataset
+
+from .belief import Belief, kmeans
+from .checkpoints import load_model
+from .mle import MLEstimator
+from .observation_model import predict_window
+from .train import _blind
+
+
+def kde_nll(samples: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """``-log p(truth)`` under a Gaussian KDE of ``samples (B, S, h)`` (Scott's rule), ``(B,)``."""
+    B, S, h = samples.shape
+    std = samples.std(1).clamp(min=1e-4)  # (B, h)
+    bw = std * S ** (-1.0 / (h + 4))
+    z = (truth[:, None] - samples) / bw[:, None]
+    logk = -0.5 * (z**2).sum(-1) - torch.log(bw).sum(-1, keepdim=True) - 0.5 * h * math.log(2 * math.pi)
+    return -(torch.logsumexp(logk, -1) - math.log(S))
+
+
+def energy_distance(x: torch.Tensor, wx: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Energy distance between weighted samples ``x (B, S, h)`` (weights ``wx (B, S)``) and ``y (B, R, h)``."""
+    wy = torch.full(y.shape[:2], 1.0 / y.shape[1], dtype=x.dtype)
+    xy = (wx[:, :, None] * wy[:, None, :] * torch.cdist(x, y.to(x.dtype))).sum((1, 2))
+    xx = (wx[:, :, None] * wx[:, None, :] * torch.cdist(x, x)).sum((1, 2))
+    yy = (wy[:, :, None] * wy[:, None, :] * torch.cdist(y.to(x.dtype), y.to(x.dtype))).sum((1, 2))
+    return (2 * xy - xx - yy).clamp(min=0).sqrt()
+
+
+def informativeness(scenario, data: WindowDataset) -> dict[str, np.ndarray]:
+    """Boolean masks of window groups, named."""
+    groups = {}
+    W = scenario.window
+    early = data.start < W
+    groups["early (window starts before step 15)"] = early
+    groups["later"] = ~early
+    if scenario.name == "highway":
+        blocked = data.theta[:, 0] < data.theta[:, 1]
+        groups["blocked (v_ref < v_des)"] = blocked
+        groups["free (v_ref >= v_des)"] = ~blocked
+    return groups
+
+
+def _summ(values: torch.Tensor, mask: np.ndarray) -> float | None:
+    m = torch.as_tensor(mask)
+    return float(values[m].mean()) if m.any() else None
+
+
+def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rng: np.random.Generator, batch: int = 2048):
+    """Weighted samples ``(B, n, h)``, weights ``(B, n)`` of the reference posterior."""
+    sc = model.scenario
+    out_s, out_w = [], []
+    for i in idx:
+        theta, _ = sc.sample_parameters(rng, n)
+        cand = torch.as_tensor(sc.hidden(theta))
+        w = torch.as_tensor(data.windows[i]).expand(n, -1, -1)
+        before = torch.as_tensor(data.before[i]).expand(n, -1)
+        known = _blind(sc, torch.as_tensor(data.theta[i : i + 1])).expand(n, -1)
+        logw = torch.empty(n, dtype=torch.float64)
+        for lo in range(0, n, batch):
+            sl = slice(lo, lo + batch)
+            with torch.no_grad():
+                pred, sol = predict_window(sc, cand[sl], before[sl], known[sl])
+            err = model.normalize(pred) - model.normalize(w[sl].to(pred.dtype))
+            lw = -(err**2).sum((-1, -2)) / (2 * model.config.likelihood_variance)
+            logw[sl] = torch.where(sol.converged, lw, torch.full_like(lw, -math.inf))
+        out_s.append(cand)
+        out_w.append(torch.softmax(logw, 0))
+    return torch.stack(out_s), torch.stack(out_w)
+
+
+def build_report(model_path: str, dataset: str, windows: int = 500, samples: int = 1000, mle_calls: int = 5,
+                 is_windows: int = 40, is_samples: int = 2000, seed: int = 0) -> dict:
+    data = WindowDataset.load(dataset)
+    model = load_model(model_path)
+    sc = model.scenario
+    sc.check_config(data.config, what=f"dataset {dataset}")
+    _, val = data.split()
+    if len(val) == 0:
+        val = data
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(len(val), min(windows, len(val)), replace=False))
+    sub = val.subset(idx)
+    g = torch.Generator().manual_seed(seed)
+    belief = Belief(model, samples)
+    w = torch.as_tensor(sub.windows, dtype=torch.float32)
+    truth = torch.as_tensor(sc.hidden(sub.theta))
+    post = belief.posterior_samples(w, generator=g).double()
+    mean_err = (post.mean(1) - truth).norm(dim=-1)
+    cl = kmeans(post, 2, generator=g)
+    map_err = (cl.heaviest() - truth).norm(dim=-1)
+    nll = kde_nll(post, truth)
+    before = torch.as_tensor(sub.before)
+    known = _blind(sc, torch.as_tensor(sub.theta))
+    mle = MLEstimator(sc)
+    estimates = {}
+    for name, init in (("R-MLE", mle.uniform_guess(len(idx), g)), ("BP-MLE", belief.prior_samples(1, g, batch=len(idx))[:, 0].double())):
+        est, sol = init, None
+        for _ in range(mle_calls):
+            est, _, sol = mle.update(est, w.double(), before, known, warm_start=sol)
+        estimates[name] = (est - truth).norm(dim=-1)
+    groups = {"all": np.ones(len(idx), dtype=bool)}
+    groups.update({f"mode {m}": sub.modes == k for k, m in enumerate(sc.mode_names) if (sub.modes == k).any()})
+    groups.update(informativeness(sc, sub))
+    table = {}
+    for gname, mask in groups.items():
+        table[gname] = {"windows": int(mask.sum()), "VAE posterior mean": _summ(mean_err, mask), "VAE MAP": _summ(map_err, mask),
+                        "VAE NLL of truth": _summ(nll, mask), **{k: _summ(v, mask) for k, v in estimates.items()}}
+    report = {"model": model_path, "dataset": dataset, "scenario": sc.name, "windows": len(idx), "samples": samples,
+              "mle_gradient_steps": mle_calls * mle.config.steps, "table": table}
+    if is_windows > 0:
+        j = np.sort(rng.choice(len(idx), min(is_windows, len(idx)), replace=False))
+        ref_s, ref_w = importance_posterior(model, sub, j, is_samples, rng)
+        ref_mean = (ref_w[..., None] * ref_s).sum(1)
+        ed = energy_distance(ref_s, ref_w, post[j][:, :500])
+        ess = 1.0 / (ref_w**2).sum(-1)
+        report["importance_sampling"] = {
+            "windows": len(j), "prior_samples": is_samples, "median_effective_sample_size": float(ess.median()),
+            "energy_distance_mean": float(ed.mean()), "vae_vs_reference_mean_error": float((post[j].mean(1) - ref_mean).norm(dim=-1).mean()),
+            "reference_posterior_mean_error": float((ref_mean - truth[j]).norm(dim=-1).mean()),
+            "vae_posterior_mean_error": float(mean_err[j].mean()),
+        }
+    return report
+
+
+def markdown(report: dict) -> str:
+    cols = ["windows", "VAE posterior mean", "VAE MAP", "VAE NLL of truth", "R-MLE", "BP-MLE"]
+    lines = [f"Inference quality, {report['scenario']}: {report['windows']} held-out windows, {report['samples']} posterior "
+             f"samples, MLE after {report['mle_gradient_steps']} gradient steps. Errors: Euclidean norm of the hidden-parameter "
+             "error.", "", "| group | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+    for g, row in report["table"].items():
+        vals = [("-" if row[c] is None else (f"{row[c]:.4f}" if isinstance(row[c], float) else str(row[c]))) for c in cols]
+        lines.append(f"| {g} | " + " | ".join(vals) + " |")
+    if "importance_sampling" in report:
+        lines += ["", "Reference posterior by importance sampling: " + ", ".join(f"{k} {v:.4g}" for k, v in report["importance_sampling"].items())]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description="Inference-quality report of a trained VAE against the MLE baselines.")
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--windows", type=int, default=500)
+    ap.add_argument("--samples", type=int, default=1000)
+    ap.add_argument("--mle-calls", type=int, default=5)
+    ap.add_argument("--is-windows", type=int, default=40)
+    ap.add_argument("--is-samples", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="folder for report.json and report.md")
+    args = ap.parse_args(argv)
+    rep = build_report(args.model, args.dataset, args.windows, args.samples, args.mle_calls, args.is_windows, args.is_samples, args.seed)
+    md = markdown(rep)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.json").write_text(json.dumps(rep, indent=2))
+        (out / "report.md").write_text(md)
+    print(md)
+    print(json.dumps(rep))
+
+
+if __name__ == "__main__":
+    main()

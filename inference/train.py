@@ -1,0 +1,282 @@
+"""Training of the structured VAE from an unlabeled dataset of observation windows.
+
+Only the windows, the states just before them and the robot's own (known) parameters are
+used: the hidden parameters stored in the dataset are never read by the loss. Adam on the
+negative ELBO (``vae.py``), gradient values clipped (reference: 50), minibatches of windows.
+
+Speed: the decoder solves a game per window. Each window's last solution is kept and warm-
+starts its next solve (the decoded parameters move little between epochs), which halves the
+solver iterations after the first epoch; ``--no-warm-start`` turns this off.
+
+Run folder ``runs/<scenario>__vae__<seed>__<time>/`` (or ``--out``): ``config.json``,
+``checkpoint.pt`` (every epoch; ``--resume`` continues from it), ``history.json`` and
+``loss.png``. The final model is also written as ``model.pt`` + ``model.json``, the format
+``checkpoints.load_model`` reads.
+
+    python -m bayes_inverse.inference.train --dataset data/intersection.npz --epochs 30
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bayes_inverse.envs import make_scenario
+from bayes_inverse.envs.datasets import WindowDataset
+from bayes_inverse.solver import SolverOptions, WarmStart
+
+from .checkpoints import save_model
+from .vae import DEFAULT_CONFIGS, StructuredVAE, VAEConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training run settings.
+
+    Attributes:
+        dataset: path of the ``.npz`` window dataset (``envs.datasets``).
+        epochs: passes over the training split.
+        batch_size: windows per step.
+        lr: Adam learning rate (decays by cosine to ``lr_final`` over the run).
+        lr_final: final learning rate.
+        grad_clip: gradient value clipping.
+        seed: seeds the initialization, the shuffling and the reparameterization noise.
+        val_windows: validation windows evaluated per epoch (a fixed random subset).
+        warm_start: warm-start each window's game solve from its previous solution.
+        solver_tol: tolerance of the decoder's game solves.
+        latent_dim: overrides the scenario default of the VAE's latent size (0: default).
+        prediction_horizon: overrides the horizon of the decoder's game (0: the VAE default).
+        likelihood_variance: overrides the observation model's variance (0: the VAE default, 0.5).
+    """
+
+    dataset: str
+    epochs: int = 30
+    batch_size: int = 128
+    lr: float = 1e-3
+    lr_final: float = 1e-4
+    grad_clip: float = 50.0
+    seed: int = 0
+    val_windows: int = 2048
+    warm_start: bool = True
+    solver_tol: float = 1e-6
+    latent_dim: int = 0
+    prediction_horizon: int = 0
+    likelihood_variance: float = 0.0
+
+
+def feature_statistics(windows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    f = windows.reshape(-1, windows.shape[-1])
+    return torch.as_tensor(f.mean(0), dtype=torch.float32), torch.as_tensor(f.std(0).clip(min=1e-6), dtype=torch.float32)
+
+
+class _WarmCache:
+    """Last solution of every training window, to warm-start its next solve."""
+
+    def __init__(self, n: int, M: int, NC: int, T: int, nc: int):
+        self.U = torch.zeros(n, M, dtype=torch.float64)
+        self.s = torch.zeros(n, T, nc, dtype=torch.float64)
+        self.lam = torch.zeros(n, T, nc, dtype=torch.float64)
+        self.valid = torch.zeros(n, dtype=torch.bool)
+
+    def get(self, idx: torch.Tensor) -> WarmStart | None:
+        v = self.valid[idx]
+        if not v.any():
+            return None
+        return WarmStart(self.U[idx], self.s[idx], self.lam[idx], v)
+
+    def put(self, idx: torch.Tensor, sol) -> None:
+        ok = sol.converged.cpu()
+        i = idx[ok]
+        self.U[i] = sol.unknowns.detach().cpu()[ok]
+        self.s[i] = sol.slacks.detach().cpu()[ok]
+        self.lam[i] = sol.multipliers.detach().cpu()[ok]
+        self.valid[idx] = ok
+
+
+def evaluate_loss(model: StructuredVAE, data: dict, eps: torch.Tensor, opts: SolverOptions, batch_size: int = 512) -> dict:
+    """Mean negative ELBO and its terms over ``data`` with fixed noise ``eps``."""
+    tot, rec, kl, ok_n, n = 0.0, 0.0, 0.0, 0, len(data["windows"])
+    with torch.no_grad():
+        for lo in range(0, n, batch_size):
+            sl = slice(lo, lo + batch_size)
+            t = model.elbo(data["windows"][sl], data["before"][sl], data["theta"][sl], eps=eps[sl], solver_options=opts)
+            ok = t.converged
+            tot += float((t.reconstruction[ok] + model.config.kl_weight * t.kl[ok].double()).sum())
+            rec += float(t.reconstruction[ok].sum())
+            kl += float(t.kl[ok].sum())
+            ok_n += int(ok.sum())
+    m = max(ok_n, 1)
+    return {"loss": tot / m, "reconstruction": rec / m, "kl": kl / m, "unconverged": n - ok_n}
+
+
+def _tensors(d: WindowDataset) -> dict:
+    return {"windows": torch.as_tensor(d.windows, dtype=torch.float32), "before": torch.as_tensor(d.before, dtype=torch.float64),
+            "theta": torch.as_tensor(d.theta, dtype=torch.float64)}
+
+
+def _blind(scenario, theta: torch.Tensor) -> torch.Tensor:
+    """The robot's knowledge of the parameters: hidden entries zeroed (the loss never sees them)."""
+    return scenario.with_hidden(theta, torch.zeros(theta.shape[0], scenario.hidden_dim, dtype=theta.dtype))
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = None, progress: bool = True,
+          vae_config: VAEConfig | None = None) -> dict:
+    """Train a VAE; returns the history. See the module docstring for the run folder."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    raw = WindowDataset.load(cfg.dataset)
+    scenario = make_scenario(raw.config["scenario"])
+    scenario.check_config(raw.config, what=f"dataset {cfg.dataset}")
+    train_set, val_set = raw.split()
+    if len(train_set) == 0:
+        raise ValueError(f"dataset {cfg.dataset} has an empty training split")
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    mean, std = feature_statistics(train_set.windows)
+    vcfg = vae_config or DEFAULT_CONFIGS.get(scenario.name, VAEConfig())
+    if cfg.latent_dim:
+        vcfg = dataclasses.replace(vcfg, latent_dim=cfg.latent_dim)
+    if cfg.prediction_horizon:
+        vcfg = dataclasses.replace(vcfg, prediction_horizon=cfg.prediction_horizon)
+    if cfg.likelihood_variance:
+        vcfg = dataclasses.replace(vcfg, likelihood_variance=cfg.likelihood_variance)
+    model = StructuredVAE(scenario, vcfg, mean, std)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    tr = _tensors(train_set)
+    tr["theta"] = _blind(scenario, tr["theta"])
+    va = _tensors(val_set if len(val_set) else train_set)
+    va["theta"] = _blind(scenario, va["theta"])
+    vidx = torch.randperm(len(va["windows"]), generator=torch.Generator().manual_seed(cfg.seed + 1))[: cfg.val_windows]
+    va = {k: v[vidx] for k, v in va.items()}
+    val_eps = torch.randn(len(vidx), vcfg.latent_dim, generator=torch.Generator().manual_seed(cfg.seed + 2))
+    from .observation_model import prediction_game
+
+    st = prediction_game(scenario, vcfg.prediction_horizon).structure
+    cache = _WarmCache(len(tr["windows"]), st.M, st.NC, st.T, st.nc_stage) if cfg.warm_start else None
+    opts = SolverOptions(tol=cfg.solver_tol)
+    history: list[dict] = []
+    start_epoch = 0
+    (out / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "vae": vcfg.to_dict(),
+                                                 "scenario": scenario.config()}, indent=2))
+    if resume is not None:
+        ck = torch.load(resume, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        gen.set_state(ck["generator"])
+        history, start_epoch = ck["history"], ck["epoch"]
+    n = len(tr["windows"])
+    steps_per_epoch = math.ceil(n / cfg.batch_size)
+    total = cfg.epochs * steps_per_epoch
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        perm = torch.randperm(n, generator=gen)
+        sums = {"loss": 0.0, "reconstruction": 0.0, "kl": 0.0, "unconverged": 0, "iterations": 0.0}
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch")
+        for k in range(steps_per_epoch):
+            step = epoch * steps_per_epoch + k
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * step / max(total, 1)))
+            idx = perm[k * cfg.batch_size : (k + 1) * cfg.batch_size]
+            warm = cache.get(idx) if cache is not None else None
+            terms = model.elbo(tr["windows"][idx], tr["before"][idx], tr["theta"][idx], generator=gen, warm_start=warm,
+                               solver_options=opts)
+            opt.zero_grad()
+            terms.loss.backward()
+            torch.nn.utils.clip_grad_value_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            if cache is not None:
+                cache.put(idx, terms.solution)
+            ok = terms.converged
+            sums["loss"] += float(terms.loss.detach())
+            sums["reconstruction"] += float(terms.reconstruction[ok].mean()) if ok.any() else 0.0
+            sums["kl"] += float(terms.kl[ok].mean()) if ok.any() else 0.0
+            sums["unconverged"] += int((~ok).sum())
+            sums["iterations"] += float(terms.solution.iterations.double().mean())
+            if bar is not None:
+                bar.set_postfix(loss=f"{float(terms.loss.detach()):.3f}", rec=f"{float(terms.reconstruction[ok].mean()):.3f}",
+                                kl=f"{float(terms.kl[ok].mean()):.3f}", it=f"{float(terms.solution.iterations.double().mean()):.1f}")
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        val = evaluate_loss(model, va, val_eps, opts)
+        rec = {"epoch": epoch + 1, "seconds": time.perf_counter() - t0, "lr": opt.param_groups[0]["lr"],
+               **{f"train_{k}": (v / steps_per_epoch if k not in ("unconverged",) else v) for k, v in sums.items()},
+               **{f"val_{k}": v for k, v in val.items()}}
+        history.append(rec)
+        # the warm-start cache is not saved: a resumed run's first epoch starts its solves cold
+        ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(), "history": history,
+              "epoch": epoch + 1}
+        torch.save(ck, out / "checkpoint.pt")
+        (out / "history.json").write_text(json.dumps(history, indent=2))
+        _plot(history, out / "loss.png")
+    save_model(model, out / "model.pt", extra={"history": history, "train": dataclasses.asdict(cfg)})
+    return {"history": history, "model_path": str(out / "model.pt")}
+
+
+def _plot(history: list[dict], path: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError:  # pragma: no cover - matplotlib is in the dev/render extras
+        return
+    fig = Figure(figsize=(8, 3))
+    FigureCanvasAgg(fig)
+    ep = [h["epoch"] for h in history]
+    for i, key in enumerate(("loss", "reconstruction", "kl")):
+        ax = fig.add_subplot(1, 3, i + 1)
+        ax.plot(ep, [h[f"train_{key}"] for h in history], label="train")
+        ax.plot(ep, [h[f"val_{key}"] for h in history], label="validation")
+        ax.set_title(key)
+        ax.set_xlabel("epoch")
+        if i == 0:
+            ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description="Train the structured VAE on a window dataset.")
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--batch-size", type=int, default=128)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--lr-final", type=float, default=1e-4)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--val-windows", type=int, default=2048)
+    ap.add_argument("--latent-dim", type=int, default=0, help="latent size (default: the scenario's, 16 or 1)")
+    ap.add_argument("--prediction-horizon", type=int, default=0, help="horizon of the decoder's game (default: the VAE's)")
+    ap.add_argument("--likelihood-variance", type=float, default=0.0, help="observation model variance, normalized units (default 0.5)")
+    ap.add_argument("--no-warm-start", action="store_true")
+    ap.add_argument("--out", default=None, help="run folder (default runs/<scenario>__vae__<seed>__<time>)")
+    ap.add_argument("--resume", default=None, help="checkpoint.pt of an interrupted run (same --out)")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    cfg = TrainConfig(args.dataset, args.epochs, args.batch_size, args.lr, args.lr_final, seed=args.seed,
+                      val_windows=args.val_windows, warm_start=not args.no_warm_start, latent_dim=args.latent_dim,
+                      prediction_horizon=args.prediction_horizon, likelihood_variance=args.likelihood_variance)
+    if args.out is None:
+        name = WindowDataset.load(args.dataset).config["scenario"]
+        out = Path("runs") / f"{name}__vae__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+    else:
+        out = Path(args.out)
+    result = train(cfg, out, resume=args.resume, progress=not args.quiet)
+    last = result["history"][-1]
+    print(json.dumps({"run": str(out), "model": result["model_path"], "epochs": last["epoch"], "val_loss": last["val_loss"]}))
+
+
+if __name__ == "__main__":
+    main()

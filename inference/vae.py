@@ -1,0 +1,163 @@
+"""The structured VAE: an encoder MLP, a decoder MLP, and the game solver as the last layer.
+
+Generative model (paper, Sec. 4): ``z ~ N(0, I)``, hidden parameters ``theta_h = d(z)``
+(decoder MLP, squashed by ``tanh`` onto the scenario's box of hidden parameters), and the
+observation window ``y ~ N(T(theta; x_k), sigma^2 I)`` in normalized units, where
+``T(theta; x_k)`` is the equilibrium of the scenario's game from the state just before the
+window ``x_k`` with ``theta`` = the known parameters with the hidden entries set to
+``theta_h``, observed through the scenario's features. Inference model:
+``q(z | y) = N(mu(y), diag(s(y)^2))`` (encoder MLP; ``s = softplus + 1e-6``).
+
+Per-sample loss (the negative ELBO, Monte Carlo with one reparameterized sample
+``z = mu + s * eps``)::
+
+    l = ||y_n - yhat_n||^2 / (2 sigma^2) + beta * KL(N(mu, s^2) || N(0, I))
+    KL = 1/2 sum_j (mu_j^2 + s_j^2 - 1 - 2 log s_j)
+
+(the constant of the Gaussian likelihood omitted). ``y_n`` and ``yhat_n`` are z-scored with
+the training set's per-feature statistics; ``sigma^2 = 0.5`` reproduces the reference's plain
+squared error. The reference computed the KL as if ``s`` were a variance; this is the correct
+Gaussian KL. Samples whose game solve did not converge are excluded from the loss (and
+counted), never trained on.
+
+Sizes default to the paper's: window features ``W * F`` -> 128 -> 128 -> ``2 * 16`` and
+16 -> 80 -> 80 -> ``h`` (ReLU). The highway uses a 1-d latent.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart
+
+from .observation_model import predict_window
+
+Tensor = torch.Tensor
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """Network sizes and loss constants (defaults: the paper's intersection VAE)."""
+
+    latent_dim: int = 16
+    encoder_hidden: tuple[int, ...] = (128, 128)
+    decoder_hidden: tuple[int, ...] = (80, 80)
+    likelihood_variance: float = 0.5  #: sigma^2 of the observation model, normalized units
+    kl_weight: float = 1.0
+    std_floor: float = 1e-6
+    prediction_horizon: int = 0  #: horizon of the decoder's game (0: the scenario's; see observation_model)
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @staticmethod
+    def from_dict(d: dict) -> "VAEConfig":
+        d = dict(d)
+        for k in ("encoder_hidden", "decoder_hidden"):
+            d[k] = tuple(d[k])
+        return VAEConfig(**d)
+
+
+#: per-scenario defaults: the paper's sizes (the highway's latent is one-dimensional), and a
+#: 20-step prediction horizon for 15-step windows (see ``observation_model``)
+DEFAULT_CONFIGS = {
+    "intersection": VAEConfig(prediction_horizon=20),
+    "highway": VAEConfig(latent_dim=1, prediction_horizon=20),
+    "intersection4": VAEConfig(prediction_horizon=20),
+}
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+@dataclass
+class ELBOTerms:
+    loss: Tensor  # scalar: mean per-sample loss over converged samples
+    reconstruction: Tensor  # (B,) per-sample reconstruction term
+    kl: Tensor  # (B,) per-sample KL
+    converged: Tensor  # (B,) bool
+    theta_hidden: Tensor  # (B, h) decoded hidden parameters
+    solution: GameSolution
+
+
+class StructuredVAE(nn.Module):
+    """Structured VAE of one scenario (see the module docstring).
+
+    Args:
+        scenario: the scenario (game, hidden parameters and their box, observed features).
+        config: network sizes and loss constants.
+        feature_mean, feature_std: ``(F,)`` normalization statistics of the observed features.
+    """
+
+    def __init__(self, scenario, config: VAEConfig | None = None, feature_mean: Tensor | None = None,
+                 feature_std: Tensor | None = None):
+        super().__init__()
+        self.scenario = scenario
+        self.config = config or DEFAULT_CONFIGS.get(scenario.name, VAEConfig())
+        W, Fd, h = scenario.window, scenario.feature_dim, scenario.hidden_dim
+        self.encoder = mlp([W * Fd, *self.config.encoder_hidden, 2 * self.config.latent_dim])
+        self.decoder = mlp([self.config.latent_dim, *self.config.decoder_hidden, h])
+        mean = torch.zeros(Fd) if feature_mean is None else torch.as_tensor(feature_mean, dtype=torch.float32)
+        std = torch.ones(Fd) if feature_std is None else torch.as_tensor(feature_std, dtype=torch.float32)
+        if mean.shape != (Fd,) or std.shape != (Fd,) or (std <= 0).any():
+            raise ValueError(f"feature statistics must be ({Fd},) with positive std, got {tuple(mean.shape)} and {tuple(std.shape)}")
+        self.register_buffer("feature_mean", mean)
+        self.register_buffer("feature_std", std)
+        self.register_buffer("box_low", torch.as_tensor(scenario.hidden_low, dtype=torch.float32))
+        self.register_buffer("box_high", torch.as_tensor(scenario.hidden_high, dtype=torch.float32))
+
+    # -- the two networks ------------------------------------------------------------------
+    def normalize(self, features: Tensor) -> Tensor:
+        return (features - self.feature_mean.to(features)) / self.feature_std.to(features)
+
+    def encode(self, windows: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and standard deviation ``(B, latent)`` of ``q(z | y)`` for windows ``(B, W, F)``."""
+        W, Fd = self.scenario.window, self.scenario.feature_dim
+        if windows.shape[-2:] != (W, Fd):
+            raise ValueError(f"windows must have shape (B, {W}, {Fd}), got {tuple(windows.shape)}")
+        x = self.normalize(windows.to(self.feature_mean.dtype)).flatten(-2)
+        out = self.encoder(x)
+        mu, raw = out.chunk(2, -1)
+        return mu, F.softplus(raw) + self.config.std_floor
+
+    def decode(self, z: Tensor) -> Tensor:
+        """Hidden parameters ``(..., h)`` in the scenario's box from latents ``(..., latent)``."""
+        u = torch.tanh(self.decoder(z))
+        return self.box_low + (self.box_high - self.box_low) * (u + 1) / 2
+
+    def sample_latent(self, mu: Tensor, std: Tensor, eps: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
+        if eps is None:
+            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+        return mu + std * eps
+
+    # -- the game layer ----------------------------------------------------------------------
+    def predict(self, theta_hidden: Tensor, before: Tensor, theta_known: Tensor, warm_start: WarmStart | None = None,
+                solver_options: SolverOptions | None = None) -> tuple[Tensor, GameSolution]:
+        """The game layer: ``observation_model.predict_window`` for this model's scenario."""
+        return predict_window(self.scenario, theta_hidden, before, theta_known, warm_start, solver_options,
+                              self.config.prediction_horizon)
+
+    def elbo(self, windows: Tensor, before: Tensor, theta_known: Tensor, eps: Tensor | None = None,
+             generator: torch.Generator | None = None, warm_start: WarmStart | None = None,
+             solver_options: SolverOptions | None = None) -> ELBOTerms:
+        """The loss of a batch (see the module docstring)."""
+        mu, std = self.encode(windows)
+        z = self.sample_latent(mu, std, eps, generator)
+        theta_h = self.decode(z)
+        pred, sol = self.predict(theta_h, before, theta_known, warm_start, solver_options)
+        err = self.normalize(pred) - self.normalize(windows.to(pred.dtype))
+        recon = (err**2).sum((-1, -2)) / (2 * self.config.likelihood_variance)
+        kl = 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std)).sum(-1)
+        ok = sol.converged & torch.isfinite(recon)
+        per = torch.where(ok, recon.to(kl.dtype) + self.config.kl_weight * kl, torch.zeros_like(kl))
+        loss = per.sum() / ok.sum().clamp(min=1)
+        return ELBOTerms(loss, recon.detach(), kl.detach(), ok, theta_h.detach(), sol)

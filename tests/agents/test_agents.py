@@ -1,0 +1,65 @@
+import numpy as np
+import pytest
+
+from bayes_inverse.agents import CallableAgent, available, make, register_policy, unregister
+from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
+
+AGENTS = ["GT", "B-PinE", "B-MAP", "R-MLE", "BP-MLE", "St-BP", "B-Cont"]
+
+
+@pytest.mark.parametrize("scenario", ["intersection", "highway", "intersection4"])
+@pytest.mark.parametrize("agent", AGENTS)
+def test_every_agent_runs_on_every_scenario(scenario, agent):
+    env = BayesInverseVectorEnv(num_envs=2, scenario=scenario)
+    a = make(agent, env.scenario, seed=0)
+    obs, info = env.reset(seed=1)
+    a.reset(obs, info)
+    steps = env.scenario.window + 2 if scenario != "intersection4" else env.scenario.window + 1  # past the first full window
+    for _ in range(steps):
+        u = a.act(obs, info)
+        assert u.shape == env.action_space.shape and np.isfinite(u).all()
+        assert a.last_step["fallback"].shape == (2,)
+        obs, rew, term, trunc, info = env.step(u)
+    assert np.isfinite(rew).all()
+
+
+def test_registry():
+    assert set(AGENTS) <= set(available())
+    with pytest.raises(ValueError, match="unknown agent"):
+        make("no-such-agent", None)
+    with pytest.raises(ValueError, match="registered already"):
+        register_policy("GT", lambda o: o)
+
+
+def test_custom_callable_policy_is_a_batched_agent():
+    env = BayesInverseVectorEnv(num_envs=3, scenario="highway")
+    register_policy("brake-test", lambda obs: np.array([-1.0]))
+    try:
+        agent = make("brake-test", env.scenario)
+        assert isinstance(agent, CallableAgent)
+        obs, info = env.reset(seed=0)
+        agent.reset(obs, info)
+        u = agent.act(obs, info)
+        np.testing.assert_array_equal(u, -np.ones((3, 1), dtype=np.float32))
+        bad = CallableAgent(env.scenario, lambda obs: np.zeros(2))
+        with pytest.raises(ValueError, match=r"shape \(2,\), expected \(1,\)"):
+            bad.act(obs, info)
+    finally:
+        unregister("brake-test")
+
+
+def test_gt_agent_reproduces_the_ground_truth_episode():
+    """The oracle plays the humans' game with the true parameters: its trajectory is the GT one."""
+    from bayes_inverse.envs import BatchedSimulation
+
+    env = BayesInverseVectorEnv(num_envs=2, scenario="intersection")
+    obs, info = env.reset(seed=4)
+    agent = make("GT", env.scenario)
+    agent.reset(obs, info)
+    for _ in range(20):
+        obs, *_rest, info = env.step(agent.act(obs, info))
+    sim = BatchedSimulation(env.scenario, 2, external=())
+    sim.reset(np.random.default_rng(0), x0=env.sim.states[:, 0].numpy(), theta=env.sim.theta.numpy())
+    for _ in range(20):
+        sim.step({})
+    np.testing.assert_allclose(env.sim.states[:, :21].numpy(), sim.states[:, :21].numpy(), atol=2e-4)

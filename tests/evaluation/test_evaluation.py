@@ -1,0 +1,69 @@
+
+import numpy as np
+import pytest
+
+from bayes_inverse.evaluation import study as evaluate
+from bayes_inverse.agents import register_policy, unregister
+from bayes_inverse.envs import make_scenario
+from bayes_inverse.evaluation import analysis
+from bayes_inverse.evaluation.harness import TrialSpec, load_records, run_trials
+
+
+def _straight_line(p0, p1, n=30):
+    return np.linspace(p0, p1, n)
+
+
+def test_settings_and_threshold_on_hand_made_trajectories():
+    sc = make_scenario("intersection")
+    N, S = 3, 30
+    states = np.zeros((N, S, 8))
+    # trial 0: the human crosses into the robot's lane early, the robot is late: S1
+    states[0, :, 4:6] = _straight_line([-0.08, 0.8], [0.45, -0.15], S)
+    states[0, :, 0:2] = _straight_line([0.15, -0.9], [0.15, -0.2], S)
+    # trial 1: the robot is past the turn before the human crosses: S2
+    states[1, :, 4:6] = np.concatenate((np.tile([-0.08, 0.8], (20, 1)), _straight_line([-0.08, 0.0], [0.45, -0.15], 10)))
+    states[1, :, 0:2] = _straight_line([0.15, -0.5], [0.15, 0.5], S)
+    # trial 2: straight
+    states[2, :, 4:6] = _straight_line([-0.08, 0.8], [-0.15, -0.45], S)
+    labels = analysis.intersection_settings(sc, states, np.array([0, 0, 1]))
+    assert labels.tolist() == ["S1", "S2", "S3"]
+    recs = {"GT": [{"trial": t, "min_distance": d, "robot_cost": 1.0, "robot_fallback_steps": 0} for t, d in enumerate([0.3, 0.2, 0.5])],
+            "X": [{"trial": t, "min_distance": d, "robot_cost": c, "robot_fallback_steps": 0} for t, d, c in ((0, 0.1, 3.0), (1, 0.25, 1.5), (2, 0.19, 1.0))]}
+    threshold = min(r["min_distance"] for r in recs["GT"])
+    summary = analysis.summarize(recs, labels, threshold)
+    assert threshold == 0.2
+    assert summary["X"]["S1"]["collision_rate_percent"] == 100.0 and summary["X"]["S2"]["collision_rate_percent"] == 0.0
+    assert summary["X"]["S3"]["collision_rate_percent"] == 100.0
+    assert summary["X"]["all"]["cost_minus_gt_mean"] == pytest.approx((2.0 + 0.5 + 0.0) / 3)
+    assert "| X | S1 | 1 | 100.00 |" in analysis.table_markdown(summary, threshold, "intersection")
+
+
+def test_resume_gives_the_records_of_an_uninterrupted_run(tmp_path):
+    spec = TrialSpec("highway", "GT", trials=6, seed=3, chunk_size=3)
+    full = run_trials(spec, tmp_path / "a", progress=False)
+    # interrupted after the first chunk: the second chunk's files are missing
+    run_trials(TrialSpec("highway", "GT", trials=3, seed=3, chunk_size=3), tmp_path / "b", progress=False)
+    resumed = run_trials(spec, tmp_path / "b", progress=False)
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "seconds_per_trial"} for r in rs]  # noqa: E731
+    assert strip(resumed) == strip(full) and len(full) == 6
+    # a chunk whose trajectories were lost is run again and its records are not duplicated
+    (tmp_path / "b" / "GT" / "chunk_1.npz").unlink()
+    again = run_trials(spec, tmp_path / "b", progress=False)
+    assert strip(again) == strip(full)
+
+
+def test_tiny_study_writes_tables_and_figures_and_evaluates_a_custom_agent(tmp_path):
+    register_policy("coast-test", lambda obs: np.zeros(2))
+    try:
+        cfg = evaluate.EvalConfig("intersection", ("coast-test", "R-MLE"), trials=3, seed=1, chunk_size=3, figures=True)
+        result = evaluate.run_study(cfg, tmp_path / "run", progress=False)
+    finally:
+        unregister("coast-test")
+    out = tmp_path / "run"
+    assert (out / "summary.md").exists() and (out / "summary.csv").exists()
+    assert {"GT", "coast-test", "R-MLE"} <= set(result["summary"])
+    assert len(load_records(out / "coast-test")) == 3
+    for f in ("boxplots.png", "qualitative.png", "mle_landscape.png"):
+        assert (out / "figures" / f).exists(), f
+    with pytest.raises(ValueError, match="another configuration"):
+        evaluate.run_study(evaluate.EvalConfig("intersection", ("GT",), trials=4), out, progress=False)

@@ -1,0 +1,37 @@
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from bayes_inverse.envs.datasets import generate_dataset
+from bayes_inverse.envs.scenarios.highway import HighwayConfig, HighwayScenario
+from bayes_inverse.inference import load_model
+from bayes_inverse.inference.belief import Belief
+from bayes_inverse.inference.train import TrainConfig, train
+
+
+def test_short_training_lowers_the_loss_and_resumes(tmp_path, highway_data):
+    path = highway_data.save(tmp_path / "h.npz")
+    cfg = TrainConfig(str(path), epochs=2, batch_size=64, lr=3e-3, val_windows=128)
+    out = train(cfg, tmp_path / "run", progress=False)
+    h = out["history"]
+    assert h[-1]["val_loss"] < h[0]["val_loss"] and h[-1]["train_loss"] < h[0]["train_loss"]
+    for f in ("checkpoint.pt", "config.json", "history.json", "loss.png", "model.pt", "model.json"):
+        assert (tmp_path / "run" / f).exists(), f
+    resumed = train(dataclasses.replace(cfg, epochs=3), tmp_path / "run", resume=tmp_path / "run" / "checkpoint.pt", progress=False)
+    assert [e["epoch"] for e in resumed["history"]] == [1, 2, 3]
+    assert resumed["history"][:2] == h
+
+
+@pytest.mark.slow
+def test_learned_prior_recovers_a_known_unimodal_prior(tmp_path):
+    """A highway whose humans all want about 10 m/s: the learned prior is unimodal there."""
+    sc = HighwayScenario(HighwayConfig(slow_mode=0.5, fast_mode=0.5, mode_std=1.0))
+    data, _ = generate_dataset(sc, episodes=120, train_episodes=110, seed=1, progress=False)
+    path = data.save(tmp_path / "toy.npz")
+    out = train(TrainConfig(str(path), epochs=12, batch_size=128, lr=3e-3, val_windows=256), tmp_path / "run", progress=False)
+    model = load_model(out["model_path"], sc)
+    prior = Belief(model).prior_samples(5000, torch.Generator().manual_seed(0))[:, 0]
+    assert abs(prior.mean().item() - 10.0) < 0.5
+    assert prior.std().item() < 2.0
