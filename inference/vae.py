@@ -66,7 +66,7 @@ class VAEConfig:
 DEFAULT_CONFIGS = {
     "intersection": VAEConfig(prediction_horizon=20),
     "highway": VAEConfig(latent_dim=1, prediction_horizon=20),
-    "intersection4": VAEConfig(prediction_horizon=20),
+    "intersection4": VAEConfig(),  # 20-step 4-player games are much harder to solve cold; see BENCHMARKS.md
 }
 
 

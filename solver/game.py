@@ -366,8 +366,6 @@ class GameStructure:
         if kind == "kflat":
             b, b2 = rest
             return (self.ctrl_index[b][:, None] * self.M + self.ctrl_index[b2][None, :]).flatten()
-        if kind == "list":
-            return torch.tensor(rest[0], dtype=torch.long)
         raise KeyError(name)
 
 

@@ -8,7 +8,7 @@ magic index.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import torch
 
@@ -99,7 +99,3 @@ def check_theta(theta: torch.Tensor, layout_dim: int, batch: int | None = None) 
     if not torch.isfinite(theta).all():
         bad = (~torch.isfinite(theta)).any(-1).nonzero().flatten().tolist()
         raise ValueError(f"theta contains NaN or inf in batch entries {bad[:10]}")
-
-
-def _as_tuple(x: Sequence[int] | int) -> tuple[int, ...]:
-    return (x,) if isinstance(x, int) else tuple(int(i) for i in x)
