@@ -18,7 +18,7 @@ $(VENV)/.installed: pyproject.toml Makefile
 setup: $(VENV)/.installed
 
 run: setup
-	$(PY) benchmarks/solver.py --quick
+	$(PY) evaluate.py --quick
 
 test: setup
 	$(PY) -m pytest -q
@@ -28,6 +28,9 @@ test-all: setup
 
 bench: setup
 	$(PY) benchmarks/solver.py
+	$(PY) benchmarks/envs.py
+	$(PY) benchmarks/inference.py
+	$(PY) benchmarks/evaluate.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

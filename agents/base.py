@@ -4,7 +4,7 @@ An agent acts on a batch of observations ``(B, D)`` (the layout of ``envs/observ
 and returns a batch of robot controls ``(B, m)``. ``reset(obs, info)`` starts B new episodes;
 ``act(obs, info)`` is called once per step. ``info`` is the vector environment's info dict:
 agents may read ``known_parameters`` (the robot's own, non-hidden parameters; the hidden
-entries are NaN there); only the oracle reads ``true_parameters``.
+entries are zeroed there); only the oracle reads ``true_parameters``.
 
 After every ``act`` an agent exposes ``last_step``: a dict of per-episode arrays, at least
 ``fallback (B,)`` (the agent's own planning failed and it applied the safe control: brake,

@@ -58,8 +58,7 @@ class GamePlanner(Agent):
         return {k: torch.as_tensor(np.asarray(v), dtype=torch.float64) for k, v in parts.items()}
 
     def known(self, info: dict) -> Tensor:
-        k = torch.as_tensor(np.asarray(info["known_parameters"]), dtype=torch.float64)
-        return torch.nan_to_num(k, nan=0.0)
+        return torch.as_tensor(np.asarray(info["known_parameters"]), dtype=torch.float64)
 
     def truth(self, info: dict) -> Tensor:
         return torch.as_tensor(np.asarray(info["true_parameters"]), dtype=torch.float64)
@@ -183,7 +182,9 @@ class _MLE(GamePlanner):
         known = self.known(info)
         if self._est is None:
             self._est = self.initial_guess(len(known))
-        self._est, _, self._mle_warm = self.mle.update(self._est, p["window"], p["before"], known, warm_start=self._mle_warm)
+        # the window moved by one step since the last call: so does the warm start
+        warm = None if self._mle_warm is None else shift_warm_start(self.mle.game, self._mle_warm)
+        self._est, _, self._mle_warm = self.mle.update(self._est, p["window"], p["before"], known, warm_start=warm)
         return self.scenario.with_hidden(known, self._est)
 
 

@@ -29,7 +29,7 @@ from bayes_inverse.envs.datasets import WindowDataset, generate_dataset
 from bayes_inverse.inference import load_pretrained
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.mle import MLEstimator
-from bayes_inverse.inference.train import _blind, _tensors, _WarmCache, feature_statistics
+from bayes_inverse.inference.train import blind_parameters, dataset_tensors, WarmStartCache, feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE
 
 
@@ -71,12 +71,12 @@ def main() -> None:
     # training: timed minibatches, cold then warm
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-    T = _tensors(train)
-    T["theta"] = _blind(sc, T["theta"])
+    T = dataset_tensors(train)
+    T["theta"] = blind_parameters(sc, T["theta"])
     st = sc.game.structure
     nb = 3 if args.quick else args.train_batches
     batches = [torch.arange(i * 128, (i + 1) * 128) for i in range(nb)]
-    cache = _WarmCache(nb * 128, st.M, st.NC, st.T, st.nc_stage)
+    cache = WarmStartCache(nb * 128, st.M, st.NC, st.T, st.nc_stage)
     per = {}
     for phase in ("cold", "warm"):
         ts, its = [], []
@@ -115,7 +115,7 @@ def main() -> None:
         idx = np.arange(B)
         w = torch.as_tensor(train.windows[idx])
         before = torch.as_tensor(train.before[idx])
-        known = _blind(sc, torch.as_tensor(train.theta[idx]))
+        known = blind_parameters(sc, torch.as_tensor(train.theta[idx]))
         est0 = mle.uniform_guess(B, g)
         _, _, sol = mle.update(est0, w, before, known, steps=1)
         t = median_time(lambda: mle.update(est0, w, before, known, steps=1, warm_start=sol), 5 if B > 1 else 10)

@@ -6,59 +6,18 @@ Registered on ``import bayes_inverse`` as ``BayesInverse/Intersection-v0``,
 """
 from __future__ import annotations
 
-from typing import Any
-
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 
 from bayes_inverse.solver import SolverOptions
 
 from .core import BatchedSimulation
 from .observation import ObservationLayout
 from .scenarios import make_scenario
+from .shell import EpisodeRendering, episode_info, reset_options, robot_spaces
 
 
-def robot_spaces(scenario, player: int | None = None) -> tuple[spaces.Box, spaces.Box]:
-    """Observation and action spaces of one player (default: the robot)."""
-    p = scenario.robot if player is None else player
-    layout = ObservationLayout.of(scenario)
-    dyn = scenario.game.dynamics.subsystems[p]
-    obs = spaces.Box(-np.inf, np.inf, shape=(layout.dim,), dtype=np.float32)
-    act = spaces.Box(np.array(dyn.control_lower, dtype=np.float32), np.array(dyn.control_upper, dtype=np.float32), dtype=np.float32)
-    return obs, act
-
-
-def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None) -> dict[str, Any]:
-    """Privileged truth of episode ``i``, under explicit names."""
-    sc = sim.scenario
-    r = sc.robot
-    info = {
-        "t": sim.t,
-        "true_parameters": sim.theta[i].cpu().numpy().copy(),
-        "known_parameters": _mask_hidden(sc, sim.theta[i].cpu().numpy()),
-        "hidden_parameters": sc.hidden(sim.theta[i]).cpu().numpy().copy(),
-        "mode": int(sim.modes[i]),
-        "mode_name": sc.mode_names[int(sim.modes[i])],
-        "min_distance": float(sim.min_distance[i, r].min()),
-        "min_pair_distance": sim.min_distance[i].cpu().numpy().copy(),
-        "human_fallbacks": int(sim.fallbacks[i]),
-        "clipped_actions": int(sim.clipped[i]),
-    }
-    if converged is not None:
-        info["human_solver_converged"] = bool(converged[i])
-        info["human_solver_iterations"] = int(iterations[i])
-    return info
-
-
-def _mask_hidden(scenario, theta: np.ndarray) -> np.ndarray:
-    """What the robot knows of the parameters: ``theta`` with the hidden entries set to NaN."""
-    out = theta.copy()
-    out[list(scenario.hidden_indices)] = np.nan
-    return out
-
-
-class BayesInverseEnv(gym.Env):
+class BayesInverseEnv(EpisodeRendering, gym.Env):
     """A robot among game-playing humans (single agent: the robot).
 
     ## Description
@@ -92,7 +51,7 @@ class BayesInverseEnv(gym.Env):
 
     ## Info
     ``known_parameters``: the parameters the robot knows (its own goal or reference speed), the
-    hidden entries NaN. Privileged truth: ``true_parameters``, ``hidden_parameters``, ``mode``/``mode_name``,
+    hidden entries zeroed. Privileged truth: ``true_parameters``, ``hidden_parameters``, ``mode``/``mode_name``,
     ``min_distance`` (robot to the nearest other vehicle, over the episode so far),
     ``min_pair_distance``, ``human_solver_converged``, ``human_solver_iterations``,
     ``human_fallbacks`` (steps on which the humans' solve failed and they braked),
@@ -117,7 +76,6 @@ class BayesInverseEnv(gym.Env):
         self.layout = ObservationLayout.of(self.scenario)
         self.observation_space, self.action_space = robot_spaces(self.scenario)
         self.render_mode = render_mode
-        self._renderer = None
 
     def _obs(self) -> np.ndarray:
         feats, before, valid = self.sim.window()
@@ -125,12 +83,8 @@ class BayesInverseEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - {"x0", "theta", "modes"}
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; accepted: x0, theta, modes")
-        arr = lambda k: None if options.get(k) is None else np.asarray(options[k])[None]  # noqa: E731
-        self.sim.reset(self.np_random, x0=arr("x0"), theta=arr("theta"), modes=arr("modes"))
+        opts = reset_options(options, single=True)
+        self.sim.reset(self.np_random, x0=opts["x0"], theta=opts["theta"], modes=opts["modes"])
         if self._renderer is not None:
             self._renderer.clear()
         if self.render_mode == "human":
@@ -151,18 +105,7 @@ class BayesInverseEnv(gym.Env):
     def render(self):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
-            return None
-        from .rendering import EpisodeRenderer
-
-        if self._renderer is None:
-            self._renderer = EpisodeRenderer(self.scenario, interactive=self.render_mode == "human")
-        frame = self._renderer.draw(self.sim.states[0, : self.sim.t + 1].cpu().numpy(), self.sim.theta[0].cpu().numpy())
-        return frame if self.render_mode == "rgb_array" else None
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        return super().render()
 
 
 def intersection_env(**kwargs) -> BayesInverseEnv:

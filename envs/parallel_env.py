@@ -19,12 +19,12 @@ from pettingzoo import ParallelEnv
 from bayes_inverse.solver import SolverOptions
 
 from .core import BatchedSimulation
-from .gym_env import episode_info, robot_spaces
 from .observation import ObservationLayout
 from .scenarios import make_scenario
+from .shell import EpisodeRendering, episode_info, reset_options, robot_spaces
 
 
-class BayesInverseParallelEnv(ParallelEnv):
+class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
     metadata = {"render_modes": ["human", "rgb_array"], "name": "bayes_inverse_v0", "is_parallelizable": True, "render_fps": 10}
 
     def __init__(self, scenario: str = "intersection", external_humans: bool = False, render_mode: str | None = None,
@@ -40,7 +40,6 @@ class BayesInverseParallelEnv(ParallelEnv):
         self.layout = ObservationLayout.of(sc)
         self.render_mode = render_mode
         self.agents: list[str] = []
-        self._renderer = None
         self._rng = None
 
     @functools.lru_cache(maxsize=None)
@@ -59,12 +58,10 @@ class BayesInverseParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None or self._rng is None:
             self._rng, _ = seeding.np_random(seed)
-        options = dict(options or {})
-        unknown = set(options) - {"x0", "theta", "modes"}
-        if unknown:  # PettingZoo's API test passes arbitrary options: ignore them, loudly
-            warnings.warn(f"ignoring unknown reset options {sorted(unknown)}; accepted: x0, theta, modes", stacklevel=2)
-        arr = lambda k: None if options.get(k) is None else np.asarray(options[k])[None]  # noqa: E731
-        self.sim.reset(self._rng, x0=arr("x0"), theta=arr("theta"), modes=arr("modes"))
+        opts = reset_options(options, single=True, strict=False)
+        if opts["unknown"]:  # PettingZoo's API test passes arbitrary options: ignore them, loudly
+            warnings.warn(f"ignoring unknown reset options {opts['unknown']}; accepted: x0, theta, modes", stacklevel=2)
+        self.sim.reset(self._rng, x0=opts["x0"], theta=opts["theta"], modes=opts["modes"])
         self.agents = list(self.possible_agents)
         info = episode_info(self.sim, 0)
         if self.render_mode == "human":
@@ -97,21 +94,6 @@ class BayesInverseParallelEnv(ParallelEnv):
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terminations, truncations, infos
-
-    def render(self):
-        if self.render_mode is None:
-            return None
-        from .rendering import EpisodeRenderer
-
-        if self._renderer is None:
-            self._renderer = EpisodeRenderer(self.scenario, interactive=self.render_mode == "human")
-        frame = self._renderer.draw(self.sim.states[0, : self.sim.t + 1].cpu().numpy(), self.sim.theta[0].cpu().numpy())
-        return frame if self.render_mode == "rgb_array" else None
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
     def state(self) -> np.ndarray:
         """The global state: the current joint state of all players."""

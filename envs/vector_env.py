@@ -20,9 +20,9 @@ from gymnasium.vector.utils import batch_space
 from bayes_inverse.solver import SolverOptions
 
 from .core import BatchedSimulation
-from .gym_env import episode_info, robot_spaces
 from .observation import ObservationLayout
 from .scenarios import make_scenario
+from .shell import episode_info, reset_options, robot_spaces
 
 
 class BayesInverseVectorEnv(VectorEnv):
@@ -60,11 +60,8 @@ class BayesInverseVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - {"x0", "theta", "modes"}
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; accepted: x0, theta, modes")
-        self.sim.reset(self.np_random, x0=options.get("x0"), theta=options.get("theta"), modes=options.get("modes"))
+        opts = reset_options(options, single=False)
+        self.sim.reset(self.np_random, x0=opts["x0"], theta=opts["theta"], modes=opts["modes"])
         self._needs_reset = False
         return self._obs(), self._infos()
 

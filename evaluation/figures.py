@@ -182,15 +182,16 @@ def belief_evolution(model, states: np.ndarray, theta: np.ndarray, path: Path, t
         _roads(ax, sc)
         ax.set_xlim(-0.9, 0.9)
         ax.set_ylim(-0.9, 0.9)
+        humans = list(sc.humans)
         for k in range(sc.num_players):
             sl = sc.state_slice(k)
-            col_ = "#d62728" if k == sc.robot else "#2ca02c"
+            col_ = "#d62728" if k == sc.robot else f"C{humans.index(k)}"
             ax.plot(states[: t + 1, sl][:, 0], states[: t + 1, sl][:, 1], color=col_, lw=1.5)
             ax.plot(*states[t, sl][:2], "s", color=col_)
-        for h in range(s.shape[1] // 2):
-            ax.scatter(s[:, 2 * h], s[:, 2 * h + 1], s=3, alpha=0.2, color=f"C{h}")
         true = sc.hidden(theta).reshape(-1, 2)
-        ax.plot(true[:, 0], true[:, 1], "*", color="black", ms=9)
+        for h in range(s.shape[1] // 2):  # goal samples and true goal of human h in its colour
+            ax.scatter(s[:, 2 * h], s[:, 2 * h + 1], s=3, alpha=0.2, color=f"C{h}")
+            ax.plot(*true[h], "*", color=f"C{h}", ms=11, markeredgecolor="black")
         ax.set_title(f"t = {t}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

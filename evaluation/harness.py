@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 import bayes_inverse.agents  # noqa: F401  (registers the paper's agents)
 from bayes_inverse.agents import make

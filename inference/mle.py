@@ -9,7 +9,9 @@ parameters after each step; a call continues from the previous call's estimate (
 and the game solves inside a call warm-start from the previous step's solution.
 
 Initial guesses: uniform in the box (R-MLE) or samples of the VAE's learned prior (BP-MLE).
-Instances whose solve did not converge keep their estimate for that step. The prediction
+Instances whose solve did not converge keep their estimate for that step; the inner solves
+are therefore capped (``DEFAULT_SOLVER``: tolerance 1e-5, 12 iterations, no retry) instead of chasing the few
+instances that a poor estimate makes hard, which would stall the whole batch. The prediction
 horizon is the VAE's (``observation_model``), so both see the same observation model. Observations are
 the scenario's observed features (the VAE's); the reference's MLE observed the positions and
 headings of both players, a superset that the window of the intersection nearly covers.
@@ -22,9 +24,14 @@ import torch
 
 from bayes_inverse.solver import SolverOptions
 
-from .observation_model import predict_window
+from .observation_model import predict_window, prediction_game
 
 Tensor = torch.Tensor
+
+
+#: inner solves of the gradient steps: a gradient for descent needs less accuracy than a plan,
+#: so a looser tolerance, capped iterations and no cold retry (a failed instance skips a step)
+DEFAULT_SOLVER = SolverOptions(tol=1e-5, max_iter=12, retry=False)
 
 
 @dataclass(frozen=True)
@@ -41,8 +48,9 @@ class MLEstimator:
                  prediction_horizon: int = 0):
         self.scenario = scenario
         self.config = config or MLEConfig()
-        self.solver_options = solver_options
+        self.solver_options = solver_options or DEFAULT_SOLVER
         self.prediction_horizon = prediction_horizon
+        self.game = prediction_game(scenario, prediction_horizon)
         self.low = torch.as_tensor(scenario.hidden_low, dtype=torch.float64)
         self.high = torch.as_tensor(scenario.hidden_high, dtype=torch.float64)
 

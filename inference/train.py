@@ -76,7 +76,7 @@ def feature_statistics(windows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]
     return torch.as_tensor(f.mean(0), dtype=torch.float32), torch.as_tensor(f.std(0).clip(min=1e-6), dtype=torch.float32)
 
 
-class _WarmCache:
+class WarmStartCache:
     """Last solution of every training window, to warm-start its next solve."""
 
     def __init__(self, n: int, M: int, NC: int, T: int, nc: int):
@@ -116,12 +116,12 @@ def evaluate_loss(model: StructuredVAE, data: dict, eps: torch.Tensor, opts: Sol
     return {"loss": tot / m, "reconstruction": rec / m, "kl": kl / m, "unconverged": n - ok_n}
 
 
-def _tensors(d: WindowDataset) -> dict:
+def dataset_tensors(d: WindowDataset) -> dict:
     return {"windows": torch.as_tensor(d.windows, dtype=torch.float32), "before": torch.as_tensor(d.before, dtype=torch.float64),
             "theta": torch.as_tensor(d.theta, dtype=torch.float64)}
 
 
-def _blind(scenario, theta: torch.Tensor) -> torch.Tensor:
+def blind_parameters(scenario, theta: torch.Tensor) -> torch.Tensor:
     """The robot's knowledge of the parameters: hidden entries zeroed (the loss never sees them)."""
     return scenario.with_hidden(theta, torch.zeros(theta.shape[0], scenario.hidden_dim, dtype=theta.dtype))
 
@@ -149,17 +149,17 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
         vcfg = dataclasses.replace(vcfg, likelihood_variance=cfg.likelihood_variance)
     model = StructuredVAE(scenario, vcfg, mean, std)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    tr = _tensors(train_set)
-    tr["theta"] = _blind(scenario, tr["theta"])
-    va = _tensors(val_set if len(val_set) else train_set)
-    va["theta"] = _blind(scenario, va["theta"])
+    tr = dataset_tensors(train_set)
+    tr["theta"] = blind_parameters(scenario, tr["theta"])
+    va = dataset_tensors(val_set if len(val_set) else train_set)
+    va["theta"] = blind_parameters(scenario, va["theta"])
     vidx = torch.randperm(len(va["windows"]), generator=torch.Generator().manual_seed(cfg.seed + 1))[: cfg.val_windows]
     va = {k: v[vidx] for k, v in va.items()}
     val_eps = torch.randn(len(vidx), vcfg.latent_dim, generator=torch.Generator().manual_seed(cfg.seed + 2))
     from .observation_model import prediction_game
 
     st = prediction_game(scenario, vcfg.prediction_horizon).structure
-    cache = _WarmCache(len(tr["windows"]), st.M, st.NC, st.T, st.nc_stage) if cfg.warm_start else None
+    cache = WarmStartCache(len(tr["windows"]), st.M, st.NC, st.T, st.nc_stage) if cfg.warm_start else None
     opts = SolverOptions(tol=cfg.solver_tol)
     history: list[dict] = []
     start_epoch = 0

@@ -144,7 +144,7 @@ def _sensitivities(struct, ro: Rollout):
     B = ro.xs[0].shape[0]
     for group in struct.groups:
         dyn = struct.dynamics[group[0]]
-        n, m = dyn.state_dim, dyn.control_dim
+        _n, _m = dyn.state_dim, dyn.control_dim
         x = torch.cat([ro.xs[b] for b in group], 0)
         u = torch.cat([ro.us[b] for b in group], 0)
         A, Bm = dyn.jacobians(x[:, :T], u)  # (GB, T, n, n), (GB, T, n, m)
@@ -287,7 +287,7 @@ def newton_matrix(struct: GameStructure, lin: Linearization) -> Tensor:
     """The condensed Newton matrix ``K: (B, M, M)`` from an ``evaluate(..., hessians=True)``."""
     if lin.Q is None:
         raise ValueError("newton_matrix needs a linearization evaluated with hessians=True and slacks")
-    B, T, M = lin.G.shape[0], struct.T, struct.M
+    B, _T, M = lin.G.shape[0], struct.T, struct.M
     cache = _cache(struct, lin.G.device)
     K = lin.G.new_zeros(B, M, M)
     for pi, ps in enumerate(struct.players):

@@ -5,16 +5,19 @@ final, tiny value) the perturbation equations are
 
     H dU - A^T dlam = -G_theta dtheta,    A dU - ds = -c_theta dtheta,    lam ds + s dlam = 0.
 
-The constraint rows are split by how active they are. Rows with ``lam <= s`` (inactive or
-weakly active) are condensed as in the forward Newton step, ``dlam = -D (A dU + c_theta)`` with
-``D = lam / s <= 1``; rows with ``lam > s`` (active) keep their multiplier, with
-``ds = -E dlam``, ``E = s / lam < 1``. This gives the well-conditioned system
+The constraint rows are split by how strongly active they are. Rows with ``lam / s <= 1e6``
+(inactive, weakly or moderately active) are condensed as in the forward Newton step,
+``dlam = -D (A dU + c_theta)`` with ``D = lam / s``; rows with ``lam / s > 1e6`` (strongly
+active: the solver's final barrier made their slack tiny) keep their multiplier, with
+``ds = -E dlam``, ``E = s / lam < 1e-6``. This gives the well-conditioned system
 
     [ K_D   -A_E^T ] [ dU     ]      [ Phi_theta   ]     K_D = H + A_D^T D A_D,
     [ A_E    E     ] [ dlam_E ] = -  [ c_E,theta   ],    Phi = G + A_D^T D c_D  (A held fixed)
 
-which is algebraically the same as the condensed one but avoids its ``lam / s ~ 1e12`` entries
-at active constraints (with them, the condensed solve loses about 4 digits here). The
+which is algebraically the same as the condensed one but avoids the ``lam / s ~ 1e12`` entries
+that tight tolerances put at active constraints (with them, the condensed solve loses about
+4 digits here); entries up to ``1e6`` cost at most about 10 digits of 16, and keeping them
+condensed keeps the system about the size of the forward one. The
 vector-Jacobian product of an upstream ``g = dL/dU*`` solves ``J^T w = (g, 0)`` once and sets
 ``dL/d(theta, x0) = -(w_U . dPhi + w_E . dc_E)``, one autograd call through ``Phi`` and ``c``.
 The backward costs about one Newton iteration (``K_D`` is assembled anew at the solution; the
@@ -37,6 +40,9 @@ from .result import Status
 
 Tensor = torch.Tensor
 
+#: rows with ``lam / s`` above this are kept uncondensed in the backward system
+CONDENSE_BELOW = 1e6
+
 
 class _ImplicitSolution(torch.autograd.Function):
     @staticmethod
@@ -51,7 +57,7 @@ class _ImplicitSolution(torch.autograd.Function):
         st = game.structure
         B, M, T, nc = U.shape[0], st.M, st.T, st.nc_stage
         g = torch.where(ok[:, None], gU.to(U.dtype), torch.zeros_like(gU, dtype=U.dtype))
-        active = lam > s  # (B, NC)
+        active = lam > CONDENSE_BELOW * s  # (B, NC): strongly active rows keep their multiplier
         D = torch.where(active, torch.zeros_like(s), lam / s)
         with torch.no_grad():
             lin0 = assembly.evaluate(st, x0.to(U.dtype), theta.to(U.dtype), U, lam.view(B, T, nc), s.view(B, T, nc),

@@ -36,7 +36,7 @@ def test_single_env_matches_the_vector_env_for_the_same_initial_conditions():
     env = gym.make("BayesInverse/Highway-v0")
     venv = gym.make_vec("BayesInverse/Highway-v0", num_envs=2, vectorization_mode="vector_entry_point")
     obs_v, info_v = venv.reset(seed=3)
-    x0, theta = info_v["true_parameters"], None
+    _x0, _theta = info_v["true_parameters"], None
     layout = venv.unwrapped.layout
     state0 = layout.split(obs_v)["state"]
     obs, info = env.reset(options={"x0": state0[1], "theta": info_v["true_parameters"][1]})

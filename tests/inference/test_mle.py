@@ -5,7 +5,6 @@ import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.inference.mle import MLEConfig, MLEstimator
 from bayes_inverse.inference.observation_model import predict_window
-from bayes_inverse.solver import solve
 
 
 def test_mle_recovers_the_goal_from_an_informative_window():

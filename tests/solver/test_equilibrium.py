@@ -1,6 +1,5 @@
 """Solutions are feasible open-loop Nash equilibria; batching, warm starts and LQ games."""
 import numpy as np
-import pytest
 import scipy.optimize
 import torch
 

@@ -1,0 +1,42 @@
+"""Evaluation benchmark: wall time of the README's quick run and of the full study.
+
+Runs the study of ``evaluate.py`` into a temporary folder (or ``--out``) and reports the
+total wall time and the seconds per agent; ``--full`` runs the paper's 1500 trials x six
+agents (about 45 minutes here), the default is the quick run (24 trials). The last line is one
+JSON object.
+
+    python benchmarks/evaluate.py [--full] [--out runs/bench_eval]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from bayes_inverse.evaluation.study import EvalConfig, run_study
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--full", action="store_true")
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    trials = 1500 if args.full else 24
+    cfg = EvalConfig(trials=trials, seed=args.seed, chunk_size=min(trials, 250))
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(args.out) if args.out else Path(tmp) / "run"
+        t = time.perf_counter()
+        result = run_study(cfg, out, progress=False)
+        total = time.perf_counter() - t
+    per = result["seconds_this_session"]
+    for agent, s in per.items():
+        print(f"{agent}: {s:.1f} s ({1e3 * s / trials:.0f} ms per trial)")
+    print(f"total {total:.1f} s for {trials} trials x {len(per)} agents (figures included)")
+    print(json.dumps({"trials": trials, "agents": list(per), "total_seconds": total, "seconds_per_agent": per}))
+
+
+if __name__ == "__main__":
+    main()

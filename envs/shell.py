@@ -1,0 +1,90 @@
+"""Pieces shared by the Gymnasium, vector and PettingZoo shells of the simulation core:
+spaces, the info record, reset options, and rendering of one episode."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from .core import BatchedSimulation
+from .observation import ObservationLayout
+
+RESET_OPTIONS = ("x0", "theta", "modes")
+
+
+def robot_spaces(scenario, player: int | None = None) -> tuple[spaces.Box, spaces.Box]:
+    """Observation and action spaces of one player (default: the robot)."""
+    p = scenario.robot if player is None else player
+    layout = ObservationLayout.of(scenario)
+    dyn = scenario.game.dynamics.subsystems[p]
+    obs = spaces.Box(-np.inf, np.inf, shape=(layout.dim,), dtype=np.float32)
+    act = spaces.Box(np.array(dyn.control_lower, dtype=np.float32), np.array(dyn.control_upper, dtype=np.float32), dtype=np.float32)
+    return obs, act
+
+
+def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None) -> dict[str, Any]:
+    """Privileged truth of episode ``i``, under explicit names."""
+    sc = sim.scenario
+    r = sc.robot
+    info = {
+        "t": sim.t,
+        "true_parameters": sim.theta[i].cpu().numpy().copy(),
+        "known_parameters": _mask_hidden(sc, sim.theta[i].cpu().numpy()),
+        "hidden_parameters": sc.hidden(sim.theta[i]).cpu().numpy().copy(),
+        "mode": int(sim.modes[i]),
+        "mode_name": sc.mode_names[int(sim.modes[i])],
+        "min_distance": float(sim.min_distance[i, r].min()),
+        "min_pair_distance": sim.min_distance[i].cpu().numpy().copy(),
+        "human_fallbacks": int(sim.fallbacks[i]),
+        "clipped_actions": int(sim.clipped[i]),
+    }
+    if converged is not None:
+        info["human_solver_converged"] = bool(converged[i])
+        info["human_solver_iterations"] = int(iterations[i])
+    return info
+
+
+def _mask_hidden(scenario, theta: np.ndarray) -> np.ndarray:
+    """What the robot knows of the parameters: ``theta`` with the hidden entries set to 0
+    (``scenario.hidden_indices`` says which; 0 rather than NaN keeps infos comparable)."""
+    out = theta.copy()
+    out[list(scenario.hidden_indices)] = 0.0
+    return out
+
+
+def reset_options(options: dict | None, single: bool, strict: bool = True) -> dict:
+    """``x0``, ``theta``, ``modes`` from reset options (a batch axis added for single episodes).
+
+    Unknown keys raise ``ValueError`` (``strict``) or are returned under ``"unknown"``."""
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(RESET_OPTIONS))
+    if unknown and strict:
+        raise ValueError(f"unknown reset options {unknown}; accepted: {', '.join(RESET_OPTIONS)}")
+    out = {}
+    for k in RESET_OPTIONS:
+        v = options.get(k)
+        out[k] = None if v is None else (np.asarray(v)[None] if single else np.asarray(v))
+    out["unknown"] = unknown
+    return out
+
+
+class EpisodeRendering:
+    """``render()`` / ``close()`` of a shell over a one-episode simulation ``self.sim``."""
+
+    _renderer = None
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        from .rendering import EpisodeRenderer
+
+        if self._renderer is None:
+            self._renderer = EpisodeRenderer(self.scenario, interactive=self.render_mode == "human")
+        frame = self._renderer.draw(self.sim.states[0, : self.sim.t + 1].cpu().numpy(), self.sim.theta[0].cpu().numpy())
+        return frame if self.render_mode == "rgb_array" else None
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
