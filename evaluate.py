@@ -23,7 +23,6 @@ import time
 from pathlib import Path
 
 import torch
-
 from bayes_inverse.agents import PAPER_AGENTS, available
 from bayes_inverse.evaluation.study import EvalConfig, run_study
 

@@ -6,10 +6,34 @@ planners are registered on import: GT, B-PinE, B-MAP, R-MLE, BP-MLE, St-BP, and 
 (a contingency planner, beyond the paper).
 """
 from .base import Agent, CallableAgent
-from .planners import PAPER_AGENTS, BayesContingency, BayesMAP, BayesPinE, GamePlanner, GroundTruth, PriorMLE, RandomMLE, StaticPrior
+from .planners import (
+    PAPER_AGENTS,
+    BayesContingency,
+    BayesMAP,
+    BayesPinE,
+    GamePlanner,
+    GroundTruth,
+    PriorMLE,
+    RandomMLE,
+    StaticPrior,
+)
 from .registry import available, make, register, register_policy, unregister
 
 __all__ = [
-    "Agent", "BayesContingency", "BayesMAP", "BayesPinE", "CallableAgent", "GamePlanner", "GroundTruth", "PAPER_AGENTS",
-    "PriorMLE", "RandomMLE", "StaticPrior", "available", "make", "register", "register_policy", "unregister",
+    "PAPER_AGENTS",
+    "Agent",
+    "BayesContingency",
+    "BayesMAP",
+    "BayesPinE",
+    "CallableAgent",
+    "GamePlanner",
+    "GroundTruth",
+    "PriorMLE",
+    "RandomMLE",
+    "StaticPrior",
+    "available",
+    "make",
+    "register",
+    "register_policy",
+    "unregister",
 ]

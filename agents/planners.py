@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-
 from bayes_inverse.envs.observation import ObservationLayout
 from bayes_inverse.inference import load_pretrained
 from bayes_inverse.inference.belief import Belief, kmeans

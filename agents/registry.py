@@ -3,7 +3,7 @@
 per-instance policy can be registered with ``register_policy(name, policy)``."""
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from .base import Agent, CallableAgent
 

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-
-import bayes_inverse  # noqa: F401
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
+
+import bayes_inverse  # noqa: F401
 
 
 def single_env_step_ms(env_id: str, seed: int) -> dict:

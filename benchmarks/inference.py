@@ -23,13 +23,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import WindowDataset, generate_dataset
 from bayes_inverse.inference import load_pretrained
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.mle import MLEstimator
-from bayes_inverse.inference.train import blind_parameters, dataset_tensors, WarmStartCache, feature_statistics
+from bayes_inverse.inference.train import WarmStartCache, blind_parameters, dataset_tensors, feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE
 
 

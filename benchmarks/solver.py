@@ -23,10 +23,8 @@ import time
 
 import numpy as np
 import torch
-
 from bayes_inverse.envs.scenarios import IntersectionScenario
 from bayes_inverse.solver import SolverOptions, shift_warm_start, solve
-
 
 SCENARIO = IntersectionScenario()
 

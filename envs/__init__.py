@@ -14,4 +14,4 @@ from .core import BatchedSimulation
 from .observation import ObservationLayout
 from .scenarios import SCENARIOS, Scenario, make_scenario
 
-__all__ = ["BatchedSimulation", "ObservationLayout", "SCENARIOS", "Scenario", "make_scenario"]
+__all__ = ["SCENARIOS", "BatchedSimulation", "ObservationLayout", "Scenario", "make_scenario"]

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-
 from bayes_inverse.solver import SolverOptions, shift_warm_start, solve, stage_costs
 
 from .scenarios.base import Scenario

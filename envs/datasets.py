@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from bayes_inverse.solver import SolverOptions
 
 from .core import BatchedSimulation
@@ -53,11 +52,11 @@ class WindowDataset:
     def __len__(self) -> int:
         return len(self.windows)
 
-    def subset(self, mask: np.ndarray) -> "WindowDataset":
+    def subset(self, mask: np.ndarray) -> WindowDataset:
         return WindowDataset(self.windows[mask], self.before[mask], self.theta[mask], self.modes[mask], self.episode[mask],
                              self.start[mask], self.config, self.train_episodes, self.feature_names)
 
-    def split(self) -> tuple["WindowDataset", "WindowDataset"]:
+    def split(self) -> tuple[WindowDataset, WindowDataset]:
         """(training, validation) by episode."""
         train = self.episode < self.train_episodes
         return self.subset(train), self.subset(~train)
@@ -73,7 +72,7 @@ class WindowDataset:
         return path
 
     @staticmethod
-    def load(path: str | Path, scenario: Scenario | None = None) -> "WindowDataset":
+    def load(path: str | Path, scenario: Scenario | None = None) -> WindowDataset:
         """Load a dataset; with ``scenario``, refuse one made for another scenario config."""
         with np.load(path, allow_pickle=False) as f:
             if int(f["format_version"]) != FORMAT_VERSION:
@@ -133,7 +132,7 @@ def generate_dataset(scenario: Scenario, episodes: int | None = None, train_epis
     """Generate episodes and slice them; returns the dataset and a summary (timing, fallbacks)."""
     d_ep, d_tr = DEFAULT_EPISODES.get(scenario.name, (100, 80))
     episodes = episodes or d_ep
-    train_episodes = int(round(episodes * d_tr / d_ep)) if train_episodes is None else train_episodes
+    train_episodes = round(episodes * d_tr / d_ep) if train_episodes is None else train_episodes
     if not 0 <= train_episodes <= episodes:
         raise ValueError(f"train_episodes must be in [0, {episodes}], got {train_episodes}")
     t = time.perf_counter()

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
-
 from bayes_inverse.solver import SolverOptions
 
 from .core import BatchedSimulation

@@ -31,7 +31,7 @@ class ObservationLayout:
     feature_names: tuple[str, ...]
 
     @staticmethod
-    def of(scenario: Scenario) -> "ObservationLayout":
+    def of(scenario: Scenario) -> ObservationLayout:
         return ObservationLayout(scenario.state_dim, scenario.window, scenario.feature_dim,
                                  tuple(c.name for c in scenario.observed))
 

@@ -9,14 +9,12 @@ reward of its own stage cost. Versioned names: ``intersection_v0``, ``highway_v0
 """
 from __future__ import annotations
 
-import functools
 import warnings
 
 import numpy as np
+from bayes_inverse.solver import SolverOptions
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
-
-from bayes_inverse.solver import SolverOptions
 
 from .core import BatchedSimulation
 from .observation import ObservationLayout
@@ -36,19 +34,23 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
         external = tuple(range(sc.num_players)) if external_humans else (sc.robot,)
         self.possible_agents = [sc.player_names[p] for p in external]
         self._player = {sc.player_names[p]: p for p in external}
+        self._spaces = {a: robot_spaces(sc, p) for a, p in self._player.items()}
         self.sim = BatchedSimulation(sc, 1, external=external, solver_options=solver_options)
         self.layout = ObservationLayout.of(sc)
         self.render_mode = render_mode
         self.agents: list[str] = []
         self._rng = None
 
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent):
-        return robot_spaces(self.scenario, self._player[agent])[0]
+        return self._space(agent)[0]
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent):
-        return robot_spaces(self.scenario, self._player[agent])[1]
+        return self._space(agent)[1]
+
+    def _space(self, agent):
+        if agent not in self._spaces:
+            raise ValueError(f"unknown agent {agent!r}; expected one of {sorted(self._spaces)}")
+        return self._spaces[agent]
 
     def _observations(self):
         feats, before, valid = self.sim.window()

@@ -14,10 +14,9 @@ ignores the actions and returns the first observations with zero rewards.
 from __future__ import annotations
 
 import numpy as np
+from bayes_inverse.solver import SolverOptions
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
-
-from bayes_inverse.solver import SolverOptions
 
 from .core import BatchedSimulation
 from .observation import ObservationLayout

@@ -19,9 +19,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 import bayes_inverse.agents  # noqa: F401  (registers the paper's agents)
+import numpy as np
 from bayes_inverse.agents import make
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 

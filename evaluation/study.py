@@ -7,7 +7,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from bayes_inverse.agents import PAPER_AGENTS, available
 from bayes_inverse.envs import make_scenario
 

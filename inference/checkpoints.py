@@ -14,7 +14,6 @@ import json
 from pathlib import Path
 
 import torch
-
 from bayes_inverse.envs.scenarios import make_scenario
 from bayes_inverse.envs.scenarios.base import Scenario
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-
 from bayes_inverse.solver import SolverOptions
 
 from .observation_model import predict_window, prediction_game

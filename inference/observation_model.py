@@ -18,7 +18,6 @@ horizon (the stage costs and constraints are time-invariant, so it is the same g
 from __future__ import annotations
 
 import torch
-
 from bayes_inverse.solver import GameSolution, SolverOptions, TrajectoryGame, WarmStart, solve
 
 Tensor = torch.Tensor

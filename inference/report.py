@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from bayes_inverse.envs.datasets import WindowDataset
 
 from .belief import Belief, kmeans

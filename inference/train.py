@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.solver import SolverOptions, WarmStart

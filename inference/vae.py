@@ -28,10 +28,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import torch
+from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart
 from torch import nn
 from torch.nn import functional as F
-
-from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart
 
 from .observation_model import predict_window
 
@@ -54,7 +53,7 @@ class VAEConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @staticmethod
-    def from_dict(d: dict) -> "VAEConfig":
+    def from_dict(d: dict) -> VAEConfig:
         d = dict(d)
         for k in ("encoder_hidden", "decoder_hidden"):
             d[k] = tuple(d[k])

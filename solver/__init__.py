@@ -6,21 +6,63 @@ interior-point solver), ``implicit`` (gradients by the implicit function theorem
 ``multi_hypothesis`` (the contingency game used to plan against a belief).
 """
 from .constraints import ConstraintTerm, Linear, SmoothMax, box, half_plane
-from .costs import CollisionHinge, ControlEffort, CostTerm, GapHinge, RelativeTracking, Tracking, goal_tracking, speed_tracking
+from .costs import (
+    CollisionHinge,
+    ControlEffort,
+    CostTerm,
+    GapHinge,
+    RelativeTracking,
+    Tracking,
+    goal_tracking,
+    speed_tracking,
+)
 from .dynamics import DoubleIntegrator, Dynamics, KinematicBicycle, LinearDynamics, ProductDynamics
 from .game import Body, Player, PlayerSpec, SharedControls, TrajectoryGame
+from .interior_point import constraint_values, player_costs, shift_warm_start, solve, stage_costs
 from .parameters import ParameterBlock, ParameterLayout
 from .result import GameSolution, SolverOptions, Status, WarmStart
-from .interior_point import constraint_values, player_costs, shift_warm_start, solve, stage_costs
 from .terms import Remap, Var, us, xs
 
 __all__ = [
-    "Body", "CollisionHinge", "ConstraintTerm", "ControlEffort", "CostTerm", "DoubleIntegrator", "Dynamics",
-    "GameSolution", "GapHinge", "KinematicBicycle", "Linear", "LinearDynamics", "ParameterBlock", "ParameterLayout", "Player",
-    "PlayerSpec", "ProductDynamics", "RelativeTracking", "Remap", "SharedControls", "SmoothMax", "SolverOptions", "Status",
-    "TrajectoryGame", "Tracking", "Var", "WarmStart", "box", "goal_tracking", "half_plane", "shift_warm_start",
-    "solve", "speed_tracking", "us", "xs", "constraint_values", "player_costs", "stage_costs",
+    "Body",
+    "CollisionHinge",
+    "ConstraintTerm",
+    "ControlEffort",
+    "CostTerm",
+    "DoubleIntegrator",
+    "Dynamics",
+    "GameSolution",
+    "GapHinge",
+    "KinematicBicycle",
+    "Linear",
+    "LinearDynamics",
+    "ParameterBlock",
+    "ParameterLayout",
+    "Player",
+    "PlayerSpec",
+    "ProductDynamics",
+    "RelativeTracking",
+    "Remap",
+    "SharedControls",
+    "SmoothMax",
+    "SolverOptions",
+    "Status",
+    "Tracking",
+    "TrajectoryGame",
+    "Var",
+    "WarmStart",
+    "box",
+    "constraint_values",
+    "goal_tracking",
+    "half_plane",
+    "player_costs",
+    "shift_warm_start",
+    "solve",
+    "speed_tracking",
+    "stage_costs",
+    "us",
+    "xs",
 ]
-from .multi_hypothesis import MultiHypothesisGame, multi_hypothesis_game  # noqa: E402
+from .multi_hypothesis import MultiHypothesisGame, multi_hypothesis_game
 
 __all__ += ["MultiHypothesisGame", "multi_hypothesis_game"]

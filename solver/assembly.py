@@ -122,7 +122,7 @@ class Linearization:
             self.rows[key] = out = out.contiguous()
         return out
 
-    def subset(self, idx: Tensor) -> "Linearization":
+    def subset(self, idx: Tensor) -> Linearization:
         """The same linearization restricted to the batch rows ``idx``."""
         ro = Rollout([x[idx] for x in self.rollout.xs], [u[idx] for u in self.rollout.us])
         return Linearization(
@@ -131,7 +131,7 @@ class Linearization:
             None if self.Q is None else [Q[idx] for Q in self.Q], ro, {k: v[idx] for k, v in self.rows.items()},
         )
 
-    def detached(self) -> "Linearization":
+    def detached(self) -> Linearization:
         """Sensitivities and constraint Jacobians held constant (for the implicit backward)."""
         return Linearization(self.G, self.c, [s.detach() for s in self.S], self.A,
                              {k: j.detach() for k, j in self.jac.items()}, self.q, self.Q, self.rollout)

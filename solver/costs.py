@@ -87,7 +87,7 @@ class ControlEffort(CostTerm):
             raise ValueError("ControlEffort reads control variables only")
 
     @staticmethod
-    def of(body: int, control_dim: int, weight: float = 0.1, scale=None) -> "ControlEffort":
+    def of(body: int, control_dim: int, weight: float = 0.1, scale=None) -> ControlEffort:
         return ControlEffort(weight, vars=us(body, *range(control_dim)), scale=scale)
 
     def inputs(self):

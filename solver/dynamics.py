@@ -20,8 +20,8 @@ bounds into box constraints on x_1..x_T and u_0..u_{T-1}.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import torch
 

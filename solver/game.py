@@ -19,8 +19,8 @@ ones); each body's states are a rollout of its own controls from ``x0``.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import torch
 
@@ -72,7 +72,7 @@ class TrajectoryGame:
     parameters: ParameterLayout
     shared_constraints: tuple[ConstraintTerm, ...] = ()
     shared_controls: tuple[SharedControls, ...] = ()
-    structure: "GameStructure" = field(init=False, repr=False, compare=False)
+    structure: GameStructure = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         object.__setattr__(self, "bodies", tuple(self.bodies))
@@ -85,7 +85,7 @@ class TrajectoryGame:
         players: Sequence[PlayerSpec],
         parameters: ParameterLayout,
         shared_constraints: Sequence[ConstraintTerm] = (),
-    ) -> "TrajectoryGame":
+    ) -> TrajectoryGame:
         bodies = tuple(Body(p.name, p.dynamics, tuple(p.constraints)) for p in players)
         pl = tuple(Player(p.name, (i,), tuple(p.costs)) for i, p in enumerate(players))
         return TrajectoryGame(horizon, bodies, pl, parameters, tuple(shared_constraints))

@@ -7,8 +7,8 @@ magic index.
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 import torch
 
@@ -39,7 +39,7 @@ class ParameterLayout:
                 raise ValueError(f"parameter block {b.key} must have size >= 1, got {b.size}")
 
     @staticmethod
-    def of(*blocks: tuple) -> "ParameterLayout":
+    def of(*blocks: tuple) -> ParameterLayout:
         """``ParameterLayout.of(("goal", 2, "robot"), ("goal", 2, "human"))``."""
         return ParameterLayout(tuple(ParameterBlock(*b) for b in blocks))
 
@@ -84,7 +84,7 @@ class ParameterLayout:
     def unpack(self, theta: torch.Tensor) -> dict[str, torch.Tensor]:
         return {k: theta[..., self.slice(k)] for k in self.keys}
 
-    def concat(self, other: "ParameterLayout", prefix: str = "") -> "ParameterLayout":
+    def concat(self, other: ParameterLayout, prefix: str = "") -> ParameterLayout:
         blocks = tuple(ParameterBlock(prefix + b.name, b.size, b.player) for b in other.blocks)
         return ParameterLayout(self.blocks + blocks)
 

@@ -73,7 +73,7 @@ class SolverOptions:
         if self.tol <= 0 or self.max_iter < 1:
             raise ValueError(f"tol must be positive and max_iter >= 1, got {self.tol}, {self.max_iter}")
 
-    def replace(self, **changes) -> "SolverOptions":
+    def replace(self, **changes) -> SolverOptions:
         """A copy with ``changes``; unknown option names raise ``ValueError``."""
         names = {f.name for f in dataclasses.fields(self)}
         unknown = set(changes) - names

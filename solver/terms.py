@@ -15,8 +15,8 @@ multi-hypothesis game, which makes copies of the players of a base game).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Callable, Mapping
 
 import torch
 
@@ -74,7 +74,7 @@ class StageTerm:
     def bodies(self) -> tuple[int, ...]:
         return tuple(sorted({v.body for v in self.inputs()}))
 
-    def remap(self, r: Remap) -> "StageTerm":
+    def remap(self, r: Remap) -> StageTerm:
         """A copy reading the re-targeted bodies and parameter entries."""
         changes = {}
         for f in dataclasses.fields(self):  # type: ignore[arg-type]

@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 import torch
-
 from bayes_inverse.envs.scenarios import IntersectionScenario
 
 SCENARIO = IntersectionScenario()

@@ -20,4 +20,4 @@ def make_scenario(name: str, **kwargs) -> Scenario:
     return cls(**kwargs)
 
 
-__all__ = ["HighwayConfig", "HighwayScenario", "Intersection4Config", "Intersection4Scenario", "IntersectionConfig", "IntersectionScenario", "ObservedComponent", "SCENARIOS", "Scenario", "make_scenario"]
+__all__ = ["SCENARIOS", "HighwayConfig", "HighwayScenario", "Intersection4Config", "Intersection4Scenario", "IntersectionConfig", "IntersectionScenario", "ObservedComponent", "Scenario", "make_scenario"]

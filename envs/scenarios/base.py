@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 import torch
-
 from bayes_inverse.solver import TrajectoryGame
 
 
@@ -179,7 +178,7 @@ def _brake(dynamics, x: torch.Tensor) -> torch.Tensor:
         u[:, j] = torch.clamp(-v / dt, min=lo[j], max=hi[j])
     elif "vx" in names:  # planar double integrator
         dt = getattr(dynamics, "dt", 0.1)
-        for axis, (vn, an) in enumerate((("vx", "ax"), ("vy", "ay"))):
+        for vn, an in (("vx", "ax"), ("vy", "ay")):
             j = ctrl.index(an)
             u[:, j] = torch.clamp(-x[:, names.index(vn)] / dt, min=lo[j], max=hi[j])
     return u

@@ -26,7 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from bayes_inverse.solver import ParameterLayout, PlayerSpec, TrajectoryGame
 
 from .base import ObservedComponent, Scenario

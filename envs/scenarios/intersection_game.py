@@ -27,7 +27,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
 from bayes_inverse.solver import (
     CollisionHinge,
     ControlEffort,

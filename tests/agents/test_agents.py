@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-
 from bayes_inverse.agents import CallableAgent, available, make, register_policy, unregister
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 

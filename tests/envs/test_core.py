@@ -3,7 +3,6 @@ import math
 import numpy as np
 import pytest
 import torch
-
 from bayes_inverse.envs import BatchedSimulation, make_scenario
 from bayes_inverse.solver import SolverOptions
 

@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
-
 from bayes_inverse.envs import make_scenario
-from bayes_inverse.envs.datasets import WindowDataset, generate_dataset, generate_episodes, slice_windows, main
+from bayes_inverse.envs.datasets import WindowDataset, generate_dataset, generate_episodes, main, slice_windows
 
 
 @pytest.fixture(scope="module")

@@ -3,11 +3,11 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from bayes_inverse.envs.registration import ENVIRONMENTS
+from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 from gymnasium.utils.env_checker import check_env
 
 import bayes_inverse  # noqa: F401  (registers the environments)
-from bayes_inverse.envs.registration import ENVIRONMENTS
-from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 
 
 @pytest.mark.parametrize("env_id", sorted(ENVIRONMENTS))

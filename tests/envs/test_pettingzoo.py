@@ -2,9 +2,8 @@ import warnings
 
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test
-
 from bayes_inverse.envs import highway_v0, intersection4_v0, intersection_v0
+from pettingzoo.test import parallel_api_test
 
 
 @pytest.mark.parametrize("module", [intersection_v0, highway_v0])

@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-
 from bayes_inverse.envs import BatchedSimulation, make_scenario
 from bayes_inverse.envs.rendering import EpisodeRenderer, render_episode, save_animation
 

@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 import torch
-
 from bayes_inverse.envs.scenarios import SCENARIOS, make_scenario
 from bayes_inverse.solver import solve
 

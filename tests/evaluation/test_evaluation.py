@@ -1,11 +1,10 @@
 
 import numpy as np
 import pytest
-
-from bayes_inverse.evaluation import study as evaluate
 from bayes_inverse.agents import register_policy, unregister
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.evaluation import analysis
+from bayes_inverse.evaluation import study as evaluate
 from bayes_inverse.evaluation.harness import TrialSpec, load_records, run_trials
 
 

@@ -1,6 +1,5 @@
 import pytest
 import torch
-
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
 from bayes_inverse.inference.train import feature_statistics

@@ -1,7 +1,6 @@
 import math
 
 import torch
-
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.inference.mle import MLEConfig, MLEstimator
 from bayes_inverse.inference.observation_model import predict_window

@@ -1,6 +1,5 @@
 import numpy as np
 import torch
-
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
 from bayes_inverse.inference.checkpoints import SHIPPED

@@ -2,7 +2,6 @@ import dataclasses
 
 import pytest
 import torch
-
 from bayes_inverse.envs.datasets import generate_dataset
 from bayes_inverse.envs.scenarios.highway import HighwayConfig, HighwayScenario
 from bayes_inverse.inference import load_model

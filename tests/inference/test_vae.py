@@ -1,11 +1,9 @@
 import numpy as np
 import pytest
 import torch
-
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.inference import load_model, save_model
 from bayes_inverse.inference.belief import Belief, kmeans
-
 
 
 def test_elbo_gradients_reach_encoder_and_decoder_through_the_solver(highway_vae, highway_data, batch):

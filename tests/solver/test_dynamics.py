@@ -2,10 +2,8 @@ import math
 
 import pytest
 import torch
-from torch.autograd.functional import hessian, jacobian
-
 from bayes_inverse.solver import DoubleIntegrator, KinematicBicycle, LinearDynamics, ProductDynamics
-
+from torch.autograd.functional import hessian, jacobian
 
 
 def test_bicycle_step_is_the_reference_reverse_euler_update():

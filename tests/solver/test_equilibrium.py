@@ -2,7 +2,6 @@
 import numpy as np
 import scipy.optimize
 import torch
-
 from bayes_inverse.solver import (
     ControlEffort,
     DoubleIntegrator,
@@ -12,6 +11,7 @@ from bayes_inverse.solver import (
     SolverOptions,
     Status,
     TrajectoryGame,
+    assembly,
     constraint_values,
     goal_tracking,
     player_costs,
@@ -19,7 +19,6 @@ from bayes_inverse.solver import (
     solve,
     xs,
 )
-from bayes_inverse.solver import assembly
 
 TIGHT = SolverOptions(tol=1e-9)
 

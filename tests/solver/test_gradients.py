@@ -1,6 +1,5 @@
 """Implicit gradients of the equilibrium against finite differences."""
 import torch
-
 from bayes_inverse.solver import SolverOptions, solve
 
 TIGHT = SolverOptions(tol=1e-11, max_iter=80)

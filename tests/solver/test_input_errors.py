@@ -2,7 +2,6 @@ import math
 
 import pytest
 import torch
-
 from bayes_inverse.solver import (
     KinematicBicycle,
     ParameterLayout,

@@ -2,7 +2,6 @@
 import math
 
 import torch
-
 from bayes_inverse.solver import solve
 
 

@@ -2,7 +2,6 @@ import math
 
 import pytest
 import torch
-
 from bayes_inverse.solver import SolverOptions, multi_hypothesis_game, solve
 
 TIGHT = SolverOptions(tol=1e-12, max_iter=80)  # near bounds the iterate is off by ~ tol / (slack * curvature)

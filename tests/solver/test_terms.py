@@ -1,10 +1,18 @@
 """Closed-form derivatives of every cost and constraint term against autograd."""
 import pytest
 import torch
-from torch.autograd.functional import hessian, jacobian
-
-from bayes_inverse.solver import CollisionHinge, ControlEffort, GapHinge, RelativeTracking, SmoothMax, Tracking, box, half_plane
+from bayes_inverse.solver import (
+    CollisionHinge,
+    ControlEffort,
+    GapHinge,
+    RelativeTracking,
+    SmoothMax,
+    Tracking,
+    box,
+    half_plane,
+)
 from bayes_inverse.solver.terms import Var, us, xs
+from torch.autograd.functional import hessian, jacobian
 
 
 def _check_cost(term, y, theta):
