@@ -2,8 +2,9 @@
 
 ``make("B-PinE", scenario)`` builds a registered agent; ``available()`` lists them;
 ``register(name, factory)`` and ``register_policy(name, policy)`` add your own. The paper's
-planners are registered on import: GT, B-PinE, B-MAP, R-MLE, BP-MLE, St-BP, and B-Cont
-(a contingency planner, beyond the paper).
+planners are registered on import: GT, B-PinE, B-MAP, R-MLE, BP-MLE, St-BP; beyond the paper,
+B-Cont (a contingency planner) and R-MLE-ref / BP-MLE-ref (the MLE baselines with the
+reference's shorter observation model, for ablations).
 """
 from .base import Agent, CallableAgent
 from .planners import (

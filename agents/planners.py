@@ -13,6 +13,9 @@ robot's first control. They differ in what they plan against:
   started from the previous estimate; the first guess uniform in the box or drawn from the
   VAE's learned prior.
 - ``St-BP``: one sample of the learned prior at the first planning step, kept.
+- ``R-MLE-ref`` / ``BP-MLE-ref`` (ablation): the MLE baselines with the reference's observation
+  model, the window predicted by the bare horizon-T game; the default MLE agents predict it
+  with the VAE's longer game (``inference/observation_model.py``), as the VAE does.
 - ``B-Cont`` (beyond the paper): like B-PinE with a branching time of 5 stages, i.e. a
   contingency plan that commits only to its first 5 controls.
 
@@ -228,3 +231,7 @@ register("R-MLE", RandomMLE)
 register("BP-MLE", PriorMLE)
 register("St-BP", StaticPrior)
 register("B-Cont", BayesContingency)
+# the reference's observation model for the MLE baselines: the window predicted by the bare
+# game (no prediction horizon beyond it), for ablations against the VAE's longer one
+register("R-MLE-ref", lambda scenario, **kw: RandomMLE(scenario, prediction_horizon=0, **kw))
+register("BP-MLE-ref", lambda scenario, **kw: PriorMLE(scenario, prediction_horizon=0, **kw))

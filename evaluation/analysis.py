@@ -9,9 +9,14 @@ initial state and human goal with the other agents' trials):
 
 "Passes first": in the GT trial, the human reaches the robot's lane (``px >= r``, having turned
 left across it) before the robot reaches the human's lane after the turn
-(``py >= -r``, the top edge of the eastbound lane). Collision threshold: the minimum over all GT
+(``py >= -r``, the top edge of the eastbound lane). Collision threshold: the minimum over the GT
 trials of the minimum robot-human distance (the paper's definition); a trial collides if its
-minimum distance is below it. Costs are reported relative to the GT trial of the same index.
+minimum distance is below it. We take the minimum over the GT trials in which no game solve
+failed (no robot or human fallback step): a GT trial whose joint solve failed brakes both
+players, and one such trial (1 in 1500 here) otherwise sets the threshold far below every
+trial that played the equilibrium (0.095 against 0.116) and hides every collision. The
+threshold over all GT trials is reported beside it. Costs are reported relative to the GT
+trial of the same index.
 """
 from __future__ import annotations
 
@@ -45,6 +50,20 @@ def intersection_settings(scenario, gt_states: np.ndarray, modes: np.ndarray) ->
     return np.where(~left, "S3", np.where(human_first, "S1", "S2"))
 
 
+def collision_threshold(gt_records: list[dict]) -> dict:
+    """The collision threshold from the GT records: ``{"threshold", "all_trials", "excluded"}``.
+
+    ``threshold`` is the minimum distance over GT trials without solver fallback steps (over all
+    trials if every one has some), ``all_trials`` the minimum over every GT trial (the paper's
+    literal definition), ``excluded`` the number of GT trials left out."""
+    if not gt_records:
+        raise ValueError("the collision threshold needs GT records, got none")
+    d = np.array([r["min_distance"] for r in gt_records])
+    clean = np.array([r.get("robot_fallback_steps", 0) == 0 and r.get("human_fallback_steps", 0) == 0 for r in gt_records])
+    thr = d[clean].min() if clean.any() else d.min()
+    return {"threshold": float(thr), "all_trials": float(d.min()), "excluded": int((~clean).sum())}
+
+
 def summarize(records: dict[str, list[dict]], settings: np.ndarray | None, threshold: float | None) -> dict:
     """Per agent and setting: trials, collision rate, cost minus GT cost, minimum distance."""
     gt = {r["trial"]: r for r in records.get("GT", [])}
@@ -71,9 +90,15 @@ def summarize(records: dict[str, list[dict]], settings: np.ndarray | None, thres
     return out
 
 
-def table_markdown(summary: dict, threshold: float | None, scenario: str) -> str:
+def table_markdown(summary: dict, threshold: float | None, scenario: str, detail: dict | None = None) -> str:
     groups = sorted({g for a in summary.values() for g in a}, key=lambda g: (g != "all", g))
-    lines = [f"Monte Carlo study, {scenario}" + (f"; collision threshold {threshold:.4f} (min distance over GT trials)" if threshold else ""), ""]
+    head = f"Monte Carlo study, {scenario}"
+    if threshold:
+        head += f"; collision threshold {threshold:.4f} (min distance over GT trials without solver failures"
+        if detail:
+            head += f"; {detail['excluded']} GT trials with fallback steps excluded, min over all GT trials {detail['all_trials']:.4f}"
+        head += ")"
+    lines = [head, ""]
     head = "| agent | setting | trials | collision rate % | paper % | cost - GT (mean) | cost - GT (median) | min distance (median) | robot fallback steps |"
     lines += [head, "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for agent, rows in summary.items():
@@ -102,6 +127,6 @@ def table_csv(summary: dict) -> str:
     return buf.getvalue()
 
 
-def write_tables(out: Path, summary: dict, threshold: float | None, scenario: str) -> None:
-    (out / "summary.md").write_text(table_markdown(summary, threshold, scenario))
+def write_tables(out: Path, summary: dict, threshold: float | None, scenario: str, detail: dict | None = None) -> None:
+    (out / "summary.md").write_text(table_markdown(summary, threshold, scenario, detail))
     (out / "summary.csv").write_text(table_csv(summary))

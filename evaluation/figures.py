@@ -144,10 +144,12 @@ def highway_study(model, data, path: Path, seed: int = 0) -> Path:
     late = val.start >= sc.window
     blocked = val.theta[:, 0] < val.theta[:, 1] - 1.0
     free = val.theta[:, 0] > val.theta[:, 1] + 1.0
-    for col, (mask, title) in enumerate(((free & late, "informative: the human drives freely"),
-                                         (blocked & late & (val.modes == 1), "uninformative: blocked by the robot"))):
+    for col, (mask, title) in enumerate(((free & late, "human drives freely (v_ref > v_des)"),
+                                         (blocked & late & (val.modes == 1), "human blocked by the robot (v_ref < v_des)"))):
         ax = fig.add_subplot(1, 3, col + 2)
-        idx = np.nonzero(mask)[0][:3]
+        cand = np.nonzero(mask)[0]
+        _, first = np.unique(val.episode[cand], return_index=True)  # one window per episode
+        idx = cand[np.sort(first)][:3]
         for k, j in enumerate(idx):
             s = b.posterior_samples(torch.as_tensor(val.windows[j : j + 1]), generator=g)[0, :, 0].numpy()
             color = f"C{k}"

@@ -57,13 +57,16 @@ def run_study(cfg: EvalConfig, out: Path, progress: bool = True) -> dict:
         records[agent] = run_trials(spec, out, backend=cfg.backend, progress=progress)
         timing[agent] = time.perf_counter() - t
     gt_arrays = load_arrays(out / "GT")
-    settings, threshold = None, None
+    settings, threshold, thr = None, None, None
     if cfg.scenario == "intersection":
         settings = analysis.intersection_settings(scenario, gt_arrays["states"], gt_arrays["modes"])
-        threshold = min(r["min_distance"] for r in records["GT"])
+        thr = analysis.collision_threshold(records["GT"])
+        threshold = thr["threshold"]
     summary = analysis.summarize(records, settings, threshold)
-    analysis.write_tables(out, summary, threshold, cfg.scenario)
+    analysis.write_tables(out, summary, threshold, cfg.scenario, thr)
     result = {"summary": summary, "collision_threshold": threshold, "seconds_this_session": timing}
+    if thr is not None:
+        result["collision_threshold_detail"] = thr
     if settings is not None:
         result["settings_counts"] = {s: int((settings == s).sum()) for s in sorted(set(settings.tolist()))}
     if cfg.figures:

@@ -3,7 +3,7 @@ import pytest
 from bayes_inverse.agents import CallableAgent, available, make, register_policy, unregister
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 
-AGENTS = ["GT", "B-PinE", "B-MAP", "R-MLE", "BP-MLE", "St-BP", "B-Cont"]
+AGENTS = ["GT", "B-PinE", "B-MAP", "R-MLE", "BP-MLE", "St-BP", "B-Cont", "R-MLE-ref", "BP-MLE-ref"]
 
 
 @pytest.mark.parametrize("scenario", ["intersection", "highway", "intersection4"])

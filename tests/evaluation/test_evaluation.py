@@ -28,13 +28,24 @@ def test_settings_and_threshold_on_hand_made_trajectories():
     assert labels.tolist() == ["S1", "S2", "S3"]
     recs = {"GT": [{"trial": t, "min_distance": d, "robot_cost": 1.0, "robot_fallback_steps": 0} for t, d in enumerate([0.3, 0.2, 0.5])],
             "X": [{"trial": t, "min_distance": d, "robot_cost": c, "robot_fallback_steps": 0} for t, d, c in ((0, 0.1, 3.0), (1, 0.25, 1.5), (2, 0.19, 1.0))]}
-    threshold = min(r["min_distance"] for r in recs["GT"])
+    threshold = analysis.collision_threshold(recs["GT"])["threshold"]
     summary = analysis.summarize(recs, labels, threshold)
     assert threshold == 0.2
     assert summary["X"]["S1"]["collision_rate_percent"] == 100.0 and summary["X"]["S2"]["collision_rate_percent"] == 0.0
     assert summary["X"]["S3"]["collision_rate_percent"] == 100.0
     assert summary["X"]["all"]["cost_minus_gt_mean"] == pytest.approx((2.0 + 0.5 + 0.0) / 3)
     assert "| X | S1 | 1 | 100.00 |" in analysis.table_markdown(summary, threshold, "intersection")
+
+
+def test_collision_threshold_leaves_out_gt_trials_whose_solve_failed():
+    recs = [{"min_distance": d, "robot_fallback_steps": f, "human_fallback_steps": h}
+            for d, f, h in ((0.30, 0, 0), (0.05, 2, 2), (0.20, 0, 0), (0.10, 0, 1))]
+    thr = analysis.collision_threshold(recs)
+    assert thr == {"threshold": 0.20, "all_trials": 0.05, "excluded": 2}
+    every_one_failed = [dict(r, robot_fallback_steps=1) for r in recs]
+    assert analysis.collision_threshold(every_one_failed)["threshold"] == 0.05
+    with pytest.raises(ValueError, match="GT records"):
+        analysis.collision_threshold([])
 
 
 def test_resume_gives_the_records_of_an_uninterrupted_run(tmp_path):
@@ -66,3 +77,16 @@ def test_tiny_study_writes_tables_and_figures_and_evaluates_a_custom_agent(tmp_p
         assert (out / "figures" / f).exists(), f
     with pytest.raises(ValueError, match="another configuration"):
         evaluate.run_study(evaluate.EvalConfig("intersection", ("GT",), trials=4), out, progress=False)
+
+
+def test_ray_backend_gives_the_records_of_a_local_run(tmp_path):
+    ray = pytest.importorskip("ray")  # the optional 'ray' extra
+    spec = TrialSpec("highway", "GT", trials=4, seed=5, chunk_size=2)
+    local = run_trials(spec, tmp_path / "local", progress=False)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = run_trials(spec, tmp_path / "ray", backend="ray", progress=False)
+    finally:
+        ray.shutdown()
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "seconds_per_trial"} for r in rs]  # noqa: E731
+    assert strip(sorted(remote, key=lambda r: r["trial"])) == strip(local)
