@@ -28,6 +28,7 @@ from bayes_inverse.envs.datasets import WindowDataset, generate_dataset
 from bayes_inverse.inference import load_pretrained
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.mle import MLEstimator
+from bayes_inverse.inference.observation_model import prediction_game
 from bayes_inverse.inference.train import WarmStartCache, blind_parameters, dataset_tensors, feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE
 
@@ -72,7 +73,7 @@ def main() -> None:
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     T = dataset_tensors(train)
     T["theta"] = blind_parameters(sc, T["theta"])
-    st = sc.game.structure
+    st = prediction_game(sc, model.config.prediction_horizon).structure  # the decoder's game
     nb = 3 if args.quick else args.train_batches
     batches = [torch.arange(i * 128, (i + 1) * 128) for i in range(nb)]
     cache = WarmStartCache(nb * 128, st.M, st.NC, st.T, st.nc_stage)
@@ -108,7 +109,7 @@ def main() -> None:
     print(f"1000 posterior samples: {1e3 * t1:.2f} ms for one window, {1e3 * t64 / 64:.2f} ms per window at 64", flush=True)
 
     # MLE step
-    mle = MLEstimator(sc)
+    mle = MLEstimator(sc, prediction_horizon=model.config.prediction_horizon)  # as the MLE agents
     out["mle_step_ms"] = {}
     for B in (1, 64):
         idx = np.arange(B)
