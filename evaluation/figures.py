@@ -177,9 +177,11 @@ def belief_evolution(model, states: np.ndarray, theta: np.ndarray, path: Path, t
     rates = []
     for col, t in enumerate(times):
         window = torch.as_tensor(sc.observe(states[t - W + 1 : t + 1]))[None]
-        t0 = time.perf_counter()
         s = b.posterior_samples(window, generator=g)[0].numpy()
-        rates.append(1.0 / (time.perf_counter() - t0))
+        for _ in range(5):  # timed repeats after the first (warm-up) call
+            t0 = time.perf_counter()
+            b.posterior_samples(window, generator=g)
+            rates.append(1.0 / (time.perf_counter() - t0))
         ax = fig.add_subplot(1, len(times), col + 1)
         _roads(ax, sc)
         ax.set_xlim(-0.9, 0.9)
