@@ -67,7 +67,15 @@ def qualitative(scenario, runs: dict, trial: int, path: Path, times=(10, 25, 40)
                 if 0 <= k < arr["estimates"].shape[1]:
                     ax.plot(*arr["estimates"][i, k], "P", color="#1f77b4", ms=10, zorder=5)
             ax.set_title(f"{agent}, t = {t}", fontsize=9)
-    fig.tight_layout()
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color="#d62728", marker="s", label="robot"),
+               Line2D([], [], color="#2ca02c", marker="s", label="human"),
+               Line2D([], [], color="#2ca02c", marker="*", ls="", ms=10, alpha=0.5, label="true human goal"),
+               Line2D([], [], color="#1f77b4", marker="o", ls="", alpha=0.7, label="belief cluster (size: weight)"),
+               Line2D([], [], color="#1f77b4", marker="P", ls="", label="MLE estimate")]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(path, dpi=110)
     return path
 
