@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .vae import StructuredVAE
@@ -60,7 +61,9 @@ class Belief:
         eps = torch.randn(mu.shape[0], n, mu.shape[1], generator=generator)
         z = mu[:, None] + std[:, None] * eps
         if valid is not None:
-            short = torch.as_tensor(valid).reshape(-1) < self.scenario.window
+            short = torch.as_tensor(np.asarray(valid, dtype=np.float64)).reshape(-1) < self.scenario.window
+            if short.shape[0] != mu.shape[0]:
+                raise ValueError(f"valid must hold one count per window ({mu.shape[0]}), got {short.shape[0]}")
             z = torch.where(short[:, None, None], eps, z)  # prior: z = eps ~ N(0, I)
         return self.model.decode(z)
 

@@ -54,6 +54,12 @@ def test_posterior_sampling_is_deterministic_under_a_seed(highway_vae, highway_d
     short = b.posterior_samples(w, generator=torch.Generator().manual_seed(3), valid=torch.tensor([15, 3, 15, 0]))
     prior = b.prior_samples(100, generator=torch.Generator().manual_seed(5), batch=4)
     assert abs(short[1].mean() - prior.mean()) < 3 * prior.std() and (short[0] == a[0]).all()
+    # counts as the Gymnasium env's observation gives them (0-d float arrays) work the same
+    as_arrays = b.posterior_samples(w, generator=torch.Generator().manual_seed(3),
+                                    valid=[np.array(15.0), np.array(3.0), np.array(15.0), np.array(0.0)])
+    torch.testing.assert_close(as_arrays, short, atol=0, rtol=0)
+    with pytest.raises(ValueError, match="one count per window"):
+        b.posterior_samples(w, valid=[15, 15])
 
 
 def test_kmeans_finds_two_separated_clusters():
