@@ -68,7 +68,6 @@ class GamePlanner(Agent):
     def reset(self, obs: np.ndarray, info: dict) -> None:
         self.generator = torch.Generator().manual_seed(self.seed)
         self._warm = None
-        self.t = 0
 
     def plan(self, x: Tensor, theta: Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Robot controls ``(B, m)`` of the game with ``theta`` from ``x``, and the fallback mask."""
@@ -87,7 +86,6 @@ class GamePlanner(Agent):
         theta = self.truth(info) if warmup else self.estimate(p, info)
         u, fb = self.plan(p["state"], theta)
         self.last_step = {"fallback": fb, "gt_warmup": np.full(len(fb), warmup)}
-        self.t += 1
         return u
 
     def estimate(self, p: dict, info: dict) -> Tensor:  # pragma: no cover - abstract
@@ -150,7 +148,6 @@ class BayesPinE(_Bayesian):
         u, fb = self._apply(p["state"], self.mh.ego_controls(sol.controls)[:, 0], sol.converged)
         self.last_step = {"fallback": fb, "gt_warmup": np.zeros(len(fb), dtype=bool),
                           "belief_centers": centers.numpy(), "belief_weights": weights.numpy()}
-        self.t += 1
         return u
 
 
@@ -176,6 +173,12 @@ class _MLE(GamePlanner):
     def reset(self, obs, info):
         super().reset(obs, info)
         self._est, self._mle_warm = None, None
+
+    def act(self, obs, info):
+        u = super().act(obs, info)
+        if not self.last_step["gt_warmup"].all():  # this step planned with the MLE estimate
+            self.last_step["estimates"] = self._est.numpy().copy()
+        return u
 
     def initial_guess(self, B: int) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError

@@ -29,18 +29,9 @@ from bayes_inverse.inference import load_pretrained
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.mle import MLEstimator
 from bayes_inverse.inference.observation_model import prediction_game
-from bayes_inverse.inference.train import WarmStartCache, blind_parameters, dataset_tensors, feature_statistics
+from bayes_inverse.inference.train import WarmStartCache, dataset_tensors, feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from timing import median_time
 
 
 def main() -> None:
@@ -72,11 +63,11 @@ def main() -> None:
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     T = dataset_tensors(train)
-    T["theta"] = blind_parameters(sc, T["theta"])
+    T["theta"] = sc.known_parameters(T["theta"])
     st = prediction_game(sc, model.config.prediction_horizon).structure  # the decoder's game
     nb = 3 if args.quick else args.train_batches
     batches = [torch.arange(i * 128, (i + 1) * 128) for i in range(nb)]
-    cache = WarmStartCache(nb * 128, st.M, st.NC, st.T, st.nc_stage)
+    cache = WarmStartCache(nb * 128, st)
     per = {}
     for phase in ("cold", "warm"):
         ts, its = [], []
@@ -115,7 +106,7 @@ def main() -> None:
         idx = np.arange(B)
         w = torch.as_tensor(train.windows[idx])
         before = torch.as_tensor(train.before[idx])
-        known = blind_parameters(sc, torch.as_tensor(train.theta[idx]))
+        known = sc.known_parameters(torch.as_tensor(train.theta[idx]))
         est0 = mle.uniform_guess(B, g)
         _, _, sol = mle.update(est0, w, before, known, steps=1)
         t = median_time(lambda: mle.update(est0, w, before, known, steps=1, warm_start=sol), 5 if B > 1 else 10)

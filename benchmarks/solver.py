@@ -18,13 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
-import time
 
 import numpy as np
 import torch
 from bayes_inverse.envs.scenarios import IntersectionScenario
 from bayes_inverse.solver import SolverOptions, shift_warm_start, solve
+from timing import median_time
 
 SCENARIO = IntersectionScenario()
 
@@ -55,16 +54,6 @@ def instance_pool(game, n: int, rng: np.random.Generator):
     return x[perm], th[perm], warm_iters
 
 
-def time_it(fn, repeats: int) -> float:
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="batch sizes 1, 16 and 64, one repeat")
@@ -86,14 +75,14 @@ def main() -> None:
         repeats = 7 if B <= 16 else 3
         if args.quick:
             repeats = 1
-        fwd = time_it(lambda: solve(game, x, th, options=opts), repeats)
+        fwd = median_time(lambda: solve(game, x, th, options=opts), repeats)
 
         def fwd_bwd():
             tg, xg = th.clone().requires_grad_(), x.clone().requires_grad_()
             sol = solve(game, xg, tg, options=opts)
             (sol.states**2).sum().backward()
 
-        both = time_it(fwd_bwd, repeats)
+        both = median_time(fwd_bwd, repeats)
         sol = solve(game, x, th, options=opts)
         out["per_batch"][str(B)] = {
             "forward_solves_per_s": B / fwd,

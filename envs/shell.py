@@ -30,7 +30,7 @@ def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None
     info = {
         "t": sim.t,
         "true_parameters": sim.theta[i].cpu().numpy().copy(),
-        "known_parameters": _mask_hidden(sc, sim.theta[i].cpu().numpy()),
+        "known_parameters": sc.known_parameters(sim.theta[i].cpu().numpy()),
         "hidden_parameters": sc.hidden(sim.theta[i]).cpu().numpy().copy(),
         "mode": int(sim.modes[i]),
         "mode_name": sc.mode_names[int(sim.modes[i])],
@@ -43,14 +43,6 @@ def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None
         info["human_solver_converged"] = bool(converged[i])
         info["human_solver_iterations"] = int(iterations[i])
     return info
-
-
-def _mask_hidden(scenario, theta: np.ndarray) -> np.ndarray:
-    """What the robot knows of the parameters: ``theta`` with the hidden entries set to 0
-    (``scenario.hidden_indices`` says which; 0 rather than NaN keeps infos comparable)."""
-    out = theta.copy()
-    out[list(scenario.hidden_indices)] = 0.0
-    return out
 
 
 def reset_options(options: dict | None, single: bool, strict: bool = True) -> dict:

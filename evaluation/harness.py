@@ -68,11 +68,9 @@ def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], 
         cost -= rew
         step = getattr(agent, "last_step", {}) or {}
         robot_fallbacks += np.asarray(step.get("fallback", np.zeros(n, dtype=bool)), dtype=int)
-        for key in ("belief_centers", "belief_weights"):
+        for key in ("belief_centers", "belief_weights", "estimates"):
             if key in step:
                 extras.setdefault(key, []).append(step[key])
-        if getattr(agent, "_est", None) is not None:
-            extras.setdefault("estimates", []).append(agent._est.numpy().copy())
     seconds = time.perf_counter() - t0
     states = sim.states.cpu().numpy()
     theta = sim.theta.cpu().numpy()

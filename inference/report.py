@@ -34,7 +34,6 @@ from .belief import Belief, kmeans
 from .checkpoints import load_model
 from .mle import MLEstimator
 from .observation_model import predict_window
-from .train import blind_parameters
 
 
 def kde_nll(samples: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
@@ -84,7 +83,7 @@ def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rn
         cand = torch.as_tensor(sc.hidden(theta))
         w = torch.as_tensor(data.windows[i]).expand(n, -1, -1)
         before = torch.as_tensor(data.before[i]).expand(n, -1)
-        known = blind_parameters(sc, torch.as_tensor(data.theta[i : i + 1])).expand(n, -1)
+        known = sc.known_parameters(torch.as_tensor(data.theta[i : i + 1])).expand(n, -1)
         logw = torch.empty(n, dtype=torch.float64)
         for lo in range(0, n, batch):
             sl = slice(lo, lo + batch)
@@ -120,7 +119,7 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     map_err = (cl.heaviest() - truth).norm(dim=-1)
     nll = kde_nll(post, truth)
     before = torch.as_tensor(sub.before)
-    known = blind_parameters(sc, torch.as_tensor(sub.theta))
+    known = sc.known_parameters(torch.as_tensor(sub.theta))
     mle = MLEstimator(sc)
     estimates = {}
     for name, init in (("R-MLE", mle.uniform_guess(len(idx), g)), ("BP-MLE", belief.prior_samples(1, g, batch=len(idx))[:, 0].double())):

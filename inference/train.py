@@ -78,7 +78,9 @@ def feature_statistics(windows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]
 class WarmStartCache:
     """Last solution of every training window, to warm-start its next solve."""
 
-    def __init__(self, n: int, M: int, NC: int, T: int, nc: int):
+    def __init__(self, n: int, structure):
+        """``n`` windows of games with ``structure`` (a ``TrajectoryGame.structure``)."""
+        M, T, nc = structure.M, structure.T, structure.nc_stage
         self.U = torch.zeros(n, M, dtype=torch.float64)
         self.s = torch.zeros(n, T, nc, dtype=torch.float64)
         self.lam = torch.zeros(n, T, nc, dtype=torch.float64)
@@ -120,11 +122,6 @@ def dataset_tensors(d: WindowDataset) -> dict:
             "theta": torch.as_tensor(d.theta, dtype=torch.float64)}
 
 
-def blind_parameters(scenario, theta: torch.Tensor) -> torch.Tensor:
-    """The robot's knowledge of the parameters: hidden entries zeroed (the loss never sees them)."""
-    return scenario.with_hidden(theta, torch.zeros(theta.shape[0], scenario.hidden_dim, dtype=theta.dtype))
-
-
 def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = None, progress: bool = True,
           vae_config: VAEConfig | None = None) -> dict:
     """Train a VAE; returns the history. See the module docstring for the run folder."""
@@ -149,16 +146,16 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
     model = StructuredVAE(scenario, vcfg, mean, std)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     tr = dataset_tensors(train_set)
-    tr["theta"] = blind_parameters(scenario, tr["theta"])
+    tr["theta"] = scenario.known_parameters(tr["theta"])  # the loss never sees the hidden entries
     va = dataset_tensors(val_set if len(val_set) else train_set)
-    va["theta"] = blind_parameters(scenario, va["theta"])
+    va["theta"] = scenario.known_parameters(va["theta"])
     vidx = torch.randperm(len(va["windows"]), generator=torch.Generator().manual_seed(cfg.seed + 1))[: cfg.val_windows]
     va = {k: v[vidx] for k, v in va.items()}
     val_eps = torch.randn(len(vidx), vcfg.latent_dim, generator=torch.Generator().manual_seed(cfg.seed + 2))
     from .observation_model import prediction_game
 
     st = prediction_game(scenario, vcfg.prediction_horizon).structure
-    cache = WarmStartCache(len(tr["windows"]), st.M, st.NC, st.T, st.nc_stage) if cfg.warm_start else None
+    cache = WarmStartCache(len(tr["windows"]), st) if cfg.warm_start else None
     opts = SolverOptions(tol=cfg.solver_tol)
     history: list[dict] = []
     start_epoch = 0

@@ -157,6 +157,13 @@ class Scenario:
         """The hidden entries ``(..., h)`` of full parameter vectors ``(..., p)``."""
         return theta[..., list(self.hidden_indices)]
 
+    def known_parameters(self, theta):
+        """What the robot knows of full parameter vectors ``(..., p)`` (numpy or torch): a copy
+        with the hidden entries set to 0 (0 rather than NaN keeps infos comparable)."""
+        out = theta.copy() if isinstance(theta, np.ndarray) else theta.clone()
+        out[..., list(self.hidden_indices)] = 0
+        return out
+
     def with_hidden(self, theta, hidden):
         """Copy of ``theta`` with its hidden entries replaced by ``hidden`` (torch)."""
         out = theta.clone()

@@ -27,11 +27,10 @@ def highway_vae(highway, highway_data):
 @pytest.fixture(scope="session")
 def batch():
     """``batch(data, idx)``: windows, states before them and the robot's knowledge of theta."""
-    from bayes_inverse.inference.train import blind_parameters
 
     def make(data, idx):
         sc = make_scenario(data.config["scenario"])
-        theta = blind_parameters(sc, torch.as_tensor(data.theta[idx]))
+        theta = sc.known_parameters(torch.as_tensor(data.theta[idx]))
         return torch.as_tensor(data.windows[idx], dtype=torch.float32), torch.as_tensor(data.before[idx]), theta
 
     return make
