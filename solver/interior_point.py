@@ -217,6 +217,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
     for _ in range(opts.max_iter + (opts.retry_max_iter if opts.retry else 0) + 2):
         if idx.numel() == 0:
             break
+        # ``idx`` is kept sorted, so the full batch is exactly ``arange(B)``
         sel = (lambda v: v) if idx.numel() == B else (lambda v: v[idx])
         Ua, sa, la = sel(U), sel(s), sel(lam)
         b = Ua.shape[0]
@@ -255,7 +256,8 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
             stalled[gi] = torch.where(alpha[:, 0] < opts.stall_alpha, stalled[gi] + 1, 0)
             status[gi[~ok]] = int(Status.NUMERICAL_FAILURE)
             idx_next = torch.cat((gi[ok], idx_next))
-        idx = idx_next
+        # sorted: row i of every per-instance tensor must stay instance i (``sel`` relies on it)
+        idx = idx_next.sort().values
     return U, s, lam, status, iters, res
 
 
