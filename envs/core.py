@@ -9,8 +9,11 @@ episodes. If the solve of an episode fails (see ``GameSolution.status``) its int
 apply the scenario's safe control instead (brake toward standstill, no steering) and the
 episode's ``fallbacks`` counter grows; the next solve of that episode starts cold.
 
-External controls are validated: wrong shape or NaN/inf raises ``ValueError``; values outside
-the control bounds are clipped to them (and counted in ``clipped``). The joint state follows the
+External controls are validated: a wrong shape, NaN/inf or a dtype that is not a real number
+(integers and floats are accepted; bool, complex, strings and objects are not) raises
+``ValueError``; values outside the control bounds are clipped to them (and counted in
+``clipped``). Reset options are validated the same way; ``modes`` must be integer labels of
+the scenario's modes. The joint state follows the
 same dynamics the solver uses (``game.dynamics.step``). Rewards are minus each player's stage
 cost of the applied controls and the reached state. Episodes end by truncation after
 ``scenario.episode_steps`` transitions; there are no terminal states (a collision is a fact in
@@ -75,17 +78,25 @@ class BatchedSimulation:
     # -- episode -----------------------------------------------------------------------------
     def reset(self, rng: np.random.Generator, x0: np.ndarray | None = None, theta: np.ndarray | None = None,
               modes: np.ndarray | None = None) -> None:
-        """Start B new episodes; initial states and parameters from the scenario unless given."""
+        """Start B new episodes; initial states and parameters from the scenario unless given.
+
+        ``modes (B,)`` (integers in ``0..len(scenario.mode_names) - 1``) fixes the prior mode
+        each episode's parameters are drawn from; ``theta`` given without ``modes`` gets the
+        modes the scenario assigns to it (``scenario.mode_of``). Given both, ``modes`` is taken
+        as the label of ``theta`` as it is. Invalid options raise ``ValueError``.
+        """
         sc, B = self.scenario, self.B
+        if modes is not None:
+            modes = _checked_modes(modes, B, sc.mode_names)
         if theta is None:
-            theta_s, modes_s = sc.sample_parameters(rng, B)
-            theta, modes = theta_s, modes_s if modes is None else modes
+            theta, modes = sc.sample_parameters(rng, B, modes=modes)
         theta = _checked(theta, (B, self.game.param_dim), "theta")
+        modes = sc.mode_of(theta) if modes is None else _checked_modes(modes, B, sc.mode_names)
         if x0 is None:
             x0 = sc.sample_initial_states(rng, B, theta)
         x0 = _checked(x0, (B, self.game.state_dim), "x0")
         self.theta = torch.as_tensor(theta, dtype=torch.float64, device=self.device)
-        self.modes = torch.as_tensor(np.zeros(B, dtype=np.int64) if modes is None else modes, device=self.device)
+        self.modes = torch.as_tensor(modes, dtype=torch.long, device=self.device)
         steps = sc.episode_steps
         self.states = torch.zeros(B, steps + 1, self.game.state_dim, dtype=torch.float64, device=self.device)
         self.controls = torch.zeros(B, steps, self.game.control_dim, dtype=torch.float64, device=self.device)
@@ -178,9 +189,29 @@ class BatchedSimulation:
         return feats, before, valid
 
 
+def as_real_array(v, name: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """``v`` (array-like or tensor of integers or floats) as a float64 array.
+
+    ``ValueError`` for anything else (bool, complex, strings, objects): a real float array (of
+    ``shape``, where given) was expected. Shape and finiteness are the caller's to check.
+    """
+    want = "a real float array" + ("" if shape is None else f" of shape {shape}")
+    if isinstance(v, torch.Tensor):
+        if v.dtype == torch.bool or v.is_complex():
+            raise ValueError(f"{name} must be {want}, got a tensor of dtype {v.dtype}")
+        return v.detach().cpu().to(torch.float64).numpy()
+    try:
+        arr = np.asarray(v)
+    except (TypeError, ValueError) as e:  # ragged nesting and the like
+        raise ValueError(f"{name} must be {want}, got {type(v).__name__} ({e})") from None
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be {want}, got dtype {arr.dtype} ({type(v).__name__})")
+    return arr.astype(np.float64, copy=False)
+
+
 def _checked(v, shape: tuple[int, ...], name: str):
     """``v`` as a float array of ``shape``; ``ValueError`` saying what was expected otherwise."""
-    arr = v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else np.asarray(v, dtype=np.float64)
+    arr = as_real_array(v, name, shape)
     if arr.shape != shape:
         if arr.size == int(np.prod(shape)) and arr.ndim <= 1 and shape[0] == 1:
             arr = arr.reshape(shape)
@@ -189,3 +220,21 @@ def _checked(v, shape: tuple[int, ...], name: str):
     if not np.isfinite(arr).all():
         raise ValueError(f"{name} contains NaN or inf")
     return arr
+
+
+def _checked_modes(v, batch: int, mode_names: tuple[str, ...]) -> np.ndarray:
+    """Mode labels ``(batch,)`` as int64; ``ValueError`` naming the valid labels otherwise."""
+    k = len(mode_names)
+    valid = f"integers in 0..{k - 1} ({', '.join(f'{i}: {n}' for i, n in enumerate(mode_names))})"
+    arr = v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else np.asarray(v)
+    if arr.dtype.kind not in "iu":
+        raise ValueError(f"modes must be {valid}, got dtype {arr.dtype}")
+    if arr.shape != (batch,):
+        if batch == 1 and arr.size == 1:
+            arr = arr.reshape(1)
+        else:
+            raise ValueError(f"modes must have shape ({batch},) (one label per episode), got {arr.shape}")
+    bad = (arr < 0) | (arr >= k)
+    if bad.any():
+        raise ValueError(f"modes must be {valid}, got {arr[bad].tolist()}")
+    return arr.astype(np.int64)

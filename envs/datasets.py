@@ -12,7 +12,9 @@ the config against the scenario it is asked for and refuses a mismatch. The firs
 ``train_episodes`` episodes are the training split, the rest validation. Same seed and batch
 size, same file.
 
-CLI::
+CLI (numbers are checked: ``--episodes`` and ``--batch-size`` >= 1, ``--train-episodes`` in
+``0..episodes``, ``--seed`` >= 0; the path printed is the one written, ``.npz`` appended if
+missing)::
 
     python -m bayes_inverse.envs.datasets --scenario intersection --out data/intersection.npz
 """
@@ -62,7 +64,10 @@ class WindowDataset:
         return self.subset(train), self.subset(~train)
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
+        """Write the dataset; returns the path written (``.npz`` appended if missing, as numpy does)."""
+        path = Path(path).expanduser()
+        if not path.name.endswith(".npz"):
+            path = path.with_name(path.name + ".npz")
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(
             path, windows=self.windows, before=self.before, theta=self.theta, modes=self.modes, episode=self.episode,
@@ -73,24 +78,111 @@ class WindowDataset:
 
     @staticmethod
     def load(path: str | Path, scenario: Scenario | None = None) -> WindowDataset:
-        """Load a dataset; with ``scenario``, refuse one made for another scenario config."""
+        """Load a dataset; with ``scenario``, refuse one made for another scenario config.
+
+        Every field is checked (presence, shape, dtype, finiteness, ranges; with ``scenario``
+        also the window length, feature, state and parameter sizes and the mode labels):
+        ``ValueError`` naming the field, what was expected and what was found.
+        """
         with np.load(path, allow_pickle=False) as f:
-            if int(f["format_version"]) != FORMAT_VERSION:
-                raise ValueError(f"{path}: dataset format {int(f['format_version'])}, this version reads {FORMAT_VERSION}")
-            config = json.loads(str(f["config"]))
-            if scenario is not None:
-                scenario.check_config(config, what=f"dataset {path}")
-            return WindowDataset(f["windows"], f["before"], f["theta"], f["modes"], f["episode"], f["start"], config,
-                                 int(f["train_episodes"]), tuple(json.loads(str(f["feature_names"]))))
+            missing = [k for k in _FIELDS if k not in f.files]
+            if missing:
+                raise ValueError(f"{path}: not a window dataset: missing field(s) {missing} (found {sorted(f.files)})")
+            fields = {k: f[k] for k in _FIELDS}
+        version = _scalar(path, fields, "format_version", "iu")
+        if version != FORMAT_VERSION:
+            raise ValueError(f"{path}: dataset format {version}, this version reads {FORMAT_VERSION}")
+        config = _json(path, fields, "config", dict)
+        if scenario is not None:
+            scenario.check_config(config, what=f"dataset {path}")
+        feature_names = _json(path, fields, "feature_names", list)
+        if not all(isinstance(n, str) for n in feature_names):
+            raise ValueError(f"{path}: field 'feature_names' must be a JSON list of strings, found {feature_names!r}")
+        train_episodes = _scalar(path, fields, "train_episodes", "iu")
+        if train_episodes < 0:
+            raise ValueError(f"{path}: field 'train_episodes' must be >= 0, found {train_episodes}")
+        windows = _array(path, fields, "windows", 3, "f")
+        N, W, F = windows.shape
+        if F != len(feature_names):
+            raise ValueError(f"{path}: field 'windows' must have {len(feature_names)} features per step "
+                             f"(one per entry of 'feature_names'), found shape {windows.shape}")
+        before = _array(path, fields, "before", 2, "f", N)
+        theta = _array(path, fields, "theta", 2, "f", N)
+        modes = _array(path, fields, "modes", 1, "iu", N)
+        episode = _array(path, fields, "episode", 1, "iu", N)
+        start = _array(path, fields, "start", 1, "iu", N)
+        for name, arr in (("modes", modes), ("episode", episode), ("start", start)):
+            if (arr < 0).any():
+                raise ValueError(f"{path}: field {name!r} must be >= 0, found {int(arr.min())}")
+        if scenario is not None:
+            want = {"windows": ((N, scenario.window, scenario.feature_dim), windows.shape),
+                    "before": ((N, scenario.state_dim), before.shape), "theta": ((N, scenario.game.param_dim), theta.shape)}
+            for name, (exp, got) in want.items():
+                if exp != got:
+                    raise ValueError(f"{path}: field {name!r} must have shape {exp} for scenario {scenario.name!r}, found {got}")
+            names = tuple(c.name for c in scenario.observed)
+            if tuple(feature_names) != names:
+                raise ValueError(f"{path}: field 'feature_names' must be {list(names)} for scenario {scenario.name!r}, "
+                                 f"found {feature_names}")
+            k = len(scenario.mode_names)
+            if (modes >= k).any():
+                raise ValueError(f"{path}: field 'modes' must hold labels in 0..{k - 1} for scenario {scenario.name!r}, "
+                                 f"found {int(modes.max())}")
+        return WindowDataset(windows, before, theta, modes, episode, start, config, train_episodes, tuple(feature_names))
+
+
+_FIELDS = ("windows", "before", "theta", "modes", "episode", "start", "config", "train_episodes", "feature_names",
+           "format_version")
+_KINDS = {"f": "a floating-point", "iu": "an integer"}
+
+
+def _array(path, fields: dict, name: str, ndim: int, kinds: str, rows: int | None = None) -> np.ndarray:
+    """Field ``name`` checked for its number of axes, dtype kind, rows and (floats) finiteness."""
+    arr = fields[name]
+    axes = {1: "(N,)", 2: "(N, d)", 3: "(N, W, F)"}[ndim]
+    if arr.ndim != ndim:
+        raise ValueError(f"{path}: field {name!r} must be a {ndim}-D array {axes}, found shape {arr.shape}")
+    if arr.dtype.kind not in kinds:
+        raise ValueError(f"{path}: field {name!r} must have {_KINDS[kinds]} dtype, found {arr.dtype}")
+    if rows is not None and arr.shape[0] != rows:
+        raise ValueError(f"{path}: field {name!r} must have {rows} rows (one per window of 'windows'), found shape {arr.shape}")
+    if kinds == "f" and not np.isfinite(arr).all():
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ValueError(f"{path}: field {name!r} must be finite, found {arr[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+    return arr
+
+
+def _scalar(path, fields: dict, name: str, kinds: str) -> int:
+    arr = fields[name]
+    if arr.shape != () or arr.dtype.kind not in kinds:
+        raise ValueError(f"{path}: field {name!r} must be {_KINDS[kinds]} scalar, found dtype {arr.dtype} shape {arr.shape}")
+    return int(arr)
+
+
+def _json(path, fields: dict, name: str, kind: type):
+    arr = fields[name]
+    if arr.shape != () or arr.dtype.kind != "U":
+        raise ValueError(f"{path}: field {name!r} must be a JSON string, found dtype {arr.dtype} shape {arr.shape}")
+    try:
+        value = json.loads(str(arr))
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: field {name!r} must be valid JSON ({e})") from None
+    if not isinstance(value, kind):
+        raise ValueError(f"{path}: field {name!r} must be a JSON {kind.__name__}, found {type(value).__name__}")
+    return value
 
 
 def generate_episodes(scenario: Scenario, episodes: int, seed: int, batch_size: int | None = None,
                       solver_options: SolverOptions | None = None, progress: bool = True, device: str = "cpu"):
     """Closed-loop ground-truth episodes: ``states (E, S+1, n)``, ``theta (E, p)``,
     ``modes (E,)`` and the number of fallback steps per episode ``(E,)``."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    batch_size = episodes if batch_size is None else batch_size
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     rng = np.random.default_rng(seed)
     x0, theta, modes = scenario.sample_episodes(rng, episodes)
-    batch_size = batch_size or episodes
     out_states, out_fb = [], []
     bar = None
     if progress:
@@ -131,7 +223,9 @@ def generate_dataset(scenario: Scenario, episodes: int | None = None, train_epis
                      **kwargs) -> tuple[WindowDataset, dict]:
     """Generate episodes and slice them; returns the dataset and a summary (timing, fallbacks)."""
     d_ep, d_tr = DEFAULT_EPISODES.get(scenario.name, (100, 80))
-    episodes = episodes or d_ep
+    episodes = d_ep if episodes is None else episodes
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
     train_episodes = round(episodes * d_tr / d_ep) if train_episodes is None else train_episodes
     if not 0 <= train_episodes <= episodes:
         raise ValueError(f"train_episodes must be in [0, {episodes}], got {train_episodes}")
@@ -144,17 +238,47 @@ def generate_dataset(scenario: Scenario, episodes: int | None = None, train_epis
     return data, summary
 
 
+def _number(kind: type, low: float, strict: bool, what: str):
+    """An argparse ``type``: ``kind`` (int or float), finite, ``> low`` (``strict``) or ``>= low``."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not np.isfinite(value) or (value <= low if strict else value < low):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return value
+
+    return parse
+
+
+#: argparse types for the CLIs' numbers (also used by ``inference.train``)
+positive_int = _number(int, 0, True, "a positive integer (>= 1)")
+non_negative_int = _number(int, 0, False, "a non-negative integer (>= 0)")
+positive_float = _number(float, 0.0, True, "a positive finite number (> 0)")
+non_negative_float = _number(float, 0.0, False, "a non-negative finite number (>= 0)")
+
+
 def main(argv=None) -> None:
+    """The CLI (see the module docstring); prints a JSON summary whose ``path`` is the file written."""
+    from .scenarios import SCENARIOS
+
     ap = argparse.ArgumentParser(description="Generate a dataset of observation windows from closed-loop ground-truth play.")
-    ap.add_argument("--scenario", default="intersection", help="intersection | highway | intersection4")
-    ap.add_argument("--episodes", type=int, default=None, help="episodes (default: the paper's: 700 intersection, 770 highway)")
-    ap.add_argument("--train-episodes", type=int, default=None, help="episodes of the training split (default 80 %%)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--batch-size", type=int, default=None, help="episodes simulated in lockstep (default: all)")
+    ap.add_argument("--scenario", default="intersection", choices=sorted(SCENARIOS))
+    ap.add_argument("--episodes", type=positive_int, default=None,
+                    help="episodes, >= 1 (default: the paper's: 700 intersection, 770 highway, 150 intersection4)")
+    ap.add_argument("--train-episodes", type=non_negative_int, default=None,
+                    help="episodes of the training split, 0..episodes (default 80 %%)")
+    ap.add_argument("--seed", type=non_negative_int, default=0)
+    ap.add_argument("--batch-size", type=positive_int, default=None, help="episodes simulated in lockstep, >= 1 (default: all)")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--out", required=True, help="output .npz path")
+    ap.add_argument("--out", required=True, help="output path (.npz is appended if missing)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    episodes = args.episodes if args.episodes is not None else DEFAULT_EPISODES.get(args.scenario, (100, 80))[0]
+    if args.train_episodes is not None and args.train_episodes > episodes:
+        ap.error(f"argument --train-episodes: must be at most --episodes ({episodes}), got {args.train_episodes}")
     torch.manual_seed(args.seed)
     scenario = make_scenario(args.scenario)
     data, summary = generate_dataset(scenario, args.episodes, args.train_episodes, args.seed, batch_size=args.batch_size,

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 from bayes_inverse.solver import SolverOptions
 
-from .core import BatchedSimulation
+from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import make_scenario
 from .shell import EpisodeRendering, episode_info, reset_options, robot_spaces
@@ -29,7 +29,8 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
     ## Action Space
     ``Box`` of the robot's controls within its bounds (bicycle: acceleration, steering angle;
     highway: acceleration). Actions outside the bounds are clipped (counted in
-    ``info["clipped_actions"]``); a wrong shape or NaN raises ``ValueError``.
+    ``info["clipped_actions"]``); a wrong shape, NaN/inf or a dtype other than a real number
+    (integer or float; bool, complex, strings and objects are refused) raises ``ValueError``.
 
     ## Observation Space
     ``Box(float32)`` laid out as in ``ObservationLayout`` (``observation.py``): current joint
@@ -42,7 +43,10 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
 
     ## Starting State
     The scenario's initial-state and parameter distributions; ``reset(options=...)`` accepts
-    ``x0``, ``theta`` and ``modes`` to fix them.
+    ``x0``, ``theta`` and ``modes`` to fix them: ``modes`` (an integer label, index into
+    ``scenario.mode_names``) fixes the prior mode the parameters are drawn from, and ``theta``
+    given without ``modes`` is labelled with the mode the scenario assigns to it
+    (``scenario.mode_of``), so ``info["mode"]`` always describes the parameters.
 
     ## Episode End
     No termination; truncation after the scenario's ``episode_steps`` (75 for the
@@ -91,7 +95,7 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
         return self._obs(), episode_info(self.sim, 0)
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float64)
+        a = as_real_array(action, "action", self.action_space.shape)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
         res = self.sim.step({self.scenario.robot: a[None]})

@@ -16,7 +16,7 @@ from bayes_inverse.solver import SolverOptions
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
-from .core import BatchedSimulation
+from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import make_scenario
 from .shell import EpisodeRendering, episode_info, reset_options, robot_spaces
@@ -78,8 +78,8 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
             raise ValueError(f"step() needs an action for every live agent; missing {sorted(missing)}")
         controls = {}
         for a in self.agents:
-            act = np.asarray(actions[a], dtype=np.float64)
             shape = self.action_space(a).shape
+            act = as_real_array(actions[a], f"action of {a!r}", shape)
             if act.shape != shape:
                 raise ValueError(f"action of {a!r} must have shape {shape}, got {act.shape}")
             controls[self._player[a]] = act[None]

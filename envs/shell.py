@@ -46,9 +46,13 @@ def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None
 
 
 def reset_options(options: dict | None, single: bool, strict: bool = True) -> dict:
-    """``x0``, ``theta``, ``modes`` from reset options (a batch axis added for single episodes).
+    """``x0``, ``theta``, ``modes`` from reset options (a batch axis added for single episodes:
+    there ``modes`` may be ``0`` or ``[0]``).
 
-    Unknown keys raise ``ValueError`` (``strict``) or are returned under ``"unknown"``."""
+    ``modes`` fixes the prior mode the parameters are drawn from; ``theta`` without ``modes``
+    is labelled with its own mode (``BatchedSimulation.reset`` checks both and raises
+    ``ValueError`` for labels outside ``0..len(mode_names) - 1``). Unknown keys raise
+    ``ValueError`` (``strict``) or are returned under ``"unknown"``."""
     options = dict(options or {})
     unknown = sorted(set(options) - set(RESET_OPTIONS))
     if unknown and strict:
@@ -56,7 +60,12 @@ def reset_options(options: dict | None, single: bool, strict: bool = True) -> di
     out = {}
     for k in RESET_OPTIONS:
         v = options.get(k)
-        out[k] = None if v is None else (np.asarray(v)[None] if single else np.asarray(v))
+        if v is None:
+            out[k] = None
+        elif k == "modes":
+            out[k] = np.atleast_1d(np.asarray(v)) if single else np.asarray(v)
+        else:
+            out[k] = np.asarray(v)[None] if single else np.asarray(v)
     out["unknown"] = unknown
     return out
 

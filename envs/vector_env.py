@@ -18,7 +18,7 @@ from bayes_inverse.solver import SolverOptions
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .core import BatchedSimulation
+from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import make_scenario
 from .shell import episode_info, reset_options, robot_spaces
@@ -70,7 +70,7 @@ class BayesInverseVectorEnv(VectorEnv):
             obs, infos = self.reset()
             zeros = np.zeros(B)
             return obs, zeros, np.zeros(B, dtype=bool), np.zeros(B, dtype=bool), infos
-        a = np.asarray(actions, dtype=np.float64)
+        a = as_real_array(actions, "actions", self.action_space.shape)
         if a.shape != self.action_space.shape:
             raise ValueError(f"actions must have shape {self.action_space.shape}, got {a.shape}")
         res = self.sim.step({self.scenario.robot: a})

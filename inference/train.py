@@ -9,7 +9,8 @@ starts its next solve (the decoded parameters move little between epochs), which
 solver iterations after the first epoch; ``--no-warm-start`` turns this off.
 
 Run folder ``runs/<scenario>__vae__<seed>__<time>/`` (or ``--out``): ``config.json``,
-``checkpoint.pt`` (every epoch; ``--resume`` continues from it), ``history.json`` and
+``checkpoint.pt`` (every epoch, tensors and plain data only; ``--resume`` continues from it,
+read by ``checkpoints.load_checkpoint``), ``history.json`` and
 ``loss.png``. The final model is also written as ``model.pt`` + ``model.json``, the format
 ``checkpoints.load_model`` reads.
 
@@ -28,10 +29,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from bayes_inverse.envs import make_scenario
-from bayes_inverse.envs.datasets import WindowDataset
+from bayes_inverse.envs.datasets import WindowDataset, non_negative_float, non_negative_int, positive_float, positive_int
 from bayes_inverse.solver import SolverOptions, WarmStart
 
-from .checkpoints import save_model
+from .checkpoints import load_checkpoint, save_model
 from .vae import DEFAULT_CONFIGS, StructuredVAE, VAEConfig
 
 
@@ -162,7 +163,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
     (out / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "vae": vcfg.to_dict(),
                                                  "scenario": scenario.config()}, indent=2))
     if resume is not None:
-        ck = torch.load(resume, weights_only=False)
+        ck = load_checkpoint(resume)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         gen.set_state(ck["generator"])
@@ -247,15 +248,15 @@ def _plot(history: list[dict], path: Path) -> None:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description="Train the structured VAE on a window dataset.")
     ap.add_argument("--dataset", required=True)
-    ap.add_argument("--epochs", type=int, default=30)
-    ap.add_argument("--batch-size", type=int, default=128)
-    ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--lr-final", type=float, default=1e-4)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--val-windows", type=int, default=2048)
-    ap.add_argument("--latent-dim", type=int, default=0, help="latent size (default: the scenario's, 16 or 1)")
-    ap.add_argument("--prediction-horizon", type=int, default=0, help="horizon of the decoder's game (default: the VAE's)")
-    ap.add_argument("--likelihood-variance", type=float, default=0.0, help="observation model variance, normalized units (default 0.5)")
+    ap.add_argument("--epochs", type=positive_int, default=30, help=">= 1")
+    ap.add_argument("--batch-size", type=positive_int, default=128, help=">= 1")
+    ap.add_argument("--lr", type=positive_float, default=1e-3, help="> 0")
+    ap.add_argument("--lr-final", type=non_negative_float, default=1e-4, help=">= 0")
+    ap.add_argument("--seed", type=non_negative_int, default=0)
+    ap.add_argument("--val-windows", type=positive_int, default=2048, help=">= 1")
+    ap.add_argument("--latent-dim", type=non_negative_int, default=0, help="latent size (0, the default: the scenario's, 16 or 1)")
+    ap.add_argument("--prediction-horizon", type=non_negative_int, default=0, help="horizon of the decoder's game (0, the default: the VAE's)")
+    ap.add_argument("--likelihood-variance", type=non_negative_float, default=0.0, help="observation model variance, normalized units (0, the default: 0.5)")
     ap.add_argument("--no-warm-start", action="store_true")
     ap.add_argument("--out", default=None, help="run folder (default runs/<scenario>__vae__<seed>__<time>)")
     ap.add_argument("--resume", default=None, help="checkpoint.pt of an interrupted run (same --out)")
@@ -268,7 +269,10 @@ def main(argv=None) -> None:
         name = WindowDataset.load(args.dataset).config["scenario"]
         out = Path("runs") / f"{name}__vae__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
     else:
-        out = Path(args.out)
+        out = Path(args.out).expanduser()
+        if out.exists() and not out.is_dir():
+            ap.error(f"argument --out: {args.out} exists and is not a folder")
+    out = out.resolve()  # the run folder as written, whatever the working directory
     result = train(cfg, out, resume=args.resume, progress=not args.quiet)
     last = result["history"][-1]
     print(json.dumps({"run": str(out), "model": result["model_path"], "epochs": last["epoch"], "val_loss": last["val_loss"]}))

@@ -5,8 +5,9 @@ A ``Scenario`` is the data the rest of the project reads instead of hard-coding 
 - the game it induces (``game``: players, dynamics, costs, constraints, parameter layout) and
   which player is the robot (``robot``);
 - the hidden parameters (``hidden_keys``: blocks of the game's parameter layout the robot does
-  not know), their prior (``sample_parameters``) and their box (``hidden_low/high``, where
-  decoders and estimators stay);
+  not know), their prior (``sample_parameters``: a mixture of the modes ``mode_names``;
+  ``mode_of`` labels given parameters) and their box (``hidden_low/high``, where decoders and
+  estimators stay);
 - the initial-state distribution (``sample_initial_states``);
 - what the robot observes of the players (``observed``: ``(player, state component)`` pairs per
   time step) and over how many steps inference looks (``window``);
@@ -126,9 +127,55 @@ class Scenario:
         theta, modes = self.sample_parameters(rng, batch)
         return self.sample_initial_states(rng, batch, theta), theta, modes
 
-    def sample_parameters(self, rng: np.random.Generator, batch: int) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
-        """``theta (B, p)`` with the hidden entries drawn from the prior, and mode labels ``(B,)``."""
+    def sample_parameters(self, rng: np.random.Generator, batch: int,
+                          modes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+        """``theta (B, p)`` with the hidden entries drawn from the prior, and mode labels ``(B,)``.
+
+        The prior is a mixture with one component per entry of ``mode_names``; ``modes (B,)``
+        (integer labels) draws each sample from the given component instead of a random one.
+        """
         raise NotImplementedError
+
+    def mode_of(self, theta) -> np.ndarray:
+        """Mode labels ``(B,)`` (int64) of parameter vectors ``theta (B, p)`` (numpy).
+
+        The mode whose prior component makes the hidden entries most likely: each component
+        is summarized by a diagonal Gaussian (the mean and standard deviation of the hidden
+        entries ``sample_parameters`` draws for that mode; deterministic, computed once per
+        scenario) and weighted by how often the prior draws the mode. Scenarios whose modes
+        are not separable this way should override it.
+        """
+        theta = np.asarray(theta, dtype=np.float64)
+        if theta.ndim != 2 or theta.shape[1] != self.game.param_dim:
+            raise ValueError(f"theta must have shape (B, {self.game.param_dim}), got {theta.shape}")
+        mean, std, log_weight = self._mode_components()
+        h = theta[:, list(self.hidden_indices)]
+        z = (h[:, None, :] - mean[None]) / std[None]
+        loglik = -0.5 * (z**2).sum(-1) - np.log(std).sum(-1)[None] + log_weight[None]
+        return loglik.argmax(1).astype(np.int64)
+
+    def _mode_components(self, samples: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per mode: mean and standard deviation ``(K, h)`` of the hidden entries and the log
+        prior weight ``(K,)``, estimated from the scenario's own sampler with a fixed seed."""
+        cached = self.__dict__.get("_mode_components_cache")
+        if cached is not None:
+            return cached
+        rng = np.random.default_rng(0)
+        k = len(self.mode_names)
+        mean, std = np.zeros((k, self.hidden_dim)), np.zeros((k, self.hidden_dim))
+        for m in range(k):
+            theta, _ = self.sample_parameters(rng, samples, modes=np.full(samples, m, dtype=np.int64))
+            h = self.hidden(np.asarray(theta, dtype=np.float64))
+            mean[m], std[m] = h.mean(0), h.std(0)
+        scale = np.broadcast_to(np.asarray(self.hidden_high, dtype=np.float64) - np.asarray(self.hidden_low, dtype=np.float64),
+                                (self.hidden_dim,))
+        std = np.maximum(std, 1e-6 * np.maximum(np.abs(scale), 1e-6))  # a component constant in an entry
+        _, labels = self.sample_parameters(rng, samples * k)
+        counts = np.bincount(np.asarray(labels, dtype=np.int64), minlength=k)[:k]
+        with np.errstate(divide="ignore"):
+            log_weight = np.log(counts / counts.sum())
+        self._mode_components_cache = (mean, std, log_weight)
+        return self._mode_components_cache
 
     def safe_controls(self, states: torch.Tensor) -> torch.Tensor:
         """Fallback joint controls ``(B, m)``: every player brakes toward standstill, no steering."""

@@ -46,3 +46,92 @@ def test_cli(tmp_path, capsys):
     main(["--scenario", "highway", "--episodes", "2", "--out", str(tmp_path / "d.npz"), "--quiet"])
     assert '"windows": 52' in capsys.readouterr().out
     assert len(WindowDataset.load(tmp_path / "d.npz")) == 52
+
+
+# -- CLI numbers and paths ---------------------------------------------------------------------
+@pytest.mark.parametrize("args", [
+    ["--episodes", "0"], ["--episodes", "-3"], ["--episodes", "2.5"], ["--batch-size", "0"], ["--seed", "-1"],
+    ["--train-episodes", "-1"], ["--episodes", "2", "--train-episodes", "3"], ["--scenario", "nowhere"],
+])
+def test_cli_refuses_bad_numbers(tmp_path, capsys, args):
+    with pytest.raises(SystemExit) as e:
+        main(["--scenario", "highway", *args, "--out", str(tmp_path / "d.npz"), "--quiet"])
+    assert e.value.code == 2
+    assert "argument --" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())  # nothing generated, nothing written
+
+
+def test_cli_reports_the_path_written(tmp_path, capsys):
+    import json
+
+    main(["--scenario", "highway", "--episodes", "1", "--out", str(tmp_path / "sub" / "x"), "--quiet"])
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["path"] == str(tmp_path / "sub" / "x.npz")
+    assert (tmp_path / "sub" / "x.npz").is_file() and not (tmp_path / "sub" / "x").exists()
+
+
+def test_generate_dataset_refuses_zero_episodes(highway):
+    with pytest.raises(ValueError, match="episodes must be >= 1, got 0"):
+        generate_dataset(highway, episodes=0, progress=False)
+    with pytest.raises(ValueError, match="batch_size must be >= 1"):
+        generate_episodes(highway, 2, seed=0, batch_size=0, progress=False)
+
+
+# -- validation at load ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def small(highway):
+    data, _ = generate_dataset(highway, episodes=1, seed=0, progress=False)
+    return data
+
+
+def _tampered(tmp_path, data, **fields):
+    path = data.save(tmp_path / "ok.npz")
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    for k, v in fields.items():
+        if v is None:
+            del arrays[k]
+        else:
+            arrays[k] = v
+    out = tmp_path / "bad.npz"
+    np.savez(out, **arrays)
+    return out
+
+
+def test_nan_window_is_refused_at_load(tmp_path, small, highway):
+    w = small.windows.copy()
+    w[3, 2, 1] = np.nan
+    path = _tampered(tmp_path, small, windows=w)
+    for scenario in (None, highway):
+        with pytest.raises(ValueError, match=r"field 'windows' must be finite, found nan at index \(3, 2, 1\)"):
+            WindowDataset.load(path, scenario)
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("windows", lambda d: d.windows[:, :, :1], r"field 'windows' must have 2 features per step"),
+    ("windows", lambda d: d.windows[0], r"field 'windows' must be a 3-D array \(N, W, F\), found shape \(15, 2\)"),
+    ("windows", lambda d: d.windows.astype(np.complex128), r"field 'windows' must have a floating-point dtype, found complex128"),
+    ("before", lambda d: d.before[:-1], r"field 'before' must have 26 rows"),
+    ("theta", lambda d: np.where(np.arange(2) == 0, np.inf, d.theta), r"field 'theta' must be finite, found inf"),
+    ("modes", lambda d: d.modes.astype(np.float64), r"field 'modes' must have an integer dtype, found float64"),
+    ("episode", lambda d: d.episode - 1, r"field 'episode' must be >= 0, found -1"),
+    ("train_episodes", lambda d: np.array([1, 2]), r"field 'train_episodes' must be an integer scalar"),
+    ("feature_names", lambda d: np.array("[1, 2]"), r"field 'feature_names' must be a JSON list of strings"),
+    ("config", lambda d: np.array("{not json"), r"field 'config' must be valid JSON"),
+    ("start", None, r"missing field\(s\) \['start'\]"),
+])
+def test_malformed_fields_are_refused_at_load_naming_the_field(tmp_path, small, field, value, match):
+    path = _tampered(tmp_path, small, **{field: None if value is None else value(small)})
+    with pytest.raises(ValueError, match=match):
+        WindowDataset.load(path)
+
+
+def test_load_checks_shapes_against_the_scenario(tmp_path, highway, small):
+    w = np.concatenate([small.windows, small.windows[:, :1]], 1)  # windows of 16 steps
+    path = _tampered(tmp_path, small, windows=w)
+    WindowDataset.load(path)  # self-consistent without a scenario
+    with pytest.raises(ValueError, match=r"field 'windows' must have shape \(26, 15, 2\) for scenario 'highway', found \(26, 16, 2\)"):
+        WindowDataset.load(path, highway)
+    path = _tampered(tmp_path, small, modes=small.modes + 2)
+    with pytest.raises(ValueError, match=r"field 'modes' must hold labels in 0\.\.1"):
+        WindowDataset.load(path, highway)
