@@ -1,7 +1,10 @@
 """The agent protocol: a batched robot policy over the vector environment.
 
 An agent acts on a batch of observations ``(B, D)`` (the layout of ``envs/observation.py``)
-and returns a batch of robot controls ``(B, m)``. ``reset(obs, info)`` starts B new episodes;
+and returns a batch of robot controls ``(B, m)``. ``reset(obs, info, seeds=None)`` starts B new
+episodes; ``seeds`` gives each episode its own random seed, so that an episode's randomness
+(posterior samples, initial guesses) is the same whichever batch it runs in (the evaluation
+harness passes one per trial); without it episode ``i`` gets ``episode_seed(agent seed, i)``.
 ``act(obs, info)`` is called once per step. ``info`` is the vector environment's info dict:
 agents may read ``known_parameters`` (the robot's own, non-hidden parameters; the hidden
 entries are zeroed there); only the oracle reads ``true_parameters``.
@@ -21,6 +24,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+from bayes_inverse.inference.streams import episode_seed
 
 
 class Agent:
@@ -33,8 +37,20 @@ class Agent:
         self.scenario = scenario
         self.last_step: dict = {}
 
-    def reset(self, obs: np.ndarray, info: dict) -> None:
-        """Start ``len(obs)`` new episodes."""
+    #: the agent's seed (``make(name, scenario, seed=...)``); per-episode seeds derive from it
+    seed: int = 0
+
+    def reset(self, obs: np.ndarray, info: dict, seeds=None) -> None:
+        """Start ``len(obs)`` new episodes (``seeds``: one per episode, see the module docstring)."""
+
+    def episode_seeds(self, batch: int, seeds=None) -> list[int]:
+        """``seeds`` checked against the batch, or the defaults ``episode_seed(self.seed, i)``."""
+        if seeds is None:
+            return [episode_seed(self.seed, i) for i in range(batch)]
+        seeds = [int(s) for s in np.asarray(seeds).reshape(-1)]
+        if len(seeds) != batch:
+            raise ValueError(f"reset needs one seed per episode ({batch}), got {len(seeds)}")
+        return seeds
 
     def act(self, obs: np.ndarray, info: dict) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError

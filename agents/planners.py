@@ -22,8 +22,9 @@ robot's first control. They differ in what they plan against:
 As in the reference, every planner but B-PinE and B-Cont follows the ground-truth plan until
 the first full observation window exists (the first 15 steps). If a planner's solve fails for
 an episode, the robot brakes (the scenario's safe control) and ``last_step["fallback"]`` says
-so. Randomness (posterior samples, k-means seeding, initial guesses) comes from a generator
-seeded by ``seed`` at every ``reset``.
+so. Randomness (posterior samples, k-means seeding, initial guesses) comes from one generator
+per episode (``EpisodeStreams``), seeded at every ``reset`` from the episode's seed, so an
+episode plays the same alone and in any batch.
 """
 from __future__ import annotations
 
@@ -33,6 +34,7 @@ from bayes_inverse.envs.observation import ObservationLayout
 from bayes_inverse.inference import load_pretrained
 from bayes_inverse.inference.belief import Belief, kmeans
 from bayes_inverse.inference.mle import MLEstimator
+from bayes_inverse.inference.streams import EpisodeStreams
 from bayes_inverse.solver import SolverOptions, multi_hypothesis_game, shift_warm_start, solve
 
 from .base import Agent
@@ -65,8 +67,8 @@ class GamePlanner(Agent):
     def truth(self, info: dict) -> Tensor:
         return torch.as_tensor(np.asarray(info["true_parameters"]), dtype=torch.float64)
 
-    def reset(self, obs: np.ndarray, info: dict) -> None:
-        self.generator = torch.Generator().manual_seed(self.seed)
+    def reset(self, obs: np.ndarray, info: dict, seeds=None) -> None:
+        self.generator = EpisodeStreams(self.episode_seeds(len(obs), seeds))
         self._warm = None
 
     def plan(self, x: Tensor, theta: Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -170,8 +172,8 @@ class _MLE(GamePlanner):
         self._est = None
         self._mle_warm = None
 
-    def reset(self, obs, info):
-        super().reset(obs, info)
+    def reset(self, obs, info, seeds=None):
+        super().reset(obs, info, seeds)
         self._est, self._mle_warm = None, None
 
     def act(self, obs, info):
@@ -205,7 +207,7 @@ class PriorMLE(_MLE):
         self.belief = Belief(model)
 
     def initial_guess(self, B):
-        return self.belief.prior_samples(1, self.generator, batch=B)[:, 0].double()
+        return self.belief.prior_samples(1, self.generator)[:, 0].double()
 
 
 class StaticPrior(GamePlanner):
@@ -214,14 +216,14 @@ class StaticPrior(GamePlanner):
         self.belief = Belief(model if model is not None else load_pretrained(scenario.name, scenario))
         self._sample = None
 
-    def reset(self, obs, info):
-        super().reset(obs, info)
+    def reset(self, obs, info, seeds=None):
+        super().reset(obs, info, seeds)
         self._sample = None
 
     def estimate(self, p, info):
         known = self.known(info)
         if self._sample is None:
-            self._sample = self.belief.prior_samples(1, self.generator, batch=len(known))[:, 0].double()
+            self._sample = self.belief.prior_samples(1, self.generator)[:, 0].double()
         return self.scenario.with_hidden(known, self._sample)
 
 

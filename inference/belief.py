@@ -8,7 +8,9 @@
   window at once, cluster weights = shares of samples;
 - MAP: the centre of the heaviest cluster (the paper's B-MAP).
 
-Randomness comes from an explicit ``torch.Generator``: same generator state, same samples.
+Randomness comes from an explicit ``torch.Generator`` (same generator state, same samples) or
+from ``EpisodeStreams`` (one generator per window, so a window's samples do not depend on the
+other windows of the batch; ``streams.py``).
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from . import streams
 from .vae import StructuredVAE
 
 Tensor = torch.Tensor
@@ -43,22 +46,27 @@ class Belief:
         self.scenario = model.scenario
 
     @torch.no_grad()
-    def prior_samples(self, n: int | None = None, generator: torch.Generator | None = None, batch: int | None = None) -> Tensor:
-        """``(n, h)`` samples of the learned prior, or ``(batch, n, h)``."""
+    def prior_samples(self, n: int | None = None, generator=None, batch: int | None = None) -> Tensor:
+        """``(n, h)`` samples of the learned prior, or ``(batch, n, h)`` (with ``EpisodeStreams``
+        as ``generator``, ``batch`` defaults to the number of streams)."""
         n = n or self.num_samples
-        shape = (n,) if batch is None else (batch, n)
-        z = torch.randn(*shape, self.model.config.latent_dim, generator=generator)
+        if batch is None and isinstance(generator, streams.EpisodeStreams):
+            batch = len(generator)
+        if batch is None:
+            z = torch.randn(n, self.model.config.latent_dim, generator=generator)
+        else:
+            z = streams.randn(generator, batch, n, self.model.config.latent_dim)
         return self.model.decode(z)
 
     @torch.no_grad()
-    def posterior_samples(self, windows: Tensor, n: int | None = None, generator: torch.Generator | None = None,
+    def posterior_samples(self, windows: Tensor, n: int | None = None, generator=None,
                           valid: Tensor | None = None) -> Tensor:
         """``(B, n, h)`` posterior samples for windows ``(B, W, F)``; rows with ``valid < W``
         (too few observations) get prior samples."""
         n = n or self.num_samples
         windows = torch.as_tensor(windows, dtype=torch.float32)
         mu, std = self.model.encode(windows)
-        eps = torch.randn(mu.shape[0], n, mu.shape[1], generator=generator)
+        eps = streams.randn(generator, mu.shape[0], n, mu.shape[1])
         z = mu[:, None] + std[:, None] * eps
         if valid is not None:
             short = torch.as_tensor(np.asarray(valid, dtype=np.float64)).reshape(-1) < self.scenario.window
@@ -75,8 +83,9 @@ class Belief:
 
 
 @torch.no_grad()
-def kmeans(x: Tensor, k: int, generator: torch.Generator | None = None, iterations: int = 20) -> Clusters:
-    """Batched k-means on ``x: (B, S, h)``: k-means++ seeding, then Lloyd iterations.
+def kmeans(x: Tensor, k: int, generator=None, iterations: int = 20) -> Clusters:
+    """Batched k-means on ``x: (B, S, h)``: k-means++ seeding, then Lloyd iterations
+    (``generator``: a ``torch.Generator`` or ``EpisodeStreams``).
 
     Empty clusters keep their previous centre (weight 0).
     """
@@ -86,26 +95,28 @@ def kmeans(x: Tensor, k: int, generator: torch.Generator | None = None, iteratio
     if not 1 <= k <= S:
         raise ValueError(f"k must be in [1, {S}], got {k}")
     ar = torch.arange(B)
-    first = torch.randint(0, S, (B,), generator=generator)
+    first = streams.randint(generator, B, S)
     centers = [x[ar, first]]
     d2 = ((x - centers[0][:, None]) ** 2).sum(-1)
     for _ in range(1, k):
         p = d2 / d2.sum(-1, keepdim=True).clamp(min=1e-30)
         p = torch.where(torch.isfinite(p) & (p.sum(-1, keepdim=True) > 0), p, torch.full_like(p, 1.0 / S))
-        nxt = torch.multinomial(p, 1, generator=generator).squeeze(-1)
+        nxt = streams.multinomial(generator, p)
         centers.append(x[ar, nxt])
         d2 = torch.minimum(d2, ((x - centers[-1][:, None]) ** 2).sum(-1))
     C = torch.stack(centers, 1)  # (B, k, h)
+    moving = torch.ones(B, dtype=torch.bool)  # per row: a row stops when its own centres settle
     for _ in range(iterations):
         labels = torch.cdist(x, C).argmin(-1)  # (B, S)
         onehot = torch.nn.functional.one_hot(labels, k).to(x.dtype)  # (B, S, k)
         counts = onehot.sum(1)  # (B, k)
         sums = onehot.transpose(1, 2) @ x  # (B, k, h)
         newC = torch.where(counts[..., None] > 0, sums / counts.clamp(min=1)[..., None], C)
-        if torch.allclose(newC, C):
-            C = newC
+        settled = ((newC - C).abs() <= 1e-8 + 1e-5 * C.abs()).all(-1).all(-1)  # torch.allclose, per row
+        C = torch.where(moving[:, None, None], newC, C)
+        moving &= ~settled
+        if not moving.any():
             break
-        C = newC
     labels = torch.cdist(x, C).argmin(-1)
     weights = torch.nn.functional.one_hot(labels, k).to(x.dtype).mean(1)
     return Clusters(C, weights, labels)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 from bayes_inverse.solver import SolverOptions
 
+from . import streams
 from .observation_model import predict_window, prediction_game
 
 Tensor = torch.Tensor
@@ -53,9 +54,10 @@ class MLEstimator:
         self.low = torch.as_tensor(scenario.hidden_low, dtype=torch.float64)
         self.high = torch.as_tensor(scenario.hidden_high, dtype=torch.float64)
 
-    def uniform_guess(self, batch: int, generator: torch.Generator | None = None) -> Tensor:
-        """R-MLE initial guesses ``(B, h)``: uniform in the box."""
-        u = torch.rand(batch, len(self.low), generator=generator, dtype=torch.float64)
+    def uniform_guess(self, batch: int, generator=None) -> Tensor:
+        """R-MLE initial guesses ``(B, h)``: uniform in the box (``generator``: a
+        ``torch.Generator`` or ``EpisodeStreams``)."""
+        u = streams.rand(generator, batch, len(self.low), dtype=torch.float64)
         return self.low + (self.high - self.low) * u
 
     def clamp(self, est: Tensor) -> Tensor:
