@@ -10,8 +10,14 @@ repeats; the mean Newton iterations; and, on 1024 instances, the converged share
 check. Also the iterations of warm-started receding-horizon solves. The last line of the
 output is one JSON object with all figures.
 
-    python benchmarks/solver.py            # full run (a few minutes)
-    python benchmarks/solver.py --quick    # small batches, a few seconds
+Reliability (``reliability`` in the JSON): for the 4-player intersection and for the
+multi-hypothesis game of B-PinE (2 hypotheses, robot plan shared over the horizon), the
+first-attempt and final converged shares of cold solves from closed-loop states, and the
+share of closed-loop steps in which the 4-player humans fell back to braking.
+
+    python benchmarks/solver.py                 # full run (a few minutes)
+    python benchmarks/solver.py --quick         # small batches, a few seconds
+    python benchmarks/solver.py --reliability   # the reliability figures only
 """
 from __future__ import annotations
 
@@ -21,8 +27,9 @@ import platform
 
 import numpy as np
 import torch
-from bayes_inverse.envs.scenarios import IntersectionScenario
-from bayes_inverse.solver import SolverOptions, shift_warm_start, solve
+from bayes_inverse.envs import BatchedSimulation
+from bayes_inverse.envs.scenarios import IntersectionScenario, make_scenario
+from bayes_inverse.solver import SolverOptions, Status, multi_hypothesis_game, shift_warm_start, solve
 from timing import median_time
 
 SCENARIO = IntersectionScenario()
@@ -54,14 +61,52 @@ def instance_pool(game, n: int, rng: np.random.Generator):
     return x[perm], th[perm], warm_iters
 
 
+def _shares(sol) -> dict:
+    return {"instances": sol.batch_size, "first_attempt_share": (sol.status == Status.CONVERGED).double().mean().item(),
+            "converged_share": sol.converged.double().mean().item(),
+            "mean_iterations": sol.iterations.double().mean().item(), "status_counts": sol.status_counts()}
+
+
+def reliability(rng: np.random.Generator, episodes: int = 32, instances: int = 256) -> dict:
+    """Converged shares of the 4-player and multi-hypothesis games, and the 4-player closed loop."""
+    out = {}
+    sc4 = make_scenario("intersection4")
+    sim = BatchedSimulation(sc4, episodes, external=())
+    sim.reset(rng)
+    for _ in range(sc4.episode_steps):
+        sim.step({})
+    out["intersection4_closed_loop"] = {"episodes": episodes, "steps": episodes * sc4.episode_steps,
+                                        "fallback_steps": int(sim.fallbacks.sum()),
+                                        "fallback_share": float(sim.fallbacks.sum()) / (episodes * sc4.episode_steps)}
+    e = torch.as_tensor(rng.integers(0, episodes, instances))
+    t = torch.as_tensor(rng.integers(0, sc4.episode_steps, instances))
+    out["intersection4_cold"] = _shares(solve(sc4.game, sim.states[e, t], sim.theta[e]))
+    game = SCENARIO.game
+    states, theta, _ = closed_loop_states(game, max(8, instances // 16), 60, rng)
+    e = torch.as_tensor(rng.integers(0, states.shape[0], instances))
+    t = torch.as_tensor(rng.integers(0, 60, instances))
+    other = torch.as_tensor(SCENARIO.sample_parameters(rng, instances)[0])
+    w = torch.as_tensor(rng.uniform(0.05, 0.95, instances))
+    mh = multi_hypothesis_game(game, SCENARIO.robot, 2, None)
+    P = mh.pack_parameters(torch.stack((theta[e], other), 1), torch.stack((w, 1 - w), 1))
+    out["multi_hypothesis_cold"] = _shares(solve(mh.game, mh.initial_states(states[e, t]), P))
+    for k, v in out.items():
+        print(k, {a: b for a, b in v.items() if a != "status_counts"}, flush=True)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="batch sizes 1, 16 and 64, one repeat")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--reliability", action="store_true", help="only the 4-player and multi-hypothesis converged shares")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
+    if args.reliability:
+        print(json.dumps({"reliability": reliability(rng)}))
+        return
     game = SCENARIO.game
     sizes = [1, 16, 64] if args.quick else [1, 16, 256, 512, 1024]
     n_pool = max(sizes)
@@ -105,6 +150,7 @@ def main() -> None:
     out["max_residual_converged"] = sol.residual[sol.converged].max().item()
     out["warm_start_mean_iterations"] = float(np.mean(warm_iters))
     out["best_forward_solves_per_s"] = max(v["forward_solves_per_s"] for v in out["per_batch"].values())
+    out["reliability"] = reliability(rng, episodes=8 if args.quick else 32, instances=32 if args.quick else 256)
     print(f"{n} instances: converged {100 * out['converged_share']:.2f}% "
           f"(first attempt {100 * out['converged_first_attempt_share']:.2f}%), NaN-free {out['nan_free']}, "
           f"warm-start iterations {out['warm_start_mean_iterations']:.2f}")

@@ -20,10 +20,11 @@ from .dynamics import DoubleIntegrator, Dynamics, KinematicBicycle, LinearDynami
 from .game import Body, Player, PlayerSpec, SharedControls, TrajectoryGame
 from .interior_point import constraint_values, player_costs, shift_warm_start, solve, stage_costs
 from .parameters import ParameterBlock, ParameterLayout
-from .result import GameSolution, SolverOptions, Status, WarmStart
+from .result import Attempt, GameSolution, SolverOptions, Status, WarmStart
 from .terms import Remap, Var, us, xs
 
 __all__ = [
+    "Attempt",
     "Body",
     "CollisionHinge",
     "ConstraintTerm",

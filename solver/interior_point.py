@@ -19,7 +19,8 @@ Batching: all B games of one structure iterate together; an instance that meets 
 tolerance leaves the active set, so finished instances stop costing time. Failures are per
 instance: NaN/inf iterates or singular Newton matrices (after a diagonal regularization) mark
 the instance failed, the iteration limit marks it unconverged; every unconverged instance is
-retried once from a cold start with a larger initial barrier (``retry``). The outcome is in
+retried from cold starts with the settings of ``SolverOptions.retries`` (a damped
+predictor-corrector from a more centred start, then the monotone barrier rule). The outcome is in
 ``GameSolution.status``; nothing is raised for a failed instance.
 
 All computation is float64 on the device of ``x0``.
@@ -198,23 +199,29 @@ def _initial_iterate(game, x0, theta, warm: WarmStart | None, opts: SolverOption
 
 def _solve_all(game, x0, theta, warm, opts: SolverOptions):
     """Run the batch to completion. State per instance: iterate ``(U, s, lam)``, barrier ``mu``,
-    attempt (0: first, 1: cold retry), iterations of the attempt and a count of consecutive
-    stalled steps. An instance whose attempt stalls (``stall_steps`` steps shorter than
-    ``stall_alpha``) or reaches its iteration limit is restarted cold with the retry settings
-    *inside the same loop*, so retries share the batched iterations of the others."""
+    attempt (0: first, k: the k-th cold retry of ``opts.retries``), iterations of the attempt,
+    a count of consecutive stalled steps and the damping. An instance whose attempt stalls
+    (``stall_steps`` steps shorter than ``stall_alpha``), fails numerically or reaches its
+    iteration limit is restarted cold with the next attempt's settings *inside the same loop*,
+    so retries share the batched iterations of the others."""
     st = game.structure
     T, nc = st.T, st.nc_stage
     B, dev = x0.shape[0], x0.device
+    retries = opts.retries if opts.retry else ()
+    # per attempt: iteration limit, monotone barrier rule, damping
+    limits = torch.tensor([opts.max_iter] + [a.max_iter for a in retries], device=dev)
+    monotone = torch.tensor([opts.barrier == "monotone"] + [a.barrier == "monotone" for a in retries], device=dev)
+    damped = torch.tensor([opts.damping] + [a.damping for a in retries], device=dev)
     U, s, lam, mu = _initial_iterate(game, x0, theta, warm, opts, opts.mu_init)
     status = torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)  # over all attempts
     attempt_iters = torch.zeros(B, dtype=torch.long, device=dev)
     attempt = torch.zeros(B, dtype=torch.long, device=dev)
     stalled = torch.zeros(B, dtype=torch.long, device=dev)
+    damp = torch.zeros(B, dtype=x0.dtype, device=dev)  # Levenberg-Marquardt damping per instance
     res = torch.full((B,), float("inf"), dtype=x0.dtype, device=dev)
-    ropts = opts.replace(barrier=opts.retry_barrier)
     idx = torch.arange(B, device=dev)
-    for _ in range(opts.max_iter + (opts.retry_max_iter if opts.retry else 0) + 2):
+    for _ in range(int(limits.sum()) + len(retries) + 2):
         if idx.numel() == 0:
             break
         # ``idx`` is kept sorted, so the full batch is exactly ``arange(B)``
@@ -229,15 +236,16 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
         done = (r <= opts.tol) & ~bad
         att = sel(attempt)
         status[idx[done]] = torch.where(att[done] == 0, int(Status.CONVERGED), int(Status.CONVERGED_AFTER_RETRY))
-        limit = torch.where(att == 0, opts.max_iter, opts.retry_max_iter)
-        give_up = ~(done | bad) & ((sel(attempt_iters) >= limit) | (sel(stalled) >= opts.stall_steps))
-        restart = (give_up | bad) & (att == 0) if opts.retry else torch.zeros_like(done)
+        give_up = ~(done | bad) & ((sel(attempt_iters) >= limits[att]) | (sel(stalled) >= opts.stall_steps))
+        restart = (give_up | bad) & (att < len(retries))
         status[idx[bad & ~restart]] = int(Status.NUMERICAL_FAILURE)
         if restart.any():
             ri = idx[restart]
-            Uc, sc, lc, mc = _initial_iterate(game, x0[ri], theta[ri], None, opts, opts.retry_mu_init)
-            U[ri], s[ri], lam[ri], mu[ri] = Uc, sc, lc, mc
-            attempt[ri], attempt_iters[ri], stalled[ri] = 1, 0, 0
+            nxt = attempt[ri] + 1
+            for k in nxt.unique().tolist():  # at most len(retries) groups
+                rk = ri[nxt == k]
+                U[rk], s[rk], lam[rk], mu[rk] = _initial_iterate(game, x0[rk], theta[rk], None, opts, retries[k - 1].mu_init)
+            attempt[ri], attempt_iters[ri], stalled[ri], damp[ri] = nxt, 0, 0, 0.0
             status[ri] = int(Status.MAX_ITERATIONS)
         step = ~(done | bad | give_up)
         idx_next = idx[restart]
@@ -245,10 +253,10 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
             sub = lin if bool(step.all()) else lin.subset(step)
             K = assembly.newton_matrix(st, sub)
             gi = idx[step]
-            retrying = attempt[gi] == 1
-            dU, ds, dl, mu_new, ok = _direction(st, sub, K, sa[step], la[step], rp[step], sel(mu)[step], opts, ropts,
-                                                retrying)
+            dU, ds, dl, mu_new, ok = _direction(st, sub, K, sa[step], la[step], rp[step], sel(mu)[step], opts,
+                                                monotone[attempt[gi]], damp[gi])
             alpha = _fraction_to_boundary(sa[step], ds, la[step], dl, opts.tau)[:, None]
+            damp[gi] = torch.where(damped[attempt[gi]], _next_damping(damp[gi], alpha[:, 0], opts), damp[gi])
             U[gi], s[gi], lam[gi] = Ua[step] + alpha * dU, sa[step] + alpha * ds, la[step] + alpha * dl
             mu[gi] = mu_new
             iters[gi] += 1
@@ -261,9 +269,22 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
     return U, s, lam, status, iters, res
 
 
-def _direction(st, sub, K, s, lam, rp, mu, opts: SolverOptions, ropts: SolverOptions, retrying: Tensor):
+def _next_damping(damp: Tensor, alpha: Tensor, opts: SolverOptions) -> Tensor:
+    """Short steps (the boundary blocks a direction that wants to go far) raise the damping
+    tenfold, full steps lower it tenfold, down to 0 (plain Newton)."""
+    up = torch.clamp(damp * 10, min=opts.damping_min, max=opts.damping_max)
+    down = torch.where(damp / 10 < opts.damping_min, torch.zeros_like(damp), damp / 10)
+    return torch.where(alpha < opts.damping_below, up, torch.where(alpha > opts.damping_above, down, damp))
+
+
+def _direction(st, sub, K, s, lam, rp, mu, opts: SolverOptions, monotone: Tensor, damp: Tensor | None = None):
     """Newton direction from the linearization ``sub`` and its Newton matrix ``K``; instances
-    flagged ``retrying`` use the retry's barrier rule."""
+    flagged ``monotone`` use the monotone barrier rule, the others the predictor-corrector. ``damp (b,)`` adds ``damp * mean|diag K|``
+    to the diagonal (a Levenberg-Marquardt step in the stationarity rows)."""
+    if damp is not None and bool((damp > 0).any()):
+        diag = torch.diagonal(K, dim1=-2, dim2=-1)
+        K = K.clone()
+        torch.diagonal(K, dim1=-2, dim2=-1).add_((damp * diag.abs().mean(-1))[:, None])
     LU, piv, info = torch.linalg.lu_factor_ex(K)
     sing = info != 0
     if sing.any():
@@ -273,16 +294,13 @@ def _direction(st, sub, K, s, lam, rp, mu, opts: SolverOptions, ropts: SolverOpt
         LU[sing], piv[sing] = LU2, piv2
         info = info.clone()
         info[sing] = info2
-    if retrying.any() and opts.barrier != ropts.barrier:
-        if retrying.all():
-            dU, ds, dl, mu_new = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, ropts)
-        else:
-            a = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts)
-            b = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, ropts)
-            pick = lambda x, y: torch.where(retrying.view(-1, *([1] * (x.ndim - 1))), y, x)  # noqa: E731
-            dU, ds, dl, mu_new = (pick(x, y) for x, y in zip(a, b))
+    if monotone.all() or not monotone.any():
+        dU, ds, dl, mu_new = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts, bool(monotone.all()))
     else:
-        dU, ds, dl, mu_new = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts)
+        a = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts, False)
+        b = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts, True)
+        pick = lambda x, y: torch.where(monotone.view(-1, *([1] * (x.ndim - 1))), y, x)  # noqa: E731
+        dU, ds, dl, mu_new = (pick(x, y) for x, y in zip(a, b))
     ok = (info == 0) & torch.isfinite(dU).all(-1) & torch.isfinite(ds).all(-1) & torch.isfinite(dl).all(-1)
     zero = lambda v: torch.where(ok[:, None], v, torch.zeros_like(v))  # noqa: E731
     return zero(dU), zero(ds), zero(dl), torch.where(ok, mu_new, mu), ok
@@ -317,8 +335,8 @@ def _solve_direction(st, sub, G, LU, piv, s, lam, rp, target_mu, corr):
     return dU, ds, dl
 
 
-def _newton_step(st, sub, G, LU, piv, s, lam, rp, mu, opts: SolverOptions):
-    if opts.barrier == "mehrotra" and s.shape[-1]:
+def _newton_step(st, sub, G, LU, piv, s, lam, rp, mu, opts: SolverOptions, monotone: bool):
+    if not monotone and s.shape[-1]:
         zero = torch.zeros_like(mu)
         dU, ds, dl = _solve_direction(st, sub, G, LU, piv, s, lam, rp, zero, 0.0)
         a = _fraction_to_boundary(s, ds, lam, dl, 1.0)[:, None]

@@ -23,6 +23,28 @@ class Status(IntEnum):
 
 
 @dataclass(frozen=True)
+class Attempt:
+    """Settings of one cold retry (see ``SolverOptions.retries``)."""
+
+    barrier: str = "mehrotra"
+    mu_init: float = 0.2
+    max_iter: int = 25
+    damping: bool = False
+
+    def __post_init__(self):
+        if self.barrier not in ("mehrotra", "monotone"):
+            raise ValueError(f"barrier must be 'mehrotra' or 'monotone', got {self.barrier!r}")
+        if self.mu_init <= 0 or self.max_iter < 1:
+            raise ValueError(f"an attempt needs mu_init > 0 and max_iter >= 1, got {self.mu_init}, {self.max_iter}")
+
+
+#: measured on 4-player closed-loop failures and cold 4-player / multi-hypothesis pools
+#: (BENCHMARKS.md, "Solver reliability"): a damped predictor-corrector from a more centred
+#: start solves most instances the first attempt leaves, the monotone rule most of the rest
+DEFAULT_RETRIES = (Attempt("mehrotra", mu_init=3.0, max_iter=25, damping=True), Attempt("monotone", mu_init=1.0, max_iter=40))
+
+
+@dataclass(frozen=True)
 class SolverOptions:
     """Interior-point options. Residuals are infinity norms of the KKT conditions.
 
@@ -38,14 +60,20 @@ class SolverOptions:
         barrier: "mehrotra" (predictor-corrector, adaptive mu) or "monotone" (mu shrinks by
             ``mu_decrease`` whenever the barrier problem is solved to ``10 mu``).
         mu_decrease: factor of the monotone rule.
-        retry: retry unconverged instances once from a cold start, with the barrier rule
-            ``retry_barrier``, initial barrier ``retry_mu_init`` and ``retry_max_iter`` iterations
-            (the monotone rule is slower but gets through most instances on which the
-            predictor-corrector stalls). The retry starts as soon as the first attempt stalls
-            or hits ``max_iter``, inside the same batched loop.
+        retry: retry unconverged instances from cold starts, one ``Attempt`` of ``retries``
+            after the other (barrier rule, initial barrier, iteration limit, damping). A retry
+            starts as soon as the previous attempt stalls, fails numerically or hits its
+            iteration limit, inside the same batched loop.
         stall_alpha, stall_steps: an attempt has stalled after ``stall_steps`` consecutive
             steps shorter than ``stall_alpha`` (the iterate is jammed against a bound).
         regularization: diagonal added to the Newton matrix of instances whose LU is singular.
+        damping: Levenberg-Marquardt damping of the first attempt's Newton matrix (retries
+            have their own flag), per instance: a step shorter
+            than ``damping_below`` (the boundary cut a direction that wanted to go far, typical
+            of indefinite players' problems far from equilibrium) multiplies the damping by 10
+            (starting at ``damping_min``, at most ``damping_max``; relative to the mean
+            magnitude of the diagonal), a step longer than ``damping_above`` divides it by 10
+            (below ``damping_min`` it is 0: plain Newton steps near the solution).
     """
 
     tol: float = 1e-6
@@ -58,12 +86,15 @@ class SolverOptions:
     barrier: str = "mehrotra"
     mu_decrease: float = 0.2
     retry: bool = True
-    retry_barrier: str = "monotone"
-    retry_mu_init: float = 1.0
-    retry_max_iter: int = 40
+    retries: tuple[Attempt, ...] = DEFAULT_RETRIES
     stall_alpha: float = 1e-3
     stall_steps: int = 3
     regularization: float = 1e-8
+    damping: bool = True
+    damping_min: float = 1e-3
+    damping_max: float = 1e3
+    damping_below: float = 0.1
+    damping_above: float = 0.5
 
     def __post_init__(self):
         if self.barrier not in ("mehrotra", "monotone"):
