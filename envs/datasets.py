@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bayes_inverse.cli import non_negative_int, positive_int
 from bayes_inverse.solver import SolverOptions
 
 from .core import BatchedSimulation
@@ -238,26 +239,6 @@ def generate_dataset(scenario: Scenario, episodes: int | None = None, train_epis
     return data, summary
 
 
-def _number(kind: type, low: float, strict: bool, what: str):
-    """An argparse ``type``: ``kind`` (int or float), finite, ``> low`` (``strict``) or ``>= low``."""
-
-    def parse(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if not np.isfinite(value) or (value <= low if strict else value < low):
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-        return value
-
-    return parse
-
-
-#: argparse types for the CLIs' numbers (also used by ``inference.train``)
-positive_int = _number(int, 0, True, "a positive integer (>= 1)")
-non_negative_int = _number(int, 0, False, "a non-negative integer (>= 0)")
-positive_float = _number(float, 0.0, True, "a positive finite number (> 0)")
-non_negative_float = _number(float, 0.0, False, "a non-negative finite number (>= 0)")
 
 
 def main(argv=None) -> None:

@@ -1,21 +1,37 @@
 """Monte Carlo trials of agents, in lockstep through the native vector environment.
 
 Trials are split into chunks of ``chunk_size``; a chunk's trials run together (one vector
-environment of ``chunk_size`` episodes, one batched agent) and its per-trial records are
-appended to ``<agent>/records.jsonl`` when it finishes, with its trajectories in
-``<agent>/chunk_<k>.npz``. A run that is interrupted resumes at the first missing chunk, and
-the records of a resumed run equal those of an uninterrupted one: chunk ``k`` is seeded by
-``SeedSequence([seed, k])`` (initial states, hidden parameters, the agent's randomness), so
-trial ``i`` sees the same situation under every agent and every backend.
+environment of ``chunk_size`` episodes, one batched agent). Chunk ``k`` of an agent is stored as
+two files in ``<run>/<agent>/``, each written atomically (a temporary file, then
+``os.replace``): ``chunk_<k>.npz`` (trajectories) first, then ``chunk_<k>.jsonl`` (one record
+per trial), so a chunk's record file exists only once its trajectories do. A run that is
+interrupted resumes by verifying every chunk: a chunk is done only if its ``.npz`` loads and
+holds its trials, and its ``.jsonl`` parses and holds one record for each of its trials;
+any other chunk (missing, partial or corrupt files) is run again and its files replaced, so no
+record is lost or duplicated. Every trial has its own seeds, ``episode_seed(seed, i)`` for its
+initial state and hidden parameters and ``episode_seed(seed, i, 1)`` for the agent's randomness
+(one stream per episode), and a batched solve treats every instance as if it were alone: so
+trial ``i`` sees the same situation under every agent and every backend, and its record does
+not depend on the chunk size or on which trials share its chunk; the records of a resumed run
+equal those of an uninterrupted one. Run folders written before this layout (one ``<agent>/records.jsonl`` appended per
+chunk) are still read, and resumed: their complete chunks are kept.
+
+While it runs, a run holds an exclusive lock on its folder (``<run>/.lock``, ``fcntl.flock``);
+a second process that tries to run into the same folder gets ``RunFolderInUse``.
 
 Backends: ``local`` runs the chunks one after the other; ``ray`` (extra ``ray``) runs them as
-Ray tasks on a cluster (``ray.init(address=...)`` is the caller's business) and writes the same
-records.
+Ray tasks on a cluster (``ray.init(address=...)`` is the caller's business), one torch thread
+per task, and writes the same records.
 """
 from __future__ import annotations
 
+import contextlib
+import importlib
 import json
+import os
+import threading
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,11 +39,23 @@ import bayes_inverse.agents  # noqa: F401  (registers the paper's agents)
 import numpy as np
 from bayes_inverse.agents import make
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
+from bayes_inverse.inference.streams import episode_seed
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX: runs are not locked
+    fcntl = None
+
+LEGACY_RECORDS = "records.jsonl"
+LOCK_FILE = ".lock"
 
 
 @dataclass(frozen=True)
 class TrialSpec:
-    """What to run: one agent on ``trials`` trials of a scenario."""
+    """What to run: one agent on ``trials`` trials of a scenario.
+
+    ``plugins``: modules imported before the agent is made (they register agents), also in
+    Ray workers."""
 
     scenario: str
     agent: str
@@ -35,6 +63,13 @@ class TrialSpec:
     seed: int = 0
     chunk_size: int = 250
     agent_kwargs: tuple = ()  # ((key, value), ...)
+    plugins: tuple = ()
+
+    def __post_init__(self):
+        for name, lo in (("trials", 1), ("chunk_size", 1), ("seed", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ValueError(f"TrialSpec.{name} must be an integer >= {lo}, got {v!r}")
 
     @property
     def chunks(self) -> list[tuple[int, int, int]]:
@@ -45,19 +80,40 @@ class TrialSpec:
             k += 1
         return out
 
-    def chunk_seed(self, k: int) -> int:
-        return int(np.random.SeedSequence([self.seed, k]).generate_state(1)[0])
+    def trial_seed(self, trial: int) -> int:
+        """Seed of trial ``trial``'s initial state and hidden parameters."""
+        return episode_seed(self.seed, trial)
+
+    def agent_seed(self, trial: int) -> int:
+        """Seed of the agent's random stream in trial ``trial``."""
+        return episode_seed(self.seed, trial, 1)
+
+    def episodes(self, scenario, first: int, n: int):
+        """``(x0 (n, nx), theta (n, p), modes (n,))`` of trials ``first .. first + n - 1``,
+        each drawn from its own seed."""
+        draws = [scenario.sample_episodes(np.random.default_rng(self.trial_seed(t)), 1) for t in range(first, first + n)]
+        return tuple(np.concatenate([d[j] for d in draws]) for j in range(3))
+
+
+class RunFolderInUse(RuntimeError):
+    """Another process holds the lock of a run folder."""
+
+
+def import_plugins(plugins) -> None:
+    for mod in plugins:
+        importlib.import_module(mod)
 
 
 def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], dict]:
     """Run chunk ``k``: returns the per-trial records and the trajectory arrays."""
-    seed = spec.chunk_seed(k)
+    import_plugins(spec.plugins)
     env = BayesInverseVectorEnv(num_envs=n, scenario=spec.scenario)
     sc = env.scenario
-    agent = make(spec.agent, sc, seed=seed, **dict(spec.agent_kwargs))
+    agent = make(spec.agent, sc, seed=spec.seed, **dict(spec.agent_kwargs))
     t0 = time.perf_counter()
-    obs, info = env.reset(seed=seed)
-    agent.reset(obs, info)
+    x0, theta, modes = spec.episodes(sc, first, n)
+    obs, info = env.reset(seed=spec.trial_seed(first), options={"x0": x0, "theta": theta, "modes": modes})
+    agent.reset(obs, info, seeds=[spec.agent_seed(t) for t in range(first, first + n)])
     sim = env.sim
     cost = np.zeros(n)
     robot_fallbacks = np.zeros(n, dtype=int)
@@ -91,60 +147,235 @@ def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], 
     return records, arrays
 
 
-def completed_chunks(agent_dir: Path) -> set[int]:
-    path = agent_dir / "records.jsonl"
+# ---------------------------------------------------------------------------------------------
+# the run folder's lock
+
+_held: dict[str, list] = {}  # resolved folder -> [open lock file, depth] (this process)
+_held_guard = threading.Lock()
+
+
+@contextlib.contextmanager
+def run_folder_lock(folder: Path):
+    """Hold the exclusive lock of run folder ``folder`` (``folder/.lock``) for the ``with`` block.
+
+    Non-blocking: raises ``RunFolderInUse`` naming the holder's pid if another process holds it.
+    Re-entrant within a process (``run_study`` holds it around the ``run_trials`` calls)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    key = str(folder.resolve())
+    with _held_guard:  # the flock is non-blocking: holding the guard while taking it cannot deadlock
+        if key in _held:
+            _held[key][1] += 1
+        else:
+            f = open(folder / LOCK_FILE, "a+")
+            if fcntl is not None:
+                try:
+                    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError:
+                    f.seek(0)
+                    pid = f.read().strip() or "unknown"
+                    f.close()
+                    raise RunFolderInUse(f"run folder {folder} is in use by another process (pid {pid})") from None
+            f.seek(0)
+            f.truncate()
+            f.write(f"{os.getpid()}\n")
+            f.flush()
+            _held[key] = [f, 1]
+    try:
+        yield
+    finally:
+        with _held_guard:
+            entry = _held[key]
+            entry[1] -= 1
+            release = entry[1] == 0
+            if release:
+                del _held[key]
+        if release:
+            f = entry[0]
+            with contextlib.suppress(OSError):
+                f.seek(0)
+                f.truncate()
+            f.close()  # closing releases the flock
+
+
+# ---------------------------------------------------------------------------------------------
+# chunk files
+
+def _chunk_paths(agent_dir: Path, k: int) -> tuple[Path, Path]:
+    return agent_dir / f"chunk_{k}.npz", agent_dir / f"chunk_{k}.jsonl"
+
+
+def _parse_lines(text: str) -> tuple[list[dict], int]:
+    """The records of a JSON-lines text and the number of unreadable lines."""
+    recs, bad = [], 0
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            bad += 1
+            continue
+        if isinstance(rec, dict) and "trial" in rec:
+            recs.append(rec)
+        else:
+            bad += 1
+    return recs, bad
+
+
+def _legacy_records(agent_dir: Path) -> list[dict]:
+    """Records of the old layout (``records.jsonl``, appended per chunk); unreadable lines are skipped."""
+    path = agent_dir / LEGACY_RECORDS
     if not path.exists():
-        return set()
-    done = set()
-    for line in path.read_text().splitlines():
-        if line.strip():
-            done.add(json.loads(line)["chunk"])
-    return {k for k in done if (agent_dir / f"chunk_{k}.npz").exists()}
+        return []
+    return _parse_lines(path.read_text(errors="replace"))[0]
+
+
+def _chunk_records_ok(recs: list[dict], spec: TrialSpec, k: int, first: int, n: int) -> bool:
+    if len(recs) != n:
+        return False
+    return (sorted(r.get("trial") for r in recs) == list(range(first, first + n))
+            and all(r.get("chunk") == k and r.get("agent") == spec.agent and r.get("scenario") == spec.scenario for r in recs))
+
+
+def _npz_ok(path: Path, first: int, n: int) -> bool:
+    if not path.exists():
+        return False
+    try:
+        with np.load(path) as z:
+            arrays = {name: z[name] for name in z.files}  # reads (and CRC-checks) every member
+    except Exception:  # noqa: BLE001 - any unreadable file means: run the chunk again
+        return False
+    trials = arrays.get("trials")
+    return trials is not None and np.array_equal(trials, np.arange(first, first + n))
+
+
+def verified_chunks(agent_dir: Path, spec: TrialSpec) -> dict[int, list[dict]]:
+    """The records (in trial order) of each chunk of ``spec`` whose trajectories and every
+    trial's record are present and readable; other chunks are left out."""
+    agent_dir = Path(agent_dir)
+    legacy = None
+    done = {}
+    for k, first, n in spec.chunks:
+        npz, jsonl = _chunk_paths(agent_dir, k)
+        if not _npz_ok(npz, first, n):
+            continue
+        if jsonl.exists():
+            try:
+                recs, bad = _parse_lines(jsonl.read_text())
+            except (OSError, UnicodeDecodeError):
+                continue
+            if bad:
+                continue
+        else:  # a folder of the old layout
+            if legacy is None:
+                legacy = {}
+                for r in _legacy_records(agent_dir):
+                    legacy.setdefault(r.get("chunk"), {})[r["trial"]] = r  # the last copy of a trial
+            recs = list(legacy.get(k, {}).values())
+        if _chunk_records_ok(recs, spec, k, first, n):
+            done[k] = sorted(recs, key=lambda r: r["trial"])
+    return done
+
+
+def completed_chunks(agent_dir: Path, spec: TrialSpec) -> set[int]:
+    """The chunks of ``spec`` whose trajectories and every trial's record are present and readable."""
+    return set(verified_chunks(agent_dir, spec))
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _atomic_write(path: Path, write) -> None:
+    """``write(file)`` into a temporary file beside ``path``, then rename it onto ``path``."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    _fsync_dir(path.parent)
 
 
 def _write(agent_dir: Path, k: int, records: list[dict], arrays: dict) -> None:
-    np.savez_compressed(agent_dir / f"chunk_{k}.npz", **arrays)
-    with open(agent_dir / "records.jsonl", "a") as f:
-        for rec in records:
-            f.write(json.dumps(rec) + "\n")
+    npz, jsonl = _chunk_paths(agent_dir, k)
+    jsonl.unlink(missing_ok=True)  # a stale record file must never pair with new trajectories
+    _atomic_write(npz, lambda f: np.savez_compressed(f, **arrays))
+    text = "".join(json.dumps(rec) + "\n" for rec in records).encode()
+    _atomic_write(jsonl, lambda f: f.write(text))
+
+
+def _remove_temporaries(agent_dir: Path) -> None:
+    for p in agent_dir.glob(".chunk_*.tmp"):
+        with contextlib.suppress(OSError):
+            p.unlink()
 
 
 def run_trials(spec: TrialSpec, out_dir: Path, backend: str = "local", progress: bool = True) -> list[dict]:
-    """Run (or resume) ``spec`` into ``out_dir/<agent>/``; returns all its records."""
-    agent_dir = Path(out_dir) / spec.agent
-    agent_dir.mkdir(parents=True, exist_ok=True)
-    done = completed_chunks(agent_dir)
-    todo = [c for c in spec.chunks if c[0] not in done]
-    if backend == "local":
-        bar = None
-        if progress and todo:
-            from tqdm import tqdm
+    """Run (or resume) ``spec`` into ``out_dir/<agent>/``; returns its records, one per trial in order.
 
-            bar = tqdm(total=sum(c[2] for c in todo), desc=f"{spec.agent}", unit="trial")
-        for k, first, n in todo:
-            records, arrays = run_chunk(spec, k, first, n)
-            _write(agent_dir, k, records, arrays)
-            if bar is not None:
-                bar.update(n)
-        if bar is not None:
-            bar.close()
-    elif backend == "ray":
-        from .ray_backend import run_chunks_on_ray
-
-        for k, records, arrays in run_chunks_on_ray(spec, todo):
-            _write(agent_dir, k, records, arrays)
-    else:
+    Holds the lock of ``out_dir`` (``RunFolderInUse`` if another process holds it)."""
+    if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
-    return load_records(agent_dir)
+    out_dir = Path(out_dir)
+    with run_folder_lock(out_dir):
+        agent_dir = out_dir / spec.agent
+        agent_dir.mkdir(parents=True, exist_ok=True)
+        _remove_temporaries(agent_dir)
+        done = completed_chunks(agent_dir, spec)
+        todo = [c for c in spec.chunks if c[0] not in done]
+        if backend == "local":
+            bar = None
+            if progress and todo:
+                from tqdm import tqdm
+
+                bar = tqdm(total=sum(c[2] for c in todo), desc=f"{spec.agent}", unit="trial")
+            try:
+                for k, first, n in todo:
+                    records, arrays = run_chunk(spec, k, first, n)
+                    _write(agent_dir, k, records, arrays)
+                    if bar is not None:
+                        bar.update(n)
+            finally:
+                if bar is not None:
+                    bar.close()
+        else:
+            from .ray_backend import run_chunks_on_ray
+
+            for k, records, arrays in run_chunks_on_ray(spec, todo):
+                _write(agent_dir, k, records, arrays)
+        done = verified_chunks(agent_dir, spec)
+    missing = [k for k, _, _ in spec.chunks if k not in done]
+    if missing:  # pragma: no cover - a bug or another writer, not a state a run leaves
+        raise RuntimeError(f"{agent_dir}: chunks {missing[:10]} incomplete after the run")
+    return [r for k, _, _ in spec.chunks for r in done[k]]
 
 
 def load_records(agent_dir: Path) -> list[dict]:
-    path = Path(agent_dir) / "records.jsonl"
-    if not path.exists():
-        return []
-    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    # a chunk written twice (an interrupted write, then a rerun) keeps its last copy
-    by_trial = {r["trial"]: r for r in recs}
+    """The records of an agent's folder, each trial once, in trial order.
+
+    Reads the chunk record files (``chunk_<k>.jsonl``) and, for folders of the old layout,
+    ``records.jsonl`` (a chunk file wins over it). Unreadable lines of a chunk file are skipped
+    with a warning (resume the run to redo that chunk)."""
+    agent_dir = Path(agent_dir)
+    by_trial = {r["trial"]: r for r in _legacy_records(agent_dir)}  # a trial written twice keeps its last copy
+    files = sorted(agent_dir.glob("chunk_*.jsonl"), key=lambda p: int(p.stem.split("_")[1]))
+    for f in files:
+        recs, bad = _parse_lines(f.read_text(errors="replace"))
+        if bad:
+            warnings.warn(f"{f}: skipped {bad} unreadable record line(s); resume the run to redo this chunk", stacklevel=2)
+        by_trial.update((r["trial"], r) for r in recs)
     return [by_trial[t] for t in sorted(by_trial)]
 
 
@@ -156,5 +387,3 @@ def load_arrays(agent_dir: Path) -> dict:
         return {}
     keys = set.intersection(*(set(p) for p in parts))
     return {k: np.concatenate([p[k] for p in parts]) for k in keys}
-
-

@@ -1,10 +1,26 @@
 """Spread trial chunks over a Ray cluster (extra ``ray``).
 
 Each chunk becomes one Ray task running ``harness.run_chunk`` with the chunk's own seed, so
-the records are the ones a local run writes. Connect to a cluster with ``ray.init(address=...)``
-before calling; without it Ray starts a local one.
+the records are the ones a local run writes. A task uses one torch thread
+(``torch.set_num_threads(1)`` at its start): Ray runs one task per CPU, and several tasks
+each with torch's default of one thread per core oversubscribe the cores (on 2 cores, several
+such processes ran 12x slower instead of about 3x). Connect to a cluster with
+``ray.init(address=...)`` before calling; without it Ray starts a local one. The spec's
+plugin modules are imported in the workers before the agent is made.
 """
 from __future__ import annotations
+
+TASK_THREADS = 1
+
+
+def run_chunk_task(spec, k: int, first: int, n: int, threads: int = TASK_THREADS):
+    """One chunk in a Ray worker: ``harness.run_chunk`` with ``threads`` torch threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    from .harness import run_chunk
+
+    return run_chunk(spec, k, first, n)
 
 
 def run_chunks_on_ray(spec, chunks):
@@ -12,15 +28,21 @@ def run_chunks_on_ray(spec, chunks):
         import ray
     except ImportError as e:  # pragma: no cover - depends on the installation
         raise ImportError("the ray backend needs ray: pip install 'bayes-inverse-games[ray]'") from e
-    from .harness import run_chunk
 
     if not ray.is_initialized():
         ray.init(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(run_chunk)
+    remote = ray.remote(num_cpus=1)(run_chunk_task)
     futures = {remote.remote(spec, k, first, n): k for k, first, n in chunks}
     pending = list(futures)
-    while pending:
-        done, pending = ray.wait(pending, num_returns=1)
-        for f in done:
-            records, arrays = ray.get(f)
-            yield futures[f], records, arrays
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for f in done:
+                records, arrays = ray.get(f)
+                yield futures[f], records, arrays
+    finally:  # interrupted (Ctrl-C, an error writing a chunk): leave no tasks running
+        for f in pending:
+            try:
+                ray.cancel(f)
+            except Exception:  # noqa: BLE001 - best effort
+                pass

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 from bayes_inverse.agents import PAPER_AGENTS, available
-from bayes_inverse.envs import make_scenario
+from bayes_inverse.envs import SCENARIOS, make_scenario
 
 from . import analysis, figures
-from .harness import TrialSpec, load_arrays, run_trials
+from .harness import TrialSpec, import_plugins, load_arrays, run_folder_lock, run_trials
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,6 +26,8 @@ class EvalConfig:
         chunk_size: trials run in lockstep per chunk (and resumed per chunk).
         backend: ``local`` or ``ray``.
         figures: write the figures.
+        plugins: modules imported before the agents are looked up (they register agents);
+            stored in ``config.json`` so that a resumed run imports them again.
     """
 
     scenario: str = "intersection"
@@ -35,24 +37,68 @@ class EvalConfig:
     chunk_size: int = 250
     backend: str = "local"
     figures: bool = True
+    plugins: tuple[str, ...] = ()
 
 
-def run_study(cfg: EvalConfig, out: Path, progress: bool = True) -> dict:
-    out.mkdir(parents=True, exist_ok=True)
-    cfg_path = out / "config.json"
-    if cfg_path.exists():
-        stored = json.loads(cfg_path.read_text())
-        if stored != _jsonable(cfg):
-            raise ValueError(f"{out} holds a run with another configuration ({stored}); use a new --out")
-    cfg_path.write_text(json.dumps(_jsonable(cfg), indent=2))
+def check_config(cfg: EvalConfig) -> None:
+    """Raise ``ValueError`` for a configuration that cannot run (imports ``cfg.plugins`` first)."""
+    if cfg.scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {cfg.scenario!r}; scenarios are {sorted(SCENARIOS)}")
+    for name, lo in (("trials", 1), ("chunk_size", 1), ("seed", 0)):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    if cfg.backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', got {cfg.backend!r}")
+    if not cfg.agents:
+        raise ValueError("no agents to evaluate")
+    import_plugins(cfg.plugins)
     unknown = [a for a in cfg.agents if a not in available()]
     if unknown:
         raise ValueError(f"unknown agents {unknown}; registered agents: {available()}")
+
+
+def config_from_json(d: dict) -> EvalConfig:
+    """The ``EvalConfig`` of a ``config.json``."""
+    fields = {f.name for f in dataclasses.fields(EvalConfig)}
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise ValueError(f"unknown configuration entries {unknown}")
+    d = dict(d)
+    for key in ("agents", "plugins"):
+        if key in d:
+            d[key] = tuple(d[key])
+    return EvalConfig(**d)
+
+
+def run_study(cfg: EvalConfig, out: Path, progress: bool = True) -> dict:
+    """Run (or resume) the study ``cfg`` into the run folder ``out``.
+
+    The configuration is checked before ``out`` is created; ``out/config.json`` holds it, and a
+    folder holding another configuration is refused. The folder is locked for the whole run
+    (``harness.RunFolderInUse`` if another process runs into it)."""
+    check_config(cfg)
+    out = Path(out)
+    with run_folder_lock(out):
+        return _run_study(cfg, out, progress)
+
+
+def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
+    cfg_path = out / "config.json"
+    if cfg_path.exists():
+        stored = json.loads(cfg_path.read_text())
+        # entries added to EvalConfig after the run was started take this run's values
+        stored = {**{k: v for k, v in _jsonable(cfg).items() if k not in stored}, **stored}
+        if stored != _jsonable(cfg):
+            raise ValueError(f"{out} holds a run with another configuration ({stored}); use a new --out")
+    tmp = cfg_path.with_name(".config.json.tmp")
+    tmp.write_text(json.dumps(_jsonable(cfg), indent=2))
+    tmp.replace(cfg_path)
     agents = list(dict.fromkeys(("GT",) + tuple(cfg.agents)))
     scenario = make_scenario(cfg.scenario)
     records, timing = {}, {}
     for agent in agents:
-        spec = TrialSpec(cfg.scenario, agent, cfg.trials, cfg.seed, cfg.chunk_size)
+        spec = TrialSpec(cfg.scenario, agent, cfg.trials, cfg.seed, cfg.chunk_size, plugins=tuple(cfg.plugins))
         t = time.perf_counter()
         records[agent] = run_trials(spec, out, backend=cfg.backend, progress=progress)
         timing[agent] = time.perf_counter() - t
@@ -125,4 +171,5 @@ def scenario_studies(cfg: EvalConfig, fig_dir: Path) -> list[str]:
 def _jsonable(cfg: EvalConfig) -> dict:
     d = dataclasses.asdict(cfg)
     d["agents"] = list(cfg.agents)
+    d["plugins"] = list(cfg.plugins)
     return d

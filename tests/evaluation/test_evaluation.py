@@ -62,6 +62,22 @@ def test_resume_gives_the_records_of_an_uninterrupted_run(tmp_path):
     assert strip(again) == strip(full)
 
 
+def test_a_trial_does_not_depend_on_the_chunk_it_runs_in(tmp_path):
+    """Trial i has its own seeds and the solves are batch-independent: chunk sizes 2 and 3
+    give the same records (St-BP: the agent draws from its random stream)."""
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in ("seconds_per_trial", "chunk")} for r in rs]  # noqa: E731
+    a = run_trials(TrialSpec("highway", "St-BP", trials=6, seed=2, chunk_size=2), tmp_path / "a", progress=False)
+    b = run_trials(TrialSpec("highway", "St-BP", trials=6, seed=2, chunk_size=3), tmp_path / "b", progress=False)
+    assert len(a) == 6
+    for ra, rb in zip(strip(a), strip(b)):
+        assert ra.keys() == rb.keys()
+        for key in ra:
+            if isinstance(ra[key], str):
+                assert ra[key] == rb[key]
+            else:
+                np.testing.assert_allclose(ra[key], rb[key], atol=1e-6, rtol=0, err_msg=key)
+
+
 def test_tiny_study_writes_tables_and_figures_and_evaluates_a_custom_agent(tmp_path):
     register_policy("coast-test", lambda obs: np.zeros(2))
     try:
