@@ -440,9 +440,41 @@ def player_costs(struct: GameStructure, x0: Tensor, theta: Tensor, U: Tensor, pe
     return J if per_stage else J.sum(1)
 
 
-def constraint_jacobian(struct: GameStructure, lin: Linearization) -> Tensor:
-    """``A = dc/dU`` as ``(B, T, nc, M)``."""
-    B, T, M = lin.G.shape[0], struct.T, struct.M
+def _row_terms(struct: GameStructure) -> tuple[Tensor, Tensor]:
+    """Per stage constraint row ``c``: the stage-vector entries it reads ``(nc, P)`` and their
+    constant coefficients ``(nc, P)`` (linear rows; 0 for nonlinear rows and padding). Every
+    row reads few entries (a box constraint one, a nonlinear term its inputs), so a row of
+    ``A`` is a short sum of rows of ``dz = dz_t / dU``."""
+    key = ("row-terms",)
+    cached = struct._device_cache.get(key)
+    if cached is not None:
+        return cached
+    nc = struct.nc_stage
+    reads = [[int(d) for d in struct.linear_A[c].nonzero().flatten()] for c in range(nc)]
+    for ei in struct.nonlinear:
+        e = struct.constraints[ei]
+        for c in range(e.offset, e.offset + e.term.size):
+            reads[c] = list(e.inputs)
+    P = max(1, *(len(r) for r in reads))
+    idx = torch.zeros(nc, P, dtype=torch.long)
+    coef = torch.zeros(nc, P, dtype=torch.float64)
+    for c, r in enumerate(reads):
+        idx[c, : len(r)] = torch.as_tensor(r, dtype=torch.long)
+        coef[c, : len(r)] = struct.linear_A[c, r]
+    struct._device_cache[key] = (idx, coef)
+    return idx, coef
+
+
+def constraint_jacobian(struct: GameStructure, lin: Linearization, rows: Tensor | None = None) -> Tensor:
+    """``A = dc/dU`` as ``(B, T, nc, M)``, or only the rows ``rows (B, k)`` (flat indices
+    ``t * nc + c``) as ``(B, k, M)``.
+
+    ``dz (B, T, D, M)`` (the stage vectors' derivatives: sensitivities and control selections)
+    is built once; each requested row of ``A`` is then the short sum ``sum_p coef_p dz[t, d_p]``
+    over the few stage entries the row reads (``_row_terms``; nonlinear rows take their
+    coefficients from the constraint Jacobians).
+    """
+    B, T, M, nc = lin.G.shape[0], struct.T, struct.M, struct.nc_stage
     cache = _cache(struct, lin.G.device)
     dz = lin.G.new_zeros(B, T, struct.D, M)
     for b in range(len(struct.n)):
@@ -451,9 +483,19 @@ def constraint_jacobian(struct: GameStructure, lin: Linearization) -> Tensor:
         dz[:, :, o : o + n].index_add_(3, ci, lin.S[b])
         sel = torch.eye(T * m, dtype=dz.dtype, device=dz.device).view(T, m, T * m)
         dz[:, :, o + n : o + n + m].index_add_(3, ci, sel.expand(B, T, m, T * m))
-    A = torch.einsum("cd,btdj->btcj", struct.const("linear_A", struct.linear_A, dz), dz)
+    full = rows is None
+    if full:
+        rows = torch.arange(T * nc, device=dz.device).expand(B, -1)
+    idx, coef = _row_terms(struct)
+    idx, coef = idx.to(dz.device), coef.to(dz)
+    t, c = rows // nc, rows % nc
+    bi = torch.arange(B, device=dz.device)[:, None]
+    w = coef[c]  # (B, k, P)
     for ei in struct.nonlinear:
         e = struct.constraints[ei]
-        Ae = lin.jac[ei] @ dz[:, :, cache(("cin", ei), e.inputs)]
-        A = torch.cat((A[:, :, : e.offset], Ae, A[:, :, e.offset + e.term.size :]), 2)
-    return A
+        inside = (c >= e.offset) & (c < e.offset + e.term.size)
+        J = lin.jac[ei][bi, t, (c - e.offset).clamp(0, e.term.size - 1)]  # (B, k, k_in)
+        w = torch.cat((torch.where(inside[..., None], J, w[..., : J.shape[-1]]), w[..., J.shape[-1] :]), -1)
+    d = idx[c]  # (B, k, P)
+    A = sum(w[..., p, None] * dz[bi, t, d[..., p]] for p in range(d.shape[-1]))  # (B, k, M)
+    return A.view(B, T, nc, M) if full else A

@@ -68,8 +68,7 @@ class _ImplicitSolution(torch.autograd.Function):
                 # the active rows of each instance first, padded with decoupled unit rows
                 order = torch.argsort((~active).to(torch.int8), dim=-1, stable=True)[:, :nE]
                 valid = active.gather(1, order)
-                A = assembly.constraint_jacobian(st, lin0).reshape(B, st.NC, M)
-                AE = A.gather(1, order[..., None].expand(B, nE, M)) * valid[..., None]
+                AE = assembly.constraint_jacobian(st, lin0, rows=order) * valid[..., None]
                 E = torch.where(valid, (s / lam).gather(1, order), torch.ones_like(valid, dtype=U.dtype))
                 J = torch.cat((torch.cat((K, -AE.transpose(1, 2)), 2), torch.cat((AE, torch.diag_embed(E)), 2)), 1)
                 rhs = torch.cat((g, torch.zeros(B, nE, dtype=U.dtype, device=U.device)), 1)
