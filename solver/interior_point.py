@@ -212,6 +212,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
     limits = torch.tensor([opts.max_iter] + [a.max_iter for a in retries], device=dev)
     monotone = torch.tensor([opts.barrier == "monotone"] + [a.barrier == "monotone" for a in retries], device=dev)
     damped = torch.tensor([opts.damping] + [a.damping for a in retries], device=dev)
+    taus = torch.tensor([opts.tau] + [opts.tau if a.tau is None else a.tau for a in retries], dtype=x0.dtype, device=dev)
     U, s, lam, mu = _initial_iterate(game, x0, theta, warm, opts, opts.mu_init)
     status = torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)  # over all attempts
@@ -255,7 +256,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
             gi = idx[step]
             dU, ds, dl, mu_new, ok = _direction(st, sub, K, sa[step], la[step], rp[step], sel(mu)[step], opts,
                                                 monotone[attempt[gi]], damp[gi])
-            alpha = _fraction_to_boundary(sa[step], ds, la[step], dl, opts.tau)[:, None]
+            alpha = _fraction_to_boundary(sa[step], ds, la[step], dl, taus[attempt[gi]])[:, None]
             damp[gi] = torch.where(damped[attempt[gi]], _next_damping(damp[gi], alpha[:, 0], opts), damp[gi])
             U[gi], s[gi], lam[gi] = Ua[step] + alpha * dU, sa[step] + alpha * ds, la[step] + alpha * dl
             mu[gi] = mu_new
@@ -314,7 +315,8 @@ def _residual(G, rp, s, lam):
 
 
 def _fraction_to_boundary(s, ds, lam, dl, tau):
-    """Largest step in (0, 1] keeping ``s + a ds >= (1 - tau) s`` and the same for ``lam``."""
+    """Largest step in (0, 1] keeping ``s + a ds >= (1 - tau) s`` and the same for ``lam``
+    (``tau``: a number or one per instance)."""
     if not s.shape[-1]:
         return s.new_ones(s.shape[0])
     ratio = torch.cat((-ds / s, -dl / lam), -1)

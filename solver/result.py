@@ -30,18 +30,23 @@ class Attempt:
     mu_init: float = 0.2
     max_iter: int = 25
     damping: bool = False
+    tau: float | None = None  #: fraction-to-the-boundary factor (None: ``SolverOptions.tau``)
 
     def __post_init__(self):
         if self.barrier not in ("mehrotra", "monotone"):
             raise ValueError(f"barrier must be 'mehrotra' or 'monotone', got {self.barrier!r}")
         if self.mu_init <= 0 or self.max_iter < 1:
             raise ValueError(f"an attempt needs mu_init > 0 and max_iter >= 1, got {self.mu_init}, {self.max_iter}")
+        if self.tau is not None and not 0 < self.tau < 1:
+            raise ValueError(f"tau must be in (0, 1), got {self.tau}")
 
 
-#: measured on 4-player closed-loop failures and cold 4-player / multi-hypothesis pools
-#: (BENCHMARKS.md, "Solver reliability"): a damped predictor-corrector from a more centred
-#: start solves most instances the first attempt leaves, the monotone rule most of the rest
-DEFAULT_RETRIES = (Attempt("mehrotra", mu_init=3.0, max_iter=25, damping=True), Attempt("monotone", mu_init=1.0, max_iter=40))
+#: measured on 4-player closed-loop failures, B-PinE's failed multi-hypothesis solves and cold
+#: 4-player / multi-hypothesis pools (BENCHMARKS.md, "Solver reliability"): a damped
+#: predictor-corrector from a more centred start solves most instances the first attempt
+#: leaves, the monotone rule with a more cautious step to the boundary most of the rest
+DEFAULT_RETRIES = (Attempt("mehrotra", mu_init=3.0, max_iter=25, damping=True),
+                   Attempt("monotone", mu_init=1.0, max_iter=40, tau=0.95))
 
 
 @dataclass(frozen=True)
