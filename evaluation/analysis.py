@@ -17,11 +17,31 @@ players, and one such trial (1 in 1500 here) otherwise sets the threshold far be
 trial that played the equilibrium (0.095 against 0.116) and hides every collision. The
 threshold over all GT trials is reported beside it. Costs are reported relative to the GT
 trial of the same index.
+
+That threshold is an extreme value of the GT trials (it falls as their number grows, see
+``threshold_vs_trials``) and cannot tell agents apart on its own, so the study also reports
+metrics paired with the GT trial of the same index (trial ``i`` has the same initial state and
+human goal under every agent):
+
+- paired ``Δd``: an agent's minimum distance minus GT's in the same trial: median, 10th
+  percentile, and the shares of trials with ``Δd < -0.01`` and ``Δd < -0.02``;
+- contact shares at absolute distances, ``d < r`` and ``d < 2r`` (``contact_radius``: the
+  vehicle collision radius of the intersections; the highway's half safe gap);
+- the collision rate as a curve over thresholds (``collision_curve``) and, for the paper's
+  threshold, its expected value over random subsets of ``n`` GT trials with the expected
+  collision rates it gives (``threshold_vs_trials``);
+- for inference-driven agents, the simulation step from which the robot's estimate (MLE
+  agents: ``estimates``; Bayesian agents: the belief centre of largest weight) stays in the
+  true mode (``mode_of`` of the true parameters) until the end (``settle_times``).
+
+Every rate comes with a 95 % Wilson score interval (``wilson_interval``), every median and
+percentile with a distribution-free order-statistic interval (``quantile_ci``).
 """
 from __future__ import annotations
 
 import csv
 import io
+import math
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +70,73 @@ def intersection_settings(scenario, gt_states: np.ndarray, modes: np.ndarray) ->
     return np.where(~left, "S3", np.where(human_first, "S1", "S2"))
 
 
+
+# ---------------------------------------------------------------------------------------------
+# confidence intervals
+
+Z95 = 1.959963984540054  #: the standard normal's 97.5 % quantile
+
+
+def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval ``(low, high)`` of a proportion ``k / n`` (fractions; ``nan`` if ``n == 0``)."""
+    if n <= 0:
+        return (math.nan, math.nan)
+    p = k / n
+    z2 = z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _binomial_cdf(n: int, q: float) -> np.ndarray:
+    """``P(B <= k)`` for ``k = 0 .. n``, ``B ~ Binomial(n, q)``."""
+    if not 0 < q < 1:
+        raise ValueError(f"q must lie in (0, 1), got {q}")
+    k = np.arange(n + 1)
+    logpmf = (np.array([math.lgamma(n + 1) - math.lgamma(j + 1) - math.lgamma(n - j + 1) for j in k])
+              + k * math.log(q) + (n - k) * math.log1p(-q))
+    return np.minimum(np.cumsum(np.exp(logpmf)), 1.0)
+
+
+def quantile_ci(x, q: float = 0.5, level: float = 0.95) -> tuple[float, float]:
+    """Distribution-free interval ``(low, high)`` of the ``q``-quantile from order statistics.
+
+    ``low = x_(l)``, ``high = x_(u)`` (sorted sample, 1-based ranks) with the largest ``l`` such that
+    ``P(B <= l - 1) <= (1 - level) / 2`` and the smallest ``u`` such that ``P(B <= u - 1) >= (1 + level) / 2``,
+    ``B ~ Binomial(n, q)``: each bound misses with probability at most ``(1 - level) / 2``. A bound
+    that needs more data than there is is ``nan`` (e.g. the median of fewer than 6 values)."""
+    x = np.sort(np.asarray(x, dtype=float))
+    n = len(x)
+    if n == 0:
+        return (math.nan, math.nan)
+    a = (1 - level) / 2
+    cdf = _binomial_cdf(n, q)[:n]  # cdf[k] = P(B <= k), k = l - 1 = index of x_(l)
+    lo_idx = np.nonzero(cdf <= a)[0]
+    hi_idx = np.nonzero(cdf >= 1 - a)[0]
+    lo = float(x[lo_idx[-1]]) if len(lo_idx) else math.nan
+    hi = float(x[hi_idx[0]]) if len(hi_idx) else math.nan
+    return (lo, hi)
+
+
+def _rate(mask) -> dict:
+    """Share of True in ``mask``: ``{"count", "n", "percent", "ci_low", "ci_high"}`` (percent)."""
+    mask = np.asarray(mask, dtype=bool)
+    k, n = int(mask.sum()), int(mask.size)
+    lo, hi = wilson_interval(k, n)
+    return {"count": k, "n": n, "percent": 100 * k / n if n else math.nan, "ci_low": 100 * lo, "ci_high": 100 * hi}
+
+
+# ---------------------------------------------------------------------------------------------
+# thresholds and scenario-derived sizes
+
+def _clean_gt_distances(gt_records: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum distances of the GT records and the mask of those without solver fallback steps."""
+    d = np.array([r["min_distance"] for r in gt_records], dtype=float)
+    clean = np.array([r.get("robot_fallback_steps", 0) == 0 and r.get("human_fallback_steps", 0) == 0 for r in gt_records],
+                     dtype=bool)
+    return d, clean
+
+
 def collision_threshold(gt_records: list[dict]) -> dict:
     """The collision threshold from the GT records: ``{"threshold", "all_trials", "excluded"}``.
 
@@ -58,47 +145,362 @@ def collision_threshold(gt_records: list[dict]) -> dict:
     literal definition), ``excluded`` the number of GT trials left out."""
     if not gt_records:
         raise ValueError("the collision threshold needs GT records, got none")
-    d = np.array([r["min_distance"] for r in gt_records])
-    clean = np.array([r.get("robot_fallback_steps", 0) == 0 and r.get("human_fallback_steps", 0) == 0 for r in gt_records])
+    d, clean = _clean_gt_distances(gt_records)
     thr = d[clean].min() if clean.any() else d.min()
     return {"threshold": float(thr), "all_trials": float(d.min()), "excluded": int((~clean).sum())}
 
 
-def summarize(records: dict[str, list[dict]], settings: np.ndarray | None, threshold: float | None) -> dict:
-    """Per agent and setting: trials, collision rate, cost minus GT cost, minimum distance."""
+def contact_radius(scenario) -> dict | None:
+    """The size that contact shares are measured in: ``{"r", "source"}``, or ``None``.
+
+    Intersections: the vehicle collision radius (``settings.game.geometry.vehicle_radius``;
+    the vehicles touch at ``d < 2r``). The 1-D highway has no vehicle size; its human keeps the
+    safe gap ``settings.safe_gap``, so ``r`` is half of it (``d < 2r``: closer than the safe
+    gap). Scenarios with neither: ``None`` (no contact shares)."""
+    settings = getattr(scenario, "settings", None)
+    geometry = getattr(getattr(settings, "game", None), "geometry", None)
+    r = getattr(geometry, "vehicle_radius", None)
+    if r is not None:
+        return {"r": float(r), "source": "vehicle collision radius"}
+    gap = getattr(settings, "safe_gap", None)
+    if gap is not None:
+        return {"r": float(gap) / 2, "source": "half the human's safe gap (d < 2r: closer than the safe gap)"}
+    return None
+
+
+def collision_curve(distances, thresholds) -> np.ndarray:
+    """Collision rate (percent) ``mean(d < t)`` at each threshold ``t`` (non-decreasing in ``t``)."""
+    d = np.sort(np.asarray(distances, dtype=float))
+    t = np.asarray(thresholds, dtype=float)
+    if not len(d):
+        return np.full(t.shape, np.nan)
+    return 100 * np.searchsorted(d, t, side="left") / len(d)
+
+
+def _subset_min_distribution(n_total: int, n: int) -> np.ndarray:
+    """``P(min of a random n-subset = x_(i))``, ``i = 1 .. N``: ``C(N - i, n - 1) / C(N, n)``."""
+    i = np.arange(1, n_total + 1)
+    m = n_total - i  # elements above x_(i)
+    ok = m >= n - 1
+    lg = np.vectorize(math.lgamma)
+    logp = np.full(n_total, -np.inf)
+    mm = m[ok]
+    logp[ok] = (lg(mm + 1) - lg(n) - lg(mm - n + 2)) - (math.lgamma(n_total + 1) - math.lgamma(n + 1) - math.lgamma(n_total - n + 1))
+    p = np.exp(logp)
+    return p / p.sum()
+
+
+TABLE_NS = (10, 25, 50, 100, 250, 500, 1000)  #: numbers of GT trials in the table (and N)
+
+
+def threshold_vs_trials(gt_records: list[dict], records: dict | None = None, ns=None) -> list[dict]:
+    """How the paper's threshold (the minimum distance over the GT trials without fallback steps)
+    moves with the number ``n`` of GT trials it is taken over.
+
+    For each ``n``: ``expected`` (the exact mean of the minimum over random ``n``-subsets of
+    those trials), ``q05`` and ``q95`` (its 5 % and 95 % quantiles) and, if ``records`` are
+    given, ``rates[agent]``: the expected collision rate (percent, all trials) with such a
+    threshold. Default ``ns``: 10 .. N, about 40 values spaced geometrically and ``TABLE_NS``."""
+    d, clean = _clean_gt_distances(gt_records)
+    d = np.sort(d[clean] if clean.any() else d)
+    N = len(d)
+    if N == 0:
+        return []
+    if ns is None:
+        ns = np.unique(np.concatenate((np.geomspace(min(10, N), N, 40).round().astype(int), TABLE_NS)))
+    rows = []
+    for n in ns:
+        n = int(n)
+        if not 1 <= n <= N:
+            continue
+        p = _subset_min_distribution(N, n)
+        cdf = np.cumsum(p)
+        row = {"n": n, "expected": float(p @ d), "q05": float(d[np.searchsorted(cdf, 0.05 - 1e-12)]),
+               "q95": float(d[min(np.searchsorted(cdf, 0.95 - 1e-12), N - 1)])}
+        if records:
+            row["rates"] = {a: float(p @ collision_curve([r["min_distance"] for r in recs], d))
+                            for a, recs in records.items() if recs}
+        rows.append(row)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# paired metrics
+
+def trials_in(trials, settings: np.ndarray | None, group: str) -> list[int]:
+    """The trials of ``trials`` in setting ``group`` (``"all"``: every one)."""
+    if group == "all":
+        return list(trials)
+    return [t for t in trials if settings is not None and t < len(settings) and settings[t] == group]
+
+
+def paired(records: dict[str, list[dict]], settings: np.ndarray | None, group: str = "all") -> dict[str, dict]:
+    """Per agent, its trials in ``group`` and, per trial, ``d`` (min distance) and, paired with
+    the GT trial of the same index, ``delta_d`` (d minus GT's) and ``delta_cost`` (robot cost
+    minus GT's): ``{"trials", "d", "paired_trials", "delta_d", "delta_cost"}`` (numpy arrays)."""
     gt = {r["trial"]: r for r in records.get("GT", [])}
     out = {}
-    groups = ["all"] + (sorted(set(settings.tolist())) if settings is not None else [])
     for agent, recs in records.items():
-        out[agent] = {}
         by_trial = {r["trial"]: r for r in recs}
-        trials = sorted(by_trial)
-        for g in groups:
-            sel = [t for t in trials if g == "all" or (settings is not None and t < len(settings) and settings[t] == g)]
-            if not sel:
-                continue
-            d = np.array([by_trial[t]["min_distance"] for t in sel])
-            c = np.array([by_trial[t]["robot_cost"] - gt[t]["robot_cost"] for t in sel if t in gt])
-            row = {"trials": len(sel), "min_distance_median": float(np.median(d)), "min_distance_min": float(d.min()),
-                   "robot_fallback_steps": int(sum(by_trial[t]["robot_fallback_steps"] for t in sel))}
-            if threshold is not None:
-                row["collision_rate_percent"] = float(100 * np.mean(d < threshold))
-            if len(c):
-                row["cost_minus_gt_mean"] = float(c.mean())
-                row["cost_minus_gt_median"] = float(np.median(c))
-            out[agent][g] = row
+        sel = trials_in(sorted(by_trial), settings, group)
+        both = [t for t in sel if t in gt]
+        out[agent] = {
+            "trials": np.array(sel, dtype=int),
+            "d": np.array([by_trial[t]["min_distance"] for t in sel], dtype=float),
+            "paired_trials": np.array(both, dtype=int),
+            "delta_d": np.array([by_trial[t]["min_distance"] - gt[t]["min_distance"] for t in both], dtype=float),
+            "delta_cost": np.array([by_trial[t]["robot_cost"] - gt[t]["robot_cost"] for t in both], dtype=float),
+        }
     return out
 
 
-def table_markdown(summary: dict, threshold: float | None, scenario: str, detail: dict | None = None) -> str:
-    groups = sorted({g for a in summary.values() for g in a}, key=lambda g: (g != "all", g))
-    head = f"Monte Carlo study, {scenario}"
+DELTA_D_CUTS = (0.01, 0.02)  #: shares of trials with ``Δd < -cut`` are reported
+
+
+def _put_rate(row: dict, key: str, rate: dict) -> None:
+    row[f"{key}_percent"] = rate["percent"]
+    row[f"{key}_ci_low"] = rate["ci_low"]
+    row[f"{key}_ci_high"] = rate["ci_high"]
+
+
+def _put_quantile(row: dict, key: str, x: np.ndarray, q: float) -> None:
+    """``row[key]``: the ``q``-quantile of ``x`` (numpy's default; a sample value if ``x`` holds
+    infinities, which interpolation would turn into ``nan``), with its interval."""
+    method = "linear" if np.isfinite(x).all() else "inverted_cdf"
+    row[key] = float(np.quantile(x, q, method=method))
+    row[f"{key}_ci_low"], row[f"{key}_ci_high"] = quantile_ci(x, q)
+
+
+# ---------------------------------------------------------------------------------------------
+# inference: when the estimate settles in the true mode
+
+def settle_step(in_mode: np.ndarray, offset: int = 0) -> np.ndarray:
+    """First step from which ``in_mode (N, T)`` stays True until the end, plus ``offset``
+    (``inf``: False at the last step, never settles)."""
+    in_mode = np.asarray(in_mode, dtype=bool)
+    T = in_mode.shape[-1]
+    # trailing run of True: T minus the index after the last False
+    last_false = np.where((~in_mode).any(-1), T - 1 - np.argmax((~in_mode)[..., ::-1], -1), -1)
+    step = (last_false + 1).astype(float) + offset
+    return np.where(in_mode[..., -1] if T else False, step, np.inf)
+
+
+def estimate_modes(scenario, arrays: dict) -> tuple[np.ndarray, np.ndarray, int, str] | None:
+    """Per trial and step, the mode (``scenario.mode_of``) of the robot's estimate and of the
+    true parameters: ``(estimated (N, T), true (N,), offset, source)``, with ``offset`` the
+    simulation step of the first column; ``None`` if the arrays record no estimate.
+
+    MLE agents record ``estimates (N, T', h)`` on the steps after the GT warm-up, i.e. the last
+    ``T'`` of the episode's steps; Bayesian agents ``belief_centers (N, T, K, h)`` and
+    ``belief_weights (N, T, K)`` on every step (the estimate: the centre of largest weight).
+    The full parameters are the trial's true ``theta`` with the hidden entries replaced."""
+    import torch
+
+    if "estimates" in arrays:
+        hidden, source = np.asarray(arrays["estimates"], dtype=float), "MLE estimate"
+    elif "belief_centers" in arrays and "belief_weights" in arrays:
+        c, w = np.asarray(arrays["belief_centers"], dtype=float), np.asarray(arrays["belief_weights"])
+        hidden = np.take_along_axis(c, w.argmax(-1)[..., None, None], -2)[..., 0, :]
+        source = "heaviest belief centre"
+    else:
+        return None
+    theta = np.asarray(arrays["theta"], dtype=float)
+    N, T = hidden.shape[:2]
+    episode_steps = arrays["states"].shape[1] - 1 if "states" in arrays else getattr(scenario, "episode_steps", T)
+    full = scenario.with_hidden(torch.as_tensor(theta)[:, None].repeat(1, T, 1), torch.as_tensor(hidden))
+    est = scenario.mode_of(full.reshape(N * T, -1).numpy()).reshape(N, T)
+    return est, scenario.mode_of(theta), int(episode_steps - T), source
+
+
+def settle_times(scenario, runs: dict[str, dict]) -> dict[str, dict]:
+    """Per agent with recorded estimates: ``{"trials", "step", "source"}``, ``step`` the
+    simulation step from which its estimate stays in the true mode (``inf``: never)."""
+    out = {}
+    for agent, arrays in runs.items():
+        if not arrays or "theta" not in arrays:
+            continue
+        m = estimate_modes(scenario, arrays)
+        if m is None:
+            continue
+        est, true, offset, source = m
+        out[agent] = {"trials": np.asarray(arrays["trials"], dtype=int), "step": settle_step(est == true[:, None], offset),
+                      "source": source}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the summary
+
+def summarize(records: dict[str, list[dict]], settings: np.ndarray | None, threshold: float | None,
+              contact: dict | None = None, settle: dict | None = None) -> dict:
+    """Per agent and setting: trials, collision rate, cost minus GT cost, minimum distance, and
+    the paired, contact and settling statistics with their 95 % intervals (rates in percent).
+
+    ``contact``: ``contact_radius``'s value (no contact shares if ``None``); ``settle``:
+    ``settle_times``'s value."""
+    out = {}
+    groups = ["all"] + (sorted(set(settings.tolist())) if settings is not None else [])
+    for g in groups:
+        for agent, pv in paired(records, settings, g).items():
+            sel = pv["trials"]
+            if not len(sel):
+                continue
+            by_trial = {r["trial"]: r for r in records[agent]}
+            d, dd, c = pv["d"], pv["delta_d"], pv["delta_cost"]
+            row = {"trials": len(sel), "min_distance_median": float(np.median(d)), "min_distance_min": float(d.min()),
+                   "robot_fallback_steps": int(sum(by_trial[t]["robot_fallback_steps"] for t in sel))}
+            row["min_distance_median_ci_low"], row["min_distance_median_ci_high"] = quantile_ci(d, 0.5)
+            if threshold is not None:
+                rate = _rate(d < threshold)
+                row["collision_rate_percent"] = rate["percent"]
+                row["collisions"] = rate["count"]
+                row["collision_rate_ci_low"], row["collision_rate_ci_high"] = rate["ci_low"], rate["ci_high"]
+            if len(c):
+                row["cost_minus_gt_mean"] = float(c.mean())
+                row["cost_minus_gt_median"] = float(np.median(c))
+                row["cost_minus_gt_median_ci_low"], row["cost_minus_gt_median_ci_high"] = quantile_ci(c, 0.5)
+            if len(dd):
+                row["paired_trials"] = len(dd)
+                _put_quantile(row, "delta_d_median", dd, 0.5)
+                _put_quantile(row, "delta_d_p10", dd, 0.1)
+                for cut in DELTA_D_CUTS:
+                    _put_rate(row, f"delta_d_below_minus_{cut:g}", _rate(dd < -cut))
+            if contact is not None:
+                row["contact_radius"] = contact["r"]
+                _put_rate(row, "contact_r", _rate(d < contact["r"]))
+                _put_rate(row, "contact_2r", _rate(d < 2 * contact["r"]))
+            s = (settle or {}).get(agent)
+            if s is not None:
+                keep = np.isin(s["trials"], sel)
+                steps = np.asarray(s["step"], dtype=float)[keep]
+                if len(steps):
+                    row["settle_trials"] = int(len(steps))
+                    row["settle_source"] = s["source"]
+                    _put_quantile(row, "settle_step_median", steps, 0.5)
+                    _put_rate(row, "never_settled", _rate(~np.isfinite(steps)))
+            out.setdefault(agent, {})[g] = row
+    return {a: out[a] for a in records if a in out}
+
+
+def json_safe(obj):
+    """``obj`` with numpy scalars and arrays as plain values and non-finite floats (``nan``: not
+    enough data; ``inf``: never settles) as ``None``, for strict JSON."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+# ---------------------------------------------------------------------------------------------
+# tables
+
+def _f(v, fmt: str = "{:.3f}") -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if isinstance(v, float) and math.isinf(v):
+        return "never" if v > 0 else "-inf"
+    return fmt.format(v)
+
+
+def _ci(row: dict, key: str, fmt: str) -> str:
+    lo, hi = row.get(f"{key}_ci_low"), row.get(f"{key}_ci_high")
+    if lo is None and hi is None:
+        return ""
+    return f" [{_f(lo, fmt)}, {_f(hi, fmt)}]"
+
+
+def _with_ci(row: dict, key: str, fmt: str, value_key: str | None = None) -> str:
+    v = row.get(value_key or key)
+    return "-" if v is None else _f(v, fmt) + _ci(row, key, fmt)
+
+
+def _groups(summary: dict) -> list[str]:
+    return sorted({g for a in summary.values() for g in a}, key=lambda g: (g != "all", g))
+
+
+def table_markdown(summary: dict, threshold: float | None, scenario: str, detail: dict | None = None,
+                   contact: dict | None = None, threshold_vs_n: list[dict] | None = None) -> str:
+    groups = _groups(summary)
+    lines = [f"# Monte Carlo study, {scenario}", ""]
+    notes = []
     if threshold:
-        head += f"; collision threshold {threshold:.4f} (min distance over GT trials without solver failures"
+        t = f"Collision threshold {threshold:.4f} (the paper's: min distance over GT trials without solver failures"
         if detail:
-            head += f"; {detail['excluded']} GT trials with fallback steps excluded, min over all GT trials {detail['all_trials']:.4f}"
-        head += ")"
-    lines = [head, ""]
+            t += f"; {detail['excluded']} GT trial(s) with fallback steps excluded, min over all GT trials {detail['all_trials']:.4f}"
+        notes.append(t + "); a trial collides if its min distance is below it.")
+    if contact:
+        notes.append(f"Contact radius r = {contact['r']:.4g} ({contact['source']}); d < 2r: the vehicles touch.")
+    notes.append("Δd: an agent's min distance minus GT's in the same trial (same initial state and human goal); "
+                 "cost - GT likewise for the robot's cost. Brackets: 95 % intervals (Wilson score for rates, "
+                 "order statistics for medians and percentiles; '-': too few trials). Rates in %.")
+    lines += [" ".join(notes), ""]
+    has_paper = any(PAPER_COLLISION_RATES.get(g) for g in groups)
+    for g in groups:
+        rows = [(a, r[g]) for a, r in summary.items() if g in r]
+        n = max(r["trials"] for _, r in rows)
+        lines += [f"## Setting {g} ({n} trials)", ""]
+        head = ["agent", "trials", "collision % [CI]"] + (["paper %"] if has_paper else []) + [
+            "Δd median [CI]", "Δd p10", "Δd < -0.01 % [CI]", "d < 2r % [CI]", "d < r % [CI]", "cost - GT median [CI]"]
+        lines += ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+        for agent, r in rows:
+            cells = [agent, str(r["trials"]), _with_ci(r, "collision_rate", "{:.2f}", "collision_rate_percent")]
+            if has_paper:
+                cells.append(_f(PAPER_COLLISION_RATES.get(g, {}).get(agent), "{:.2f}"))
+            cells += [_with_ci(r, "delta_d_median", "{:+.4f}"), _f(r.get("delta_d_p10"), "{:+.4f}"),
+                      _with_ci(r, "delta_d_below_minus_0.01", "{:.1f}", "delta_d_below_minus_0.01_percent"),
+                      _with_ci(r, "contact_2r", "{:.1f}", "contact_2r_percent"),
+                      _with_ci(r, "contact_r", "{:.1f}", "contact_r_percent"),
+                      _with_ci(r, "cost_minus_gt_median", "{:+.3f}")]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += ["## More paired and contact statistics", ""]
+    head = ["agent", "setting", "Δd p10 [CI]", "Δd < -0.02 % [CI]", "min distance (median) [CI]", "min distance (min)",
+            "cost - GT (mean)", "robot fallback steps"]
+    lines += ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
+    for agent, rows in summary.items():
+        for g in groups:
+            if g in rows:
+                r = rows[g]
+                lines.append(f"| {agent} | {g} | {_with_ci(r, 'delta_d_p10', '{:+.4f}')} | "
+                             f"{_with_ci(r, 'delta_d_below_minus_0.02', '{:.1f}', 'delta_d_below_minus_0.02_percent')} | "
+                             f"{_with_ci(r, 'min_distance_median', '{:.4f}')} | {_f(r['min_distance_min'], '{:.4f}')} | "
+                             f"{_f(r.get('cost_minus_gt_mean'), '{:+.3f}')} | {r['robot_fallback_steps']} |")
+    lines.append("")
+    settled = [(a, g, rows[g]) for a, rows in summary.items() for g in groups if g in rows and "settle_trials" in rows[g]]
+    if settled:
+        lines += ["## Inference: the step from which the estimate stays in the true mode", "",
+                  "MLE agents: their estimate, recorded from the first step after the GT warm-up (the earliest "
+                  "step they can settle at); Bayesian agents: the belief centre of largest weight, from step 0; "
+                  "mode: the scenario's `mode_of`, against that of the true parameters. 'never': wrong at the last step.", "",
+                  "| agent | setting | estimate | trials | settle step median [CI] | never settles % [CI] |",
+                  "|---|---|---|---:|---:|---:|"]
+        for agent, g, r in settled:
+            lines.append(f"| {agent} | {g} | {r['settle_source']} | {r['settle_trials']} | "
+                         f"{_with_ci(r, 'settle_step_median', '{:.0f}')} | "
+                         f"{_with_ci(r, 'never_settled', '{:.1f}', 'never_settled_percent')} |")
+        lines.append("")
+    if threshold_vs_n:
+        N = threshold_vs_n[-1]["n"]
+        agents = [a for a in summary if a != "GT" and a in threshold_vs_n[-1].get("rates", {})]
+        lines += ["## The paper's threshold and the number of GT trials", "",
+                  f"The minimum over a random subset of n of the {N} GT trials (without solver failures): its expected "
+                  "value, 90 % range, and the expected collision rate (%, all trials) it gives.", "",
+                  "| GT trials n | expected threshold | 90 % range | " + " | ".join(agents) + " |",
+                  "|---:|---:|---:|" + "---:|" * len(agents)]
+        marks = [n for n in TABLE_NS if n < N] + [N]
+        for row in threshold_vs_n:
+            if row["n"] in marks:
+                rates = " | ".join(_f(row.get("rates", {}).get(a), "{:.2f}") for a in agents)
+                lines.append(f"| {row['n']} | {row['expected']:.4f} | [{row['q05']:.4f}, {row['q95']:.4f}] | {rates} |")
+        lines.append("")
+    lines += ["## Overview", ""]
     head = "| agent | setting | trials | collision rate % | paper % | cost - GT (mean) | cost - GT (median) | min distance (median) | robot fallback steps |"
     lines += [head, "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for agent, rows in summary.items():
@@ -107,26 +509,39 @@ def table_markdown(summary: dict, threshold: float | None, scenario: str, detail
                 continue
             r = rows[g]
             paper = PAPER_COLLISION_RATES.get(g, {}).get(agent)
-            fmt = lambda v, f="{:.3f}": "-" if v is None else f.format(v)  # noqa: E731
-            lines.append(f"| {agent} | {g} | {r['trials']} | {fmt(r.get('collision_rate_percent'), '{:.2f}')} | "
-                         f"{fmt(paper, '{:.2f}')} | {fmt(r.get('cost_minus_gt_mean'))} | {fmt(r.get('cost_minus_gt_median'))} | "
-                         f"{fmt(r['min_distance_median'], '{:.4f}')} | {r['robot_fallback_steps']} |")
+            lines.append(f"| {agent} | {g} | {r['trials']} | {_f(r.get('collision_rate_percent'), '{:.2f}')} | "
+                         f"{_f(paper, '{:.2f}')} | {_f(r.get('cost_minus_gt_mean'))} | {_f(r.get('cost_minus_gt_median'))} | "
+                         f"{_f(r['min_distance_median'], '{:.4f}')} | {r['robot_fallback_steps']} |")
     return "\n".join(lines) + "\n"
+
+
+CSV_FIELDS = ["agent", "setting", "trials", "collision_rate_percent", "paper_collision_rate_percent", "cost_minus_gt_mean",
+              "cost_minus_gt_median", "min_distance_median", "min_distance_min", "robot_fallback_steps",
+              # added with the paired statistics
+              "collisions", "collision_rate_ci_low", "collision_rate_ci_high",
+              "min_distance_median_ci_low", "min_distance_median_ci_high",
+              "cost_minus_gt_median_ci_low", "cost_minus_gt_median_ci_high", "paired_trials",
+              "delta_d_median", "delta_d_median_ci_low", "delta_d_median_ci_high",
+              "delta_d_p10", "delta_d_p10_ci_low", "delta_d_p10_ci_high",
+              *(f"delta_d_below_minus_{c:g}_{s}" for c in DELTA_D_CUTS for s in ("percent", "ci_low", "ci_high")),
+              "contact_radius", *(f"contact_{k}_{s}" for k in ("r", "2r") for s in ("percent", "ci_low", "ci_high")),
+              "settle_source", "settle_trials", "settle_step_median", "settle_step_median_ci_low", "settle_step_median_ci_high",
+              "never_settled_percent", "never_settled_ci_low", "never_settled_ci_high"]
 
 
 def table_csv(summary: dict) -> str:
     buf = io.StringIO()
-    fields = ["agent", "setting", "trials", "collision_rate_percent", "paper_collision_rate_percent", "cost_minus_gt_mean",
-              "cost_minus_gt_median", "min_distance_median", "min_distance_min", "robot_fallback_steps"]
-    w = csv.DictWriter(buf, fieldnames=fields)
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
     w.writeheader()
     for agent, rows in summary.items():
         for g, r in rows.items():
+            vals = {k: (None if isinstance(r[k], float) and math.isnan(r[k]) else r[k]) for k in CSV_FIELDS if k in r}
             w.writerow({"agent": agent, "setting": g, "paper_collision_rate_percent": PAPER_COLLISION_RATES.get(g, {}).get(agent),
-                        **{k: r.get(k) for k in fields if k in r}})
+                        **vals})
     return buf.getvalue()
 
 
-def write_tables(out: Path, summary: dict, threshold: float | None, scenario: str, detail: dict | None = None) -> None:
-    (out / "summary.md").write_text(table_markdown(summary, threshold, scenario, detail))
+def write_tables(out: Path, summary: dict, threshold: float | None, scenario: str, detail: dict | None = None,
+                 contact: dict | None = None, threshold_vs_n: list[dict] | None = None) -> None:
+    (out / "summary.md").write_text(table_markdown(summary, threshold, scenario, detail, contact, threshold_vs_n))
     (out / "summary.csv").write_text(table_csv(summary))

@@ -5,7 +5,11 @@
   cluster centres sized by weight; R-MLE: its point estimate) and the true human goal;
 - ``mle_landscape``: the negative observation log-likelihood (squared observation error)
   over a grid of human goal positions at two time steps of that R-MLE trial;
-- ``boxplots``: minimum distance and robot cost minus GT cost per agent, per setting;
+- ``boxplots``: minimum distance and robot cost minus GT cost per agent, per setting (the
+  paper's), and the paired minimum distance minus GT's (``analysis.paired``);
+- ``collision_curves``: the collision rate over thresholds per agent, per setting;
+- ``threshold_vs_trials``: the paper's threshold (min over GT trials) against the number of GT
+  trials it is taken over, and the expected collision rates it gives;
 - ``highway_study``: learned vs true prior of the desired speed, and posteriors of
   informative (free) and uninformative (blocked) windows;
 - ``belief_evolution``: the 4-player intersection, the VAE's posterior samples of the three
@@ -59,9 +63,11 @@ def qualitative(scenario, runs: dict, trial: int, path: Path, times=(10, 25, 40)
             ax.plot(*S[t, :2], "s", color="#d62728")
             ax.plot(*S[t, 4:6], "s", color="#2ca02c")
             ax.plot(*goal, "*", color="#2ca02c", ms=12, alpha=0.5)
-            if "belief_centers" in arr and t < arr["belief_centers"].shape[1]:
-                c, wts = arr["belief_centers"][i, t], arr["belief_weights"][i, t]
-                ax.scatter(c[:, 0], c[:, 1], s=20 + 300 * wts, color="#1f77b4", alpha=0.7, zorder=5)
+            if "belief_centers" in arr:  # recorded on the last steps (B-MAP: after the GT warm-up)
+                k = t - (arr["states"].shape[1] - 1 - arr["belief_centers"].shape[1])
+                if 0 <= k < arr["belief_centers"].shape[1]:
+                    c, wts = arr["belief_centers"][i, k], arr["belief_weights"][i, k]
+                    ax.scatter(c[:, 0], c[:, 1], s=20 + 300 * wts, color="#1f77b4", alpha=0.7, zorder=5)
             if "estimates" in arr:
                 k = t - (arr["states"].shape[1] - 1 - arr["estimates"].shape[1])
                 if 0 <= k < arr["estimates"].shape[1]:
@@ -112,21 +118,109 @@ def mle_landscape(scenario, arrays: dict, trial: int, path: Path, times=(20, 35)
     return path
 
 
-def boxplots(records: dict, settings: np.ndarray | None, path: Path) -> Path:
-    groups = sorted(set(settings.tolist())) if settings is not None else ["all"]
-    agents = [a for a in records if a != "GT"] + (["GT"] if "GT" in records else [])
-    gt = {r["trial"]: r for r in records.get("GT", [])}
-    fig = _figure(4.0 * len(groups), 6.5)
+def _agent_order(records: dict) -> list[str]:
+    return [a for a in records if a != "GT"] + (["GT"] if "GT" in records else [])
+
+
+def _groups(settings: np.ndarray | None) -> list[str]:
+    return sorted(set(settings.tolist())) if settings is not None else ["all"]
+
+
+def _reference_lines(ax, threshold: float | None, contact: dict | None, vertical: bool = False) -> None:
+    line = ax.axvline if vertical else ax.axhline
+    if threshold is not None:
+        line(threshold, color="black", ls="--", lw=0.8, label="paper's threshold")
+    if contact is not None:
+        line(contact["r"], color="#7f7f7f", ls=":", lw=0.8, label="r")
+        line(2 * contact["r"], color="#7f7f7f", ls="-.", lw=0.8, label="2r")
+
+
+def boxplots(records: dict, settings: np.ndarray | None, path: Path, threshold: float | None = None,
+             contact: dict | None = None) -> Path:
+    """Per setting: minimum distance, robot cost minus GT cost (the paper's box plots) and the
+    paired minimum distance minus GT's, per agent; reference lines at the collision threshold
+    and at ``r``, ``2r`` (``contact``, ``analysis.contact_radius``) if given."""
+    from . import analysis
+
+    groups = _groups(settings)
+    agents = _agent_order(records)
+    fig = _figure(4.0 * len(groups), 9.5)
     for col, g in enumerate(groups):
-        sel = lambda recs: [r for r in recs if settings is None or (r["trial"] < len(settings) and settings[r["trial"]] == g)]  # noqa: E731
-        ax = fig.add_subplot(2, len(groups), col + 1)
-        ax.boxplot([[r["min_distance"] for r in sel(records[a])] for a in agents], showfliers=True)
-        ax.set_xticks(range(1, len(agents) + 1), agents, rotation=45, fontsize=7)
-        ax.set_title(f"{g}: minimum distance", fontsize=9)
-        ax = fig.add_subplot(2, len(groups), len(groups) + col + 1)
-        ax.boxplot([[r["robot_cost"] - gt[r["trial"]]["robot_cost"] for r in sel(records[a]) if r["trial"] in gt] for a in agents])
-        ax.set_xticks(range(1, len(agents) + 1), agents, rotation=45, fontsize=7)
-        ax.set_title(f"{g}: robot cost - GT cost", fontsize=9)
+        pv = analysis.paired(records, settings, g)
+        for row, (key, title) in enumerate((("d", "minimum distance"), ("delta_cost", "robot cost - GT cost"),
+                                            ("delta_d", "min distance - GT's (paired)"))):
+            ax = fig.add_subplot(3, len(groups), row * len(groups) + col + 1)
+            ax.boxplot([pv[a][key] for a in agents], showfliers=True)
+            if key == "d":
+                _reference_lines(ax, threshold, contact)
+            else:
+                ax.axhline(0.0, color="black", lw=0.5)
+            ax.set_xticks(range(1, len(agents) + 1), agents, rotation=45, fontsize=7)
+            ax.set_title(f"{g}: {title}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def collision_curves(records: dict, settings: np.ndarray | None, path: Path, threshold: float | None = None,
+                     contact: dict | None = None, points: int = 200) -> Path:
+    """Collision rate (share of trials with minimum distance below ``t``) against the threshold
+    ``t``, per agent, one panel per setting (and all trials)."""
+    from . import analysis
+
+    groups = (["all"] if settings is not None else []) + _groups(settings)
+    agents = _agent_order(records)
+    tops = ([1.5 * threshold] if threshold else []) + ([2.5 * contact["r"]] if contact else [])
+    if not tops:  # no reference size: up to the largest median min distance
+        tops = [max(float(np.median([r["min_distance"] for r in recs])) for recs in records.values() if recs)]
+    ts = np.linspace(0.0, max(tops), points)
+    fig = _figure(4.0 * len(groups), 3.8)
+    for col, g in enumerate(groups):
+        pv = analysis.paired(records, settings, g)
+        ax = fig.add_subplot(1, len(groups), col + 1)
+        for k, a in enumerate(agents):
+            if len(pv[a]["d"]):
+                ax.plot(ts, analysis.collision_curve(pv[a]["d"], ts), color="black" if a == "GT" else f"C{k}", lw=1.5, label=a)
+        _reference_lines(ax, threshold, contact, vertical=True)
+        ax.set_xlabel("threshold on the minimum distance")
+        ax.set_ylabel("collision rate [%]")
+        ax.set_title(f"{g}", fontsize=9)
+        if col == 0:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def threshold_vs_trials(rows: list[dict], path: Path) -> Path:
+    """``analysis.threshold_vs_trials``'s rows: the expected threshold (with its 90 % range) and
+    the expected collision rates (all trials) against the number of GT trials."""
+    from matplotlib.ticker import ScalarFormatter
+
+    n = np.array([r["n"] for r in rows])
+    fig = _figure(9.5, 3.8)
+    ax = fig.add_subplot(1, 2, 1)
+    ax.fill_between(n, [r["q05"] for r in rows], [r["q95"] for r in rows], color="#1f77b4", alpha=0.2, label="90 % range")
+    ax.plot(n, [r["expected"] for r in rows], color="#1f77b4", lw=2, label="expected")
+    ax.set_xscale("log")
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(ScalarFormatter())
+    ax.set_xlabel("GT trials n")
+    ax.set_ylabel("min distance over n GT trials")
+    ax.set_title("the paper's collision threshold", fontsize=9)
+    ax.legend(fontsize=7)
+    ax = fig.add_subplot(1, 2, 2)
+    agents = [a for a in rows[-1].get("rates", {}) if a != "GT"] if rows else []
+    for k, a in enumerate(agents):
+        ax.plot(n, [r["rates"][a] for r in rows], color=f"C{k}", lw=1.5, label=a)
+    ax.set_xscale("log")
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(ScalarFormatter())
+    ax.set_xlabel("GT trials n")
+    ax.set_ylabel("expected collision rate [%] (all trials)")
+    ax.set_title("collision rate with that threshold", fontsize=9)
+    if agents:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return path
