@@ -4,17 +4,22 @@
     python evaluate.py --trials 1500                  # the paper's study (six agents)
     python evaluate.py --agents GT B-PinE --trials 200 --out runs/mine
     python evaluate.py --resume runs/<folder>         # finish an interrupted run
+    python evaluate.py --profile original --quick     # the original code's evaluation settings
 
 All trials of an agent run in lockstep through the native vector environment, in chunks
 whose files are written atomically as they finish (``evaluation/harness.py``); trial ``i`` has
 the same initial state and human goal under every agent. The run folder
-(``runs/<scenario>__<agents>__<seed>__<time>/``, printed at the start) holds ``config.json``
+(``runs/<scenario>__<agents>__<seed>__[<profile>__]<time>/``, printed at the start) holds ``config.json``
 (plugins included), one folder per agent with ``chunk_<k>.jsonl`` (records) and
 ``chunk_<k>.npz`` (trajectories), ``summary.md`` / ``summary.csv`` (settings S1-S3,
 collision rates with the paper's beside them, costs relative to GT, minimum distances) and
 ``figures/``. Agents are looked up in the registry (``bayes_inverse.agents``), so an agent
 registered by a plugin module (``--plugin my_module``, found in the current directory too)
 can be evaluated the same way.
+
+``--profile`` picks the evaluation profile (``default``: the project's own evaluation;
+``original``: the evaluation script of the paper's public code, see the README section
+"Evaluation profiles"); it is stored in ``config.json``.
 
 ``--resume`` verifies every chunk and reruns the incomplete ones; flags given with it must
 agree with the stored configuration. A run folder is locked while a run uses it. Ctrl-C ends
@@ -33,6 +38,7 @@ from pathlib import Path
 import torch
 from bayes_inverse.agents import PAPER_AGENTS, available
 from bayes_inverse.envs import SCENARIOS
+from bayes_inverse.envs.scenarios.profiles import PROFILES
 from bayes_inverse.cli import non_negative_int, positive_int
 from bayes_inverse.evaluation.harness import RunFolderInUse
 from bayes_inverse.evaluation.study import EvalConfig, check_config, config_from_json, run_study
@@ -51,6 +57,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=non_negative_int, default=None, help="default: 0")
     ap.add_argument("--chunk-size", type=positive_int, default=None, help=f"trials run in lockstep (default: min(trials, {MAX_CHUNK}))")
     ap.add_argument("--backend", default=None, choices=["local", "ray"], help="default: local")
+    ap.add_argument("--profile", default=None, choices=sorted(PROFILES),
+                    help="evaluation profile (default: default; 'original': the original code's evaluation settings)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--resume", default=None, help="a run folder to finish (its config.json is reused)")
     ap.add_argument("--quick", action="store_true", help=f"{QUICK_TRIALS} trials per agent: the README's quick run")
@@ -109,6 +117,7 @@ def _resume_config(ap: argparse.ArgumentParser, args) -> tuple[EvalConfig, Path]
         "--backend": (args.backend, cfg.backend),
         "--no-figures": (False if args.no_figures else None, cfg.figures),
         "--plugin": (tuple(args.plugin) if args.plugin else None, cfg.plugins),
+        "--profile": (args.profile, cfg.profile),
     }
     for flag, pair in given.items():
         if pair is None or pair[0] is None:
@@ -137,10 +146,10 @@ def main(argv=None) -> None:
         chunk = args.chunk_size if args.chunk_size is not None else min(trials, MAX_CHUNK)
         seed = 0 if args.seed is None else args.seed
         cfg = EvalConfig(args.scenario or "intersection", agents, trials, seed, chunk, args.backend or "local",
-                         not args.no_figures, tuple(args.plugin))
+                         not args.no_figures, tuple(args.plugin), args.profile or "default")
         out = Path(args.out) if args.out else Path("runs") / (
             f"{cfg.scenario}__{'-'.join(a.lower() for a in agents) if len(agents) <= 2 else 'agents'}__{cfg.seed}__"
-            f"{time.strftime('%Y%m%d-%H%M%S')}")
+            f"{'' if cfg.profile == 'default' else cfg.profile + '__'}{time.strftime('%Y%m%d-%H%M%S')}")
     try:
         check_config(cfg)  # before the run folder is made
     except ValueError as e:

@@ -12,7 +12,7 @@ entries are zeroed there); only the oracle reads ``true_parameters``.
 After every ``act`` an agent exposes ``last_step``: a dict of per-episode arrays, at least
 ``fallback (B,)`` (the agent's own planning failed and it applied the safe control: brake,
 no steering); evaluation records it, and keeps the trajectories of the optional
-``belief_centers (B, K, h)``, ``belief_weights (B, K)`` (Bayesian planners) and
+``belief_centers (B, K, h)``, ``belief_weights (B, K)`` (Bayesian planners, on the steps that used them) and
 ``estimates (B, h)`` (MLE planners, on the steps that used them) for the figures.
 
 ``CallableAgent`` turns any per-instance policy ``f(obs_row) -> action`` into an agent (the

@@ -25,15 +25,27 @@ an episode, the robot brakes (the scenario's safe control) and ``last_step["fall
 so. Randomness (posterior samples, k-means seeding, initial guesses) comes from one generator
 per episode (``EpisodeStreams``), seeded at every ``reset`` from the episode's seed, so an
 episode plays the same alone and in any batch.
+
+Evaluation profiles (``envs/scenarios/profiles.py``): every planner takes ``profile=`` (default:
+the project's own settings) and reads from it the robot's fallbacks (``robot_on_failure``;
+``gt_on_failure`` while it follows the GT plan, and for B-PinE's first window), the warm
+starts (``warm_start_shift``), the scenario its VAE checkpoint was trained for
+(``model_scenario``: the model is loaded for that one, so a model trained at road width 0.6
+plans in a scenario of width 0.45) and, for the MLE agents, the MLE variant (``mle``,
+``mle_solver``, ``mle_prediction_horizon``). ``last_step["fallback"]`` marks every step whose
+solve failed, whatever the robot then applied.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 from bayes_inverse.envs.observation import ObservationLayout
+from bayes_inverse.envs.scenarios.profiles import DEFAULT as DEFAULT_PROFILE
+from bayes_inverse.envs.scenarios.profiles import EvalProfile, get_profile
 from bayes_inverse.inference import load_pretrained
 from bayes_inverse.inference.belief import Belief, kmeans
-from bayes_inverse.inference.mle import MLEstimator
+from bayes_inverse.inference.mle import DEFAULT_SOLVER as MLE_SOLVER
+from bayes_inverse.inference.mle import MLEConfig, MLEstimator
 from bayes_inverse.inference.streams import EpisodeStreams
 from bayes_inverse.solver import SolverOptions, multi_hypothesis_game, shift_warm_start, solve
 
@@ -47,14 +59,21 @@ class GamePlanner(Agent):
     """Shared machinery: observation parsing, the robot's game solve, warm starts, fallbacks."""
 
     uses_gt_warmup = True
+    follows_gt = False  #: plans with the true parameters at every step (GT)
 
-    def __init__(self, scenario, seed: int = 0, solver_options: SolverOptions | None = None):
+    def __init__(self, scenario, seed: int = 0, solver_options: SolverOptions | None = None,
+                 profile: EvalProfile | str | None = None):
         super().__init__(scenario)
         self.layout = ObservationLayout.of(scenario)
         self.seed = seed
         self.solver_options = solver_options
+        self.profile = DEFAULT_PROFILE if profile is None else get_profile(profile)
         self._warm = None
         self._rs = scenario.control_slice(scenario.robot)
+
+    def pretrained(self):
+        """The shipped VAE of the scenario the profile names for the model (``model_scenario``)."""
+        return load_pretrained(self.scenario.name, self.profile.model_scenario(self.scenario))
 
     # -- helpers --------------------------------------------------------------------------
     def parse(self, obs: np.ndarray) -> dict:
@@ -71,14 +90,21 @@ class GamePlanner(Agent):
         self.generator = EpisodeStreams(self.episode_seeds(len(obs), seeds))
         self._warm = None
 
-    def plan(self, x: Tensor, theta: Tensor) -> tuple[np.ndarray, np.ndarray]:
+    def plan(self, x: Tensor, theta: Tensor, on_failure: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Robot controls ``(B, m)`` of the game with ``theta`` from ``x``, and the fallback mask."""
         sol = solve(self.scenario.game, x, theta, warm_start=self._warm, options=self.solver_options)
-        self._warm = shift_warm_start(self.scenario.game, sol)
-        return self._apply(x, sol.controls[:, 0, self._rs], sol.converged)
+        self._warm = shift_warm_start(self.scenario.game, sol, steps=self.profile.warm_start_shift)
+        return self._apply(x, sol.controls[:, 0, self._rs], sol.converged, on_failure)
 
-    def _apply(self, x: Tensor, u: Tensor, ok: Tensor) -> tuple[np.ndarray, np.ndarray]:
-        safe = self.scenario.safe_controls(x)[:, self._rs]
+    def _apply(self, x: Tensor, u: Tensor, ok: Tensor, on_failure: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``u`` where the solve converged; elsewhere the robot's brake (``profile.robot_on_failure``),
+        or with ``on_failure="unconverged_plan"`` the unconverged ``u`` where it is finite."""
+        if self.profile.robot_on_failure == "max_deceleration":
+            safe = self.scenario.max_deceleration_controls(x)[:, self._rs]
+        else:
+            safe = self.scenario.safe_controls(x)[:, self._rs]
+        if on_failure == "unconverged_plan":
+            safe = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, safe)
         u = torch.where(ok[:, None], u, safe)
         return u.numpy().astype(np.float32), (~ok).numpy()
 
@@ -86,7 +112,7 @@ class GamePlanner(Agent):
         p = self.parse(obs)
         warmup = self.uses_gt_warmup and bool((p["valid"] < self.scenario.window).all())
         theta = self.truth(info) if warmup else self.estimate(p, info)
-        u, fb = self.plan(p["state"], theta)
+        u, fb = self.plan(p["state"], theta, self.profile.gt_on_failure if warmup or self.follows_gt else None)
         self.last_step = {"fallback": fb, "gt_warmup": np.full(len(fb), warmup)}
         return u
 
@@ -95,6 +121,8 @@ class GamePlanner(Agent):
 
 
 class GroundTruth(GamePlanner):
+    follows_gt = True
+
     def estimate(self, p, info):
         return self.truth(info)
 
@@ -104,7 +132,7 @@ class _Bayesian(GamePlanner):
 
     def __init__(self, scenario, model=None, num_samples: int = 1000, num_clusters: int = 2, **kw):
         super().__init__(scenario, **kw)
-        self.model = model if model is not None else load_pretrained(scenario.name, scenario)
+        self.model = model if model is not None else self.pretrained()
         self.belief = Belief(self.model, num_samples)
         self.num_clusters = num_clusters
 
@@ -122,8 +150,16 @@ class _Bayesian(GamePlanner):
 class BayesMAP(_Bayesian):
     def estimate(self, p, info):
         centers, weights = self.clusters(p)
+        self._belief = (centers, weights)
         best = centers[torch.arange(len(centers)), weights.argmax(-1)]
         return self.scenario.with_hidden(self.known(info), best)
+
+    def act(self, obs, info):
+        u = super().act(obs, info)
+        if not self.last_step["gt_warmup"].all():  # this step planned with the belief
+            centers, weights = self._belief
+            self.last_step.update(belief_centers=centers.numpy(), belief_weights=weights.numpy())
+        return u
 
 
 class BayesPinE(_Bayesian):
@@ -146,8 +182,10 @@ class BayesPinE(_Bayesian):
         thetas = self.scenario.with_hidden(known[:, None].expand(-1, K, -1), centers)
         sol = solve(self.mh.game, self.mh.initial_states(p["state"]), self.mh.pack_parameters(thetas, weights),
                     warm_start=self._warm, options=self.solver_options)
-        self._warm = shift_warm_start(self.mh.game, sol)
-        u, fb = self._apply(p["state"], self.mh.ego_controls(sol.controls)[:, 0], sol.converged)
+        self._warm = shift_warm_start(self.mh.game, sol, steps=self.profile.warm_start_shift)
+        prior = bool((p["valid"] < self.scenario.window).all())  # the first window: the prior belief
+        u, fb = self._apply(p["state"], self.mh.ego_controls(sol.controls)[:, 0], sol.converged,
+                            self.profile.gt_on_failure if prior else None)
         self.last_step = {"fallback": fb, "gt_warmup": np.zeros(len(fb), dtype=bool),
                           "belief_centers": centers.numpy(), "belief_weights": weights.numpy()}
         return u
@@ -161,22 +199,33 @@ class _MLE(GamePlanner):
     def __init__(self, scenario, model=None, prediction_horizon: int | None = None, **kw):
         super().__init__(scenario, **kw)
         self.model = model
+        if prediction_horizon is None:
+            prediction_horizon = self.profile.mle_prediction_horizon
         if prediction_horizon is None:  # the same observation model as the VAE's
             if model is None:
                 try:
-                    model = load_pretrained(scenario.name, scenario)
+                    model = self.pretrained()
                 except FileNotFoundError:
                     model = None
             prediction_horizon = model.config.prediction_horizon if model is not None else 0
-        self.mle = MLEstimator(scenario, prediction_horizon=prediction_horizon)
+        if self.profile.mle or self.profile.mle_solver:
+            self.mle = MLEstimator(scenario, MLEConfig(**dict(self.profile.mle)), MLE_SOLVER.replace(**dict(self.profile.mle_solver)),
+                                   prediction_horizon=prediction_horizon)
+        else:
+            self.mle = MLEstimator(scenario, prediction_horizon=prediction_horizon)
+        self._own_window = self.mle.config.observe != "scenario"  # features the observation's window lacks
         self._est = None
         self._mle_warm = None
+        self._history: list[Tensor] = []
 
     def reset(self, obs, info, seeds=None):
         super().reset(obs, info, seeds)
         self._est, self._mle_warm = None, None
+        self._history = []
 
     def act(self, obs, info):
+        if self._own_window:  # the joint states of the window and the one before it
+            self._history = (self._history + [self.parse(obs)["state"]])[-(self.scenario.window + 1):]
         u = super().act(obs, info)
         if not self.last_step["gt_warmup"].all():  # this step planned with the MLE estimate
             self.last_step["estimates"] = self._est.numpy().copy()
@@ -189,10 +238,19 @@ class _MLE(GamePlanner):
         known = self.known(info)
         if self._est is None:
             self._est = self.initial_guess(len(known))
-        # the window moved by one step since the last call: so does the warm start
-        warm = None if self._mle_warm is None else shift_warm_start(self.mle.game, self._mle_warm)
-        self._est, _, self._mle_warm = self.mle.update(self._est, p["window"], p["before"], known, warm_start=warm)
-        return self.scenario.with_hidden(known, self._est)
+        # the window moved by one step since the last call: so does the warm start (unless the profile reuses it as it is)
+        warm = None if self._mle_warm is None else shift_warm_start(self.mle.game, self._mle_warm, steps=self.profile.warm_start_shift)
+        window, before = p["window"], p["before"]
+        if self._own_window:
+            W = self.scenario.window
+            if len(self._history) < W + 1:
+                raise RuntimeError(f"the MLE observes {self.mle.config.observe}: it needs the states of the last {W + 1} "
+                                   f"steps, seen {len(self._history)} (act on every step from reset)")
+            states = torch.stack(self._history, 1)
+            window, before = self.mle.observe(states[:, 1:]), states[:, 0]
+        self._est, _, self._mle_warm, plan_known = self.mle.update(self._est, window, before, known, warm_start=warm,
+                                                                   with_known=True)
+        return self.scenario.with_hidden(plan_known, self._est)
 
 
 class RandomMLE(_MLE):
@@ -202,7 +260,9 @@ class RandomMLE(_MLE):
 
 class PriorMLE(_MLE):
     def __init__(self, scenario, model=None, **kw):
-        model = model if model is not None else load_pretrained(scenario.name, scenario)
+        if model is None:
+            profile = DEFAULT_PROFILE if kw.get("profile") is None else get_profile(kw["profile"])
+            model = load_pretrained(scenario.name, profile.model_scenario(scenario))
         super().__init__(scenario, model=model, **kw)
         self.belief = Belief(model)
 
@@ -213,7 +273,7 @@ class PriorMLE(_MLE):
 class StaticPrior(GamePlanner):
     def __init__(self, scenario, model=None, **kw):
         super().__init__(scenario, **kw)
-        self.belief = Belief(model if model is not None else load_pretrained(scenario.name, scenario))
+        self.belief = Belief(model if model is not None else self.pretrained())
         self._sample = None
 
     def reset(self, obs, info, seeds=None):

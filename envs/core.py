@@ -5,9 +5,14 @@ the game is solved with the true parameters from the current joint state, warm-s
 the previous step's solution shifted by one stage, and each internal player applies the first
 control of its equilibrium plan. The *external* players (by default the robot) take their
 controls from the caller. One batched solve per step serves all internal players of all B
-episodes. If the solve of an episode fails (see ``GameSolution.status``) its internal players
-apply the scenario's safe control instead (brake toward standstill, no steering) and the
-episode's ``fallbacks`` counter grows; the next solve of that episode starts cold.
+episodes. If the solve of an episode fails (see ``GameSolution.status``) the episode's
+``fallbacks`` counter grows, the next solve of that episode starts cold, and its internal
+players act by ``human_on_failure``: ``"brake"`` (default) applies the scenario's safe
+control (brake toward standstill, no steering); ``"unconverged_plan"`` applies the first
+control of the unconverged plan, clipped to the control bounds (the reference's humans
+follow their solver's unconverged output), and brakes only where that plan is not finite.
+``warm_start_shift`` (1, default; 0: the previous solution as it is, as the reference does)
+is how many stages the previous step's solution is advanced to warm-start the next solve.
 
 External controls are validated: a wrong shape, NaN/inf or a dtype that is not a real number
 (integers and floats are accepted; bool, complex, strings and objects are not) raises
@@ -31,6 +36,7 @@ import torch
 from bayes_inverse.solver import SolverOptions, shift_warm_start, solve, stage_costs
 
 from .scenarios.base import Scenario
+from .scenarios.profiles import HUMAN_ON_FAILURE
 
 Tensor = torch.Tensor
 
@@ -52,12 +58,21 @@ class BatchedSimulation:
         external: indices of the players whose controls the caller provides (default: the robot).
         solver_options: options of the internal players' game solves.
         device: torch device of the simulation.
+        human_on_failure: ``"brake"`` or ``"unconverged_plan"`` (see the module docstring).
+        warm_start_shift: stages the previous solution is advanced by to warm-start the next.
     """
 
     def __init__(self, scenario: Scenario, batch_size: int, external: tuple[int, ...] | None = None,
-                 solver_options: SolverOptions | None = None, device: str | torch.device = "cpu"):
+                 solver_options: SolverOptions | None = None, device: str | torch.device = "cpu",
+                 human_on_failure: str = "brake", warm_start_shift: int = 1):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if human_on_failure not in HUMAN_ON_FAILURE:
+            raise ValueError(f"human_on_failure must be one of {HUMAN_ON_FAILURE}, got {human_on_failure!r}")
+        if warm_start_shift not in (0, 1):
+            raise ValueError(f"warm_start_shift must be 0 or 1, got {warm_start_shift!r}")
+        self.human_on_failure = human_on_failure
+        self.warm_start_shift = warm_start_shift
         self.scenario = scenario
         self.game = scenario.game
         self.B = batch_size
@@ -137,9 +152,14 @@ class BatchedSimulation:
         safe = self.scenario.safe_controls(x)
         for p in self.internal:
             sl = slice(self._uoff[p], self._uoff[p + 1])
-            u[:, sl] = torch.where(ok[:, None], plan[:, sl], safe[:, sl])
+            fallback = safe[:, sl]
+            if self.human_on_failure == "unconverged_plan":  # the unconverged plan within the bounds, if finite
+                mine = plan[:, sl]
+                bounded = torch.maximum(torch.minimum(mine, self._hi[sl]), self._lo[sl])
+                fallback = torch.where(torch.isfinite(mine).all(-1, keepdim=True), bounded, fallback)
+            u[:, sl] = torch.where(ok[:, None], plan[:, sl], fallback)
         self.last_solution = sol
-        self.warm = shift_warm_start(self.game, sol)  # unconverged instances start cold
+        self.warm = shift_warm_start(self.game, sol, steps=self.warm_start_shift)  # unconverged instances start cold
         return u, ok, sol.iterations
 
     def step(self, external_controls: dict[int, Tensor | np.ndarray] | None = None) -> StepResult:

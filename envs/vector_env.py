@@ -10,6 +10,10 @@ single-agent environment (``gym_env.py``), batched: observations ``(B, dim)``, a
 All episodes have the same length, so they end together. Autoreset follows Gymnasium's
 default ``NEXT_STEP`` mode: the step after the one that truncated resets every episode,
 ignores the actions and returns the first observations with zero rewards.
+
+``scenario`` is a name (configured by ``scenario_kwargs``) or a configured ``Scenario``
+(e.g. ``get_profile("original").scenario("intersection")``); ``human_on_failure`` and
+``warm_start_shift`` go to the simulation (``core.BatchedSimulation``).
 """
 from __future__ import annotations
 
@@ -20,23 +24,30 @@ from gymnasium.vector.utils import batch_space
 
 from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
-from .scenarios import make_scenario
+from .scenarios import Scenario, make_scenario
 from .shell import episode_info, reset_options, robot_spaces
 
 
 class BayesInverseVectorEnv(VectorEnv):
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, scenario: str = "intersection", render_mode: str | None = None,
+    def __init__(self, num_envs: int = 1, scenario: str | Scenario = "intersection", render_mode: str | None = None,
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
-                 device: str = "cpu", max_episode_steps: int | None = None):
+                 device: str = "cpu", max_episode_steps: int | None = None, human_on_failure: str = "brake",
+                 warm_start_shift: int = 1):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"the vector environment renders 'rgb_array' only, got {render_mode!r}")
-        self.scenario = make_scenario(scenario, **(scenario_kwargs or {}))
+        if isinstance(scenario, Scenario):  # a configured scenario (e.g. an evaluation profile's)
+            if scenario_kwargs:
+                raise ValueError("scenario_kwargs configure a scenario given by name; this one is configured already")
+            self.scenario = scenario
+        else:
+            self.scenario = make_scenario(scenario, **(scenario_kwargs or {}))
         if max_episode_steps is not None and max_episode_steps != self.scenario.episode_steps:
-            raise ValueError(f"episodes of {scenario!r} have {self.scenario.episode_steps} steps; got max_episode_steps={max_episode_steps}")
+            raise ValueError(f"episodes of {self.scenario.name!r} have {self.scenario.episode_steps} steps; got max_episode_steps={max_episode_steps}")
         self.num_envs = num_envs
-        self.sim = BatchedSimulation(self.scenario, num_envs, solver_options=solver_options, device=device)
+        self.sim = BatchedSimulation(self.scenario, num_envs, solver_options=solver_options, device=device,
+                                     human_on_failure=human_on_failure, warm_start_shift=warm_start_shift)
         self.layout = ObservationLayout.of(self.scenario)
         self.single_observation_space, self.single_action_space = robot_spaces(self.scenario)
         self.observation_space = batch_space(self.single_observation_space, num_envs)

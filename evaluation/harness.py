@@ -38,6 +38,7 @@ from pathlib import Path
 import bayes_inverse.agents  # noqa: F401  (registers the paper's agents)
 import numpy as np
 from bayes_inverse.agents import make
+from bayes_inverse.envs.scenarios.profiles import get_profile
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 from bayes_inverse.inference.streams import episode_seed
 
@@ -55,7 +56,8 @@ class TrialSpec:
     """What to run: one agent on ``trials`` trials of a scenario.
 
     ``plugins``: modules imported before the agent is made (they register agents), also in
-    Ray workers."""
+    Ray workers. ``profile``: the name of the evaluation profile (``envs/scenarios/profiles.py``)
+    that configures the scenario, the environment and the agent."""
 
     scenario: str
     agent: str
@@ -64,12 +66,14 @@ class TrialSpec:
     chunk_size: int = 250
     agent_kwargs: tuple = ()  # ((key, value), ...)
     plugins: tuple = ()
+    profile: str = "default"
 
     def __post_init__(self):
         for name, lo in (("trials", 1), ("chunk_size", 1), ("seed", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ValueError(f"TrialSpec.{name} must be an integer >= {lo}, got {v!r}")
+        get_profile(self.profile).check_scenario(self.scenario)
 
     @property
     def chunks(self) -> list[tuple[int, int, int]]:
@@ -107,9 +111,10 @@ def import_plugins(plugins) -> None:
 def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], dict]:
     """Run chunk ``k``: returns the per-trial records and the trajectory arrays."""
     import_plugins(spec.plugins)
-    env = BayesInverseVectorEnv(num_envs=n, scenario=spec.scenario)
+    profile = get_profile(spec.profile)
+    env = BayesInverseVectorEnv(num_envs=n, scenario=profile.scenario(spec.scenario), **profile.env_kwargs())
     sc = env.scenario
-    agent = make(spec.agent, sc, seed=spec.seed, **dict(spec.agent_kwargs))
+    agent = make(spec.agent, sc, seed=spec.seed, **{**profile.agent_kwargs(), **dict(spec.agent_kwargs)})
     t0 = time.perf_counter()
     x0, theta, modes = spec.episodes(sc, first, n)
     obs, info = env.reset(seed=spec.trial_seed(first), options={"x0": x0, "theta": theta, "modes": modes})

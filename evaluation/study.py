@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 from bayes_inverse.agents import PAPER_AGENTS, available
-from bayes_inverse.envs import SCENARIOS, make_scenario
+from bayes_inverse.envs import SCENARIOS
+from bayes_inverse.envs.scenarios.profiles import PROFILES, get_profile
 
 from . import analysis, figures
 from .harness import TrialSpec, import_plugins, load_arrays, run_folder_lock, run_trials
@@ -28,6 +29,9 @@ class EvalConfig:
         figures: write the figures.
         plugins: modules imported before the agents are looked up (they register agents);
             stored in ``config.json`` so that a resumed run imports them again.
+        profile: the evaluation profile (``envs/scenarios/profiles.py``: ``default``, the
+            project's own evaluation; ``original``, the original code's evaluation script),
+            which configures the scenario, the environment and the agents.
     """
 
     scenario: str = "intersection"
@@ -38,6 +42,7 @@ class EvalConfig:
     backend: str = "local"
     figures: bool = True
     plugins: tuple[str, ...] = ()
+    profile: str = "default"
 
 
 def check_config(cfg: EvalConfig) -> None:
@@ -52,6 +57,9 @@ def check_config(cfg: EvalConfig) -> None:
         raise ValueError(f"backend must be 'local' or 'ray', got {cfg.backend!r}")
     if not cfg.agents:
         raise ValueError("no agents to evaluate")
+    if cfg.profile not in PROFILES:
+        raise ValueError(f"unknown profile {cfg.profile!r}; profiles are {sorted(PROFILES)}")
+    PROFILES[cfg.profile].check_scenario(cfg.scenario)
     import_plugins(cfg.plugins)
     unknown = [a for a in cfg.agents if a not in available()]
     if unknown:
@@ -95,10 +103,11 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
     tmp.write_text(json.dumps(_jsonable(cfg), indent=2))
     tmp.replace(cfg_path)
     agents = list(dict.fromkeys(("GT",) + tuple(cfg.agents)))
-    scenario = make_scenario(cfg.scenario)
+    scenario = get_profile(cfg.profile).scenario(cfg.scenario)
     records, timing = {}, {}
     for agent in agents:
-        spec = TrialSpec(cfg.scenario, agent, cfg.trials, cfg.seed, cfg.chunk_size, plugins=tuple(cfg.plugins))
+        spec = TrialSpec(cfg.scenario, agent, cfg.trials, cfg.seed, cfg.chunk_size, plugins=tuple(cfg.plugins),
+                         profile=cfg.profile)
         t = time.perf_counter()
         records[agent] = run_trials(spec, out, backend=cfg.backend, progress=progress)
         timing[agent] = time.perf_counter() - t
@@ -108,23 +117,33 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
         settings = analysis.intersection_settings(scenario, gt_arrays["states"], gt_arrays["modes"])
         thr = analysis.collision_threshold(records["GT"])
         threshold = thr["threshold"]
-    summary = analysis.summarize(records, settings, threshold)
-    analysis.write_tables(out, summary, threshold, cfg.scenario, thr)
+    contact = analysis.contact_radius(scenario)
+    settle = analysis.settle_times(scenario, {a: load_arrays(out / a) for a in agents if a != "GT"})
+    by_n = analysis.threshold_vs_trials(records["GT"], records) if thr is not None else None
+    summary = analysis.summarize(records, settings, threshold, contact=contact, settle=settle)
+    analysis.write_tables(out, summary, threshold, cfg.scenario, thr, contact=contact, threshold_vs_n=by_n)
     result = {"summary": summary, "collision_threshold": threshold, "seconds_this_session": timing}
     if thr is not None:
         result["collision_threshold_detail"] = thr
+        result["threshold_vs_gt_trials"] = by_n
+    if contact is not None:
+        result["contact_radius"] = contact
     if settings is not None:
         result["settings_counts"] = {s: int((settings == s).sum()) for s in sorted(set(settings.tolist()))}
     if cfg.figures:
-        result["figures"] = write_figures(cfg, scenario, out, records, settings)
-    (out / "result.json").write_text(json.dumps(result, indent=2))
+        result["figures"] = write_figures(cfg, scenario, out, records, settings, threshold, contact, by_n)
+    (out / "result.json").write_text(json.dumps(analysis.json_safe(result), indent=2))
     return result
 
 
-def write_figures(cfg: EvalConfig, scenario, out: Path, records: dict, settings) -> list[str]:
+def write_figures(cfg: EvalConfig, scenario, out: Path, records: dict, settings, threshold=None, contact=None,
+                  threshold_vs_n=None) -> list[str]:
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
-    made = [str(figures.boxplots(records, settings, fig_dir / "boxplots.png"))]
+    made = [str(figures.boxplots(records, settings, fig_dir / "boxplots.png", threshold, contact)),
+            str(figures.collision_curves(records, settings, fig_dir / "collision_curves.png", threshold, contact))]
+    if threshold_vs_n:
+        made.append(str(figures.threshold_vs_trials(threshold_vs_n, fig_dir / "threshold_vs_gt_trials.png")))
     if cfg.scenario == "intersection":
         runs = {a: load_arrays(out / a) for a in ("B-PinE", "R-MLE") if (out / a).exists()}
         s1 = np.nonzero(settings == "S1")[0]
@@ -134,7 +153,10 @@ def write_figures(cfg: EvalConfig, scenario, out: Path, records: dict, settings)
         if "R-MLE" in runs:
             from bayes_inverse.inference import load_pretrained
 
-            horizon = load_pretrained("intersection", scenario).config.prediction_horizon
+            profile = get_profile(cfg.profile)
+            horizon = profile.mle_prediction_horizon
+            if horizon is None:
+                horizon = load_pretrained("intersection", profile.model_scenario(scenario)).config.prediction_horizon
             made.append(str(figures.mle_landscape(scenario, runs["R-MLE"], trial, fig_dir / "mle_landscape.png", horizon=horizon)))
     if cfg.scenario in ("highway", "intersection4") or cfg.scenario == "intersection":
         made += scenario_studies(cfg, fig_dir)

@@ -15,16 +15,23 @@ instances that a poor estimate makes hard, which would stall the whole batch. Th
 horizon is the VAE's (``observation_model``), so both see the same observation model. Observations are
 the scenario's observed features (the VAE's); the reference's MLE observed the positions and
 headings of both players, a superset that the window of the intersection nearly covers.
+
+``MLEConfig`` also describes the reference's variant (the evaluation profile "original"):
+both players' positions and headings observed, the humans' window-start state estimated
+too, early stopping, gradients of unconverged solves used, clamping before each step, the
+robot's own goal stepped as well. The defaults are the project's MLE, run by the same code
+as before these settings existed (``MLEstimator._update``).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
-from bayes_inverse.solver import SolverOptions
+from bayes_inverse.solver import GameSolution, SolverOptions
 
 from . import streams
-from .observation_model import predict_window, prediction_game
+from .observation_model import OBSERVATIONS, observation_features, predict_window, prediction_game
 
 Tensor = torch.Tensor
 
@@ -36,9 +43,51 @@ DEFAULT_SOLVER = SolverOptions(tol=1e-5, max_iter=12, retry=False)
 
 @dataclass(frozen=True)
 class MLEConfig:
+    """Step settings and the variant of the MLE; the defaults are the project's MLE, the other
+    values reproduce the reference's (``evaluation profile "original"``, ``mle.jl``).
+
+    Attributes:
+        lr, steps, grad_clip: step size, gradient steps per call, clip of every gradient entry.
+        observe: ``"scenario"`` (the scenario's observed features, the VAE's) or
+            ``"positions_headings"`` (every player's position and heading: the reference's
+            ``(px, py, th)`` of both players); see ``observation_model.OBSERVATIONS``.
+        clamp: ``"after_step"`` (the estimate is clamped to the box after each step and
+            returned clamped) or ``"before_step"`` (clamped before each step, returned as the
+            last step left it, as the reference does).
+        start_state_lr: > 0: the humans' states at the window start are estimated too, by
+            steps of this size (the robot's own state stays), starting from the observed
+            state at every call (0: not estimated).
+        start_state_clip: every entry of the start-state gradient is clipped to +-this.
+        stop_below: > 0: an instance stops when the norms of its parameter and start-state
+            updates are both below this (0: never stops early).
+        max_failed_solves: > 0: an instance stops after this many failed inner solves in a row.
+        unconverged_gradients: take the gradient of unconverged inner solves too (default:
+            such an instance keeps its estimate for that step).
+        step_known: the known parameters (the robot's own) take the gradient steps too, each
+            from their true value; ``update(..., with_known=True)`` returns them as the last
+            step left them (the reference differentiates its whole parameter vector and plans
+            with it, resetting the robot's goal only before each step).
+    """
+
     lr: float = 2.1e-2  #: gradient step size
     steps: int = 10  #: gradient steps per call
     grad_clip: float = 50.0  #: every gradient entry is clipped to [-grad_clip, grad_clip]
+    observe: str = "scenario"
+    clamp: str = "after_step"
+    start_state_lr: float = 0.0
+    start_state_clip: float = 10.0
+    stop_below: float = 0.0
+    max_failed_solves: int = 0
+    unconverged_gradients: bool = False
+    step_known: bool = False
+
+    def __post_init__(self):
+        if self.observe not in OBSERVATIONS:
+            raise ValueError(f"MLEConfig.observe must be one of {OBSERVATIONS}, got {self.observe!r}")
+        if self.clamp not in ("after_step", "before_step"):
+            raise ValueError(f"MLEConfig.clamp must be 'after_step' or 'before_step', got {self.clamp!r}")
+        if self.start_state_lr < 0 or self.stop_below < 0 or self.max_failed_solves < 0:
+            raise ValueError("MLEConfig.start_state_lr, stop_below and max_failed_solves must be >= 0")
 
 
 class MLEstimator:
@@ -53,6 +102,11 @@ class MLEstimator:
         self.game = prediction_game(scenario, prediction_horizon)
         self.low = torch.as_tensor(scenario.hidden_low, dtype=torch.float64)
         self.high = torch.as_tensor(scenario.hidden_high, dtype=torch.float64)
+        #: what the estimator observes of states ``(..., n)``: windows passed to ``update`` are these features
+        self.observe = observation_features(scenario, self.config.observe)
+        mask = torch.ones(scenario.state_dim, dtype=torch.float64)
+        mask[scenario.state_slice(scenario.robot)] = 0
+        self._human_states = mask  # the start-state entries that are estimated
 
     def uniform_guess(self, batch: int, generator=None) -> Tensor:
         """R-MLE initial guesses ``(B, h)``: uniform in the box (``generator``: a
@@ -66,18 +120,36 @@ class MLEstimator:
     def loss(self, est: Tensor, windows: Tensor, before: Tensor, theta_known: Tensor, warm_start=None):
         """Per-instance squared observation error ``(B,)`` and the game solution."""
         pred, sol = predict_window(self.scenario, est, before, theta_known, warm_start, self.solver_options,
-                                   self.prediction_horizon)
+                                   self.prediction_horizon, features=self.observe,
+                                   unconverged_gradients=self.config.unconverged_gradients)
         err = pred - torch.as_tensor(windows, dtype=pred.dtype)
         return (err**2).sum((-1, -2)), sol
 
     def update(self, est: Tensor, windows: Tensor, before: Tensor, theta_known: Tensor, steps: int | None = None,
-               warm_start=None):
+               warm_start=None, with_known: bool = False):
         """``steps`` gradient steps from ``est (B, h)``; returns ``(estimate, loss (B,), solution)``
-        with the loss and solution at the returned estimate's last evaluation."""
+        with the loss and solution at the returned estimate's last evaluation (per instance:
+        an instance that stopped early keeps those of its last step). ``windows (B, W, F)``
+        are features ``self.observe`` of the observed states. ``with_known``: a fourth entry,
+        the known parameters ``(B, p)`` to plan with (``theta_known`` unless ``step_known``)."""
+        cfg = self.config
+        n = cfg.steps if steps is None else steps
+        if self._variant_is_default():
+            est, loss, sol = self._update(est, windows, before, theta_known, n, warm_start)
+            return (est, loss, sol, theta_known) if with_known else (est, loss, sol)
+        return self._update_variant(est, windows, before, theta_known, n, warm_start, with_known)
+
+    def _variant_is_default(self) -> bool:
+        c = self.config
+        return (c.clamp == "after_step" and not c.start_state_lr and not c.stop_below and not c.max_failed_solves
+                and not c.unconverged_gradients and not c.step_known)
+
+    def _update(self, est, windows, before, theta_known, steps, warm_start):
+        """The project's MLE: steps from the clamped estimate, clamped after each."""
         cfg = self.config
         est = self.clamp(torch.as_tensor(est, dtype=torch.float64).detach())
         sol, loss = warm_start, None
-        for _ in range(cfg.steps if steps is None else steps):
+        for _ in range(steps):
             e = est.clone().requires_grad_()
             loss, sol = self.loss(e, windows, before, theta_known, warm_start=sol)
             (grad,) = torch.autograd.grad(loss.sum(), e)
@@ -85,3 +157,66 @@ class MLEstimator:
             est = self.clamp(est - cfg.lr * grad.clamp(-cfg.grad_clip, cfg.grad_clip))
             loss = loss.detach()
         return est, loss, sol
+
+    def _update_variant(self, est, windows, before, theta_known, steps, warm_start, with_known):
+        """The other variants (``MLEConfig``); one loop of the reference's ``interactive_inference_by_backprop``
+        per instance, batched: instances that stop keep their estimate, loss and solution."""
+        cfg = self.config
+        est = torch.as_tensor(est, dtype=torch.float64).detach()
+        if cfg.clamp == "after_step":
+            est = self.clamp(est)
+        known0 = torch.as_tensor(theta_known, dtype=torch.float64).detach()
+        known = known0.clone()
+        x0 = torch.as_tensor(before, dtype=torch.float64).detach().clone()
+        B = est.shape[0]
+        active = torch.ones(B, dtype=torch.bool)
+        failed = torch.zeros(B, dtype=torch.long)
+        sol, loss = warm_start, torch.zeros(B, dtype=torch.float64)
+        human = self._human_states.to(x0)
+        for _ in range(steps):
+            if not active.any():
+                break
+            if cfg.clamp == "before_step":
+                est = torch.where(active[:, None], self.clamp(est), est)
+            if cfg.step_known:  # the robot's own parameters: reset before every step
+                known = torch.where(active[:, None], known0, known)
+            e = est.clone().requires_grad_()
+            k = known.clone().requires_grad_(cfg.step_known)
+            x = x0.clone().requires_grad_(cfg.start_state_lr > 0)
+            new_loss, new_sol = self.loss(e, windows, x, k, warm_start=sol)
+            wrt = [e] + ([k] if cfg.step_known else []) + ([x] if cfg.start_state_lr > 0 else [])
+            grads = list(torch.autograd.grad(new_loss.sum(), wrt))
+            usable = torch.ones(B, dtype=torch.bool) if cfg.unconverged_gradients else new_sol.converged
+            grads = [torch.where(usable[:, None] & torch.isfinite(g), g, torch.zeros_like(g)) for g in grads]
+            step = cfg.lr * grads.pop(0).clamp(-cfg.grad_clip, cfg.grad_clip)
+            step_known = cfg.lr * grads.pop(0).clamp(-cfg.grad_clip, cfg.grad_clip) if cfg.step_known else torch.zeros_like(known)
+            step_x = (cfg.start_state_lr * (grads.pop(0) * human).clamp(-cfg.start_state_clip, cfg.start_state_clip)
+                      if cfg.start_state_lr > 0 else torch.zeros_like(x0))
+            failed = torch.where(new_sol.converged, torch.zeros_like(failed), failed + 1)
+            stop = torch.zeros(B, dtype=torch.bool)
+            if cfg.stop_below:
+                norm = torch.cat((step, step_known), -1).norm(dim=-1)
+                stop |= (norm < cfg.stop_below) & (step_x.norm(dim=-1) < cfg.stop_below)
+            if cfg.max_failed_solves:
+                stop |= failed >= cfg.max_failed_solves
+            # this step's loss and solution for the instances that took it; those that stop take no update
+            sol = new_sol if sol is None or not isinstance(sol, GameSolution) or active.all() else _merge(active, new_sol, sol)
+            loss = torch.where(active, new_loss.detach(), loss)
+            go = (active & ~stop)[:, None]
+            est = torch.where(go, est - step, est)
+            if cfg.clamp == "after_step":
+                est = self.clamp(est)
+            known = torch.where(go, known - step_known, known)
+            x0 = torch.where(go, x0 - step_x, x0)
+            active = active & ~stop
+        return (est, loss, sol, known) if with_known else (est, loss, sol)
+
+
+def _merge(take: Tensor, new: GameSolution, old: GameSolution) -> GameSolution:
+    """Per instance: ``new`` where ``take (B,)``, else ``old``."""
+    out = {}
+    for f in dataclasses.fields(GameSolution):
+        a, b = getattr(new, f.name), getattr(old, f.name)
+        m = take.view(-1, *([1] * (a.dim() - 1)))
+        out[f.name] = torch.where(m, a.detach(), b.detach())
+    return GameSolution(**out)

@@ -17,10 +17,31 @@ horizon (the stage costs and constraints are time-invariant, so it is the same g
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from bayes_inverse.solver import GameSolution, SolverOptions, TrajectoryGame, WarmStart, solve
 
 Tensor = torch.Tensor
+
+#: what an observation model observes of the states: ``"scenario"``, the scenario's observed
+#: features (the VAE's); ``"positions_headings"``, the position and heading of every player
+#: (``px, py, th`` of planar models, ``p`` of 1-D ones), as the reference's MLE observed
+OBSERVATIONS = ("scenario", "positions_headings")
+
+
+def observation_features(scenario, kind: str = "scenario") -> Callable:
+    """A function ``states (..., n) -> features (..., F)`` observing ``kind`` (``OBSERVATIONS``)."""
+    if kind == "scenario":
+        return scenario.observe
+    if kind != "positions_headings":
+        raise ValueError(f"observations must be one of {OBSERVATIONS}, got {kind!r}")
+    idx = []
+    for i, d in enumerate(scenario.game.dynamics.subsystems):
+        names = d.state_names
+        comps = [names.index(c) for c in ("px", "py", "th") if c in names] or [names.index("p")]
+        idx += [scenario.game.structure.xoff[i] + c for c in comps]
+    return lambda states: states[..., idx]
 
 
 _GAMES: dict = {}
@@ -41,16 +62,25 @@ def prediction_game(scenario, horizon: int = 0) -> TrajectoryGame:
 
 def predict_window(scenario, theta_hidden: Tensor, before: Tensor, theta_known: Tensor,
                    warm_start: WarmStart | GameSolution | None = None,
-                   solver_options: SolverOptions | None = None, horizon: int = 0) -> tuple[Tensor, GameSolution]:
+                   solver_options: SolverOptions | None = None, horizon: int = 0,
+                   features: Callable | None = None, unconverged_gradients: bool = False) -> tuple[Tensor, GameSolution]:
     """Predicted window features ``(B, W, F)`` and the game solution.
 
     ``theta_hidden (B, h)`` replaces the hidden entries of ``theta_known (B, p)``; the game
-    (``prediction_game(scenario, horizon)``) is solved from ``before (B, n)``.
+    (``prediction_game(scenario, horizon)``) is solved from ``before (B, n)``. ``features``
+    (default ``scenario.observe``) maps states to what is observed. Gradients reach
+    ``theta_hidden``, ``theta_known`` and ``before`` where they require them; the solver gives
+    instances whose solve did not converge zero gradient, unless ``unconverged_gradients``
+    (the reference's MLE differentiated whatever its solver returned): then their last iterate
+    gets the implicit derivatives too (numerical failures still get none).
     """
     theta = scenario.with_hidden(theta_known.to(torch.float64), theta_hidden.to(torch.float64))
     game = prediction_game(scenario, horizon)
-    sol = solve(game, before.to(torch.float64), theta, warm_start=warm_start, options=solver_options)
+    opts = solver_options or SolverOptions()
+    if unconverged_gradients:
+        opts = opts.replace(differentiate_unconverged=True)
+    sol = solve(game, before.to(torch.float64), theta, warm_start=warm_start, options=opts)
     W = scenario.window
     if sol.states.shape[1] < W + 1:
         raise ValueError(f"the game's horizon ({sol.states.shape[1] - 1}) is shorter than the window ({W})")
-    return scenario.observe(sol.states[:, 1 : W + 1]), sol
+    return (features or scenario.observe)(sol.states[:, 1 : W + 1]), sol

@@ -99,11 +99,13 @@ class _ImplicitSolution(torch.autograd.Function):
         return out_theta, out_x0, None, None
 
 
-def attach_implicit_gradients(game, theta: Tensor, x0: Tensor, U: Tensor, s: Tensor, lam: Tensor, status: Tensor) -> Tensor:
+def attach_implicit_gradients(game, theta: Tensor, x0: Tensor, U: Tensor, s: Tensor, lam: Tensor, status: Tensor,
+                              unconverged: bool = False) -> Tensor:
     """``U`` as a differentiable function of ``theta`` and ``x0`` (identity in the forward).
 
-    ``s, lam: (B, NC)`` are the solution's slacks and multipliers.
+    ``s, lam: (B, NC)`` are the solution's slacks and multipliers. Converged instances get the
+    implicit derivatives; with ``unconverged`` also those stopped at the iteration limit.
     """
-    ok = status <= Status.CONVERGED_AFTER_RETRY
+    ok = status <= (Status.MAX_ITERATIONS if unconverged else Status.CONVERGED_AFTER_RETRY)
     payload = (game, theta.detach().to(x0.device), x0.detach(), U, s, lam, ok)
     return _ImplicitSolution.apply(theta, x0, U, payload)

@@ -117,7 +117,7 @@ def solve(
     with torch.no_grad():
         U, s, lam, status, iters, res = _solve_all(game, x0d, thd, warm_start, opts)
     if needs_grad:
-        U = attach_implicit_gradients(game, theta, x0, U, s, lam, status)
+        U = attach_implicit_gradients(game, theta, x0, U, s, lam, status, opts.differentiate_unconverged)
     ro = assembly.rollout(game.structure, x0.to(torch.float64), U)
     struct = game.structure
     return GameSolution(

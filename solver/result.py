@@ -72,6 +72,10 @@ class SolverOptions:
         stall_alpha, stall_steps: an attempt has stalled after ``stall_steps`` consecutive
             steps shorter than ``stall_alpha`` (the iterate is jammed against a bound).
         regularization: diagonal added to the Newton matrix of instances whose LU is singular.
+        differentiate_unconverged: give instances that stopped at their iteration limit the
+            implicit derivatives of their last iterate too (default: zero gradient; the
+            reference's MLE differentiated whatever its solver returned). Numerical failures
+            always get zero gradient.
         damping: Levenberg-Marquardt damping of the first attempt's Newton matrix (retries
             have their own flag), per instance: a step shorter
             than ``damping_below`` (the boundary cut a direction that wanted to go far, typical
@@ -95,6 +99,7 @@ class SolverOptions:
     stall_alpha: float = 1e-3
     stall_steps: int = 3
     regularization: float = 1e-8
+    differentiate_unconverged: bool = False
     damping: bool = True
     damping_min: float = 1e-3
     damping_max: float = 1e3

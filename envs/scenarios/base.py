@@ -185,6 +185,16 @@ class Scenario:
             out.append(_brake(d, x))
         return torch.cat(out, -1)
 
+    def max_deceleration_controls(self, states: torch.Tensor) -> torch.Tensor:
+        """Joint controls ``(B, m)`` of a full brake: every player decelerates at the bound
+        against its velocity (accelerating backwards at standstill, as the reference's
+        emergency brake does), no steering."""
+        out = []
+        for i, d in enumerate(self.game.dynamics.subsystems):
+            x = states[:, self.state_slice(i)]
+            out.append(_brake(d, x, full=True))
+        return torch.cat(out, -1)
+
     # -- identity ------------------------------------------------------------------------------
     def config(self) -> dict:
         return {"scenario": self.name, "version": self.version, "settings": jsonable(self.settings)}
@@ -218,8 +228,9 @@ class Scenario:
         return out
 
 
-def _brake(dynamics, x: torch.Tensor) -> torch.Tensor:
-    """Decelerate at the bound toward zero speed, other controls zero (bicycles, double integrators)."""
+def _brake(dynamics, x: torch.Tensor, full: bool = False) -> torch.Tensor:
+    """Decelerate at the bound toward zero speed, other controls zero (bicycles, double integrators);
+    ``full``: at the bound against the velocity (``v >= 0``: the lower bound), whatever the speed."""
     m = dynamics.control_dim
     u = x.new_zeros(x.shape[0], m)
     names = dynamics.state_names
@@ -229,13 +240,18 @@ def _brake(dynamics, x: torch.Tensor) -> torch.Tensor:
         v = x[:, names.index("v")]
         j = ctrl.index("a")
         dt = getattr(dynamics, "dt", 0.1)
-        u[:, j] = torch.clamp(-v / dt, min=lo[j], max=hi[j])
+        u[:, j] = _full(v, lo[j], hi[j]) if full else torch.clamp(-v / dt, min=lo[j], max=hi[j])
     elif "vx" in names:  # planar double integrator
         dt = getattr(dynamics, "dt", 0.1)
         for vn, an in (("vx", "ax"), ("vy", "ay")):
             j = ctrl.index(an)
-            u[:, j] = torch.clamp(-x[:, names.index(vn)] / dt, min=lo[j], max=hi[j])
+            v = x[:, names.index(vn)]
+            u[:, j] = _full(v, lo[j], hi[j]) if full else torch.clamp(-v / dt, min=lo[j], max=hi[j])
     return u
+
+
+def _full(v: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    return torch.where(v >= 0, torch.full_like(v, lo), torch.full_like(v, hi))
 
 
 def _diff(a: Any, b: Any, path: str = "") -> list[str]:

@@ -12,9 +12,15 @@ and estimators stay too). Initial states: robot ``(lw/4, U(-ll/1.94, -ll/2.55), 
 human ``(-r, ll/2.5, 0, -pi/2)``. Episodes have 75 transitions (76 states). The robot observes,
 per step, its own ``py`` and the human's ``(px, py, th)`` (the reference VAE's 4 features);
 inference uses windows of 15 steps. Mode labels: 0 = left, 1 = straight.
+
+The numbers above are those of road width ``lw = 0.6``; ``IntersectionScenario(road_width=w)``
+(``make_scenario("intersection", road_width=0.45)``: the original code's evaluation, see
+``profiles.py``) scales them as the reference's general forms do (``geometry`` and
+``intersection_game.Approach``).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,8 +46,19 @@ class IntersectionScenario(Scenario):
     name = "intersection"
     mode_names = ("left", "straight")
 
-    def __init__(self, config: IntersectionConfig | None = None):
-        self.settings = config or IntersectionConfig()
+    def __init__(self, config: IntersectionConfig | None = None, *, road_width: float | None = None):
+        """``road_width`` (e.g. ``make_scenario("intersection", road_width=0.45)``) replaces the
+        geometry's road width of ``config``; lanes, prior, start and goal states and the box
+        of hidden parameters all follow from it."""
+        config = config or IntersectionConfig()
+        if road_width is not None:
+            g = config.game.geometry
+            if not road_width > 4 * g.vehicle_radius:
+                raise ValueError(f"road_width must exceed 4 vehicle radii ({4 * g.vehicle_radius}) so that a vehicle "
+                                 f"fits its lane, got {road_width!r}")
+            geometry = dataclasses.replace(g, road_width=float(road_width))
+            config = dataclasses.replace(config, game=dataclasses.replace(config.game, geometry=geometry))
+        self.settings = config
         g = self.settings.game.geometry
         self.game = make_intersection_game(self.settings.game)
         self.robot = 0
