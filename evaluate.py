@@ -39,9 +39,10 @@ import torch
 from bayes_inverse.agents import PAPER_AGENTS, available
 from bayes_inverse.envs import SCENARIOS
 from bayes_inverse.envs.scenarios.profiles import PROFILES
-from bayes_inverse.cli import non_negative_int, positive_int
 from bayes_inverse.evaluation.harness import RunFolderInUse
 from bayes_inverse.evaluation.study import EvalConfig, check_config, config_from_json, run_study
+
+from bayes_inverse.cli import non_negative_int, positive_int
 
 QUICK_TRIALS, FULL_TRIALS, MAX_CHUNK = 24, 1500, 250
 
@@ -145,8 +146,10 @@ def main(argv=None) -> None:
         trials = args.trials if args.trials is not None else (QUICK_TRIALS if args.quick else FULL_TRIALS)
         chunk = args.chunk_size if args.chunk_size is not None else min(trials, MAX_CHUNK)
         seed = 0 if args.seed is None else args.seed
-        cfg = EvalConfig(args.scenario or "intersection", agents, trials, seed, chunk, args.backend or "local",
-                         not args.no_figures, tuple(args.plugin), args.profile or "default")
+        defaults = {"scenario": "intersection", "backend": "local", "profile": "default"}  # None: not given
+        given = {k: getattr(args, k) if getattr(args, k) is not None else v for k, v in defaults.items()}
+        cfg = EvalConfig(given["scenario"], agents, trials, seed, chunk, given["backend"], not args.no_figures,
+                         tuple(args.plugin), given["profile"])
         out = Path(args.out) if args.out else Path("runs") / (
             f"{cfg.scenario}__{'-'.join(a.lower() for a in agents) if len(agents) <= 2 else 'agents'}__{cfg.seed}__"
             f"{'' if cfg.profile == 'default' else cfg.profile + '__'}{time.strftime('%Y%m%d-%H%M%S')}")

@@ -28,8 +28,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bayes_inverse.cli import non_negative_int, positive_int
 from bayes_inverse.solver import SolverOptions
+
+from bayes_inverse.cli import non_negative_int, positive_int
 
 from .core import BatchedSimulation
 from .scenarios import make_scenario

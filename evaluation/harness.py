@@ -249,7 +249,7 @@ def _npz_ok(path: Path, first: int, n: int) -> bool:
     try:
         with np.load(path) as z:
             arrays = {name: z[name] for name in z.files}  # reads (and CRC-checks) every member
-    except Exception:  # noqa: BLE001 - any unreadable file means: run the chunk again
+    except Exception:
         return False
     trials = arrays.get("trials")
     return trials is not None and np.array_equal(trials, np.arange(first, first + n))

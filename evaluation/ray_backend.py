@@ -44,5 +44,5 @@ def run_chunks_on_ray(spec, chunks):
         for f in pending:
             try:
                 ray.cancel(f)
-            except Exception:  # noqa: BLE001 - best effort
+            except Exception:
                 pass

@@ -11,7 +11,7 @@ from bayes_inverse.agents import PAPER_AGENTS, available
 from bayes_inverse.envs import SCENARIOS
 from bayes_inverse.envs.scenarios.profiles import PROFILES, get_profile
 
-from . import analysis, figures
+from . import analysis, figures, tables
 from .harness import TrialSpec, import_plugins, load_arrays, run_folder_lock, run_trials
 
 
@@ -121,7 +121,7 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
     settle = analysis.settle_times(scenario, {a: load_arrays(out / a) for a in agents if a != "GT"})
     by_n = analysis.threshold_vs_trials(records["GT"], records) if thr is not None else None
     summary = analysis.summarize(records, settings, threshold, contact=contact, settle=settle)
-    analysis.write_tables(out, summary, threshold, cfg.scenario, thr, contact=contact, threshold_vs_n=by_n)
+    tables.write_tables(out, summary, threshold, cfg.scenario, thr, contact=contact, threshold_vs_n=by_n)
     result = {"summary": summary, "collision_threshold": threshold, "seconds_this_session": timing}
     if thr is not None:
         result["collision_threshold_detail"] = thr
@@ -132,7 +132,7 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
         result["settings_counts"] = {s: int((settings == s).sum()) for s in sorted(set(settings.tolist()))}
     if cfg.figures:
         result["figures"] = write_figures(cfg, scenario, out, records, settings, threshold, contact, by_n)
-    (out / "result.json").write_text(json.dumps(analysis.json_safe(result), indent=2))
+    (out / "result.json").write_text(json.dumps(tables.json_safe(result), indent=2))
     return result
 
 

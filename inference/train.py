@@ -29,9 +29,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from bayes_inverse.envs import make_scenario
-from bayes_inverse.cli import non_negative_float, non_negative_int, positive_float, positive_int
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.solver import SolverOptions, WarmStart
+
+from bayes_inverse.cli import non_negative_float, non_negative_int, positive_float, positive_int
 
 from .checkpoints import load_checkpoint, save_model
 from .vae import DEFAULT_CONFIGS, StructuredVAE, VAEConfig

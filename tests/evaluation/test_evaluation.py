@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from bayes_inverse.agents import register_policy, unregister
 from bayes_inverse.envs import make_scenario
-from bayes_inverse.evaluation import analysis
+from bayes_inverse.evaluation import analysis, tables
 from bayes_inverse.evaluation import study as evaluate
 from bayes_inverse.evaluation.harness import TrialSpec, load_records, run_trials
 
@@ -34,7 +34,7 @@ def test_settings_and_threshold_on_hand_made_trajectories():
     assert summary["X"]["S1"]["collision_rate_percent"] == 100.0 and summary["X"]["S2"]["collision_rate_percent"] == 0.0
     assert summary["X"]["S3"]["collision_rate_percent"] == 100.0
     assert summary["X"]["all"]["cost_minus_gt_mean"] == pytest.approx((2.0 + 0.5 + 0.0) / 3)
-    assert "| X | S1 | 1 | 100.00 |" in analysis.table_markdown(summary, threshold, "intersection")
+    assert "| X | S1 | 1 | 100.00 |" in tables.table_markdown(summary, threshold, "intersection")
 
 
 def test_collision_threshold_leaves_out_gt_trials_whose_solve_failed():

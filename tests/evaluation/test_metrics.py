@@ -97,7 +97,7 @@ def test_settle_step_on_hand_made_estimates():
     sc = make_scenario("intersection")
     left, straight = np.array([0.45, -0.15]), np.array([-0.15, -0.45])
     theta, modes = sc.sample_parameters(np.random.default_rng(0), 3, modes=np.array([0, 0, 1]))
-    T, steps = 5, 8  # MLE estimates on the last 5 of 8 steps (after a 3-step GT warm-up)
+    steps = 8  # MLE estimates on the last 5 of 8 steps (after a 3-step GT warm-up)
     seqs = [[straight, left, straight, left, left],  # settles at step 3 + 3
             [left] * 5,  # right from the first estimate: step 3
             [straight, straight, straight, left, straight]]  # true mode straight: wrong at step 3 + 3, settles at 7
