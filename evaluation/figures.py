@@ -192,20 +192,25 @@ def collision_curves(records: dict, settings: np.ndarray | None, path: Path, thr
     return path
 
 
+def _log_n_axis(ax) -> None:
+    """A log x axis of numbers of GT trials, labelled with plain numbers."""
+    from matplotlib.ticker import ScalarFormatter
+
+    ax.set_xscale("log")
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(ScalarFormatter())
+    ax.set_xlabel("GT trials n")
+
+
 def threshold_vs_trials(rows: list[dict], path: Path) -> Path:
     """``analysis.threshold_vs_trials``'s rows: the expected threshold (with its 90 % range) and
     the expected collision rates (all trials) against the number of GT trials."""
-    from matplotlib.ticker import ScalarFormatter
-
     n = np.array([r["n"] for r in rows])
     fig = _figure(9.5, 3.8)
     ax = fig.add_subplot(1, 2, 1)
     ax.fill_between(n, [r["q05"] for r in rows], [r["q95"] for r in rows], color="#1f77b4", alpha=0.2, label="90 % range")
     ax.plot(n, [r["expected"] for r in rows], color="#1f77b4", lw=2, label="expected")
-    ax.set_xscale("log")
-    ax.xaxis.set_major_formatter(ScalarFormatter())
-    ax.xaxis.set_minor_formatter(ScalarFormatter())
-    ax.set_xlabel("GT trials n")
+    _log_n_axis(ax)
     ax.set_ylabel("min distance over n GT trials")
     ax.set_title("the paper's collision threshold", fontsize=9)
     ax.legend(fontsize=7)
@@ -213,10 +218,7 @@ def threshold_vs_trials(rows: list[dict], path: Path) -> Path:
     agents = [a for a in rows[-1].get("rates", {}) if a != "GT"] if rows else []
     for k, a in enumerate(agents):
         ax.plot(n, [r["rates"][a] for r in rows], color=f"C{k}", lw=1.5, label=a)
-    ax.set_xscale("log")
-    ax.xaxis.set_major_formatter(ScalarFormatter())
-    ax.xaxis.set_minor_formatter(ScalarFormatter())
-    ax.set_xlabel("GT trials n")
+    _log_n_axis(ax)
     ax.set_ylabel("expected collision rate [%] (all trials)")
     ax.set_title("collision rate with that threshold", fontsize=9)
     if agents:

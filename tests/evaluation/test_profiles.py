@@ -1,6 +1,5 @@
 """Evaluation profiles: the default one changes nothing, the original one configures the
 scenario, the environment and the agents as the original code's evaluation script did."""
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -18,16 +17,7 @@ from bayes_inverse.inference.mle import DEFAULT_SOLVER, MLEConfig, MLEstimator
 from bayes_inverse.inference.observation_model import predict_window
 from bayes_inverse.solver import SolverOptions
 
-ROOT = Path(__file__).resolve().parents[2]
 ORIGINAL = get_profile("original")
-
-
-@pytest.fixture(scope="module")
-def cli():
-    spec = importlib.util.spec_from_file_location("evaluate_cli_profiles_test", ROOT / "evaluate.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def strip(rs):

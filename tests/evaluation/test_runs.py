@@ -1,5 +1,4 @@
 """Run folders lose or duplicate nothing; evaluate.py's flags are checked before anything runs."""
-import importlib.util
 import json
 import subprocess
 import sys
@@ -13,16 +12,7 @@ from bayes_inverse.agents import register_policy, unregister
 from bayes_inverse.evaluation import harness, ray_backend, study
 from bayes_inverse.evaluation.harness import RunFolderInUse, TrialSpec, load_arrays, load_records, run_trials
 
-ROOT = Path(__file__).resolve().parents[2]
 COAST = "coast-runs-test"  # a cheap policy: the chunks' cost is the humans' solves
-
-
-@pytest.fixture(scope="module")
-def cli():
-    spec = importlib.util.spec_from_file_location("evaluate_cli_under_test", ROOT / "evaluate.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
