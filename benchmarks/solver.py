@@ -18,6 +18,7 @@ share of closed-loop steps in which the 4-player humans fell back to braking.
     python benchmarks/solver.py                 # full run (a few minutes)
     python benchmarks/solver.py --quick         # small batches, a few seconds
     python benchmarks/solver.py --reliability   # the reliability figures only
+    python benchmarks/solver.py --autodiff      # automatic (torch.func) game vs hand-written
 """
 from __future__ import annotations
 
@@ -95,17 +96,42 @@ def reliability(rng: np.random.Generator, episodes: int = 32, instances: int = 2
     return out
 
 
+def autodiff_cost(rng: np.random.Generator, sizes=(1, 64)) -> dict:
+    """Forward solves/s of the intersection game and of its automatic copy (every model and
+    nonlinear term differentiated by ``torch.func``, ``solver.autodiff.automatic_game``), cold,
+    same instances, alternating in one run; and the largest state difference of the two."""
+    from bayes_inverse.solver.autodiff import automatic_game
+
+    game = SCENARIO.game
+    auto = automatic_game(game)
+    x, th, _ = instance_pool(game, max(sizes), rng)
+    out = {}
+    for B in sizes:
+        hand = median_time(lambda: solve(game, x[:B], th[:B]), 5)
+        aut = median_time(lambda: solve(auto, x[:B], th[:B]), 5)
+        diff = (solve(auto, x[:B], th[:B]).states - solve(game, x[:B], th[:B]).states).abs().max().item()
+        out[str(B)] = {"hand_written_solves_per_s": B / hand, "automatic_solves_per_s": B / aut,
+                       "slowdown": aut / hand, "max_state_difference": diff}
+        print(f"B={B:5d}  hand-written {B / hand:7.1f}/s  automatic {B / aut:7.1f}/s  ({aut / hand:.1f}x slower), "
+              f"max |state difference| {diff:.1e}", flush=True)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="batch sizes 1, 16 and 64, one repeat")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--reliability", action="store_true", help="only the 4-player and multi-hypothesis converged shares")
+    ap.add_argument("--autodiff", action="store_true", help="only the automatic game (torch.func derivatives) vs the hand-written one")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     if args.reliability:
         print(json.dumps({"reliability": reliability(rng)}))
+        return
+    if args.autodiff:
+        print(json.dumps({"autodiff": autodiff_cost(rng)}))
         return
     game = SCENARIO.game
     sizes = [1, 16, 64] if args.quick else [1, 16, 256, 512, 1024]

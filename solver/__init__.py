@@ -5,6 +5,7 @@ Layers: ``dynamics`` (batched models with closed-form derivatives), ``costs`` an
 interior-point solver), ``implicit`` (gradients by the implicit function theorem) and
 ``multi_hypothesis`` (the contingency game used to plan against a belief).
 """
+from .autodiff import AutoConstraint, AutoCost, AutoDynamics, DerivativeCheck, check_derivatives
 from .constraints import ConstraintTerm, Linear, SmoothMax, box, half_plane
 from .costs import (
     CollisionHinge,
@@ -25,11 +26,15 @@ from .terms import Remap, Var, us, xs
 
 __all__ = [
     "Attempt",
+    "AutoConstraint",
+    "AutoCost",
+    "AutoDynamics",
     "Body",
     "CollisionHinge",
     "ConstraintTerm",
     "ControlEffort",
     "CostTerm",
+    "DerivativeCheck",
     "DoubleIntegrator",
     "Dynamics",
     "GameSolution",
@@ -53,6 +58,7 @@ __all__ = [
     "Var",
     "WarmStart",
     "box",
+    "check_derivatives",
     "constraint_values",
     "goal_tracking",
     "half_plane",
