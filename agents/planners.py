@@ -286,6 +286,12 @@ class StaticPrior(GamePlanner):
             self._sample = self.belief.prior_samples(1, self.generator)[:, 0].double()
         return self.scenario.with_hidden(known, self._sample)
 
+    def act(self, obs, info):
+        u = super().act(obs, info)
+        if not self.last_step["gt_warmup"].all():  # this step planned with the prior sample
+            self.last_step["estimates"] = self._sample.numpy().copy()
+        return u
+
 
 PAPER_AGENTS = ("GT", "B-PinE", "B-MAP", "R-MLE", "BP-MLE", "St-BP")
 

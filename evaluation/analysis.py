@@ -310,8 +310,9 @@ def estimate_modes(scenario, arrays: dict) -> tuple[np.ndarray, np.ndarray, int,
 
 
 def settle_times(scenario, runs: dict[str, dict]) -> dict[str, dict]:
-    """Per agent with recorded estimates: ``{"trials", "step", "source"}``, ``step`` the
-    simulation step from which its estimate stays in the true mode (``inf``: never)."""
+    """Per agent with recorded estimates: ``{"trials", "step", "final_in_mode", "source"}``,
+    ``step`` the simulation step from which its estimate stays in the true mode (``inf``:
+    never), ``final_in_mode`` whether the estimate of the last step is in the true mode."""
     out = {}
     for agent, arrays in runs.items():
         if not arrays or "theta" not in arrays:
@@ -321,6 +322,7 @@ def settle_times(scenario, runs: dict[str, dict]) -> dict[str, dict]:
             continue
         est, true, offset, source = m
         out[agent] = {"trials": np.asarray(arrays["trials"], dtype=int), "step": settle_step(est == true[:, None], offset),
+                      "final_in_mode": est[:, -1] == true if est.shape[1] else np.zeros(len(true), dtype=bool),
                       "source": source}
     return out
 
@@ -375,5 +377,15 @@ def summarize(records: dict[str, list[dict]], settings: np.ndarray | None, thres
                     row["settle_source"] = s["source"]
                     _put_quantile(row, "settle_step_median", steps, 0.5)
                     _put_rate(row, "never_settled", _rate(~np.isfinite(steps)))
+                    # the safety cost of a wrong final estimate: paired delta d split by it
+                    wrong = ~np.asarray(s["final_in_mode"], dtype=bool)[keep]
+                    _put_rate(row, "final_wrong_mode", _rate(wrong))
+                    if len(dd) == len(sel):
+                        order = np.asarray(s["trials"])[keep]
+                        dd_by = dict(zip(sel, dd))
+                        ddk = np.array([dd_by[t] for t in order])
+                        for name, m in (("wrong", wrong), ("right", ~wrong)):
+                            if m.any():
+                                _put_quantile(row, f"delta_d_median_{name}_mode", ddk[m], 0.5)
             out.setdefault(agent, {})[g] = row
     return {a: out[a] for a in records if a in out}

@@ -20,6 +20,11 @@ def test_every_agent_runs_on_every_scenario(scenario, agent):
         assert a.last_step["fallback"].shape == (2,)
         obs, rew, term, trunc, info = env.step(u)
     assert np.isfinite(rew).all()
+    if agent in ("St-BP", "R-MLE", "BP-MLE"):  # the estimate it planned with, for the study's mode statistics
+        est = a.last_step["estimates"]
+        assert est.shape == (2, len(env.scenario.hidden_indices)) and np.isfinite(est).all()
+        if agent == "St-BP":
+            np.testing.assert_array_equal(est, a._sample.numpy())
 
 
 def test_registry():

@@ -117,10 +117,17 @@ def test_settle_step_on_hand_made_estimates():
     st = analysis.settle_times(sc, {"B-PinE": bay, "St-BP": {"theta": theta, "trials": np.arange(3)}})
     assert set(st) == {"B-PinE"} and st["B-PinE"]["source"] == "heaviest belief centre"
     assert st["B-PinE"]["step"].tolist() == [5.0, np.inf, 0.0]
-    row = analysis.summarize({"B-PinE": [{"trial": t, "min_distance": 0.2, "robot_cost": 0.0, "robot_fallback_steps": 0} for t in range(3)]},
-                             None, None, settle=st)["B-PinE"]["all"]
+    assert st["B-PinE"]["final_in_mode"].tolist() == [True, False, True]
+    # the paired delta d split by the final estimate's mode: trial 1 (wrong) lost 0.03 against GT
+    d = {0: 0.2, 1: 0.17, 2: 0.21}
+    recs = {a: [{"trial": t, "min_distance": d[t] if a == "B-PinE" else 0.2, "robot_cost": 0.0, "robot_fallback_steps": 0}
+                for t in range(3)] for a in ("GT", "B-PinE")}
+    row = analysis.summarize(recs, None, None, settle=st)["B-PinE"]["all"]
     assert row["settle_trials"] == 3 and row["settle_step_median"] == 5.0
     assert row["never_settled_percent"] == pytest.approx(100 / 3)
+    assert row["final_wrong_mode_percent"] == pytest.approx(100 / 3)
+    assert row["delta_d_median_wrong_mode"] == pytest.approx(-0.03)
+    assert row["delta_d_median_right_mode"] == pytest.approx(0.005)
 
 
 def test_tiny_study_writes_the_new_columns_and_figures(tmp_path, monkeypatch):
@@ -135,7 +142,8 @@ def test_tiny_study_writes_the_new_columns_and_figures(tmp_path, monkeypatch):
     fields = rows[0].keys()
     for col in ("collision_rate_percent", "paper_collision_rate_percent", "cost_minus_gt_median", "robot_fallback_steps",
                 "collision_rate_ci_low", "delta_d_median", "delta_d_p10", "delta_d_below_minus_0.01_percent",
-                "contact_2r_percent", "contact_r_ci_high", "settle_step_median", "never_settled_percent"):
+                "contact_2r_percent", "contact_r_ci_high", "settle_step_median", "never_settled_percent",
+                "final_wrong_mode_percent", "delta_d_median_wrong_mode"):
         assert col in fields, col
     mle = next(r for r in rows if r["agent"] == "R-MLE" and r["setting"] == "all")
     assert mle["settle_trials"] == "2" and mle["settle_source"] == "MLE estimate"
