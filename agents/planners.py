@@ -280,6 +280,11 @@ class StaticPrior(GamePlanner):
         super().reset(obs, info, seeds)
         self._sample = None
 
+    def samples_for(self, seeds) -> Tensor:
+        """The prior samples ``(B, h)`` this agent plans with in episodes reset with ``seeds``:
+        each drawn from its episode's stream alone, so a study's samples can be recomputed."""
+        return self.belief.prior_samples(1, EpisodeStreams(self.episode_seeds(len(seeds), seeds)))[:, 0].double()
+
     def estimate(self, p, info):
         known = self.known(info)
         if self._sample is None:

@@ -1,0 +1,38 @@
+"""The St-BP report recomputes the samples St-BP planned with and splits its safety by their mode."""
+import numpy as np
+import pytest
+from bayes_inverse.envs.scenarios import make_scenario
+from bayes_inverse.evaluation import analysis, stbp_report, study
+from bayes_inverse.evaluation.harness import load_arrays
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("stbp") / "run"
+    study.run_study(study.EvalConfig("intersection", ("St-BP",), trials=4, seed=3, chunk_size=2, figures=False), out,
+                    progress=False)
+    return out
+
+
+def test_recomputed_samples_are_the_recorded_ones_and_the_split_adds_up(run, capsys):
+    rep = stbp_report.prior_sample_split(run, thresholds=[0.5])
+    arrays = load_arrays(run / "St-BP")
+    sc = make_scenario("intersection")
+    est, true, _, _ = analysis.estimate_modes(sc, arrays)  # from the samples St-BP recorded while it ran
+    wrong = est[:, -1] != true
+    allrow = rep["settings"]["all"]
+    assert allrow["trials"] == 4 and allrow["wrong_mode"]["count"] == int(wrong.sum())
+    assert allrow["wrong_trials"] + allrow["right_trials"] == 4
+    assert sum(r["trials"] for g, r in rep["settings"].items() if g != "all") == 4
+    at_half = allrow["collision"]["0.5000"]["all"]
+    assert at_half["count"] == 4  # every minimum distance is below 0.5
+    stbp_report.main([str(run), "--thresholds", "0.12"])
+    out = capsys.readouterr().out
+    assert "| all | 4 |" in out and "collides at 0.1200" in out
+    assert np.isfinite(rep["threshold"])
+
+
+def test_a_folder_without_st_bp_is_a_clear_error(tmp_path):
+    (tmp_path / "config.json").write_text('{"scenario": "intersection", "trials": 1, "seed": 0, "chunk_size": 1}')
+    with pytest.raises(ValueError, match="no GT records"):
+        stbp_report.prior_sample_split(tmp_path)
