@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from bayes_inverse.agents import make
 from bayes_inverse.envs.scenarios.profiles import get_profile
 
