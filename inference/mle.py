@@ -160,7 +160,9 @@ class MLEstimator:
 
     def _update_variant(self, est, windows, before, theta_known, steps, warm_start, with_known):
         """The other variants (``MLEConfig``); one loop of the reference's ``interactive_inference_by_backprop``
-        per instance, batched: instances that stop keep their estimate, loss and solution."""
+        per instance, batched: instances that stop keep their estimate, loss and solution, and
+        leave the batch (the later steps solve the games of the active instances only; an
+        instance's solve does not depend on its batch-mates, so this changes no estimate)."""
         cfg = self.config
         est = torch.as_tensor(est, dtype=torch.float64).detach()
         if cfg.clamp == "after_step":
@@ -168,6 +170,7 @@ class MLEstimator:
         known0 = torch.as_tensor(theta_known, dtype=torch.float64).detach()
         known = known0.clone()
         x0 = torch.as_tensor(before, dtype=torch.float64).detach().clone()
+        windows = torch.as_tensor(windows)
         B = est.shape[0]
         active = torch.ones(B, dtype=torch.bool)
         failed = torch.zeros(B, dtype=torch.long)
@@ -176,23 +179,33 @@ class MLEstimator:
         for _ in range(steps):
             if not active.any():
                 break
+            idx = active.nonzero().squeeze(-1)
+            full = bool(active.all())
+            sub = (lambda v: v) if full else (lambda v: v[idx])
             if cfg.clamp == "before_step":
                 est = torch.where(active[:, None], self.clamp(est), est)
             if cfg.step_known:  # the robot's own parameters: reset before every step
                 known = torch.where(active[:, None], known0, known)
-            e = est.clone().requires_grad_()
-            k = known.clone().requires_grad_(cfg.step_known)
-            x = x0.clone().requires_grad_(cfg.start_state_lr > 0)
-            new_loss, new_sol = self.loss(e, windows, x, k, warm_start=sol)
+            e = sub(est).clone().requires_grad_()
+            k = sub(known).clone().requires_grad_(cfg.step_known)
+            x = sub(x0).clone().requires_grad_(cfg.start_state_lr > 0)
+            warm = sol if full or sol is None else _take(sol, idx)
+            new_loss, new_sol = self.loss(e, sub(windows), x, k, warm_start=warm)
             wrt = [e] + ([k] if cfg.step_known else []) + ([x] if cfg.start_state_lr > 0 else [])
             grads = list(torch.autograd.grad(new_loss.sum(), wrt))
-            usable = torch.ones(B, dtype=torch.bool) if cfg.unconverged_gradients else new_sol.converged
+            usable = torch.ones(len(idx), dtype=torch.bool) if cfg.unconverged_gradients else new_sol.converged
             grads = [torch.where(usable[:, None] & torch.isfinite(g), g, torch.zeros_like(g)) for g in grads]
-            step = cfg.lr * grads.pop(0).clamp(-cfg.grad_clip, cfg.grad_clip)
-            step_known = cfg.lr * grads.pop(0).clamp(-cfg.grad_clip, cfg.grad_clip) if cfg.step_known else torch.zeros_like(known)
-            step_x = (cfg.start_state_lr * (grads.pop(0) * human).clamp(-cfg.start_state_clip, cfg.start_state_clip)
-                      if cfg.start_state_lr > 0 else torch.zeros_like(x0))
-            failed = torch.where(new_sol.converged, torch.zeros_like(failed), failed + 1)
+            step = torch.zeros_like(est)
+            step[idx] = cfg.lr * grads.pop(0).clamp(-cfg.grad_clip, cfg.grad_clip)
+            step_known = torch.zeros_like(known)
+            if cfg.step_known:
+                step_known[idx] = cfg.lr * grads.pop(0).clamp(-cfg.grad_clip, cfg.grad_clip)
+            step_x = torch.zeros_like(x0)
+            if cfg.start_state_lr > 0:
+                step_x[idx] = cfg.start_state_lr * (grads.pop(0) * human).clamp(-cfg.start_state_clip, cfg.start_state_clip)
+            converged = torch.zeros(B, dtype=torch.bool)
+            converged[idx] = new_sol.converged
+            failed = torch.where(active, torch.where(converged, torch.zeros_like(failed), failed + 1), failed)
             stop = torch.zeros(B, dtype=torch.bool)
             if cfg.stop_below:
                 norm = torch.cat((step, step_known), -1).norm(dim=-1)
@@ -200,8 +213,9 @@ class MLEstimator:
             if cfg.max_failed_solves:
                 stop |= failed >= cfg.max_failed_solves
             # this step's loss and solution for the instances that took it; those that stop take no update
-            sol = new_sol if sol is None or not isinstance(sol, GameSolution) or active.all() else _merge(active, new_sol, sol)
-            loss = torch.where(active, new_loss.detach(), loss)
+            sol = new_sol if full or not isinstance(sol, GameSolution) else _put(sol, idx, new_sol)
+            loss = loss.clone()
+            loss[idx] = new_loss.detach()
             go = (active & ~stop)[:, None]
             est = torch.where(go, est - step, est)
             if cfg.clamp == "after_step":
@@ -212,11 +226,17 @@ class MLEstimator:
         return (est, loss, sol, known) if with_known else (est, loss, sol)
 
 
-def _merge(take: Tensor, new: GameSolution, old: GameSolution) -> GameSolution:
-    """Per instance: ``new`` where ``take (B,)``, else ``old``."""
+def _take(sol, idx: Tensor):
+    """The rows ``idx`` of a ``GameSolution`` or ``WarmStart``."""
+    return type(sol)(**{f.name: None if getattr(sol, f.name) is None else getattr(sol, f.name)[idx]
+                        for f in dataclasses.fields(sol)})
+
+
+def _put(full: GameSolution, idx: Tensor, part: GameSolution) -> GameSolution:
+    """``full`` with rows ``idx`` replaced by ``part`` (detached)."""
     out = {}
     for f in dataclasses.fields(GameSolution):
-        a, b = getattr(new, f.name), getattr(old, f.name)
-        m = take.view(-1, *([1] * (a.dim() - 1)))
-        out[f.name] = torch.where(m, a.detach(), b.detach())
+        v = getattr(full, f.name).detach().clone()
+        v[idx] = getattr(part, f.name).detach()
+        out[f.name] = v
     return GameSolution(**out)
