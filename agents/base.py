@@ -21,13 +21,14 @@ batched for them).
 """
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable
 
 import numpy as np
 from bayes_inverse.inference.streams import episode_seed
 
 
-class Agent:
+class Agent(abc.ABC):
     """Base class of batched robot agents."""
 
     #: registry name, set by ``register``
@@ -40,7 +41,7 @@ class Agent:
     #: the agent's seed (``make(name, scenario, seed=...)``); per-episode seeds derive from it
     seed: int = 0
 
-    def reset(self, obs: np.ndarray, info: dict, seeds=None) -> None:
+    def reset(self, obs: np.ndarray, info: dict, seeds=None) -> None:  # noqa: B027 - an optional hook
         """Start ``len(obs)`` new episodes (``seeds``: one per episode, see the module docstring)."""
 
     def episode_seeds(self, batch: int, seeds=None) -> list[int]:
@@ -52,8 +53,9 @@ class Agent:
             raise ValueError(f"reset needs one seed per episode ({batch}), got {len(seeds)}")
         return seeds
 
-    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
+        """Robot actions ``(B, m)`` for the observations ``obs`` of ``B`` episodes."""
 
     def action_dim(self) -> int:
         return self.scenario.game.dynamics.subsystems[self.scenario.robot].control_dim

@@ -37,6 +37,8 @@ solve failed, whatever the robot then applied.
 """
 from __future__ import annotations
 
+import abc
+
 import numpy as np
 import torch
 from bayes_inverse.envs.observation import ObservationLayout
@@ -56,10 +58,16 @@ Tensor = torch.Tensor
 
 
 class GamePlanner(Agent):
-    """Shared machinery: observation parsing, the robot's game solve, warm starts, fallbacks."""
+    """Shared machinery: observation parsing, the robot's game solve, warm starts, fallbacks.
+
+    ``act`` plans against ``estimate``'s parameters (the true ones during the GT warm-up) in
+    ``planning_game()``; planners that plan in another game than the scenario's (B-PinE's
+    multi-hypothesis game) override ``planning_game``, ``game_states`` and ``robot_controls``."""
 
     uses_gt_warmup = True
     follows_gt = False  #: plans with the true parameters at every step (GT)
+    #: in the first window (no full observation yet) a failed solve is handled like one of the GT plan
+    first_window_as_gt = False
 
     def __init__(self, scenario, seed: int = 0, solver_options: SolverOptions | None = None,
                  profile: EvalProfile | str | None = None):
@@ -69,7 +77,15 @@ class GamePlanner(Agent):
         self.solver_options = solver_options
         self.profile = DEFAULT_PROFILE if profile is None else get_profile(profile)
         self._warm = None
+        self._generator: EpisodeStreams | None = None
         self._rs = scenario.control_slice(scenario.robot)
+
+    @property
+    def generator(self) -> EpisodeStreams:
+        """The episodes' random streams (made by ``reset``)."""
+        if self._generator is None:
+            raise RuntimeError(f"{type(self).__name__}: call reset(obs, info) before act()")
+        return self._generator
 
     def pretrained(self):
         """The shipped VAE of the scenario the profile names for the model (``model_scenario``)."""
@@ -87,14 +103,28 @@ class GamePlanner(Agent):
         return torch.as_tensor(np.asarray(info["true_parameters"]), dtype=torch.float64)
 
     def reset(self, obs: np.ndarray, info: dict, seeds=None) -> None:
-        self.generator = EpisodeStreams(self.episode_seeds(len(obs), seeds))
+        self._generator = EpisodeStreams(self.episode_seeds(len(obs), seeds))
         self._warm = None
 
-    def plan(self, x: Tensor, theta: Tensor, on_failure: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Robot controls ``(B, m)`` of the game with ``theta`` from ``x``, and the fallback mask."""
-        sol = solve(self.scenario.game, x, theta, warm_start=self._warm, options=self.solver_options)
-        self._warm = shift_warm_start(self.scenario.game, sol, steps=self.profile.warm_start_shift)
-        return self._apply(x, sol.controls[:, 0, self._rs], sol.converged, on_failure)
+    def planning_game(self, warmup: bool):
+        """The game ``plan`` solves (the scenario's; ``warmup``: this step follows the GT plan)."""
+        return self.scenario.game
+
+    def game_states(self, game, x: Tensor) -> Tensor:
+        """The initial states of ``game`` from the joint state ``x``."""
+        return x
+
+    def robot_controls(self, game, sol) -> Tensor:
+        """The robot's first controls ``(B, m)`` of a solution of ``game``."""
+        return sol.controls[:, 0, self._rs]
+
+    def plan(self, x: Tensor, theta: Tensor, on_failure: str | None = None, game=None) -> tuple[np.ndarray, np.ndarray]:
+        """Robot controls ``(B, m)`` of ``game`` (default: the scenario's) with ``theta`` from
+        ``x``, and the fallback mask."""
+        game = self.scenario.game if game is None else game
+        sol = solve(game, self.game_states(game, x), theta, warm_start=self._warm, options=self.solver_options)
+        self._warm = shift_warm_start(game, sol, steps=self.profile.warm_start_shift)
+        return self._apply(x, self.robot_controls(game, sol), sol.converged, on_failure)
 
     def _apply(self, x: Tensor, u: Tensor, ok: Tensor, on_failure: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``u`` where the solve converged; elsewhere the robot's brake (``profile.robot_on_failure``),
@@ -110,14 +140,17 @@ class GamePlanner(Agent):
 
     def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
         p = self.parse(obs)
-        warmup = self.uses_gt_warmup and bool((p["valid"] < self.scenario.window).all())
+        first_window = bool((p["valid"] < self.scenario.window).all())
+        warmup = self.uses_gt_warmup and first_window
         theta = self.truth(info) if warmup else self.estimate(p, info)
-        u, fb = self.plan(p["state"], theta, self.profile.gt_on_failure if warmup or self.follows_gt else None)
+        as_gt = warmup or self.follows_gt or (first_window and self.first_window_as_gt)
+        u, fb = self.plan(p["state"], theta, self.profile.gt_on_failure if as_gt else None, self.planning_game(warmup))
         self.last_step = {"fallback": fb, "gt_warmup": np.full(len(fb), warmup)}
         return u
 
-    def estimate(self, p: dict, info: dict) -> Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def estimate(self, p: dict, info: dict) -> Tensor:
+        """The parameters to plan with, in the layout of ``planning_game()``'s theta."""
 
 
 class GroundTruth(GamePlanner):
@@ -135,6 +168,7 @@ class _Bayesian(GamePlanner):
         self.model = model if model is not None else self.pretrained()
         self.belief = Belief(self.model, num_samples)
         self.num_clusters = num_clusters
+        self._belief: tuple[Tensor, Tensor] | None = None  # this step's (centres, weights)
 
     def samples(self, p: dict) -> Tensor:
         return self.belief.posterior_samples(p["window"], generator=self.generator, valid=p["valid"]).double()
@@ -166,6 +200,7 @@ class BayesPinE(_Bayesian):
     """Planning in expectation over the clustered posterior (a multi-hypothesis game)."""
 
     uses_gt_warmup = False
+    first_window_as_gt = True  # the first window plans against the prior belief
     branching_time: int | None = None  # None: the whole horizon
 
     def __init__(self, scenario, branching_time: int | None = None, **kw):
@@ -174,20 +209,26 @@ class BayesPinE(_Bayesian):
             self.branching_time = branching_time
         self.mh = multi_hypothesis_game(scenario.game, scenario.robot, self.num_clusters, self.branching_time)
 
-    def act(self, obs, info):
-        p = self.parse(obs)
+    def planning_game(self, warmup):
+        return self.mh.game
+
+    def game_states(self, game, x):
+        return self.mh.initial_states(x)
+
+    def robot_controls(self, game, sol):
+        return self.mh.ego_controls(sol.controls)[:, 0]
+
+    def estimate(self, p, info):
         centers, weights = self.clusters(p)
-        known = self.known(info)
+        self._belief = (centers, weights)
         K = self.num_clusters
-        thetas = self.scenario.with_hidden(known[:, None].expand(-1, K, -1), centers)
-        sol = solve(self.mh.game, self.mh.initial_states(p["state"]), self.mh.pack_parameters(thetas, weights),
-                    warm_start=self._warm, options=self.solver_options)
-        self._warm = shift_warm_start(self.mh.game, sol, steps=self.profile.warm_start_shift)
-        prior = bool((p["valid"] < self.scenario.window).all())  # the first window: the prior belief
-        u, fb = self._apply(p["state"], self.mh.ego_controls(sol.controls)[:, 0], sol.converged,
-                            self.profile.gt_on_failure if prior else None)
-        self.last_step = {"fallback": fb, "gt_warmup": np.zeros(len(fb), dtype=bool),
-                          "belief_centers": centers.numpy(), "belief_weights": weights.numpy()}
+        thetas = self.scenario.with_hidden(self.known(info)[:, None].expand(-1, K, -1), centers)
+        return self.mh.pack_parameters(thetas, weights)
+
+    def act(self, obs, info):
+        u = super().act(obs, info)
+        centers, weights = self._belief
+        self.last_step.update(belief_centers=centers.numpy(), belief_weights=weights.numpy())
         return u
 
 
@@ -231,8 +272,9 @@ class _MLE(GamePlanner):
             self.last_step["estimates"] = self._est.numpy().copy()
         return u
 
-    def initial_guess(self, B: int) -> Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def initial_guess(self, B: int) -> Tensor:
+        """The first estimates ``(B, h)``."""
 
     def estimate(self, p, info):
         known = self.known(info)

@@ -84,8 +84,6 @@ class BatchedSimulation:
         self.solver_options = solver_options or SolverOptions()
         self.device = torch.device(device)
         st = self.game.structure
-        self._lo = torch.tensor([v for d in self.game.dynamics.subsystems for v in d.control_lower], dtype=torch.float64, device=self.device)
-        self._hi = torch.tensor([v for d in self.game.dynamics.subsystems for v in d.control_upper], dtype=torch.float64, device=self.device)
         self._uoff = st.uoff
         self.t = 0
         self.states: Tensor | None = None
@@ -155,7 +153,7 @@ class BatchedSimulation:
             fallback = safe[:, sl]
             if self.human_on_failure == "unconverged_plan":  # the unconverged plan within the bounds, if finite
                 mine = plan[:, sl]
-                bounded = torch.maximum(torch.minimum(mine, self._hi[sl]), self._lo[sl])
+                bounded = self.game.dynamics.subsystems[p].clip_control(mine)
                 fallback = torch.where(torch.isfinite(mine).all(-1, keepdim=True), bounded, fallback)
             u[:, sl] = torch.where(ok[:, None], plan[:, sl], fallback)
         self.last_solution = sol
@@ -179,8 +177,7 @@ class BatchedSimulation:
             sl = slice(self._uoff[p], self._uoff[p + 1])
             a = _checked(a, (self.B, sl.stop - sl.start), f"controls of player {p} ({self.scenario.player_names[p]})")
             a = torch.as_tensor(a, dtype=torch.float64, device=self.device)
-            lo, hi = self._lo[sl], self._hi[sl]
-            clipped = torch.maximum(torch.minimum(a, hi), lo)
+            clipped = self.game.dynamics.subsystems[p].clip_control(a)
             self.clipped += (clipped != a).any(-1).long()
             u[:, sl] = clipped
         x_next = self.game.dynamics.step(self.state, u)

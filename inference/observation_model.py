@@ -44,20 +44,14 @@ def observation_features(scenario, kind: str = "scenario") -> Callable:
     return lambda states: states[..., idx]
 
 
-_GAMES: dict = {}
-
-
 def prediction_game(scenario, horizon: int = 0) -> TrajectoryGame:
-    """The scenario's game with horizon ``horizon`` (0: the scenario's own), cached."""
+    """The scenario's game with horizon ``horizon`` (0: the scenario's own), made once and kept
+    on the scenario's game (``TrajectoryGame.with_horizon``)."""
     if not horizon or horizon == scenario.game.horizon:
         return scenario.game
     if horizon < scenario.window:
         raise ValueError(f"the prediction horizon ({horizon}) must cover the window ({scenario.window})")
-    key = (id(scenario.game), horizon)
-    if key not in _GAMES:
-        g = scenario.game
-        _GAMES[key] = TrajectoryGame(horizon, g.bodies, g.players, g.parameters, g.shared_constraints, g.shared_controls)
-    return _GAMES[key]
+    return scenario.game.with_horizon(horizon)
 
 
 def predict_window(scenario, theta_hidden: Tensor, before: Tensor, theta_known: Tensor,

@@ -256,12 +256,12 @@ def evaluate(
         d = len(ps.support)
         q = z.new_zeros(B, T, d)
         Q = z.new_zeros(B, T, d * d) if hessians else None
-        for pl in ps.costs:
-            pos = cache(("pos", pi, id(pl)), pl.positions)
-            _, g, H = pl.term.derivatives(z[..., cache(("in", id(pl)), pl.inputs)], theta)
+        for ti, pl in enumerate(ps.costs):
+            pos = cache(("pos", pi, ti), pl.positions)
+            _, g, H = pl.term.derivatives(z[..., cache(("in", pi, ti), pl.inputs)], theta)
             q.index_add_(2, pos, g)
             if hessians:
-                Q.index_add_(2, cache(("qpos", pi, id(pl)), lambda: _flat(pl.positions, d)), H.reshape(B, T, -1))
+                Q.index_add_(2, cache(("qpos", pi, ti), lambda: _flat(pl.positions, d)), H.reshape(B, T, -1))
         # linear constraints, all at once
         q = q - lam @ struct.const(("lin_A", pi), ps.lin_A, z)
         if hessians:
@@ -426,10 +426,10 @@ def stage_player_costs(struct: GameStructure, z: Tensor, theta: Tensor) -> Tenso
     """Every player's stage costs ``(B, T, N)`` at stage vectors ``z: (B, T, D)``."""
     cache = _cache(struct, z.device)
     out = []
-    for ps in struct.players:
+    for pi, ps in enumerate(struct.players):
         J = z.new_zeros(z.shape[:2])
-        for pl in ps.costs:
-            J = J + pl.term.value(z[..., cache(("in", id(pl)), pl.inputs)], theta)
+        for ti, pl in enumerate(ps.costs):
+            J = J + pl.term.value(z[..., cache(("in", pi, ti), pl.inputs)], theta)
         out.append(J)
     return torch.stack(out, -1)
 

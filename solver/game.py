@@ -90,6 +90,18 @@ class TrajectoryGame:
         pl = tuple(Player(p.name, (i,), tuple(p.costs)) for i, p in enumerate(players))
         return TrajectoryGame(horizon, bodies, pl, parameters, tuple(shared_constraints))
 
+    def with_horizon(self, horizon: int) -> TrajectoryGame:
+        """The same game with horizon ``horizon`` (stage costs and constraints are
+        time-invariant, so it is the same game, longer or shorter); made once per horizon and
+        kept on this game."""
+        if horizon == self.horizon:
+            return self
+        variants = self.__dict__.setdefault("_horizon_variants", {})
+        if horizon not in variants:
+            variants[horizon] = TrajectoryGame(horizon, self.bodies, self.players, self.parameters,
+                                               self.shared_constraints, self.shared_controls)
+        return variants[horizon]
+
     # -- convenience views -------------------------------------------------------------
     @property
     def dynamics(self) -> ProductDynamics:

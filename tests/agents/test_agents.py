@@ -68,3 +68,20 @@ def test_gt_agent_reproduces_the_ground_truth_episode():
     for _ in range(20):
         sim.step({})
     np.testing.assert_allclose(env.sim.states[:, :21].numpy(), sim.states[:, :21].numpy(), atol=2e-4)
+
+
+def test_a_planner_used_before_reset_says_so_and_the_bases_are_abstract():
+    from bayes_inverse.agents.base import Agent
+    from bayes_inverse.agents.planners import GamePlanner
+
+    env = BayesInverseVectorEnv(num_envs=2, scenario="intersection")
+    obs, info = env.reset(seed=0)
+    for _ in range(env.scenario.window):  # past the GT warm-up, where the prior sample is drawn
+        obs, *_, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+    agent = make("St-BP", env.scenario, seed=0)
+    with pytest.raises(RuntimeError, match=r"call reset\(obs, info\) before act"):
+        agent.act(obs, info)
+    with pytest.raises(TypeError, match="abstract"):
+        Agent(env.scenario)
+    with pytest.raises(TypeError, match="abstract"):
+        GamePlanner(env.scenario)

@@ -175,3 +175,10 @@ def test_player_costs_are_the_sum_of_stage_costs(intersection_game, instances):
     d = torch.sqrt(((sol.states[0, 1:, :2] - p) ** 2).sum(-1) + 1e-4)
     ref = ((p - g) ** 2).sum() + 0.1 * (u**2).sum() + 400 * torch.clamp(0.1825 - d, min=0).pow(3).sum()
     torch.testing.assert_close(J[0, 1], ref)
+
+
+def test_a_game_with_another_horizon_is_made_once_and_is_the_same_game_longer(intersection_game):
+    g20 = intersection_game.with_horizon(20)
+    assert g20 is intersection_game.with_horizon(20) and intersection_game.with_horizon(intersection_game.horizon) is intersection_game
+    assert g20.horizon == 20 and g20.players == intersection_game.players and g20.bodies == intersection_game.bodies
+    assert g20.structure.M == intersection_game.structure.M // intersection_game.horizon * 20
