@@ -13,13 +13,14 @@ once; every piece is then timed at those solutions (medians of repeats, one thre
 - ``factorize``: the batched LU of that matrix;
 - ``direction``: the predictor-corrector direction (two solves with the factorization and
   the constraint products);
-- ``pass``: one solver iteration (a cold solve capped at two iterations minus one capped at
-  one), so ``pass - (evaluate + newton_matrix + factorize + direction)`` is the overhead of
+- ``pass``: one solver iteration (a cold solve capped at four iterations minus one capped at
+  one, divided by three), so ``pass - (evaluate + newton_matrix + factorize + direction)`` is the overhead of
   the loop (bookkeeping of the shrinking batch, step length, damping);
 - ``backward``: the implicit backward of one solve (``autograd.grad`` of the states with
   respect to ``theta`` through a solution already computed).
 
-The last line is one JSON object.
+Run it on a quiet machine: with other jobs on the cores the differences of medians that give
+``pass`` and ``overhead`` are noise. The last line is one JSON object.
 
     python benchmarks/profile_pass.py [--horizon 20] [--batches 1 16 64 256]
 """
@@ -57,9 +58,9 @@ def profile(game, x0, theta, repeats: int) -> dict:
         "factorize": median_time(lambda: torch.linalg.lu_factor_ex(K), repeats),
         "direction": median_time(lambda: _direction(st, lin, K, s, lam, rp, mu, opts, mono), repeats),
     }
-    one, two = SolverOptions(max_iter=1, retry=False), SolverOptions(max_iter=2, retry=False)
-    out["pass"] = (median_time(lambda: solve(game, x0, theta, options=two), repeats)
-                   - median_time(lambda: solve(game, x0, theta, options=one), repeats))
+    one, four = SolverOptions(max_iter=1, retry=False), SolverOptions(max_iter=4, retry=False)
+    out["pass"] = (median_time(lambda: solve(game, x0, theta, options=four), repeats)
+                   - median_time(lambda: solve(game, x0, theta, options=one), repeats)) / 3
     out["overhead"] = out["pass"] - sum(out[k] for k in ("evaluate", "newton_matrix", "factorize", "direction"))
     th = theta.clone().requires_grad_()
     states = solve(game, x0, th).states
