@@ -33,11 +33,11 @@ from bayes_inverse.solver import SolverOptions
 from bayes_inverse.cli import non_negative_int, positive_int
 
 from .core import BatchedSimulation
-from .scenarios import make_scenario
+from .scenarios import SCENARIOS, make_scenario
 from .scenarios.base import Scenario
 
-#: paper defaults: 700 intersection episodes (560 train), 20,000 highway windows
-DEFAULT_EPISODES = {"intersection": (700, 560), "highway": (770, 616), "intersection4": (150, 120)}
+#: ``(episodes, training episodes)`` per scenario: each scenario's ``dataset_episodes``
+DEFAULT_EPISODES = {name: cls.dataset_episodes for name, cls in SCENARIOS.items()}
 FORMAT_VERSION = 1
 
 
@@ -224,7 +224,7 @@ def slice_windows(scenario: Scenario, states: np.ndarray, theta: np.ndarray, mod
 def generate_dataset(scenario: Scenario, episodes: int | None = None, train_episodes: int | None = None, seed: int = 0,
                      **kwargs) -> tuple[WindowDataset, dict]:
     """Generate episodes and slice them; returns the dataset and a summary (timing, fallbacks)."""
-    d_ep, d_tr = DEFAULT_EPISODES.get(scenario.name, (100, 80))
+    d_ep, d_tr = scenario.dataset_episodes
     episodes = d_ep if episodes is None else episodes
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -258,7 +258,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", required=True, help="output path (.npz is appended if missing)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
-    episodes = args.episodes if args.episodes is not None else DEFAULT_EPISODES.get(args.scenario, (100, 80))[0]
+    episodes = args.episodes if args.episodes is not None else DEFAULT_EPISODES[args.scenario][0]
     if args.train_episodes is not None and args.train_episodes > episodes:
         ap.error(f"argument --train-episodes: must be at most --episodes ({episodes}), got {args.train_episodes}")
     torch.manual_seed(args.seed)

@@ -109,15 +109,3 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
         return super().render()
-
-
-def intersection_env(**kwargs) -> BayesInverseEnv:
-    return BayesInverseEnv(scenario="intersection", **kwargs)
-
-
-def highway_env(**kwargs) -> BayesInverseEnv:
-    return BayesInverseEnv(scenario="highway", **kwargs)
-
-
-def intersection4_env(**kwargs) -> BayesInverseEnv:
-    return BayesInverseEnv(scenario="intersection4", **kwargs)

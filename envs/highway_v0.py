@@ -1,16 +1,4 @@
-"""PettingZoo entry points for the ``highway`` scenario (version 0).
+"""PettingZoo entry points of the ``highway`` scenario, version 0: ``parallel_env(**kwargs)``, ``env(**kwargs)`` (AEC)."""
+from .parallel_env import version_module
 
-``parallel_env(**kwargs)``: the parallel environment (see ``parallel_env.py``);
-``env(**kwargs)``: the same as an AEC environment.
-"""
-from pettingzoo.utils.conversions import parallel_to_aec
-
-from .parallel_env import BayesInverseParallelEnv
-
-
-def parallel_env(**kwargs) -> BayesInverseParallelEnv:
-    return BayesInverseParallelEnv(scenario="highway", **kwargs)
-
-
-def env(**kwargs):
-    return parallel_to_aec(parallel_env(**kwargs))
+parallel_env, env = version_module("highway")

@@ -5,7 +5,8 @@ Gymnasium environment. With ``external_humans=True`` the humans become agents to
 controls come from the caller, e.g. for multi-agent RL or custom human models) and nobody is
 driven by the solver. Every agent gets the same observation layout (``observation.py``) and the
 reward of its own stage cost. Versioned names: ``intersection_v0``, ``highway_v0``,
-``intersection4_v0`` (modules of the same names expose ``parallel_env`` and ``env``).
+``intersection4_v0`` (modules of the same names expose ``parallel_env`` and ``env``, made by
+``version_module``).
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import numpy as np
 from bayes_inverse.solver import SolverOptions
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
 
 from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
@@ -100,3 +102,22 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
     def state(self) -> np.ndarray:
         """The global state: the current joint state of all players."""
         return self.sim.state[0].cpu().numpy().astype(np.float32)
+
+
+def aec_env(**kwargs):
+    """The AEC version of ``BayesInverseParallelEnv(**kwargs)``."""
+    return parallel_to_aec(BayesInverseParallelEnv(**kwargs))
+
+
+def version_module(scenario: str):
+    """``(parallel_env, env)`` entry points of one scenario, for its ``<name>_v<version>`` module."""
+
+    def parallel_env(**kwargs) -> BayesInverseParallelEnv:
+        return BayesInverseParallelEnv(scenario=scenario, **kwargs)
+
+    def env(**kwargs):
+        return aec_env(scenario=scenario, **kwargs)
+
+    parallel_env.__doc__ = f"The PettingZoo parallel environment of the {scenario!r} scenario."
+    env.__doc__ = f"The PettingZoo AEC environment of the {scenario!r} scenario."
+    return parallel_env, env

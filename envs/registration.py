@@ -1,20 +1,23 @@
-"""Registration of the environments (run on ``import bayes_inverse``).
+"""Registration of the environments (run on ``import bayes_inverse``), one per entry of the
+scenario table ``envs.scenarios.SCENARIOS``.
 
-Gymnasium: ``BayesInverse/Intersection-v0``, ``BayesInverse/Highway-v0``,
-``BayesInverse/Intersection4-v0`` (single-agent, each with a ``vector_entry_point`` to the
-native batched environment). PettingZoo (where its registry exists, 1.25+):
-``pettingzoo.make("parallel", "bayes_inverse/intersection-v0")`` and ``"aec"`` likewise.
+Gymnasium: ``BayesInverse/<env_name>-v<version>`` (``BayesInverse/Intersection-v0``,
+``BayesInverse/Highway-v0``, ``BayesInverse/Intersection4-v0``): the single-agent
+``BayesInverseEnv``, with the native batched ``BayesInverseVectorEnv`` as its
+``vector_entry_point``. PettingZoo (where its registry exists, 1.25+):
+``pettingzoo.make("parallel", "bayes_inverse/intersection-v0")`` and ``"aec"`` likewise. A new
+scenario in the table is registered without an edit here.
 """
 from __future__ import annotations
 
 import gymnasium
 
-ENVIRONMENTS = {
-    "BayesInverse/Intersection-v0": "intersection",
-    "BayesInverse/Highway-v0": "highway",
-    "BayesInverse/Intersection4-v0": "intersection4",
-}
-PETTINGZOO_ENVIRONMENTS = {f"bayes_inverse/{name}-v0": name for name in ENVIRONMENTS.values()}
+from .scenarios import SCENARIOS
+
+#: Gymnasium id -> scenario name
+ENVIRONMENTS = {f"BayesInverse/{cls.env_name}-v{cls.version}": name for name, cls in SCENARIOS.items()}
+#: PettingZoo id -> scenario name
+PETTINGZOO_ENVIRONMENTS = {f"bayes_inverse/{name}-v{cls.version}": name for name, cls in SCENARIOS.items()}
 
 
 def register_environments() -> None:
@@ -22,8 +25,9 @@ def register_environments() -> None:
         if env_id not in gymnasium.registry:
             gymnasium.register(
                 id=env_id,
-                entry_point=f"bayes_inverse.envs.gym_env:{scenario}_env",
-                vector_entry_point=f"bayes_inverse.envs.vector_env:{scenario}_vector_env",
+                entry_point="bayes_inverse.envs.gym_env:BayesInverseEnv",
+                vector_entry_point="bayes_inverse.envs.vector_env:BayesInverseVectorEnv",
+                kwargs={"scenario": scenario},
             )
     try:
         import pettingzoo
@@ -32,7 +36,8 @@ def register_environments() -> None:
     if not hasattr(pettingzoo, "register"):  # pragma: no cover - older PettingZoo without a registry
         return
     for env_id, scenario in PETTINGZOO_ENVIRONMENTS.items():
-        for kind in ("parallel", "aec"):
+        for kind, entry in (("parallel", "BayesInverseParallelEnv"), ("aec", "aec_env")):
             registry = pettingzoo.parallel_registry if kind == "parallel" else pettingzoo.aec_registry
             if env_id not in registry:
-                pettingzoo.register(kind, env_id, entry_point=f"bayes_inverse.envs.{scenario}_v0:{'parallel_env' if kind == 'parallel' else 'env'}")
+                pettingzoo.register(kind, env_id, entry_point=f"bayes_inverse.envs.parallel_env:{entry}",
+                                    kwargs={"scenario": scenario})

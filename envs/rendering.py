@@ -62,10 +62,7 @@ class EpisodeRenderer:
         if states.ndim != 2 or states.shape[1] != self.scenario.state_dim:
             raise ValueError(f"states must have shape (t+1, {self.scenario.state_dim}), got {states.shape}")
         self.ax.cla()
-        if self.scenario.name == "highway":
-            _draw_highway(self.ax, self.scenario, states, theta, overlays or {})
-        else:
-            _draw_intersection(self.ax, self.scenario, states, theta, overlays or {})
+        self.scenario.draw(self.ax, states, np.asarray(theta), overlays or {})
         self.fig.canvas.draw()
         frame = np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
         if self.interactive:
@@ -78,7 +75,8 @@ def _vehicle_color(scenario, i: int) -> str:
     return COLORS["robot"] if i == scenario.robot else COLORS["human"]
 
 
-def _draw_intersection(ax, scenario, states, theta, overlays):
+def draw_intersection(ax, scenario, states, theta, overlays):
+    """Roads, vehicles with trails, goals and overlays of an intersection scenario."""
     from matplotlib.patches import Polygon, Rectangle
 
     g = scenario.settings.game.geometry
@@ -100,7 +98,7 @@ def _draw_intersection(ax, scenario, states, theta, overlays):
         corners = [(px + c * dx - s * dy, py + s * dx + c * dy) for dx, dy in
                    ((length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2), (length / 2, -width / 2))]
         ax.add_patch(Polygon(corners, closed=True, color=col, zorder=4))
-        goal = theta[2 * i : 2 * i + 2]
+        goal = scenario.param(theta, f"{scenario.player_names[i]}.goal")
         ax.plot(*goal, marker="x" if i == scenario.robot else "*", color=col, ms=9, alpha=1.0 if i == scenario.robot else 0.5, zorder=3)
     belief = overlays.get("belief")
     if belief is not None:
@@ -123,7 +121,8 @@ def _draw_intersection(ax, scenario, states, theta, overlays):
     ax.text(-L + 0.05, L - 0.12, f"t = {len(states) - 1}", color="white", fontsize=10, zorder=7)
 
 
-def _draw_highway(ax, scenario, states, theta, overlays):
+def draw_highway(ax, scenario, states, theta, overlays):
+    """The lane, vehicles with their speeds and the belief histogram of the highway scenario."""
     from matplotlib.patches import Rectangle
 
     P = scenario.positions(states)[..., 0]  # (t+1, N)
@@ -141,13 +140,13 @@ def _draw_highway(ax, scenario, states, theta, overlays):
     ax.set_ylim(-10, 10)
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.text(lo + 1, 8, f"t = {len(states) - 1}   true desired speed {theta[1]:.1f} m/s", fontsize=8, zorder=4)
+    ax.text(lo + 1, 8, f"t = {len(states) - 1}   true desired speed {scenario.param(theta, 'human.v_des')[0]:.1f} m/s", fontsize=8, zorder=4)
     belief = overlays.get("belief")
     if belief is not None:
         inset = ax.inset_axes((0.05, 0.05, 0.35, 0.3))
         inset.hist(np.asarray(belief).reshape(-1), bins=30, range=(0, scenario.settings.max_speed), color="#1f77b4",
                    weights=overlays.get("belief_weights"))
-        inset.axvline(theta[1], color=COLORS["human"])
+        inset.axvline(scenario.param(theta, "human.v_des")[0], color=COLORS["human"])
         inset.set_yticks([])
         inset.tick_params(labelsize=6)
 

@@ -104,15 +104,3 @@ class BayesInverseVectorEnv(VectorEnv):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-
-def intersection_vector_env(num_envs: int = 1, **kwargs) -> BayesInverseVectorEnv:
-    return BayesInverseVectorEnv(num_envs, scenario="intersection", **kwargs)
-
-
-def highway_vector_env(num_envs: int = 1, **kwargs) -> BayesInverseVectorEnv:
-    return BayesInverseVectorEnv(num_envs, scenario="highway", **kwargs)
-
-
-def intersection4_vector_env(num_envs: int = 1, **kwargs) -> BayesInverseVectorEnv:
-    return BayesInverseVectorEnv(num_envs, scenario="intersection4", **kwargs)

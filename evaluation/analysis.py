@@ -58,14 +58,9 @@ def first_time(mask: np.ndarray) -> np.ndarray:
 
 
 def intersection_settings(scenario, gt_states: np.ndarray, modes: np.ndarray) -> np.ndarray:
-    """Setting labels ``"S1" | "S2" | "S3"`` of the trials from their GT trajectories ``(N, S+1, 8)``."""
-    r = scenario.settings.game.geometry.vehicle_radius
-    human_in_robot_lane = first_time(gt_states[:, :, 4] >= r)
-    robot_past_turn = first_time(gt_states[:, :, 1] >= -r)
-    left = modes == scenario.mode_names.index("left")
-    human_first = human_in_robot_lane < robot_past_turn
-    return np.where(~left, "S3", np.where(human_first, "S1", "S2"))
-
+    """Setting labels ``"S1" | "S2" | "S3"`` of the trials from their GT trajectories ``(N, S+1, 8)``
+    (``IntersectionScenario.trial_settings``)."""
+    return scenario.trial_settings(gt_states, modes)
 
 
 # ---------------------------------------------------------------------------------------------

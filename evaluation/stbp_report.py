@@ -32,23 +32,23 @@ def prior_sample_split(run: Path, thresholds=()) -> dict:
     threshold and at ``thresholds``, overall and per group."""
     run = Path(run)
     cfg = json.loads((run / "config.json").read_text())
-    if cfg.get("scenario", "intersection") != "intersection":
-        raise ValueError(f"the St-BP report needs an intersection study, {run} holds {cfg.get('scenario')!r}")
     for agent in ("GT", "St-BP"):
         if not (run / agent).is_dir():
             raise ValueError(f"{run} has no {agent} records")
     profile = get_profile(cfg.get("profile", "default"))
-    sc = profile.scenario("intersection")
+    sc = profile.scenario(cfg["scenario"])
     gt = {r["trial"]: r for r in load_records(run / "GT")}
     st = sorted(load_records(run / "St-BP"), key=lambda r: r["trial"])
     trials = [r["trial"] for r in st if r["trial"] in gt]
     st = [r for r in st if r["trial"] in gt]
     ga = load_arrays(run / "GT")
     order = np.argsort(ga["trials"])
-    settings_all = analysis.intersection_settings(sc, ga["states"][order], ga["modes"][order])
+    settings_all = sc.trial_settings(ga["states"][order], ga["modes"][order])
+    if settings_all is None:
+        raise ValueError(f"the St-BP report needs a study with trial settings; {cfg['scenario']!r} has none")
     setting_of = dict(zip(np.asarray(ga["trials"])[order].tolist(), settings_all.tolist()))
     threshold = analysis.collision_threshold(list(gt.values()))["threshold"]
-    spec = TrialSpec("intersection", "St-BP", cfg["trials"], cfg["seed"], cfg["chunk_size"], profile=profile.name)
+    spec = TrialSpec(cfg["scenario"], "St-BP", cfg["trials"], cfg["seed"], cfg["chunk_size"], profile=profile.name)
     agent = make("St-BP", sc, seed=cfg["seed"], **profile.agent_kwargs())
     samples = agent.samples_for([spec.agent_seed(t) for t in trials])
     # the mode depends on the hidden entries only: the known ones are left at zero
@@ -58,9 +58,10 @@ def prior_sample_split(run: Path, thresholds=()) -> dict:
     dd = d - np.array([gt[t]["min_distance"] for t in trials])
     setting = np.array([setting_of[t] for t in trials])
     cuts = [threshold, *[float(t) for t in thresholds]]
-    prior_left = float(np.mean(sc.mode_of(theta) == sc.mode_names.index("left"))) if "left" in sc.mode_names else None
+    sample_modes = sc.mode_of(theta)
+    shares = {name: float(np.mean(sample_modes == i)) for i, name in enumerate(sc.mode_names)}
     out = {"run": str(run), "threshold": threshold, "thresholds": cuts, "trials": len(trials),
-           "sample_left_share": prior_left, "settings": {}}
+           "sample_mode_shares": shares, "settings": {}}
     for g in ["all", *sorted(set(setting.tolist()))]:
         m = np.ones(len(trials), dtype=bool) if g == "all" else setting == g
         row = {"trials": int(m.sum()), "wrong_mode": analysis._rate(wrong[m])}
@@ -83,8 +84,9 @@ def markdown(rep: dict) -> str:
     def num(v):
         return "-" if v is None else f"{v:+.4f}"
 
+    shares = ", ".join(f"{k} {100 * v:.1f} %" for k, v in rep["sample_mode_shares"].items())
     lines = [f"St-BP, {rep['run']}: {rep['trials']} trials, collision threshold {rep['threshold']:.4f}; "
-             f"prior samples in the left-turn mode: {100 * rep['sample_left_share']:.1f} %", "",
+             f"modes of the prior samples: {shares}", "",
              "| setting | trials | sample in wrong mode % [CI] | Δd median, wrong / right | "
              + " | ".join(f"collides at {c:.4f}: all / wrong / right %" for c in rep["thresholds"]) + " |",
              "|---|---:|---:|---:|" + "---:|" * len(rep["thresholds"])]

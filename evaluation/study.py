@@ -112,9 +112,9 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
         records[agent] = run_trials(spec, out, backend=cfg.backend, progress=progress)
         timing[agent] = time.perf_counter() - t
     gt_arrays = load_arrays(out / "GT")
-    settings, threshold, thr = None, None, None
-    if cfg.scenario == "intersection":
-        settings = analysis.intersection_settings(scenario, gt_arrays["states"], gt_arrays["modes"])
+    threshold, thr = None, None
+    settings = scenario.trial_settings(gt_arrays["states"], gt_arrays["modes"])
+    if settings is not None:  # the paper's study: settings and its collision threshold
         thr = analysis.collision_threshold(records["GT"])
         threshold = thr["threshold"]
     contact = analysis.contact_radius(scenario)
@@ -138,56 +138,80 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
 
 def write_figures(cfg: EvalConfig, scenario, out: Path, records: dict, settings, threshold=None, contact=None,
                   threshold_vs_n=None) -> list[str]:
+    """The study's figures: box plots, collision curves, the threshold against the number of GT
+    trials, and the scenario's own (``scenario.study_figures``, made by ``FIGURES``)."""
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     made = [str(figures.boxplots(records, settings, fig_dir / "boxplots.png", threshold, contact)),
             str(figures.collision_curves(records, settings, fig_dir / "collision_curves.png", threshold, contact))]
     if threshold_vs_n:
         made.append(str(figures.threshold_vs_trials(threshold_vs_n, fig_dir / "threshold_vs_gt_trials.png")))
-    if cfg.scenario == "intersection":
-        runs = {a: load_arrays(out / a) for a in ("B-PinE", "R-MLE") if (out / a).exists()}
-        s1 = np.nonzero(settings == "S1")[0]
-        trial = int(s1[0]) if len(s1) else 0
-        if runs:
-            made.append(str(figures.qualitative(scenario, runs, trial, fig_dir / "qualitative.png")))
-        if "R-MLE" in runs:
-            from bayes_inverse.inference import load_pretrained
-
-            profile = get_profile(cfg.profile)
-            horizon = profile.mle_prediction_horizon
-            if horizon is None:
-                horizon = load_pretrained("intersection", profile.model_scenario(scenario)).config.prediction_horizon
-            made.append(str(figures.mle_landscape(scenario, runs["R-MLE"], trial, fig_dir / "mle_landscape.png", horizon=horizon)))
-    if cfg.scenario in ("highway", "intersection4") or cfg.scenario == "intersection":
-        made += scenario_studies(cfg, fig_dir)
+    for name in scenario.study_figures:
+        made += FIGURES[name](cfg, scenario, out, fig_dir, settings)
     return made
 
 
-def scenario_studies(cfg: EvalConfig, fig_dir: Path) -> list[str]:
-    """The inference-only studies of the paper (highway priors/posteriors, 4-player beliefs)."""
-    from bayes_inverse.envs import BatchedSimulation
+def _example_trial(settings) -> int:
+    s1 = np.nonzero(settings == "S1")[0] if settings is not None else []
+    return int(s1[0]) if len(s1) else 0
+
+
+def _qualitative(cfg, scenario, out, fig_dir, settings) -> list[str]:
+    """B-PinE's and R-MLE's trajectories in one trial (the first S1 trial)."""
+    runs = {a: load_arrays(out / a) for a in ("B-PinE", "R-MLE") if (out / a).exists()}
+    if not runs:
+        return []
+    return [str(figures.qualitative(scenario, runs, _example_trial(settings), fig_dir / "qualitative.png"))]
+
+
+def _mle_landscape(cfg, scenario, out, fig_dir, settings) -> list[str]:
+    """R-MLE's loss landscape and estimates in the trial of ``_qualitative``."""
+    if not (out / "R-MLE").exists():
+        return []
+    from bayes_inverse.inference import load_pretrained
+
+    profile = get_profile(cfg.profile)
+    horizon = profile.mle_prediction_horizon
+    if horizon is None:
+        horizon = load_pretrained(cfg.scenario, profile.model_scenario(scenario)).config.prediction_horizon
+    return [str(figures.mle_landscape(scenario, load_arrays(out / "R-MLE"), _example_trial(settings),
+                                      fig_dir / "mle_landscape.png", horizon=horizon))]
+
+
+def _highway_study(cfg, scenario, out, fig_dir, settings) -> list[str]:
+    """The paper's highway inference study: the learned prior and posteriors against the truth."""
     from bayes_inverse.envs.datasets import generate_dataset
     from bayes_inverse.inference import load_pretrained
 
-    made = []
     try:
-        hw = load_pretrained("highway")
-        data, _ = generate_dataset(hw.scenario, episodes=60, train_episodes=30, seed=cfg.seed + 7, progress=False)
-        made.append(str(figures.highway_study(hw, data, fig_dir / "highway_study.png", cfg.seed)))
+        hw = load_pretrained(cfg.scenario)
     except FileNotFoundError:
-        pass
+        return []
+    data, _ = generate_dataset(hw.scenario, episodes=60, train_episodes=30, seed=cfg.seed + 7, progress=False)
+    return [str(figures.highway_study(hw, data, fig_dir / "highway_study.png", cfg.seed))]
+
+
+def _belief_evolution(cfg, scenario, out, fig_dir, settings) -> list[str]:
+    """The 4-player belief over one episode (the paper's figure)."""
+    from bayes_inverse.envs import BatchedSimulation
+    from bayes_inverse.inference import load_pretrained
+
     try:
-        m4 = load_pretrained("intersection4")
-        sim = BatchedSimulation(m4.scenario, 1, external=())
-        sim.reset(np.random.default_rng(cfg.seed), modes=np.array([5]))
-        while not sim.done:
-            sim.step({})
-        rate = figures.belief_evolution(m4, sim.states[0].numpy(), sim.theta[0].numpy(), fig_dir / "belief_evolution_4p.png")
-        (fig_dir / "belief_evolution_4p.json").write_text(json.dumps(rate))
-        made.append(str(fig_dir / "belief_evolution_4p.png"))
+        m4 = load_pretrained(cfg.scenario)
     except FileNotFoundError:
-        pass
-    return made
+        return []
+    sim = BatchedSimulation(m4.scenario, 1, external=())
+    sim.reset(np.random.default_rng(cfg.seed), modes=np.array([5]))
+    while not sim.done:
+        sim.step({})
+    rate = figures.belief_evolution(m4, sim.states[0].numpy(), sim.theta[0].numpy(), fig_dir / "belief_evolution_4p.png")
+    (fig_dir / "belief_evolution_4p.json").write_text(json.dumps(rate))
+    return [str(fig_dir / "belief_evolution_4p.png")]
+
+
+#: the scenario-specific figures a study can make, by the names scenarios list in ``study_figures``
+FIGURES = {"qualitative": _qualitative, "mle_landscape": _mle_landscape, "highway_study": _highway_study,
+           "belief_evolution": _belief_evolution}
 
 
 def _jsonable(cfg: EvalConfig) -> dict:

@@ -56,17 +56,8 @@ def energy_distance(x: torch.Tensor, wx: torch.Tensor, y: torch.Tensor) -> torch
 
 
 def informativeness(scenario, data: WindowDataset) -> dict[str, np.ndarray]:
-    """Boolean masks of window groups, named."""
-    groups = {}
-    W = scenario.window
-    early = data.start < W
-    groups["early (window starts before step 15)"] = early
-    groups["later"] = ~early
-    if scenario.name == "highway":
-        blocked = data.theta[:, 0] < data.theta[:, 1]
-        groups["blocked (v_ref < v_des)"] = blocked
-        groups["free (v_ref >= v_des)"] = ~blocked
-    return groups
+    """Boolean masks of window groups, named (``Scenario.window_groups``)."""
+    return scenario.window_groups(np.asarray(data.start), np.asarray(data.theta))
 
 
 def _summ(values: torch.Tensor, mask: np.ndarray) -> float | None:

@@ -35,7 +35,7 @@ from bayes_inverse.solver import SolverOptions, WarmStart
 from bayes_inverse.cli import non_negative_float, non_negative_int, positive_float, positive_int
 
 from .checkpoints import load_checkpoint, save_model
-from .vae import DEFAULT_CONFIGS, StructuredVAE, VAEConfig
+from .vae import StructuredVAE, VAEConfig, default_config
 
 
 @dataclass(frozen=True)
@@ -139,7 +139,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     mean, std = feature_statistics(train_set.windows)
-    vcfg = vae_config or DEFAULT_CONFIGS.get(scenario.name, VAEConfig())
+    vcfg = vae_config or default_config(scenario)
     if cfg.latent_dim:
         vcfg = dataclasses.replace(vcfg, latent_dim=cfg.latent_dim)
     if cfg.prediction_horizon:

@@ -28,6 +28,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import torch
+from bayes_inverse.envs.scenarios import SCENARIOS
 from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart
 from torch import nn
 from torch.nn import functional as F
@@ -60,13 +61,15 @@ class VAEConfig:
         return VAEConfig(**d)
 
 
-#: per-scenario defaults: the paper's sizes (the highway's latent is one-dimensional), and a
-#: 20-step prediction horizon for 15-step windows (see ``observation_model``)
-DEFAULT_CONFIGS = {
-    "intersection": VAEConfig(prediction_horizon=20),
-    "highway": VAEConfig(latent_dim=1, prediction_horizon=20),
-    "intersection4": VAEConfig(),  # 20-step 4-player games are much harder to solve cold; see BENCHMARKS.md
-}
+def default_config(scenario) -> VAEConfig:
+    """The VAE's configuration for a scenario: ``VAEConfig`` with the scenario's ``vae_defaults``
+    (the paper's sizes; the highway's latent is one-dimensional; a 20-step prediction horizon
+    for 15-step windows, see ``observation_model``)."""
+    return VAEConfig(**dict(getattr(scenario, "vae_defaults", {})))
+
+
+#: per scenario name, ``default_config`` of its class
+DEFAULT_CONFIGS = {name: default_config(cls) for name, cls in SCENARIOS.items()}
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -101,7 +104,7 @@ class StructuredVAE(nn.Module):
                  feature_std: Tensor | None = None):
         super().__init__()
         self.scenario = scenario
-        self.config = config or DEFAULT_CONFIGS.get(scenario.name, VAEConfig())
+        self.config = config or default_config(scenario)
         W, Fd, h = scenario.window, scenario.feature_dim, scenario.hidden_dim
         self.encoder = mlp([W * Fd, *self.config.encoder_hidden, 2 * self.config.latent_dim])
         self.decoder = mlp([self.config.latent_dim, *self.config.decoder_hidden, h])

@@ -53,7 +53,14 @@ class Scenario:
     """Base class; concrete scenarios set the attributes below in ``__init__``."""
 
     name: str
+    #: the environments' ids: Gymnasium ``BayesInverse/<env_name>-v<version>``, PettingZoo
+    #: ``bayes_inverse/<name>-v<version>`` (registered for every entry of ``SCENARIOS``)
+    env_name: str
     version: int = 0
+    #: ``(episodes, training episodes)`` of a dataset of this scenario by default
+    dataset_episodes: tuple[int, int] = (100, 80)
+    #: the VAE's configuration for this scenario: ``VAEConfig`` entries other than its defaults
+    vae_defaults: dict = {}  # a class-level default, never mutated
     game: TrajectoryGame
     robot: int
     player_names: tuple[str, ...]
@@ -209,6 +216,32 @@ class Scenario:
                 f"{what} was made for scenario {theirs!r} with a different configuration than {self.name!r} "
                 f"(differences: {diff[:5]})"
             )
+
+    def param(self, theta, key: str):
+        """The entries ``(..., size)`` of the parameter block ``key`` (``"human.goal"``, a key of
+        ``game.parameters``) of parameter vectors ``(..., p)`` (numpy or torch)."""
+        return theta[..., self.game.parameters.slice(key)]
+
+    def draw(self, ax, states, theta, overlays: dict) -> None:
+        """Draw the episode so far (``states (t+1, n)``, true ``theta (p,)``) on a Matplotlib
+        axis, with the optional overlays of ``envs/rendering.py``."""
+        raise NotImplementedError(f"the {self.name!r} scenario has no drawing")
+
+    #: the figures of this scenario's Monte Carlo study (names in ``evaluation/study.py``'s ``FIGURES``)
+    study_figures: tuple[str, ...] = ()
+
+    def trial_settings(self, gt_states, modes):
+        """Labels ``(N,)`` of the paper's settings of this scenario's study for trials with GT
+        trajectories ``gt_states (N, S+1, n)`` and true modes ``(N,)``, or ``None`` if it has
+        none. A study with settings also reports the paper's collision threshold."""
+        return None
+
+    def window_groups(self, start, theta) -> dict:
+        """Named boolean masks ``(N,)`` that group dataset windows (starting at step ``start (N,)``,
+        of true parameters ``theta (N, p)``) by how much they can show, for inference reports:
+        here whether the window starts before a full window of history exists."""
+        early = start < self.window
+        return {f"early (window starts before step {self.window})": early, "later": ~early}
 
     def hidden(self, theta):
         """The hidden entries ``(..., h)`` of full parameter vectors ``(..., p)``."""

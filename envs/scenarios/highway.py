@@ -77,6 +77,26 @@ def make_highway_game(cfg: HighwayConfig = HighwayConfig()) -> TrajectoryGame:
 
 class HighwayScenario(Scenario):
     name = "highway"
+    env_name = "Highway"  #: Gymnasium id ``BayesInverse/Highway-v<version>``
+    #: dataset episodes (all, for training) of ``generate_dataset`` and the dataset CLI
+    dataset_episodes = (770, 616)
+    #: ``VAEConfig`` entries other than its defaults (about 20,000 windows, the paper's)
+    vae_defaults = {"latent_dim": 1, "prediction_horizon": 20}
+
+    study_figures = ("highway_study",)
+
+    def draw(self, ax, states, theta, overlays):
+        from ..rendering import draw_highway
+
+        draw_highway(ax, self, states, theta, overlays)
+
+    def window_groups(self, start, theta):
+        """The base groups, and whether the robot blocks the human (``v_ref < v_des``) or it drives freely."""
+        groups = super().window_groups(start, theta)
+        blocked = self.param(theta, "robot.v_ref")[:, 0] < self.param(theta, "human.v_des")[:, 0]
+        groups["blocked (v_ref < v_des)"] = blocked
+        groups["free (v_ref >= v_des)"] = ~blocked
+        return groups
     mode_names = ("slow", "fast")
 
     def __init__(self, config: HighwayConfig | None = None):

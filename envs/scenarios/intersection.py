@@ -44,6 +44,30 @@ class IntersectionConfig:
 
 class IntersectionScenario(Scenario):
     name = "intersection"
+    env_name = "Intersection"  #: Gymnasium id ``BayesInverse/Intersection-v<version>``
+    #: dataset episodes (all, for training) of ``generate_dataset`` and the dataset CLI
+    dataset_episodes = (700, 560)
+    #: ``VAEConfig`` entries other than its defaults (the paper: 700 episodes, 560 for training)
+    vae_defaults = {"prediction_horizon": 20}
+
+    study_figures = ("qualitative", "mle_landscape")
+
+    def trial_settings(self, gt_states, modes):
+        """The paper's settings: ``"S3"`` the human goes straight; turning left, ``"S1"`` if it
+        enters the robot's lane before the robot is past the turn (it goes first), else ``"S2"``."""
+        import numpy as np
+
+        r = self.settings.game.geometry.vehicle_radius
+        gt_states, modes = np.asarray(gt_states), np.asarray(modes)
+        human_in_robot_lane = _first_time(gt_states[:, :, 4] >= r)
+        robot_past_turn = _first_time(gt_states[:, :, 1] >= -r)
+        left = modes == self.mode_names.index("left")
+        return np.where(~left, "S3", np.where(human_in_robot_lane < robot_past_turn, "S1", "S2"))
+
+    def draw(self, ax, states, theta, overlays):
+        from ..rendering import draw_intersection
+
+        draw_intersection(ax, self, states, theta, overlays)
     mode_names = ("left", "straight")
 
     def __init__(self, config: IntersectionConfig | None = None, *, road_width: float | None = None):
@@ -99,3 +123,10 @@ class IntersectionScenario(Scenario):
         goal, modes = self.sample_goals(rng, batch, modes)
         theta = np.concatenate((np.tile(robot_goal(self.settings.game.geometry), (batch, 1)), goal), 1)
         return theta, modes
+
+
+def _first_time(mask):
+    """Index of the first True along the last axis (``inf`` if never)."""
+    import numpy as np
+
+    return np.where(mask.any(-1), mask.argmax(-1).astype(float), np.inf)

@@ -63,6 +63,18 @@ def make_intersection4_game(cfg: IntersectionGameConfig = IntersectionGameConfig
 
 class Intersection4Scenario(Scenario):
     name = "intersection4"
+    env_name = "Intersection4"  #: Gymnasium id ``BayesInverse/Intersection4-v<version>``
+    #: dataset episodes (all, for training) of ``generate_dataset`` and the dataset CLI
+    dataset_episodes = (150, 120)
+    #: ``VAEConfig`` entries other than its defaults (20-step 4-player games are much harder to solve cold (BENCHMARKS.md): the 15-step default)
+    vae_defaults = {}
+
+    study_figures = ("belief_evolution",)
+
+    def draw(self, ax, states, theta, overlays):
+        from ..rendering import draw_intersection
+
+        draw_intersection(ax, self, states, theta, overlays)
     mode_names = tuple(
         "/".join("straight" if (m >> k) & 1 else "left" for k in range(len(APPROACHES))) for m in range(2 ** len(APPROACHES))
     )

@@ -131,8 +131,7 @@ def test_settle_step_on_hand_made_estimates():
 
 
 def test_tiny_study_writes_the_new_columns_and_figures(tmp_path, monkeypatch):
-    # the inference-only studies and the MLE landscape are tested elsewhere and slow: left out here
-    monkeypatch.setattr(evaluate, "scenario_studies", lambda cfg, fig_dir: [])
+    # the MLE landscape is slow: left out here
     monkeypatch.setattr(evaluate.figures, "mle_landscape", lambda *a, **k: a[3])
     cfg = evaluate.EvalConfig("intersection", ("R-MLE",), trials=2, seed=1, chunk_size=2, figures=True)
     result = evaluate.run_study(cfg, tmp_path / "run", progress=False)
@@ -156,3 +155,14 @@ def test_tiny_study_writes_the_new_columns_and_figures(tmp_path, monkeypatch):
     stored = json.loads((out / "result.json").read_text())  # strict JSON: no NaN / Infinity
     assert stored["contact_radius"]["r"] == pytest.approx(0.08) and stored["threshold_vs_gt_trials"][-1]["n"] >= 1
     assert result["summary"]["R-MLE"]["all"]["paired_trials"] == 2
+
+
+def test_a_study_makes_its_own_scenarios_figures_only(tmp_path, monkeypatch):
+    made = []
+    for name in evaluate.FIGURES:
+        monkeypatch.setitem(evaluate.FIGURES, name, lambda cfg, sc, out, fig_dir, settings, name=name: made.append(name) or [])
+    for name in ("intersection", "highway", "intersection4"):
+        assert set(make_scenario(name).study_figures) <= set(evaluate.FIGURES)
+    cfg = evaluate.EvalConfig("highway", ("St-BP",), trials=2, seed=1, chunk_size=2, figures=True)
+    evaluate.run_study(cfg, tmp_path / "run", progress=False)
+    assert made == ["highway_study"]  # not the intersection's figures, nor the 4-player episode
