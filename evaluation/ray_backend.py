@@ -5,7 +5,7 @@ the records are the ones a local run writes. A task uses one torch thread
 (``torch.set_num_threads(1)`` at its start): Ray runs one task per CPU, and several tasks
 each with torch's default of one thread per core oversubscribe the cores (on 2 cores, several
 such processes ran 12x slower instead of about 3x). Connect to a cluster with
-``ray.init(address=...)`` before calling; without it Ray starts a local one. The spec's
+``connect(address)`` (``ray.init(address=...)``) before calling; without it Ray starts a local one. The spec's
 plugin modules are imported in the workers before the agent is made.
 """
 from __future__ import annotations
@@ -23,11 +23,23 @@ def run_chunk_task(spec, k: int, first: int, n: int, threads: int = TASK_THREADS
     return run_chunk(spec, k, first, n)
 
 
-def run_chunks_on_ray(spec, chunks):
+def _ray():
     try:
         import ray
     except ImportError as e:  # pragma: no cover - depends on the installation
         raise ImportError("the ray backend needs ray: pip install 'bayes-inverse-games[ray]'") from e
+    return ray
+
+
+def connect(address: str) -> None:
+    """Join the Ray cluster at ``address`` (``"auto"``, ``"ray://host:10001"``, ...)."""
+    if not address:
+        raise ValueError("a Ray address must be a non-empty string")
+    _ray().init(address=address, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
+
+
+def run_chunks_on_ray(spec, chunks):
+    ray = _ray()
 
     if not ray.is_initialized():
         ray.init(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)

@@ -271,3 +271,31 @@ def test_a_ray_task_uses_one_torch_thread(monkeypatch):
         assert ray_backend.run_chunk_task(None, 0, 0, 1) == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_evaluate_py_and_the_console_script_run_the_packaged_command():
+    import importlib.metadata
+
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, str(root / "evaluate.py"), "--help"], capture_output=True, text=True, check=True)
+    assert "--ray-address" in out.stdout and "--resume" in out.stdout
+    scripts = {e.name: e.value for e in importlib.metadata.entry_points(group="console_scripts")}
+    assert scripts.get("bayes-inverse-evaluate") == "bayes_inverse.evaluation.command:main"
+
+
+def test_ray_address_needs_the_ray_backend_and_is_passed_to_ray(cli, tmp_path, monkeypatch, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--ray-address", "auto", "--scenario", "highway", "--agents", "GT", "--trials", "1", "--out", str(tmp_path / "a")])
+    assert "needs --backend ray" in capsys.readouterr().err
+    seen = []
+    monkeypatch.setattr(ray_backend, "connect", lambda address: seen.append(address))
+    monkeypatch.setattr(cli, "run_study", lambda cfg, out, progress: (_ for _ in ()).throw(KeyboardInterrupt()))
+    with pytest.raises(SystemExit):
+        cli.main(["--backend", "ray", "--ray-address", "ray://head:10001", "--scenario", "highway", "--agents", "GT",
+                  "--trials", "1", "--out", str(tmp_path / "b")])
+    assert seen == ["ray://head:10001"]
+
+
+def test_an_empty_ray_address_is_refused():
+    with pytest.raises(ValueError, match="non-empty"):
+        ray_backend.connect("")
