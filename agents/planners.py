@@ -119,9 +119,9 @@ class GamePlanner(Agent):
         return sol.controls[:, 0, self._rs]
 
     def plan(self, x: Tensor, theta: Tensor, on_failure: str | None = None, game=None) -> tuple[np.ndarray, np.ndarray]:
-        """Robot controls ``(B, m)`` of ``game`` (default: the scenario's) with ``theta`` from
+        """Robot controls ``(B, m)`` of ``game`` (default: ``planning_game``'s) with ``theta`` from
         ``x``, and the fallback mask."""
-        game = self.scenario.game if game is None else game
+        game = self.planning_game(False) if game is None else game
         sol = solve(game, self.game_states(game, x), theta, warm_start=self._warm, options=self.solver_options)
         self._warm = shift_warm_start(game, sol, steps=self.profile.warm_start_shift)
         return self._apply(x, self.robot_controls(game, sol), sol.converged, on_failure)
@@ -336,7 +336,7 @@ class StaticPrior(GamePlanner):
     def act(self, obs, info):
         u = super().act(obs, info)
         if not self.last_step["gt_warmup"].all():  # this step planned with the prior sample
-            self.last_step["estimates"] = self._sample.numpy().copy()
+            self.last_step["prior_sample"] = self._sample.numpy().copy()
         return u
 
 

@@ -15,7 +15,7 @@ import gymnasium
 from .scenarios import SCENARIOS
 
 #: Gymnasium id -> scenario name
-ENVIRONMENTS = {f"BayesInverse/{cls.env_name}-v{cls.version}": name for name, cls in SCENARIOS.items()}
+ENVIRONMENTS = {cls.gym_id(): name for name, cls in SCENARIOS.items()}
 #: PettingZoo id -> scenario name
 PETTINGZOO_ENVIRONMENTS = {f"bayes_inverse/{name}-v{cls.version}": name for name, cls in SCENARIOS.items()}
 

@@ -60,7 +60,10 @@ def first_time(mask: np.ndarray) -> np.ndarray:
 def intersection_settings(scenario, gt_states: np.ndarray, modes: np.ndarray) -> np.ndarray:
     """Setting labels ``"S1" | "S2" | "S3"`` of the trials from their GT trajectories ``(N, S+1, 8)``
     (``IntersectionScenario.trial_settings``)."""
-    return scenario.trial_settings(gt_states, modes)
+    labels = scenario.trial_settings(gt_states, modes)
+    if labels is None:
+        raise ValueError(f"the {scenario.name!r} scenario has no trial settings")
+    return labels
 
 
 # ---------------------------------------------------------------------------------------------
@@ -290,6 +293,8 @@ def estimate_modes(scenario, arrays: dict) -> tuple[np.ndarray, np.ndarray, int,
 
     if "estimates" in arrays:
         hidden, source = np.asarray(arrays["estimates"], dtype=float), "MLE estimate"
+    elif "prior_sample" in arrays:
+        hidden, source = np.asarray(arrays["prior_sample"], dtype=float), "prior sample"
     elif "belief_centers" in arrays and "belief_weights" in arrays:
         c, w = np.asarray(arrays["belief_centers"], dtype=float), np.asarray(arrays["belief_weights"])
         hidden = np.take_along_axis(c, w.argmax(-1)[..., None, None], -2)[..., 0, :]
@@ -372,15 +377,15 @@ def summarize(records: dict[str, list[dict]], settings: np.ndarray | None, thres
                     row["settle_source"] = s["source"]
                     _put_quantile(row, "settle_step_median", steps, 0.5)
                     _put_rate(row, "never_settled", _rate(~np.isfinite(steps)))
-                    # the safety cost of a wrong final estimate: paired delta d split by it
+                    # the safety cost of a wrong final estimate (the trials that never settle):
+                    # the paired delta d split by it, over the trials with a GT pair
                     wrong = ~np.asarray(s["final_in_mode"], dtype=bool)[keep]
-                    _put_rate(row, "final_wrong_mode", _rate(wrong))
-                    if len(dd) == len(sel):
-                        order = np.asarray(s["trials"])[keep]
-                        dd_by = dict(zip(sel, dd))
-                        ddk = np.array([dd_by[t] for t in order])
-                        for name, m in (("wrong", wrong), ("right", ~wrong)):
-                            if m.any():
-                                _put_quantile(row, f"delta_d_median_{name}_mode", ddk[m], 0.5)
+                    dd_by = dict(zip(pv["paired_trials"].tolist(), dd))
+                    order = np.asarray(s["trials"])[keep].tolist()
+                    has = np.array([t in dd_by for t in order], dtype=bool)
+                    ddk = np.array([dd_by.get(t, np.nan) for t in order], dtype=float)
+                    for name, m in (("wrong", wrong & has), ("right", ~wrong & has)):
+                        if m.any():
+                            _put_quantile(row, f"delta_d_median_{name}_mode", ddk[m], 0.5)
             out.setdefault(agent, {})[g] = row
     return {a: out[a] for a in records if a in out}

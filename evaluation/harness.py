@@ -129,7 +129,7 @@ def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], 
         cost -= rew
         step = getattr(agent, "last_step", {}) or {}
         robot_fallbacks += np.asarray(step.get("fallback", np.zeros(n, dtype=bool)), dtype=int)
-        for key in ("belief_centers", "belief_weights", "estimates"):
+        for key in ("belief_centers", "belief_weights", "estimates", "prior_sample"):
             if key in step:
                 extras.setdefault(key, []).append(step[key])
     seconds = time.perf_counter() - t0

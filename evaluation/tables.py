@@ -106,16 +106,15 @@ def table_markdown(summary: dict, threshold: float | None, scenario: str, detail
                   "MLE agents: their estimate, recorded from the first step after the GT warm-up (the earliest "
                   "step they can settle at); Bayesian agents: the belief centre of largest weight, from step 0; "
                   "mode: the scenario's `mode_of`, against that of the true parameters. 'never': wrong at the last step. "
-                  "St-BP: its one prior sample. The last columns split the paired Δd by whether the last step's "
-                  "estimate is in the wrong mode.", "",
+                  "St-BP: its one prior sample. The last columns split the paired Δd by whether the estimate of the "
+                  "last step is in the wrong mode (never settles) or not.", "",
                   "| agent | setting | estimate | trials | settle step median [CI] | never settles % [CI] | "
-                  "final estimate in wrong mode % [CI] | Δd median, wrong mode [CI] | Δd median, right mode [CI] |",
-                  "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+                  "Δd median, never settles [CI] | Δd median, settles [CI] |",
+                  "|---|---|---|---:|---:|---:|---:|---:|"]
         for agent, g, r in settled:
             lines.append(f"| {agent} | {g} | {r['settle_source']} | {r['settle_trials']} | "
                          f"{_with_ci(r, 'settle_step_median', '{:.0f}')} | "
                          f"{_with_ci(r, 'never_settled', '{:.1f}', 'never_settled_percent')} | "
-                         f"{_with_ci(r, 'final_wrong_mode', '{:.1f}', 'final_wrong_mode_percent')} | "
                          f"{_with_ci(r, 'delta_d_median_wrong_mode', '{:+.4f}')} | "
                          f"{_with_ci(r, 'delta_d_median_right_mode', '{:+.4f}')} |")
         lines.append("")
@@ -160,7 +159,6 @@ CSV_FIELDS = ["agent", "setting", "trials", "collision_rate_percent", "paper_col
               "contact_radius", *(f"contact_{k}_{s}" for k in ("r", "2r") for s in ("percent", "ci_low", "ci_high")),
               "settle_source", "settle_trials", "settle_step_median", "settle_step_median_ci_low", "settle_step_median_ci_high",
               "never_settled_percent", "never_settled_ci_low", "never_settled_ci_high",
-              *(f"final_wrong_mode_{s}" for s in ("percent", "ci_low", "ci_high")),
               *(f"delta_d_median_{m}_mode{s}" for m in ("wrong", "right") for s in ("", "_ci_low", "_ci_high"))]
 
 

@@ -162,7 +162,8 @@ class MLEstimator:
         """The other variants (``MLEConfig``); one loop of the reference's ``interactive_inference_by_backprop``
         per instance, batched: instances that stop keep their estimate, loss and solution, and
         leave the batch (the later steps solve the games of the active instances only; an
-        instance's solve does not depend on its batch-mates, so this changes no estimate)."""
+        instance's solve does not depend on its batch-mates, so the estimates are those of the
+        masked loop up to rounding, which the stop threshold can amplify: see BENCHMARKS.md)."""
         cfg = self.config
         est = torch.as_tensor(est, dtype=torch.float64).detach()
         if cfg.clamp == "after_step":

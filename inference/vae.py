@@ -26,6 +26,7 @@ Sizes default to the paper's: window features ``W * F`` -> 128 -> 128 -> ``2 * 1
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from types import MappingProxyType
 
 import torch
 from bayes_inverse.envs.scenarios import SCENARIOS
@@ -68,8 +69,9 @@ def default_config(scenario) -> VAEConfig:
     return VAEConfig(**dict(getattr(scenario, "vae_defaults", {})))
 
 
-#: per scenario name, ``default_config`` of its class
-DEFAULT_CONFIGS = {name: default_config(cls) for name, cls in SCENARIOS.items()}
+#: per scenario name, ``default_config`` of its class (a read-only view: a scenario's
+#: ``vae_defaults`` is where its configuration is set)
+DEFAULT_CONFIGS = MappingProxyType({name: default_config(cls) for name, cls in SCENARIOS.items()})
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:

@@ -7,10 +7,10 @@ per-sample torch function and get the derivatives the solver needs from ``torch.
 anywhere a hand-written term is (the solver, its implicit gradients, the multi-hypothesis
 game's re-targeting with ``Remap``).
 
-- ``AutoCost(fn, vars, params)``: ``fn(y, p) -> ()``, the stage cost of the inputs
+- ``AutoCost(weight, fn=, vars=, params=, scale=)``: ``fn(y, p) -> ()``, the stage cost of the inputs
   ``y: (k,)`` (the variables ``vars`` of the stage vector) and the parameter entries
   ``p = theta[params]: (q,)``; ``weight`` and ``scale`` as for every ``CostTerm``.
-- ``AutoConstraint(fn, vars, size, params)``: ``fn(y, p) -> (size,)``, constraint values
+- ``AutoConstraint(fn=, vars=, dim=, params=)``: ``fn(y, p) -> (dim,)``, constraint values
   ``>= 0``; treated as nonlinear.
 - ``AutoDynamics(fn, state_dim, control_dim)``: ``fn(x, u) -> x_next`` for one state ``(n,)``
   and control ``(m,)``, with the usual bounds and names.
@@ -175,8 +175,8 @@ def automatic(term, theta_dim: int):
     where = torch.tensor(idx, dtype=torch.long)
 
     def full_theta(p):  # the entries the term reads, at their places in theta
-        out = torch.zeros(theta_dim, dtype=p.dtype)
-        return out.index_copy(0, where, p) if idx else out
+        out = p.new_zeros(theta_dim)
+        return out.index_copy(0, where.to(p.device), p) if idx else out
 
     if is_cost:
         def fn(y, p):

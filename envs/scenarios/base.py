@@ -54,8 +54,9 @@ class Scenario:
 
     name: str
     #: the environments' ids: Gymnasium ``BayesInverse/<env_name>-v<version>``, PettingZoo
-    #: ``bayes_inverse/<name>-v<version>`` (registered for every entry of ``SCENARIOS``)
-    env_name: str
+    #: ``bayes_inverse/<name>-v<version>`` (registered for every entry of ``SCENARIOS``);
+    #: empty: ``name`` in CamelCase
+    env_name: str = ""
     version: int = 0
     #: ``(episodes, training episodes)`` of a dataset of this scenario by default
     dataset_episodes: tuple[int, int] = (100, 80)
@@ -216,6 +217,12 @@ class Scenario:
                 f"{what} was made for scenario {theirs!r} with a different configuration than {self.name!r} "
                 f"(differences: {diff[:5]})"
             )
+
+    @classmethod
+    def gym_id(cls) -> str:
+        """The Gymnasium id ``BayesInverse/<env_name>-v<version>``."""
+        name = cls.env_name or "".join(part.capitalize() for part in cls.name.split("_"))
+        return f"BayesInverse/{name}-v{cls.version}"
 
     def param(self, theta, key: str):
         """The entries ``(..., size)`` of the parameter block ``key`` (``"human.goal"``, a key of

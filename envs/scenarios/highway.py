@@ -80,7 +80,7 @@ class HighwayScenario(Scenario):
     env_name = "Highway"  #: Gymnasium id ``BayesInverse/Highway-v<version>``
     #: dataset episodes (all, for training) of ``generate_dataset`` and the dataset CLI
     dataset_episodes = (770, 616)
-    #: ``VAEConfig`` entries other than its defaults (about 20,000 windows, the paper's)
+    #: ``VAEConfig`` entries other than its defaults (see ``inference/vae.py``)
     vae_defaults = {"latent_dim": 1, "prediction_horizon": 20}
 
     study_figures = ("highway_study",)

@@ -47,7 +47,7 @@ class IntersectionScenario(Scenario):
     env_name = "Intersection"  #: Gymnasium id ``BayesInverse/Intersection-v<version>``
     #: dataset episodes (all, for training) of ``generate_dataset`` and the dataset CLI
     dataset_episodes = (700, 560)
-    #: ``VAEConfig`` entries other than its defaults (the paper: 700 episodes, 560 for training)
+    #: ``VAEConfig`` entries other than its defaults (see ``inference/vae.py``)
     vae_defaults = {"prediction_horizon": 20}
 
     study_figures = ("qualitative", "mle_landscape")

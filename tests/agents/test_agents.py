@@ -21,10 +21,9 @@ def test_every_agent_runs_on_every_scenario(scenario, agent):
         obs, rew, term, trunc, info = env.step(u)
     assert np.isfinite(rew).all()
     if agent in ("St-BP", "R-MLE", "BP-MLE"):  # the estimate it planned with, for the study's mode statistics
-        est = a.last_step["estimates"]
+        est = a.last_step["prior_sample" if agent == "St-BP" else "estimates"]
         assert est.shape == (2, len(env.scenario.hidden_indices)) and np.isfinite(est).all()
         if agent == "St-BP":  # its sample, which the episode seeds alone determine
-            np.testing.assert_array_equal(est, a._sample.numpy())
             np.testing.assert_array_equal(est, a.samples_for(a.episode_seeds(2)).numpy())
 
 

@@ -125,7 +125,6 @@ def test_settle_step_on_hand_made_estimates():
     row = analysis.summarize(recs, None, None, settle=st)["B-PinE"]["all"]
     assert row["settle_trials"] == 3 and row["settle_step_median"] == 5.0
     assert row["never_settled_percent"] == pytest.approx(100 / 3)
-    assert row["final_wrong_mode_percent"] == pytest.approx(100 / 3)
     assert row["delta_d_median_wrong_mode"] == pytest.approx(-0.03)
     assert row["delta_d_median_right_mode"] == pytest.approx(0.005)
 
@@ -142,7 +141,7 @@ def test_tiny_study_writes_the_new_columns_and_figures(tmp_path, monkeypatch):
     for col in ("collision_rate_percent", "paper_collision_rate_percent", "cost_minus_gt_median", "robot_fallback_steps",
                 "collision_rate_ci_low", "delta_d_median", "delta_d_p10", "delta_d_below_minus_0.01_percent",
                 "contact_2r_percent", "contact_r_ci_high", "settle_step_median", "never_settled_percent",
-                "final_wrong_mode_percent", "delta_d_median_wrong_mode"):
+                "delta_d_median_right_mode"):
         assert col in fields, col
     mle = next(r for r in rows if r["agent"] == "R-MLE" and r["setting"] == "all")
     assert mle["settle_trials"] == "2" and mle["settle_source"] == "MLE estimate"
