@@ -50,22 +50,6 @@ PAPER_COLLISION_RATES = {
 }
 
 
-def first_time(mask: np.ndarray) -> np.ndarray:
-    """Index of the first True along the last axis (``inf`` if never)."""
-    any_ = mask.any(-1)
-    idx = mask.argmax(-1).astype(float)
-    return np.where(any_, idx, np.inf)
-
-
-def intersection_settings(scenario, gt_states: np.ndarray, modes: np.ndarray) -> np.ndarray:
-    """Setting labels ``"S1" | "S2" | "S3"`` of the trials from their GT trajectories ``(N, S+1, 8)``
-    (``IntersectionScenario.trial_settings``)."""
-    labels = scenario.trial_settings(gt_states, modes)
-    if labels is None:
-        raise ValueError(f"the {scenario.name!r} scenario has no trial settings")
-    return labels
-
-
 # ---------------------------------------------------------------------------------------------
 # confidence intervals
 

@@ -35,7 +35,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
-from torch.func import grad, hessian, jacfwd, vmap
+from torch.func import grad, grad_and_value, hessian, jacfwd, vmap
 
 from .constraints import ConstraintTerm, Linear
 from .costs import CostTerm
@@ -84,7 +84,7 @@ class AutoCost(CostTerm):
 
     def _raw(self, y, theta):
         p = _params(theta, self.params, y.shape[:-1])
-        v, g, H = _flat_vmap(lambda a, b: (self.fn(a, b), grad(self.fn)(a, b), hessian(self.fn)(a, b)), y, p)
+        g, v, H = _flat_vmap(lambda a, b: (*grad_and_value(self.fn)(a, b), hessian(self.fn)(a, b)), y, p)
         return v, g, H
 
 

@@ -20,6 +20,7 @@ bounds into box constraints on x_1..x_T and u_0..u_{T-1}.
 """
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -47,7 +48,7 @@ def _placed(B: Tensor) -> Tensor:
     return (eye[:, None, :, None] * B[..., :, :, None, :]).reshape(*lead, T, n, T * m)
 
 
-class Dynamics:
+class Dynamics(abc.ABC):
     """Base class: a time-invariant discrete-time system x' = f(x, u) with box bounds."""
 
     state_dim: int
@@ -70,11 +71,13 @@ class Dynamics:
             if any(a > b for a, b in zip(lo, hi)):
                 raise ValueError(f"{name} lower bound exceeds upper bound: {lo} > {hi}")
 
-    def step(self, x: Tensor, u: Tensor) -> Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def step(self, x: Tensor, u: Tensor) -> Tensor:
+        """Next states ``(..., n)``."""
 
-    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:  # pragma: no cover
-        raise NotImplementedError
+    @abc.abstractmethod
+    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """``(A, B)``: ``df/dx (..., n, n)`` and ``df/du (..., n, m)``."""
 
     #: indices into ``w = (x, u)`` of the variables that enter ``f`` nonlinearly; the
     #: contracted Hessian is zero outside this block and is returned on it only

@@ -19,6 +19,7 @@ Seeding: samplers take a ``numpy.random.Generator``; nothing draws from global s
 """
 from __future__ import annotations
 
+import abc
 import dataclasses
 import json
 from dataclasses import dataclass
@@ -49,7 +50,7 @@ class ObservedComponent:
     name: str
 
 
-class Scenario:
+class Scenario(abc.ABC):
     """Base class; concrete scenarios set the attributes below in ``__init__``."""
 
     name: str
@@ -126,23 +127,23 @@ class Scenario:
         return states[..., idx]
 
     # -- to be provided ------------------------------------------------------------------------
-    def sample_initial_states(self, rng: np.random.Generator, batch: int, theta: np.ndarray | None = None) -> np.ndarray:  # pragma: no cover
+    @abc.abstractmethod
+    def sample_initial_states(self, rng: np.random.Generator, batch: int, theta: np.ndarray | None = None) -> np.ndarray:
         """Joint initial states ``(B, n)`` (some scenarios make them depend on ``theta``)."""
-        raise NotImplementedError
 
     def sample_episodes(self, rng: np.random.Generator, batch: int):
         """``(x0 (B, n), theta (B, p), modes (B,))``: parameters first, then initial states."""
         theta, modes = self.sample_parameters(rng, batch)
         return self.sample_initial_states(rng, batch, theta), theta, modes
 
+    @abc.abstractmethod
     def sample_parameters(self, rng: np.random.Generator, batch: int,
-                          modes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+                          modes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``theta (B, p)`` with the hidden entries drawn from the prior, and mode labels ``(B,)``.
 
         The prior is a mixture with one component per entry of ``mode_names``; ``modes (B,)``
         (integer labels) draws each sample from the given component instead of a random one.
         """
-        raise NotImplementedError
 
     def mode_of(self, theta) -> np.ndarray:
         """Mode labels ``(B,)`` (int64) of parameter vectors ``theta (B, p)`` (numpy).

@@ -24,7 +24,7 @@ def test_settings_and_threshold_on_hand_made_trajectories():
     states[1, :, 0:2] = _straight_line([0.15, -0.5], [0.15, 0.5], S)
     # trial 2: straight
     states[2, :, 4:6] = _straight_line([-0.08, 0.8], [-0.15, -0.45], S)
-    labels = analysis.intersection_settings(sc, states, np.array([0, 0, 1]))
+    labels = sc.trial_settings(states, np.array([0, 0, 1]))
     assert labels.tolist() == ["S1", "S2", "S3"]
     recs = {"GT": [{"trial": t, "min_distance": d, "robot_cost": 1.0, "robot_fallback_steps": 0} for t, d in enumerate([0.3, 0.2, 0.5])],
             "X": [{"trial": t, "min_distance": d, "robot_cost": c, "robot_fallback_steps": 0} for t, d, c in ((0, 0.1, 3.0), (1, 0.25, 1.5), (2, 0.19, 1.0))]}
