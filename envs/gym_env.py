@@ -13,6 +13,7 @@ from bayes_inverse.solver import SolverOptions
 from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import make_scenario
+from .scenarios.base import check_renderer
 from .shell import EpisodeRendering, episode_info, reset_options, robot_spaces
 
 
@@ -62,7 +63,9 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
 
     ## Arguments
     ``scenario`` (name), ``render_mode`` (``"human"`` or ``"rgb_array"``),
-    ``solver_options`` (``SolverOptions`` of the humans' solves), ``scenario_kwargs``.
+    ``solver_options`` (``SolverOptions`` of the humans' solves), ``scenario_kwargs``,
+    ``renderer`` (one of the scenario's ``renderers``: ``"matplotlib"``, and for the highway
+    ``"highway-env"``, its own graphics).
 
     ## Version History
     v0: initial release.
@@ -71,10 +74,13 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
 
     def __init__(self, scenario: str = "intersection", render_mode: str | None = None,
-                 solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None):
+                 solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
+                 renderer: str = "matplotlib"):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.scenario = make_scenario(scenario, **(scenario_kwargs or {}))
+        check_renderer(self.scenario, renderer)
+        self.renderer = renderer
         self.sim = BatchedSimulation(self.scenario, 1, solver_options=solver_options)
         self.layout = ObservationLayout.of(self.scenario)
         self.observation_space, self.action_space = robot_spaces(self.scenario)

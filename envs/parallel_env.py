@@ -21,6 +21,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import make_scenario
+from .scenarios.base import check_renderer
 from .shell import EpisodeRendering, episode_info, reset_options, robot_spaces
 
 
@@ -28,10 +29,13 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
     metadata = {"render_modes": ["human", "rgb_array"], "name": "bayes_inverse_v0", "is_parallelizable": True, "render_fps": 10}
 
     def __init__(self, scenario: str = "intersection", external_humans: bool = False, render_mode: str | None = None,
-                 solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None):
+                 solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
+                 renderer: str = "matplotlib"):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.scenario = sc = make_scenario(scenario, **(scenario_kwargs or {}))
+        check_renderer(sc, renderer)
+        self.renderer = renderer
         self.metadata = dict(self.metadata, name=f"{sc.name}_v{sc.version}")
         external = tuple(range(sc.num_players)) if external_humans else (sc.robot,)
         self.possible_agents = [sc.player_names[p] for p in external]

@@ -74,14 +74,13 @@ class EpisodeRendering:
     """``render()`` / ``close()`` of a shell over a one-episode simulation ``self.sim``."""
 
     _renderer = None
+    renderer = "matplotlib"  #: which of ``scenario.renderers`` draws the frames
 
     def render(self):
         if self.render_mode is None:
             return None
-        from .rendering import EpisodeRenderer
-
         if self._renderer is None:
-            self._renderer = EpisodeRenderer(self.scenario, interactive=self.render_mode == "human")
+            self._renderer = self.scenario.make_renderer(self.renderer, interactive=self.render_mode == "human")
         frame = self._renderer.draw(self.sim.states[0, : self.sim.t + 1].cpu().numpy(), self.sim.theta[0].cpu().numpy())
         return frame if self.render_mode == "rgb_array" else None
 

@@ -25,6 +25,7 @@ from gymnasium.vector.utils import batch_space
 from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import Scenario, make_scenario
+from .scenarios.base import check_renderer
 from .shell import episode_info, reset_options, robot_spaces
 
 
@@ -34,7 +35,7 @@ class BayesInverseVectorEnv(VectorEnv):
     def __init__(self, num_envs: int = 1, scenario: str | Scenario = "intersection", render_mode: str | None = None,
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
                  device: str = "cpu", max_episode_steps: int | None = None, human_on_failure: str = "brake",
-                 warm_start_shift: int = 1):
+                 warm_start_shift: int = 1, renderer: str = "matplotlib"):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"the vector environment renders 'rgb_array' only, got {render_mode!r}")
         if isinstance(scenario, Scenario):  # a configured scenario (e.g. an evaluation profile's)
@@ -43,6 +44,8 @@ class BayesInverseVectorEnv(VectorEnv):
             self.scenario = scenario
         else:
             self.scenario = make_scenario(scenario, **(scenario_kwargs or {}))
+        check_renderer(self.scenario, renderer)
+        self.renderer = renderer
         if max_episode_steps is not None and max_episode_steps != self.scenario.episode_steps:
             raise ValueError(f"episodes of {self.scenario.name!r} have {self.scenario.episode_steps} steps; got max_episode_steps={max_episode_steps}")
         self.num_envs = num_envs
@@ -93,10 +96,8 @@ class BayesInverseVectorEnv(VectorEnv):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from .rendering import EpisodeRenderer
-
         if self._renderer is None:
-            self._renderer = EpisodeRenderer(self.scenario)
+            self._renderer = self.scenario.make_renderer(self.renderer)
         return tuple(self._renderer.draw(self.sim.states[i, : self.sim.t + 1].cpu().numpy(), self.sim.theta[i].cpu().numpy())
                      for i in range(self.num_envs))
 

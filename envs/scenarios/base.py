@@ -43,6 +43,12 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
+def check_renderer(scenario: Scenario, renderer: str) -> None:
+    if renderer not in scenario.renderers:
+        raise ValueError(f"renderer must be one of {list(scenario.renderers)} for the {scenario.name!r} "
+                         f"scenario, got {renderer!r}")
+
+
 @dataclass(frozen=True)
 class ObservedComponent:
     player: int
@@ -234,6 +240,17 @@ class Scenario(abc.ABC):
         """Draw the episode so far (``states (t+1, n)``, true ``theta (p,)``) on a Matplotlib
         axis, with the optional overlays of ``envs/rendering.py``."""
         raise NotImplementedError(f"the {self.name!r} scenario has no drawing")
+
+    #: the renderers of this scenario's environments (their ``renderer=`` argument)
+    renderers: tuple[str, ...] = ("matplotlib",)
+
+    def make_renderer(self, renderer: str = "matplotlib", interactive: bool = False):
+        """A frame renderer (``draw(states, theta, overlays) -> (H, W, 3) uint8``, ``clear()``,
+        ``close()``): ``"matplotlib"`` draws with ``draw`` (``envs/rendering.py``)."""
+        check_renderer(self, renderer)
+        from ..rendering import EpisodeRenderer
+
+        return EpisodeRenderer(self, interactive=interactive)
 
     #: the figures of this scenario's Monte Carlo study (names in ``evaluation/study.py``'s ``FIGURES``)
     study_figures: tuple[str, ...] = ()

@@ -90,6 +90,16 @@ class HighwayScenario(Scenario):
 
         draw_highway(ax, self, states, theta, overlays)
 
+    renderers = ("matplotlib", "highway-env")
+
+    def make_renderer(self, renderer: str = "matplotlib", interactive: bool = False):
+        """``"highway-env"``: highway-env's own graphics (``envs/highway_env_view.py``)."""
+        if renderer != "highway-env":
+            return super().make_renderer(renderer, interactive)
+        from ..highway_env_view import HighwayEnvRenderer
+
+        return HighwayEnvRenderer(self, interactive=interactive)
+
     def window_groups(self, start, theta):
         """The base groups, and whether the robot blocks the human (``v_ref < v_des``) or it drives freely."""
         groups = super().window_groups(start, theta)
