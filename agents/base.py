@@ -5,9 +5,12 @@ and returns a batch of robot controls ``(B, m)``. ``reset(obs, info, seeds=None)
 episodes; ``seeds`` gives each episode its own random seed, so that an episode's randomness
 (posterior samples, initial guesses) is the same whichever batch it runs in (the evaluation
 harness passes one per trial); without it episode ``i`` gets ``episode_seed(agent seed, i)``.
-``act(obs, info)`` is called once per step. ``info`` is the vector environment's info dict:
-agents may read ``known_parameters`` (the robot's own, non-hidden parameters; the hidden
-entries are zeroed there); only the oracle reads ``true_parameters``.
+``act(obs, info)`` is called once per step. Everything a policy may use is in the observation
+(the exact current state, the inference window, the robot's own known parameters; named
+fields via ``ObservationLayout.get``). ``info`` is the vector environment's info dict of
+diagnostics and privileged truth: its oracle channel ``true_parameters`` is read only by the
+oracle (GT) and by the planners' GT warm-up of the first window, which the reference
+prescribes (``GamePlanner.uses_gt_warmup``).
 
 After every ``act`` an agent exposes ``last_step``: a dict of per-episode arrays, at least
 ``fallback (B,)`` (the agent's own planning failed and it applied the safe control: brake,

@@ -93,13 +93,17 @@ class GamePlanner(Agent):
 
     # -- helpers --------------------------------------------------------------------------
     def parse(self, obs: np.ndarray) -> dict:
-        parts = self.layout.split(np.asarray(obs))
-        return {k: torch.as_tensor(np.asarray(v), dtype=torch.float64) for k, v in parts.items()}
+        obs = torch.as_tensor(np.asarray(obs), dtype=torch.float64)
+        return dict(self.layout.split(obs), obs=obs)
 
-    def known(self, info: dict) -> Tensor:
-        return torch.as_tensor(np.asarray(info["known_parameters"]), dtype=torch.float64)
+    def known(self, p: dict) -> Tensor:
+        """Full parameter vectors ``(B, p)`` of what the robot knows (the observation's ``known``
+        field), the hidden entries 0."""
+        return self.layout.known_parameters(p["obs"], self.scenario.game.param_dim)
 
     def truth(self, info: dict) -> Tensor:
+        """The oracle channel (``info["true_parameters"]``): read only by GT and by the GT
+        warm-up of the first window that the reference prescribes for every planner."""
         return torch.as_tensor(np.asarray(info["true_parameters"]), dtype=torch.float64)
 
     def reset(self, obs: np.ndarray, info: dict, seeds=None) -> None:
@@ -186,7 +190,7 @@ class BayesMAP(_Bayesian):
         centers, weights = self.clusters(p)
         self._belief = (centers, weights)
         best = centers[torch.arange(len(centers)), weights.argmax(-1)]
-        return self.scenario.with_hidden(self.known(info), best)
+        return self.scenario.with_hidden(self.known(p), best)
 
     def act(self, obs, info):
         u = super().act(obs, info)
@@ -222,7 +226,7 @@ class BayesPinE(_Bayesian):
         centers, weights = self.clusters(p)
         self._belief = (centers, weights)
         K = self.num_clusters
-        thetas = self.scenario.with_hidden(self.known(info)[:, None].expand(-1, K, -1), centers)
+        thetas = self.scenario.with_hidden(self.known(p)[:, None].expand(-1, K, -1), centers)
         return self.mh.pack_parameters(thetas, weights)
 
     def act(self, obs, info):
@@ -277,7 +281,7 @@ class _MLE(GamePlanner):
         """The first estimates ``(B, h)``."""
 
     def estimate(self, p, info):
-        known = self.known(info)
+        known = self.known(p)
         if self._est is None:
             self._est = self.initial_guess(len(known))
         # the window moved by one step since the last call: so does the warm start (unless the profile reuses it as it is)
@@ -328,7 +332,7 @@ class StaticPrior(GamePlanner):
         return self.belief.prior_samples(1, EpisodeStreams(self.episode_seeds(len(seeds), seeds)))[:, 0].double()
 
     def estimate(self, p, info):
-        known = self.known(info)
+        known = self.known(p)
         if self._sample is None:
             self._sample = self.belief.prior_samples(1, self.generator)[:, 0].double()
         return self.scenario.with_hidden(known, self._sample)

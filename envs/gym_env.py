@@ -34,9 +34,12 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
     (integer or float; bool, complex, strings and objects are refused) raises ``ValueError``.
 
     ## Observation Space
-    ``Box(float32)`` laid out as in ``ObservationLayout`` (``observation.py``): current joint
-    state, the window of observed features inference uses, the joint state before the window,
-    and the number of valid window steps. ``env.unwrapped.layout.split(obs)`` unpacks it.
+    ``Box(float64)`` laid out as in ``ObservationLayout`` (``observation.py``): current joint
+    state (exact), the window of observed features inference uses, the joint state before the
+    window, the number of valid window steps and the parameters the robot knows (its own goal or
+    reference speed: everything its reward depends on). ``env.unwrapped.layout.split(obs)``
+    unpacks it; ``layout.get(obs, "robot.v")`` / ``layout.get(obs, "robot.goal")`` read named
+    fields. Policies read the observation; ``info`` is for diagnostics.
 
     ## Rewards
     Minus the robot's stage cost of the step (goal or speed tracking, control effort, collision
@@ -54,8 +57,9 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
     intersections, 40 for the highway).
 
     ## Info
-    ``known_parameters``: the parameters the robot knows (its own goal or reference speed), the
-    hidden entries zeroed. Privileged truth: ``true_parameters``, ``hidden_parameters``, ``mode``/``mode_name``,
+    ``known_parameters``: the observation's ``known`` field as a full parameter vector, the
+    hidden entries zeroed (a diagnostic copy). Privileged truth (the oracle channel: GT and the
+    reference's first-window warm-up read it, nothing else): ``true_parameters``, ``hidden_parameters``, ``mode``/``mode_name``,
     ``min_distance`` (robot to the nearest other vehicle, over the episode so far),
     ``min_pair_distance``, ``human_solver_converged``, ``human_solver_iterations``,
     ``human_fallbacks`` (steps on which the humans' solve failed and they braked),
@@ -88,7 +92,7 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
 
     def _obs(self) -> np.ndarray:
         feats, before, valid = self.sim.window()
-        return self.layout.build(self.sim.state, feats, before, valid)[0]
+        return self.layout.build(self.sim.state, feats, before, valid, self.sim.theta)[0]
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

@@ -1,18 +1,3 @@
-"""The flat observation vector of the robot environments, and its documented layout.
-
-``[ state (n) | window (W * F) | before (n) | valid (1) ]`` as float32, where
-
-- ``state``: the current joint state ``x_t`` of all players (what game-theoretic planning
-  starts from; the hidden parameters are what the robot does not know);
-- ``window``: the fixed-lag buffer of observed features of ``x_{t-W+1} .. x_t``, oldest first,
-  row-major ``(W, F)``; features are the scenario's ``observed`` components (the window that
-  inference uses), front-padded with those of ``x_0`` early in the episode;
-- ``before``: the joint state just before the window, ``x_{t-W}`` (``x_0`` early on): the
-  initial state of the game that explains the window (MLE inverse games need it);
-- ``valid``: ``min(t, W)``, the number of observed transitions; the window is complete at ``W``.
-
-``ObservationLayout.split`` returns the parts with their shapes restored.
-"""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -29,31 +14,61 @@ class ObservationLayout:
     window: int
     feature_dim: int
     feature_names: tuple[str, ...]
+    state_names: tuple[str, ...] = ()  #: ``"<player>.<state component>"`` per joint state entry
+    known_indices: tuple[int, ...] = ()  #: the parameter entries of ``known``
+    known_blocks: tuple[tuple[str, int, int], ...] = ()  #: ``(key, start, stop)`` within ``known``
 
     @staticmethod
-    def of(scenario: Scenario) -> ObservationLayout:
+    def of(scenario: Scenario, player: int | None = None) -> ObservationLayout:
+        """The layout of ``player``'s observations (default: the robot's)."""
+        p = scenario.robot if player is None else player
+        names = []
+        for i, dyn in enumerate(scenario.game.dynamics.subsystems):
+            names += [f"{scenario.player_names[i]}.{c}" for c in dyn.state_names]
+        hidden = set(scenario.hidden_indices) if p == scenario.robot else set()
+        known, blocks = [], []
+        layout = scenario.game.parameters
+        for key in layout.keys:
+            sl = layout.slice(key)
+            idx = [j for j in range(sl.start, sl.stop) if j not in hidden]
+            if idx:
+                blocks.append((key, len(known), len(known) + len(idx)))
+                known += idx
         return ObservationLayout(scenario.state_dim, scenario.window, scenario.feature_dim,
-                                 tuple(c.name for c in scenario.observed))
+                                 tuple(c.name for c in scenario.observed), tuple(names), tuple(known), tuple(blocks))
 
     @property
     def dim(self) -> int:
-        return 2 * self.state_dim + self.window * self.feature_dim + 1
+        return 2 * self.state_dim + self.window * self.feature_dim + 1 + len(self.known_indices)
 
     @property
     def slices(self) -> dict[str, slice]:
-        n, wf = self.state_dim, self.window * self.feature_dim
+        n, wf, k = self.state_dim, self.window * self.feature_dim, len(self.known_indices)
         return {"state": slice(0, n), "window": slice(n, n + wf), "before": slice(n + wf, 2 * n + wf),
-                "valid": slice(2 * n + wf, 2 * n + wf + 1)}
+                "valid": slice(2 * n + wf, 2 * n + wf + 1), "known": slice(2 * n + wf + 1, 2 * n + wf + 1 + k)}
 
-    def build(self, state: torch.Tensor, window: torch.Tensor, before: torch.Tensor, valid: torch.Tensor) -> np.ndarray:
-        """``(B, dim)`` float32 observations from the simulation's current state and window."""
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The name of every entry of the observation vector (``"state/robot.v"``,
+        ``"window[3]/human.v"``, ``"before/robot.px"``, ``"valid"``, ``"known/robot.goal[0]"``)."""
+        out = [f"state/{c}" for c in self.state_names]
+        out += [f"window[{t}]/{f}" for t in range(self.window) for f in self.feature_names]
+        out += [f"before/{c}" for c in self.state_names] + ["valid"]
+        for key, a, b in self.known_blocks:
+            out += [f"known/{key}[{j}]" for j in range(b - a)]
+        return tuple(out)
+
+    def build(self, state: torch.Tensor, window: torch.Tensor, before: torch.Tensor, valid: torch.Tensor,
+              theta: torch.Tensor) -> np.ndarray:
+        """``(B, dim)`` float64 observations from the simulation's current state, window and parameters ``theta (B, p)``."""
         B = state.shape[0]
-        parts = (state, window.reshape(B, -1), before, valid.reshape(B, 1).to(state.dtype))
-        return torch.cat(parts, -1).cpu().numpy().astype(np.float32)
+        known = theta[:, list(self.known_indices)].to(state.dtype)
+        parts = (state, window.reshape(B, -1).to(state.dtype), before, valid.reshape(B, 1).to(state.dtype), known)
+        return torch.cat(parts, -1).cpu().numpy().astype(np.float64)
 
     def split(self, obs) -> dict:
         """The parts of observations ``(..., dim)``: ``state (..., n)``, ``window (..., W, F)``,
-        ``before (..., n)``, ``valid (...,)``."""
+        ``before (..., n)``, ``valid (...,)``, ``known (..., k)``."""
         if obs.shape[-1] != self.dim:
             raise ValueError(f"observations must have {self.dim} entries in the last axis, got shape {tuple(obs.shape)}")
         s = self.slices
@@ -63,4 +78,33 @@ class ObservationLayout:
             "window": obs[..., s["window"]].reshape(*lead, self.window, self.feature_dim),
             "before": obs[..., s["before"]],
             "valid": obs[..., s["valid"]][..., 0],
+            "known": obs[..., s["known"]],
         }
+
+    def get(self, obs, name: str):
+        """One named field of observations ``(..., dim)``: a part of ``split``, a component of
+        the current state (``"robot.v"``: ``(...,)``) or a known parameter block
+        (``"robot.goal"``: ``(..., size)``)."""
+        if name in self.slices:
+            return self.split(obs)[name]
+        if obs.shape[-1] != self.dim:
+            raise ValueError(f"observations must have {self.dim} entries in the last axis, got shape {tuple(obs.shape)}")
+        if name in self.state_names:
+            return obs[..., self.state_names.index(name)]
+        for key, a, b in self.known_blocks:
+            if key == name:
+                k0 = self.slices["known"].start
+                return obs[..., k0 + a : k0 + b]
+        raise KeyError(f"no observation field {name!r}; fields: {list(self.slices)}, state components "
+                       f"{list(self.state_names)}, known parameters {[k for k, _, _ in self.known_blocks]}")
+
+    def known_parameters(self, obs, param_dim: int):
+        """Full parameter vectors ``(..., p)`` from observations: the known entries in place, the others 0
+        (what ``Scenario.known_parameters`` gives; numpy or torch like ``obs``)."""
+        known = self.split(obs)["known"]
+        if isinstance(known, torch.Tensor):
+            out = known.new_zeros(*known.shape[:-1], param_dim)
+        else:
+            out = np.zeros((*known.shape[:-1], param_dim), dtype=np.asarray(known).dtype)
+        out[..., list(self.known_indices)] = known
+        return out

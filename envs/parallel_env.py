@@ -3,8 +3,9 @@
 By default the robot is the only agent and the humans play the game internally, as in the
 Gymnasium environment. With ``external_humans=True`` the humans become agents too (their
 controls come from the caller, e.g. for multi-agent RL or custom human models) and nobody is
-driven by the solver. Every agent gets the same observation layout (``observation.py``) and the
-reward of its own stage cost. Versioned names: ``intersection_v0``, ``highway_v0``,
+driven by the solver. Every agent gets the observation layout of ``observation.py`` (a human's ``known`` field holds
+all parameters: the humans play the game of complete information) and the reward of its own
+stage cost. Versioned names: ``intersection_v0``, ``highway_v0``,
 ``intersection4_v0`` (modules of the same names expose ``parallel_env`` and ``env``, made by
 ``version_module``).
 """
@@ -42,7 +43,8 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
         self._player = {sc.player_names[p]: p for p in external}
         self._spaces = {a: robot_spaces(sc, p) for a, p in self._player.items()}
         self.sim = BatchedSimulation(sc, 1, external=external, solver_options=solver_options)
-        self.layout = ObservationLayout.of(sc)
+        self.layout = ObservationLayout.of(sc)  # the robot's
+        self._layouts = {a: ObservationLayout.of(sc, p) for a, p in self._player.items()}
         self.render_mode = render_mode
         self.agents: list[str] = []
         self._rng = None
@@ -60,8 +62,7 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
 
     def _observations(self):
         feats, before, valid = self.sim.window()
-        obs = self.layout.build(self.sim.state, feats, before, valid)[0]
-        return {a: obs.copy() for a in self.agents}
+        return {a: self._layouts[a].build(self.sim.state, feats, before, valid, self.sim.theta)[0] for a in self.agents}
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None or self._rng is None:
@@ -105,7 +106,7 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
 
     def state(self) -> np.ndarray:
         """The global state: the current joint state of all players."""
-        return self.sim.state[0].cpu().numpy().astype(np.float32)
+        return self.sim.state[0].cpu().numpy().astype(np.float64)
 
 
 def aec_env(**kwargs):

@@ -16,9 +16,9 @@ RESET_OPTIONS = ("x0", "theta", "modes")
 def robot_spaces(scenario, player: int | None = None) -> tuple[spaces.Box, spaces.Box]:
     """Observation and action spaces of one player (default: the robot)."""
     p = scenario.robot if player is None else player
-    layout = ObservationLayout.of(scenario)
+    layout = ObservationLayout.of(scenario, p)
     dyn = scenario.game.dynamics.subsystems[p]
-    obs = spaces.Box(-np.inf, np.inf, shape=(layout.dim,), dtype=np.float32)
+    obs = spaces.Box(-np.inf, np.inf, shape=(layout.dim,), dtype=np.float64)
     act = spaces.Box(np.array(dyn.control_lower, dtype=np.float32), np.array(dyn.control_upper, dtype=np.float32), dtype=np.float32)
     return obs, act
 

@@ -61,7 +61,7 @@ class BayesInverseVectorEnv(VectorEnv):
 
     def _obs(self) -> np.ndarray:
         feats, before, valid = self.sim.window()
-        return self.layout.build(self.sim.state, feats, before, valid)
+        return self.layout.build(self.sim.state, feats, before, valid, self.sim.theta)
 
     def _infos(self, converged=None, iterations=None) -> dict:
         per = [episode_info(self.sim, i, converged, iterations) for i in range(self.num_envs)]

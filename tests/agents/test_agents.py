@@ -66,7 +66,8 @@ def test_gt_agent_reproduces_the_ground_truth_episode():
     sim.reset(np.random.default_rng(0), x0=env.sim.states[:, 0].numpy(), theta=env.sim.theta.numpy())
     for _ in range(20):
         sim.step({})
-    np.testing.assert_allclose(env.sim.states[:, :21].numpy(), sim.states[:, :21].numpy(), atol=2e-4)
+    # exact states in the observation: the same trajectory up to the solver tolerance (was 2e-4 with float32)
+    np.testing.assert_allclose(env.sim.states[:, :21].numpy(), sim.states[:, :21].numpy(), atol=1e-6)
 
 
 def test_a_planner_used_before_reset_says_so_and_the_bases_are_abstract():

@@ -25,7 +25,7 @@ def test_module_prefixed_id_and_native_vector_env():
     venv = gym.make_vec("BayesInverse/Intersection-v0", num_envs=4, vectorization_mode="vector_entry_point")
     assert isinstance(venv.unwrapped, BayesInverseVectorEnv)
     obs, info = venv.reset(seed=0)
-    assert obs.shape == (4, env.observation_space.shape[0]) and obs.dtype == np.float32
+    assert obs.shape == (4, env.observation_space.shape[0]) and obs.dtype == np.float64
     obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
     assert rew.shape == (4,) and term.shape == (4,) and not term.any() and not trunc.any()
     assert info["hidden_parameters"].shape == (4, 2) and info["_hidden_parameters"].all()
