@@ -1,12 +1,13 @@
 import numpy as np
 import pytest
 from bayes_inverse.agents import CallableAgent, available, make, register_policy, unregister
+from bayes_inverse.envs.scenarios import SCENARIOS
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 
 AGENTS = ["GT", "B-PinE", "B-MAP", "R-MLE", "BP-MLE", "St-BP", "B-Cont", "R-MLE-ref", "BP-MLE-ref"]
 
 
-@pytest.mark.parametrize("scenario", ["intersection", "highway", "intersection4"])
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
 @pytest.mark.parametrize("agent", AGENTS)
 def test_every_agent_runs_on_every_scenario(scenario, agent):
     env = BayesInverseVectorEnv(num_envs=2, scenario=scenario)

@@ -5,19 +5,20 @@ import pytest
 import torch
 from bayes_inverse.envs import highway_v0, intersection_v0, make_scenario
 from bayes_inverse.envs.core import BatchedSimulation
+from bayes_inverse.envs.scenarios import SCENARIOS
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 
 import bayes_inverse  # noqa: F401  (registers the environments)
 
 
-@pytest.mark.parametrize("scenario", ["intersection", "highway", "intersection4"])
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
 def test_mode_of_recovers_the_sampled_modes(scenario):
     sc = make_scenario(scenario)
     theta, modes = sc.sample_parameters(np.random.default_rng(7), 2000)
     np.testing.assert_array_equal(sc.mode_of(theta), modes)
 
 
-@pytest.mark.parametrize("scenario", ["intersection", "highway", "intersection4"])
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
 @pytest.mark.parametrize("mode", [0, 1])
 def test_modes_fix_the_drawn_parameters_of_the_vector_env(scenario, mode):
     venv = BayesInverseVectorEnv(num_envs=64, scenario=scenario)

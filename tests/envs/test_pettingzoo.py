@@ -1,14 +1,17 @@
+import importlib
 import warnings
 
 import numpy as np
 import pytest
-from bayes_inverse.envs import highway_v0, intersection4_v0, intersection_v0
+from bayes_inverse.envs import highway_v0, intersection4_v0
+from bayes_inverse.envs.scenarios import SCENARIOS
 from pettingzoo.test import parallel_api_test
 
 
-@pytest.mark.parametrize("module", [intersection_v0, highway_v0])
+@pytest.mark.parametrize("name", sorted(n for n in SCENARIOS if n != "intersection4"))  # 4 players: below
 @pytest.mark.parametrize("external_humans", [False, True])
-def test_parallel_api(module, external_humans):
+def test_parallel_api(name, external_humans):
+    module = importlib.import_module(f"bayes_inverse.envs.{name}_v{SCENARIOS[name].version}")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the API test passes unknown reset options on purpose
         parallel_api_test(module.parallel_env(external_humans=external_humans), num_cycles=12)

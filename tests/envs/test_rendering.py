@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 from bayes_inverse.envs import BatchedSimulation, make_scenario
 from bayes_inverse.envs.rendering import EpisodeRenderer, render_episode, save_animation
+from bayes_inverse.envs.scenarios import SCENARIOS
 
 
-@pytest.mark.parametrize("name", ["intersection", "highway", "intersection4"])
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_frames_with_overlays(name):
     sc = make_scenario(name)
     sim = BatchedSimulation(sc, 1)

@@ -5,6 +5,7 @@ import shutil
 
 import pytest
 import torch
+from bayes_inverse.envs.scenarios import SCENARIOS
 from bayes_inverse.inference import load_model, load_pretrained, save_model
 from bayes_inverse.inference.checkpoints import SHIPPED, file_sha256, load_checkpoint
 from bayes_inverse.inference.train import TrainConfig, train
@@ -86,7 +87,7 @@ def test_round_trip_is_plain_data_with_its_checksum(tmp_path, highway_vae, highw
         save_model(highway_vae, tmp_path / "n.pt", extra={"bad": Touch(tmp_path / "x")})
 
 
-@pytest.mark.parametrize("name", ["intersection", "highway", "intersection4"])
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_shipped_checkpoints_load_and_match_their_checksums(name):
     info = json.loads((SHIPPED / f"{name}.json").read_text())
     assert info["sha256"] == file_sha256(SHIPPED / f"{name}.pt")

@@ -14,7 +14,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from bayes_inverse.envs.scenarios import make_scenario
+from bayes_inverse.envs.scenarios import SCENARIOS, make_scenario
 from bayes_inverse.solver import (
     AutoConstraint,
     AutoCost,
@@ -36,7 +36,7 @@ def _terms(game):
     return costs, cons
 
 
-@pytest.mark.parametrize("name", ["intersection", "highway", "intersection4"])
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_hand_written_derivatives_agree_with_autodiff(name):
     game = make_scenario(name).game
     costs, cons = _terms(game)

@@ -7,7 +7,7 @@ instance's status, iteration count and trajectory are the same alone and in any 
 import numpy as np
 import pytest
 import torch
-from bayes_inverse.envs.scenarios import make_scenario
+from bayes_inverse.envs.scenarios import SCENARIOS, make_scenario
 from bayes_inverse.solver import SolverOptions, Status, WarmStart, multi_hypothesis_game, shift_warm_start, solve
 
 
@@ -54,7 +54,7 @@ def _assert_same(batched, alone, i, j):
 
 
 @pytest.mark.parametrize("hypotheses", [False, True], ids=["plain", "multi-hypothesis"])
-@pytest.mark.parametrize("name", ["intersection", "highway", "intersection4"])
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_each_instance_solves_as_if_alone(name, hypotheses):
     B = 6 if name == "intersection4" else 10
     game, x, th, w = _problems(name, B, hypotheses)
