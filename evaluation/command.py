@@ -34,6 +34,7 @@ a run with the command that resumes it (exit code 130).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import os
@@ -51,7 +52,8 @@ from bayes_inverse.cli import non_negative_int, positive_int
 from .harness import RunFolderInUse
 from .study import EvalConfig, check_config, config_from_json, run_study
 
-QUICK_TRIALS, FULL_TRIALS, MAX_CHUNK = 24, 1500, 250
+QUICK_TRIALS = 24
+FULL_TRIALS, MAX_CHUNK = EvalConfig.trials, EvalConfig.chunk_size  # declared once, in EvalConfig
 
 
 
@@ -153,9 +155,9 @@ def main(argv=None) -> None:
         agents = _agents(ap, args.agents)
         trials = args.trials if args.trials is not None else (QUICK_TRIALS if args.quick else FULL_TRIALS)
         chunk = args.chunk_size if args.chunk_size is not None else min(trials, MAX_CHUNK)
-        seed = 0 if args.seed is None else args.seed
-        defaults = {"scenario": "intersection", "backend": "local", "profile": "default"}  # None: not given
-        given = {k: getattr(args, k) if getattr(args, k) is not None else v for k, v in defaults.items()}
+        d = {f.name: f.default for f in dataclasses.fields(EvalConfig)}  # the defaults are declared once, there
+        seed = d["seed"] if args.seed is None else args.seed
+        given = {k: getattr(args, k) if getattr(args, k) is not None else d[k] for k in ("scenario", "backend", "profile")}
         cfg = EvalConfig(given["scenario"], agents, trials, seed, chunk, given["backend"], not args.no_figures,
                          tuple(args.plugin), given["profile"])
         out = Path(args.out) if args.out else Path("runs") / (

@@ -20,7 +20,7 @@ class EvalConfig:
     """Evaluation settings.
 
     Attributes:
-        scenario: scenario name (``intersection``, ``highway``, ``intersection4``).
+        scenario: scenario name (a key of ``SCENARIOS``).
         agents: registered agent names (GT is added when settings or costs need it).
         trials: trials per agent.
         seed: seeds every chunk of trials (see ``harness``).

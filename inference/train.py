@@ -249,24 +249,26 @@ def _plot(history: list[dict], path: Path) -> None:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description="Train the structured VAE on a window dataset.")
+    d = {f.name: f.default for f in dataclasses.fields(TrainConfig)}  # the defaults are declared once, there
     ap.add_argument("--dataset", required=True)
-    ap.add_argument("--epochs", type=positive_int, default=30, help=">= 1")
-    ap.add_argument("--batch-size", type=positive_int, default=128, help=">= 1")
-    ap.add_argument("--lr", type=positive_float, default=1e-3, help="> 0")
-    ap.add_argument("--lr-final", type=non_negative_float, default=1e-4, help=">= 0")
-    ap.add_argument("--seed", type=non_negative_int, default=0)
-    ap.add_argument("--val-windows", type=positive_int, default=2048, help=">= 1")
-    ap.add_argument("--latent-dim", type=non_negative_int, default=0, help="latent size (0, the default: the scenario's, 16 or 1)")
-    ap.add_argument("--prediction-horizon", type=non_negative_int, default=0, help="horizon of the decoder's game (0, the default: the VAE's)")
-    ap.add_argument("--likelihood-variance", type=non_negative_float, default=0.0, help="observation model variance, normalized units (0, the default: 0.5)")
-    ap.add_argument("--no-warm-start", action="store_true")
+    ap.add_argument("--epochs", type=positive_int, default=d["epochs"], help=">= 1")
+    ap.add_argument("--batch-size", type=positive_int, default=d["batch_size"], help=">= 1")
+    ap.add_argument("--lr", type=positive_float, default=d["lr"], help="> 0")
+    ap.add_argument("--lr-final", type=non_negative_float, default=d["lr_final"], help=">= 0")
+    ap.add_argument("--seed", type=non_negative_int, default=d["seed"])
+    ap.add_argument("--val-windows", type=positive_int, default=d["val_windows"], help=">= 1")
+    ap.add_argument("--latent-dim", type=non_negative_int, default=d["latent_dim"], help="latent size (0, the default: the scenario's, 16 or 1)")
+    ap.add_argument("--prediction-horizon", type=non_negative_int, default=d["prediction_horizon"], help="horizon of the decoder's game (0, the default: the VAE's)")
+    ap.add_argument("--likelihood-variance", type=non_negative_float, default=d["likelihood_variance"], help="observation model variance, normalized units (0, the default: 0.5)")
+    ap.add_argument("--no-warm-start", action="store_true", default=not d["warm_start"])
     ap.add_argument("--out", default=None, help="run folder (default runs/<scenario>__vae__<seed>__<time>)")
     ap.add_argument("--resume", default=None, help="checkpoint.pt of an interrupted run (same --out)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
-    cfg = TrainConfig(args.dataset, args.epochs, args.batch_size, args.lr, args.lr_final, seed=args.seed,
-                      val_windows=args.val_windows, warm_start=not args.no_warm_start, latent_dim=args.latent_dim,
-                      prediction_horizon=args.prediction_horizon, likelihood_variance=args.likelihood_variance)
+    cfg = TrainConfig(args.dataset, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_final=args.lr_final,
+                      seed=args.seed, val_windows=args.val_windows, warm_start=not args.no_warm_start,
+                      latent_dim=args.latent_dim, prediction_horizon=args.prediction_horizon,
+                      likelihood_variance=args.likelihood_variance)
     if args.out is None:
         name = WindowDataset.load(args.dataset).config["scenario"]
         out = Path("runs") / f"{name}__vae__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
