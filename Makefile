@@ -12,7 +12,7 @@ $(VENV)/.installed: pyproject.toml Makefile
 	python3 -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q "$(TORCH_SPEC)"
-	$(VENV)/bin/pip install -q -e ".[dev,render,ray,highway]"
+	$(VENV)/bin/pip install -q -e ".[dev,render,ray,highway,rl]"
 	touch $@
 
 setup: $(VENV)/.installed

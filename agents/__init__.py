@@ -3,10 +3,12 @@
 ``make("B-PinE", scenario)`` builds a registered agent; ``available()`` lists them;
 ``register(name, factory)`` and ``register_policy(name, policy)`` add your own. The paper's
 planners are registered on import: GT, B-PinE, B-MAP, R-MLE, BP-MLE, St-BP; beyond the paper,
-B-Cont (a contingency planner) and R-MLE-ref / BP-MLE-ref (the MLE baselines with the
-reference's shorter observation model, for ablations).
+B-Cont (a contingency planner), R-MLE-ref / BP-MLE-ref (the MLE baselines with the
+reference's shorter observation model, for ablations) and PPO (a shipped policy trained by
+reinforcement learning, ``learned.py``; intersection only).
 """
 from .base import Agent, CallableAgent
+from .learned import LearnedPolicy
 from .planners import (
     PAPER_AGENTS,
     BayesContingency,
@@ -29,6 +31,7 @@ __all__ = [
     "CallableAgent",
     "GamePlanner",
     "GroundTruth",
+    "LearnedPolicy",
     "PriorMLE",
     "RandomMLE",
     "StaticPrior",
