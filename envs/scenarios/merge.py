@@ -2,8 +2,9 @@
 
 Two 1-D double integrators (position [m] along the road, speed [m/s]; acceleration [m/s^2]):
 the robot (player 0) drives in the main lane (``y = 0``); the human (player 1) comes up an
-on-ramp, a parallel lane at ``y = -ramp_offset`` that tapers smoothly into the main lane
-around the merge point ``x = 0``::
+on-ramp, a parallel lane at ``y = -ramp_offset`` (8 m: separated from the main lane, so that
+side by side on the ramp is never the closest the two come) that tapers smoothly into the main
+lane around the merge point ``x = 0``::
 
     y_h(x) = -ramp_offset * sigmoid(-x / taper)
 
@@ -57,7 +58,7 @@ class MergeConfig:
     max_speed: float = 20.0  #: [m/s]
     max_accel: float = 5.0  #: [m/s^2]
     control_weight: float = 0.1
-    ramp_offset: float = 4.0  #: [m], lateral distance of the ramp lane
+    ramp_offset: float = 8.0  #: [m], lateral distance of the ramp lane (a separated ramp)
     taper: float = 5.0  #: [m], length scale of the ramp's taper and of the preference's onset
     lateral_stretch: float = 3.0  #: ``k`` of the conflict distance
     radius: float = 8.0  #: [m], conflict distance ``r``
@@ -161,6 +162,11 @@ class MergeScenario(Scenario):
             zero = torch.zeros_like(xr)
             return torch.stack((torch.stack((xr, zero), -1), torch.stack((xh, ramp_offset(xh, self.settings)), -1)), -2)
         return np.stack((np.stack((xr, np.zeros_like(xr)), -1), np.stack((xh, ramp_offset(xh, self.settings)), -1)), -2)
+
+    def trial_settings(self, gt_states, modes):
+        """The study's settings are the true modes: ``"behind"`` (the human yields) and ``"ahead"``
+        (it cuts in), so that the study also reports the collision threshold of the GT trials."""
+        return np.asarray(self.mode_names)[np.asarray(modes, dtype=np.int64)]
 
     def window_groups(self, start, theta):
         """The base groups, and whether the window ends before the human can have merged (step 15, 3 s)."""

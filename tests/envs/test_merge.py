@@ -11,7 +11,7 @@ def test_the_ramp_tapers_into_the_main_lane():
     assert abs(ramp_offset(-50.0, cfg) + cfg.ramp_offset) < 1e-3 and abs(ramp_offset(50.0, cfg)) < 1e-3
     x = torch.tensor([[-50.0, 12.0, -50.0, 12.0]], dtype=torch.float64)
     P = sc.positions(x)[0]
-    assert P[0, 1] == 0 and abs(float(P[1, 1]) + cfg.ramp_offset) < 1e-3  # side by side, one lane apart
+    assert P[0, 1] == 0 and abs(float(P[1, 1]) + cfg.ramp_offset) < 1e-3  # side by side: the robot in its lane, the human on the ramp
     np.testing.assert_allclose(sc.positions(x.numpy())[0], P.numpy())
 
 
