@@ -15,12 +15,12 @@ scenario)`` loads the one of ``scenario``.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 import torch
+from bayes_inverse.inference.checkpoints import file_sha256
 
 from .base import Agent
 
@@ -44,10 +44,6 @@ class MLPPolicy(torch.nn.Module):
         return self.action(self.body(obs))
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def observation_signature(scenario) -> dict:
     from bayes_inverse.envs.observation import ObservationLayout
 
@@ -69,7 +65,7 @@ def save_policy(path: str | Path, net: MLPPolicy, scenario, obs_mean, obs_var, *
         "obs_var": [float(v) for v in np.asarray(obs_var).reshape(-1)],
         "scenario": scenario.config(),
         "observation": observation_signature(scenario),
-        "sha256": _sha256(path),
+        "sha256": file_sha256(path),
         **(extra or {}),
     }
     path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
@@ -85,7 +81,7 @@ def load_policy(path: str | Path, scenario) -> tuple[MLPPolicy, dict]:
     meta = json.loads(path.with_suffix(".json").read_text())
     if meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: policy format {meta.get('format_version')!r}, expected {FORMAT_VERSION}")
-    if meta.get("sha256") != _sha256(path):
+    if meta.get("sha256") != file_sha256(path):
         raise ValueError(f"{path}: its sha256 differs from the one recorded in {path.with_suffix('.json').name}")
     scenario.check_config(meta["scenario"], what=f"policy {path.name}")
     if meta["observation"] != observation_signature(scenario):
@@ -101,7 +97,9 @@ def load_policy(path: str | Path, scenario) -> tuple[MLPPolicy, dict]:
 class LearnedPolicy(Agent):
     """A trained policy network as a batched agent (deterministic actions); see the module docstring."""
 
-    def __init__(self, scenario, path: str | Path | None = None, seed: int = 0, **_profile):
+    def __init__(self, scenario, path: str | Path | None = None, seed: int = 0, profile=None):
+        """``profile`` (an evaluation profile, passed by the harness) changes nothing: a trained
+        policy has no planner settings."""
         super().__init__(scenario)
         self.seed = seed
         self.path = Path(path) if path is not None else POLICIES / f"ppo_{scenario.name}"

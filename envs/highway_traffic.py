@@ -274,16 +274,12 @@ class GameVehicle(IDMVehicle):
         self._warm: dict = {}  # lane index -> (role, other vehicle, U, slacks, multipliers)
         self._decided_step, self._acceleration, self._fallback = -1, 0.0, False
         if target_speed is None:
-            self.desired_speed_mode, self.target_speed = self._draw_desired_speed(road.np_random)
+            rng = road.np_random
+            self.desired_speed_mode = int(rng.random() < self.FAST_PROBABILITY)
+            prior = coordinator(road, self.GAME, self.SOLVER_OPTIONS).scenario  # the highway scenario's prior
+            self.target_speed = float(prior.desired_speeds(rng, np.array([self.desired_speed_mode]))[0])
         else:
             self.desired_speed_mode = -1
-
-    @classmethod
-    def _draw_desired_speed(cls, rng: np.random.Generator) -> tuple[int, float]:
-        cfg = cls.GAME
-        mode = int(rng.random() < cls.FAST_PROBABILITY)
-        mean = (cfg.fast_mode if mode else cfg.slow_mode) * cfg.max_speed
-        return mode, float(np.clip(mean + cfg.mode_std * rng.standard_normal(), 0.0, cfg.max_speed))
 
     def desired_speed(self, lane=None) -> float:
         """The hidden desired speed [m/s], capped by the lane's speed limit (as IDM caps its target)."""

@@ -76,7 +76,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None, help="run folder (default runs/ppo_<scenario>)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    out = Path(args.out or f"runs/ppo_{args.scenario}")
+    out = Path(f"runs/ppo_{args.scenario}" if args.out is None else args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = SB3VecEnv(args.num_envs, args.scenario, seed=args.seed)
     venv = VecNormalize(VecMonitor(base), norm_obs=True, norm_reward=True, clip_obs=10.0)

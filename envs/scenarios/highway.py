@@ -124,11 +124,16 @@ class HighwayScenario(Scenario):
         cfg = self.settings
         return np.array([cfg.slow_mode, cfg.fast_mode]) * cfg.max_speed
 
+    def desired_speeds(self, rng: np.random.Generator, modes: np.ndarray) -> np.ndarray:
+        """Desired speeds ``(B,)`` [m/s] drawn from the prior components ``modes (B,)``."""
+        cfg = self.settings
+        return np.clip(self.mode_means()[modes] + cfg.mode_std * rng.standard_normal(len(modes)), 0.0, cfg.max_speed)
+
     def sample_parameters(self, rng: np.random.Generator, batch: int, modes: np.ndarray | None = None):
         cfg = self.settings
         if modes is None:
             modes = (rng.random(batch) >= 0.5).astype(np.int64)
-        v_des = np.clip(self.mode_means()[modes] + cfg.mode_std * rng.standard_normal(batch), 0.0, cfg.max_speed)
+        v_des = self.desired_speeds(rng, modes)
         v_ref = rng.uniform(0.0, cfg.max_speed, batch)
         return np.stack((v_ref, v_des), 1), modes
 

@@ -8,14 +8,14 @@ import pytest
 import torch
 from bayes_inverse.agents import make
 from bayes_inverse.agents.learned import POLICIES, MLPPolicy, load_policy, save_policy
-from bayes_inverse.envs import make_scenario
+from bayes_inverse.envs import ObservationLayout, make_scenario
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 
 
 def _policy(tmp_path, scenario, seed=0):
     torch.manual_seed(seed)
-    net = MLPPolicy(BayesInverseVectorEnv(1, scenario=scenario.name).single_observation_space.shape[0], 2)
-    dim = net.body[0].in_features
+    dim = ObservationLayout.of(scenario).dim
+    net = MLPPolicy(dim, 2)
     return save_policy(tmp_path / "p", net, scenario, np.zeros(dim), np.ones(dim), clip_obs=10.0, hidden=(64, 64))
 
 
