@@ -469,27 +469,22 @@ def constraint_jacobian(struct: GameStructure, lin: Linearization, rows: Tensor 
     """``A = dc/dU`` as ``(B, T, nc, M)``, or only the rows ``rows (B, k)`` (flat indices
     ``t * nc + c``) as ``(B, k, M)``.
 
-    ``dz (B, T, D, M)`` (the stage vectors' derivatives: sensitivities and control selections)
-    is built once; each requested row of ``A`` is then the short sum ``sum_p coef_p dz[t, d_p]``
-    over the few stage entries the row reads (``_row_terms``; nonlinear rows take their
-    coefficients from the constraint Jacobians).
+    Each requested row is the short sum ``sum_p coef_p dz_t[d_p] / dU`` over the few stage
+    entries ``d_p`` it reads (``_row_terms``; nonlinear rows take their coefficients from the
+    constraint Jacobians): a state entry contributes its sensitivity row ``S^b_{t+1}[i]``, a
+    control entry a unit column. Only the requested rows are gathered; the stage vectors'
+    full derivative ``(B, T, D, M)`` is never formed.
     """
     B, T, M, nc = lin.G.shape[0], struct.T, struct.M, struct.nc_stage
     cache = _cache(struct, lin.G.device)
-    dz = lin.G.new_zeros(B, T, struct.D, M)
-    for b in range(len(struct.n)):
-        n, m, o = struct.n[b], struct.m[b], struct.zoff[b]
-        ci = cache(("ctrl", b), struct.ctrl_index[b])
-        dz[:, :, o : o + n].index_add_(3, ci, lin.S[b])
-        sel = torch.eye(T * m, dtype=dz.dtype, device=dz.device).view(T, m, T * m)
-        dz[:, :, o + n : o + n + m].index_add_(3, ci, sel.expand(B, T, m, T * m))
     full = rows is None
     if full:
-        rows = torch.arange(T * nc, device=dz.device).expand(B, -1)
+        rows = torch.arange(T * nc, device=lin.G.device).expand(B, -1)
+    k = rows.shape[1]
     idx, coef = _row_terms(struct)
-    idx, coef = idx.to(dz.device), coef.to(dz)
+    idx, coef = idx.to(rows.device), coef.to(lin.G)
     t, c = rows // nc, rows % nc
-    bi = torch.arange(B, device=dz.device)[:, None]
+    bi = torch.arange(B, device=rows.device)[:, None]
     w = coef[c]  # (B, k, P)
     for ei in struct.nonlinear:
         e = struct.constraints[ei]
@@ -497,5 +492,23 @@ def constraint_jacobian(struct: GameStructure, lin: Linearization, rows: Tensor 
         J = lin.jac[ei][bi, t, (c - e.offset).clamp(0, e.term.size - 1)]  # (B, k, k_in)
         w = torch.cat((torch.where(inside[..., None], J, w[..., : J.shape[-1]]), w[..., J.shape[-1] :]), -1)
     d = idx[c]  # (B, k, P)
-    A = sum(w[..., p, None] * dz[bi, t, d[..., p]] for p in range(d.shape[-1]))  # (B, k, M)
+    A = lin.G.new_zeros(B, k, M)
+    for b in range(len(struct.n)):
+        n, m, o = struct.n[b], struct.m[b], struct.zoff[b]
+        ci = cache(("ctrl", b), struct.ctrl_index[b])
+        is_x = (d >= o) & (d < o + n)
+        if bool(is_x.any()):
+            Sb = lin.S[b].reshape(B, T * n, T * m)
+            r = t[..., None] * n + (d - o).clamp(0, n - 1)  # (B, k, P): row of S^b_{t+1}[i]
+            local = sum((w[..., p] * is_x[..., p])[..., None] * Sb[bi, r[..., p]]
+                        for p in range(d.shape[-1]) if bool(is_x[..., p].any()))
+            rng = struct.ctrl_range[b]
+            if rng is None:
+                A.index_add_(2, ci, local)
+            else:
+                A[..., rng[0] : rng[1]] += local
+        is_u = (d >= o + n) & (d < o + n + m)
+        if bool(is_u.any()):
+            col = ci[t[..., None] * m + (d - o - n).clamp(0, m - 1)]  # (B, k, P)
+            A.scatter_add_(2, col, w * is_u)
     return A.view(B, T, nc, M) if full else A

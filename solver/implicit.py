@@ -20,8 +20,10 @@ that tight tolerances put at active constraints (with them, the condensed solve 
 condensed keeps the system about the size of the forward one. The
 vector-Jacobian product of an upstream ``g = dL/dU*`` solves ``J^T w = (g, 0)`` once and sets
 ``dL/d(theta, x0) = -(w_U . dPhi + w_E . dc_E)``, one autograd call through ``Phi`` and ``c``.
-The backward costs about one Newton iteration (``K_D`` is assembled anew at the solution; the
-forward's factorization of the condensed matrix is not reused, because of that conditioning).
+The backward costs about one Newton iteration: one evaluation at the solution (its Hessians
+assemble ``K_D``, its recorded gradient and constraints give the vector-Jacobian product), one
+Newton matrix and one factorization (the forward's factorization of the condensed matrix is not
+reused, because of that conditioning).
 
 Behaviour at constraints: strongly active ones keep the solution on them, inactive ones are
 ignored, weakly active ones (``lam ~ s ~ sqrt(mu)``) get a smooth blend: these are the exact
@@ -59,9 +61,14 @@ class _ImplicitSolution(torch.autograd.Function):
         g = torch.where(ok[:, None], gU.to(U.dtype), torch.zeros_like(gU, dtype=U.dtype))
         active = lam > CONDENSE_BELOW * s  # (B, NC): strongly active rows keep their multiplier
         D = torch.where(active, torch.zeros_like(s), lam / s)
+        # one evaluation serves both: its Hessians (no graph needed) build the system, and its
+        # gradient and constraints (recorded) are differentiated for the vector-Jacobian product
+        with torch.enable_grad():
+            th = theta.detach().to(U.dtype).requires_grad_(need_theta)
+            x = x0.detach().to(U.dtype).requires_grad_(need_x0)
+            lin = assembly.evaluate(st, x, th, U, lam.view(B, T, nc), s.view(B, T, nc), D=D.view(B, T, nc))
         with torch.no_grad():
-            lin0 = assembly.evaluate(st, x0.to(U.dtype), theta.to(U.dtype), U, lam.view(B, T, nc), s.view(B, T, nc),
-                                     D=D.view(B, T, nc))
+            lin0 = lin.detached()
             K = assembly.newton_matrix(st, lin0)
             nE = int(active.sum(-1).max()) if nc else 0
             if nE:
@@ -80,9 +87,6 @@ class _ImplicitSolution(torch.autograd.Function):
             w = torch.where(good[:, None], w, torch.zeros_like(w))
         wU = w[:, :M]
         with torch.enable_grad():
-            th = theta.detach().to(U.dtype).requires_grad_(need_theta)
-            x = x0.detach().to(U.dtype).requires_grad_(need_x0)
-            lin = assembly.evaluate(st, x, th, U, lam.view(B, T, nc), s.view(B, T, nc), hessians=False)
             obj = (wU * lin.G).sum()
             if nc:
                 c = lin.c.reshape(B, st.NC)

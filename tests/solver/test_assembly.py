@@ -51,6 +51,10 @@ def _compare(game, x0, th, U):
     torch.testing.assert_close(K, K_ref, atol=1e-12, rtol=1e-10)
     dU = torch.randn(B, st.M)
     torch.testing.assert_close(assembly.constraint_jvp(st, lin, dU).reshape(B, -1), (A @ dU[..., None]).squeeze(-1))
+    torch.testing.assert_close(assembly.constraint_jacobian(st, lin).reshape(B, st.NC, st.M), A, atol=1e-12, rtol=1e-10)
+    rows = torch.stack([torch.randperm(st.NC)[:7] for _ in range(B)])  # a different row set per instance
+    torch.testing.assert_close(assembly.constraint_jacobian(st, lin, rows=rows), A.gather(1, rows[..., None].expand(-1, -1, st.M)),
+                               atol=1e-12, rtol=1e-10)
 
 
 def test_intersection_near_collision(intersection_game):
