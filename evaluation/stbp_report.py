@@ -57,7 +57,10 @@ def prior_sample_split(run: Path, thresholds=()) -> dict:
     d = np.array([r["min_distance"] for r in st])
     dd = d - np.array([gt[t]["min_distance"] for t in trials])
     setting = np.array([setting_of[t] for t in trials])
-    cuts = [threshold, *[float(t) for t in thresholds]]
+    cuts: list[float] = []
+    for c in (threshold, *map(float, thresholds)):  # each distinct threshold once, as the table prints it
+        if f"{c:.4f}" not in {f"{k:.4f}" for k in cuts}:
+            cuts.append(c)
     sample_modes = sc.mode_of(theta)
     shares = {name: float(np.mean(sample_modes == i)) for i, name in enumerate(sc.mode_names)}
     out = {"run": str(run), "threshold": threshold, "thresholds": cuts, "trials": len(trials),

@@ -30,6 +30,8 @@ def test_recomputed_samples_are_the_recorded_ones_and_the_split_adds_up(run, cap
     out = capsys.readouterr().out
     assert "| all | 4 |" in out and "collides at 0.1200" in out
     assert np.isfinite(rep["threshold"])
+    again = stbp_report.prior_sample_split(run, thresholds=[rep["threshold"], 0.5, 0.5])
+    assert again["thresholds"] == [rep["threshold"], 0.5]  # each threshold one column
 
 
 def test_a_folder_without_st_bp_is_a_clear_error(tmp_path):
