@@ -156,6 +156,31 @@ def collision_curve(distances, thresholds) -> np.ndarray:
     return 100 * np.searchsorted(d, t, side="left") / len(d)
 
 
+def curve_thresholds(records: dict, threshold: float | None = None, contact: dict | None = None,
+                     points: int = 200) -> np.ndarray:
+    """The thresholds a collision curve is drawn and tabulated at: 0 to 1.5x the paper's
+    threshold or 2.5 contact radii (the larger), else to the largest median minimum distance."""
+    tops = ([1.5 * threshold] if threshold else []) + ([2.5 * contact["r"]] if contact else [])
+    if not tops:
+        tops = [max(float(np.median([r["min_distance"] for r in recs])) for recs in records.values() if recs)]
+    return np.linspace(0.0, max(tops), points)
+
+
+def collision_curves(records: dict, settings: np.ndarray | None, thresholds) -> list[dict]:
+    """``collision_curve`` of every agent at ``thresholds``, for all trials and per setting:
+    rows ``{"setting", "agent", "threshold", "collision_rate_percent"}``."""
+    groups = ["all"] + (sorted(set(settings.tolist())) if settings is not None else [])
+    rows = []
+    for g in groups:
+        pv = paired(records, settings, g)
+        for agent, v in pv.items():
+            if not len(v["d"]):
+                continue
+            for t, rate in zip(thresholds, collision_curve(v["d"], thresholds)):
+                rows.append({"setting": g, "agent": agent, "threshold": float(t), "collision_rate_percent": float(rate)})
+    return rows
+
+
 def _subset_min_distribution(n_total: int, n: int) -> np.ndarray:
     """``P(min of a random n-subset = x_(i))``, ``i = 1 .. N``: ``C(N - i, n - 1) / C(N, n)``."""
     i = np.arange(1, n_total + 1)

@@ -170,10 +170,7 @@ def collision_curves(records: dict, settings: np.ndarray | None, path: Path, thr
 
     groups = (["all"] if settings is not None else []) + _groups(settings)
     agents = _agent_order(records)
-    tops = ([1.5 * threshold] if threshold else []) + ([2.5 * contact["r"]] if contact else [])
-    if not tops:  # no reference size: up to the largest median min distance
-        tops = [max(float(np.median([r["min_distance"] for r in recs])) for recs in records.values() if recs)]
-    ts = np.linspace(0.0, max(tops), points)
+    ts = analysis.curve_thresholds(records, threshold, contact, points)
     fig = _figure(4.0 * len(groups), 3.8)
     for col, g in enumerate(groups):
         pv = analysis.paired(records, settings, g)

@@ -121,7 +121,9 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
     settle = analysis.settle_times(scenario, {a: load_arrays(out / a) for a in agents if a != "GT"})
     by_n = analysis.threshold_vs_trials(records["GT"], records) if thr is not None else None
     summary = analysis.summarize(records, settings, threshold, contact=contact, settle=settle)
-    tables.write_tables(out, summary, threshold, cfg.scenario, thr, contact=contact, threshold_vs_n=by_n)
+    curves = (analysis.collision_curves(records, settings, analysis.curve_thresholds(records, threshold, contact, 101))
+              if settings is not None else None)
+    tables.write_tables(out, summary, threshold, cfg.scenario, thr, contact=contact, threshold_vs_n=by_n, curves=curves)
     result = {"summary": summary, "collision_threshold": threshold, "seconds_this_session": timing}
     if thr is not None:
         result["collision_threshold_detail"] = thr

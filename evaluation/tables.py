@@ -174,7 +174,35 @@ def table_csv(summary: dict) -> str:
     return buf.getvalue()
 
 
+def threshold_vs_n_csv(rows: list[dict]) -> str:
+    """``analysis.threshold_vs_trials``'s rows: n, the expected threshold, its 90 % range and
+    the expected collision rate (%, all trials) of every agent at it."""
+    agents = list(rows[0].get("rates", {})) if rows else []
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["gt_trials", "expected_threshold", "q05", "q95", *(f"rate_percent_{a}" for a in agents)])
+    for r in rows:
+        w.writerow([r["n"], r["expected"], r["q05"], r["q95"], *(r["rates"][a] for a in agents)])
+    return buf.getvalue()
+
+
+def curves_csv(rows: list[dict]) -> str:
+    """``analysis.collision_curves``'s rows, one per setting, agent and threshold."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["setting", "agent", "threshold", "collision_rate_percent"])
+    w.writeheader()
+    w.writerows(rows)
+    return buf.getvalue()
+
+
 def write_tables(out: Path, summary: dict, threshold: float | None, scenario: str, detail: dict | None = None,
-                 contact: dict | None = None, threshold_vs_n: list[dict] | None = None) -> None:
+                 contact: dict | None = None, threshold_vs_n: list[dict] | None = None,
+                 curves: list[dict] | None = None) -> None:
+    """``summary.md`` and ``summary.csv``; with them ``threshold_vs_gt_trials.csv`` and
+    ``collision_curves.csv`` when those tables are given (the data of the figures of the same names)."""
     (out / "summary.md").write_text(table_markdown(summary, threshold, scenario, detail, contact, threshold_vs_n))
     (out / "summary.csv").write_text(table_csv(summary))
+    if threshold_vs_n:
+        (out / "threshold_vs_gt_trials.csv").write_text(threshold_vs_n_csv(threshold_vs_n))
+    if curves:
+        (out / "collision_curves.csv").write_text(curves_csv(curves))

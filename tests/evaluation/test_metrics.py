@@ -151,6 +151,14 @@ def test_tiny_study_writes_the_new_columns_and_figures(tmp_path, monkeypatch):
         assert part in md, part
     for f in ("boxplots.png", "collision_curves.png", "threshold_vs_gt_trials.png"):
         assert (out / "figures" / f).exists(), f
+    # the figures' data as tables: the curve is a non-decreasing rate per (setting, agent)
+    with open(out / "collision_curves.csv") as f:
+        curve = [r for r in csv.DictReader(f) if r["setting"] == "all" and r["agent"] == "R-MLE"]
+    rates = [float(r["collision_rate_percent"]) for r in curve]
+    assert len(rates) == 101 and rates == sorted(rates) and rates[0] == 0.0
+    with open(out / "threshold_vs_gt_trials.csv") as f:
+        by_n = list(csv.DictReader(f))
+    assert by_n and "rate_percent_R-MLE" in by_n[0] and float(by_n[-1]["expected_threshold"]) > 0
     stored = json.loads((out / "result.json").read_text())  # strict JSON: no NaN / Infinity
     assert stored["contact_radius"]["r"] == pytest.approx(0.08) and stored["threshold_vs_gt_trials"][-1]["n"] >= 1
     assert result["summary"]["R-MLE"]["all"]["paired_trials"] == 2
