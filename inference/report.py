@@ -12,6 +12,14 @@ For a random subset of the validation windows of a dataset:
   from the same Gaussian observation model as the VAE's), and its distance to the VAE's
   posterior (energy distance; error of the VAE's posterior mean against the reference's).
 
+- calibration: for each window the share of posterior samples whose density (the same kernel
+  density) exceeds the truth's, so that the truth lies in the ``a``-highest-density region
+  iff that share is below ``a``; the coverage of the truth at ``a`` = 50 % and 90 % and the
+  reliability curve (coverage against ``a``; a calibrated posterior lies on the diagonal),
+  drawn to ``calibration.png``;
+- the learned prior against the scenario's true prior: the weight of each mode (samples
+  labelled by ``Scenario.mode_of``) and the mean of the hidden parameters within each mode.
+
 Everything is broken down per mode and by how informative the window is: the window's
 position in the episode (early windows show little of a human's intent), and for the highway
 whether the human is blocked by the robot (``v_ref < v_des``) or drives freely.
@@ -44,6 +52,86 @@ def kde_nll(samples: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     z = (truth[:, None] - samples) / bw[:, None]
     logk = -0.5 * (z**2).sum(-1) - torch.log(bw).sum(-1, keepdim=True) - 0.5 * h * math.log(2 * math.pi)
     return -(torch.logsumexp(logk, -1) - math.log(S))
+
+
+def _kde_log_density(samples: torch.Tensor, points: torch.Tensor, bw: torch.Tensor) -> torch.Tensor:
+    """Unnormalized log KDE density of ``samples (B, S, h)`` at ``points (B, P, h)``: ``(B, P)``."""
+    z = (points[:, :, None] - samples[:, None]) / bw[:, None, None]
+    return torch.logsumexp(-0.5 * (z**2).sum(-1), -1)
+
+
+def hdr_rank(samples: torch.Tensor, truth: torch.Tensor, chunk: int = 8) -> torch.Tensor:
+    """Share of the samples ``(B, S, h)`` whose kernel density (Scott's bandwidth, as
+    ``kde_nll``) exceeds that of ``truth (B, h)``: ``(B,)``. The truth lies in the ``a``-highest-
+    density region of the posterior iff its rank is below ``a``, so for a calibrated posterior
+    the ranks are uniform on [0, 1]."""
+    B, S, h = samples.shape
+    bw = samples.std(1).clamp(min=1e-4) * S ** (-1.0 / (h + 4))
+    out = torch.empty(B, dtype=samples.dtype)
+    for lo in range(0, B, chunk):  # (chunk, S, S, h) at a time
+        sl = slice(lo, lo + chunk)
+        at_truth = _kde_log_density(samples[sl], truth[sl, None], bw[sl])[:, 0]
+        at_samples = _kde_log_density(samples[sl], samples[sl], bw[sl])
+        out[sl] = (at_samples > at_truth[:, None]).to(samples.dtype).mean(-1)
+    return out
+
+
+CALIBRATION_LEVELS = tuple(np.round(np.arange(0.05, 1.0, 0.05), 2))  #: levels of the reliability curve
+
+
+def coverage(ranks: torch.Tensor, mask: np.ndarray, levels=CALIBRATION_LEVELS) -> dict[str, float] | None:
+    """Coverage of the truth by the ``a``-highest-density regions, per level (percent)."""
+    m = torch.as_tensor(mask)
+    if not m.any():
+        return None
+    r = ranks[m]
+    return {f"{a:.2f}": float(100 * (r < a).double().mean()) for a in levels}
+
+
+def prior_summary(belief: Belief, scenario, n: int = 20000, seed: int = 0) -> dict:
+    """The learned prior against the true one: per mode, its weight and the mean of the hidden
+    parameters (learned-prior samples labelled with ``scenario.mode_of``)."""
+    rng = np.random.default_rng(seed)
+    g = torch.Generator().manual_seed(seed)
+    learned = belief.prior_samples(n, g).double().numpy()
+    theta, true_modes = scenario.sample_parameters(rng, n)
+    true_hidden = np.asarray(scenario.hidden(theta))
+    placed = np.array(theta, dtype=np.float64)
+    placed[:, list(scenario.hidden_indices)] = learned
+    modes = scenario.mode_of(placed)
+    out = {}
+    for k, name in enumerate(scenario.mode_names):
+        lm, tm = modes == k, true_modes == k
+        out[name] = {"weight": float(lm.mean()), "true_weight": float(tm.mean()),
+                     "mean": learned[lm].mean(0).tolist() if lm.any() else None,
+                     "true_mean": true_hidden[tm].mean(0).tolist() if tm.any() else None}
+    return out
+
+
+def reliability_figure(report: dict, path: Path) -> Path:
+    """Coverage of the truth against the nominal level, overall and per window group."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cal = report["calibration"]
+    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    ax.plot([0, 100], [0, 100], color="#7f7f7f", ls=":", lw=1, label="calibrated")
+    for k, (g, cov) in enumerate(cal["coverage"].items()):
+        if cov is None:
+            continue
+        levels = [100 * float(a) for a in cov]
+        ax.plot(levels, list(cov.values()), color="black" if g == "all" else f"C{k}", lw=2 if g == "all" else 1,
+                marker="o", ms=2.5, label=f"{g} ({report['table'][g]['windows']})")
+    ax.set_xlabel("nominal level of the highest-density region [%]")
+    ax.set_ylabel("windows whose truth it covers [%]")
+    ax.set_title(f"Posterior calibration, {report['scenario']}", fontsize=9)
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def energy_distance(x: torch.Tensor, wx: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -109,6 +197,7 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     cl = kmeans(post, 2, generator=g)
     map_err = (cl.heaviest() - truth).norm(dim=-1)
     nll = kde_nll(post, truth)
+    ranks = hdr_rank(post, truth)
     before = torch.as_tensor(sub.before)
     known = sc.known_parameters(torch.as_tensor(sub.theta))
     mle = MLEstimator(sc)
@@ -126,7 +215,10 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
         table[gname] = {"windows": int(mask.sum()), "VAE posterior mean": _summ(mean_err, mask), "VAE MAP": _summ(map_err, mask),
                         "VAE NLL of truth": _summ(nll, mask), **{k: _summ(v, mask) for k, v in estimates.items()}}
     report = {"model": model_path, "dataset": dataset, "scenario": sc.name, "windows": len(idx), "samples": samples,
-              "mle_gradient_steps": mle_calls * mle.config.steps, "table": table}
+              "mle_gradient_steps": mle_calls * mle.config.steps, "table": table,
+              "calibration": {"levels": [float(a) for a in CALIBRATION_LEVELS],
+                              "coverage": {gname: coverage(ranks, mask) for gname, mask in groups.items()}},
+              "prior": prior_summary(belief, sc, seed=seed)}
     if is_windows > 0:
         j = np.sort(rng.choice(len(idx), min(is_windows, len(idx)), replace=False))
         ref_s, ref_w = importance_posterior(model, sub, j, is_samples, rng)
@@ -150,6 +242,20 @@ def markdown(report: dict) -> str:
     for g, row in report["table"].items():
         vals = [("-" if row[c] is None else (f"{row[c]:.4f}" if isinstance(row[c], float) else str(row[c]))) for c in cols]
         lines.append(f"| {g} | " + " | ".join(vals) + " |")
+    cal = report.get("calibration")
+    if cal:
+        lines += ["", "Calibration: coverage of the truth by the posterior's 50 % and 90 % highest-density regions "
+                  "(percent of windows; nominal 50 / 90).", "", "| group | windows | 50 % HDR | 90 % HDR |", "|---|---:|---:|---:|"]
+        for g, cov in cal["coverage"].items():
+            if cov is not None:
+                lines.append(f"| {g} | {report['table'][g]['windows']} | {cov['0.50']:.1f} | {cov['0.90']:.1f} |")
+    if report.get("prior"):
+        lines += ["", "Learned prior against the true prior (samples labelled by the scenario's `mode_of`): weight, and "
+                  "mean of the hidden parameters per mode.", "", "| mode | weight | true weight | mean | true mean |",
+                  "|---|---:|---:|---|---|"]
+        fmt = lambda v: "-" if v is None else "(" + ", ".join(f"{x:.3f}" for x in v) + ")"  # noqa: E731
+        for m, r in report["prior"].items():
+            lines.append(f"| {m} | {r['weight']:.3f} | {r['true_weight']:.3f} | {fmt(r['mean'])} | {fmt(r['true_mean'])} |")
     if "importance_sampling" in report:
         lines += ["", "Reference posterior by importance sampling: " + ", ".join(f"{k} {v:.4g}" for k, v in report["importance_sampling"].items())]
     return "\n".join(lines) + "\n"
@@ -174,6 +280,7 @@ def main(argv=None) -> None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(rep, indent=2))
         (out / "report.md").write_text(md)
+        reliability_figure(rep, out / "calibration.png")
     print(md)
     print(json.dumps(rep))
 

@@ -3,7 +3,7 @@ import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
 from bayes_inverse.inference.checkpoints import SHIPPED
-from bayes_inverse.inference.report import build_report, energy_distance, kde_nll, markdown
+from bayes_inverse.inference.report import build_report, coverage, energy_distance, hdr_rank, kde_nll, markdown, reliability_figure
 
 
 def test_kde_nll_and_energy_distance():
@@ -16,6 +16,18 @@ def test_kde_nll_and_energy_distance():
     assert energy_distance(s, w, s + 1.0).min() > 0.5
 
 
+def test_hdr_rank_is_uniform_for_a_calibrated_posterior_and_not_for_an_overconfident_one():
+    g = torch.Generator().manual_seed(1)
+    B, S = 400, 400
+    truth = torch.randn(B, 2, generator=g, dtype=torch.float64)  # truths drawn from the posterior N(0, I) itself
+    post = torch.randn(B, S, 2, generator=g, dtype=torch.float64)
+    cov = coverage(hdr_rank(post, truth), np.ones(B, dtype=bool))
+    assert abs(cov["0.50"] - 50) < 7 and abs(cov["0.90"] - 90) < 5
+    narrow = coverage(hdr_rank(0.3 * post, truth), np.ones(B, dtype=bool))  # too sharp: covers the truth too rarely
+    assert narrow["0.90"] < 50
+    assert coverage(torch.zeros(3), np.zeros(3, dtype=bool)) is None
+
+
 def test_report_on_a_few_held_out_windows(tmp_path):
     sc = make_scenario("highway")
     data, _ = generate_dataset(sc, episodes=4, train_episodes=2, seed=5, progress=False)
@@ -25,4 +37,11 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     assert row["windows"] == 12 and all(row[k] is not None for k in ("VAE posterior mean", "VAE MAP", "R-MLE", "BP-MLE"))
     assert "blocked (v_ref < v_des)" in rep["table"] or "free (v_ref >= v_des)" in rep["table"]
     assert rep["importance_sampling"]["windows"] == 2
-    assert "| all | 12 |" in markdown(rep)
+    md = markdown(rep)
+    assert "| all | 12 |" in md and "50 % HDR" in md and "true weight" in md
+    cov = rep["calibration"]["coverage"]["all"]
+    assert all(0 <= v <= 100 for v in cov.values()) and list(cov.values()) == sorted(cov.values())
+    prior = rep["prior"]
+    assert set(prior) == set(sc.mode_names) and abs(sum(r["weight"] for r in prior.values()) - 1) < 1e-9
+    assert abs(prior["fast"]["true_mean"][0] - 14) < 0.3  # the true prior's fast mode is 14 m/s
+    assert reliability_figure(rep, tmp_path / "cal.png").exists()
