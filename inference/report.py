@@ -54,25 +54,22 @@ def kde_nll(samples: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     return -(torch.logsumexp(logk, -1) - math.log(S))
 
 
-def _kde_log_density(samples: torch.Tensor, points: torch.Tensor, bw: torch.Tensor) -> torch.Tensor:
-    """Unnormalized log KDE density of ``samples (B, S, h)`` at ``points (B, P, h)``: ``(B, P)``."""
-    z = (points[:, :, None] - samples[:, None]) / bw[:, None, None]
-    return torch.logsumexp(-0.5 * (z**2).sum(-1), -1)
-
-
 def hdr_rank(samples: torch.Tensor, truth: torch.Tensor, chunk: int = 8) -> torch.Tensor:
     """Share of the samples ``(B, S, h)`` whose kernel density (Scott's bandwidth, as
-    ``kde_nll``) exceeds that of ``truth (B, h)``: ``(B,)``. The truth lies in the ``a``-highest-
-    density region of the posterior iff its rank is below ``a``, so for a calibrated posterior
-    the ranks are uniform on [0, 1]."""
+    ``kde_nll``; leave-one-out at the samples) exceeds that of ``truth (B, h)``: ``(B,)``. The
+    truth lies in the ``a``-highest-density region of the posterior iff its rank is below
+    ``a``, so for a calibrated posterior the ranks are uniform on [0, 1]."""
     B, S, h = samples.shape
     bw = samples.std(1).clamp(min=1e-4) * S ** (-1.0 / (h + 4))
     out = torch.empty(B, dtype=samples.dtype)
     for lo in range(0, B, chunk):  # (chunk, S, S, h) at a time
-        sl = slice(lo, lo + chunk)
-        at_truth = _kde_log_density(samples[sl], truth[sl, None], bw[sl])[:, 0]
-        at_samples = _kde_log_density(samples[sl], samples[sl], bw[sl])
-        out[sl] = (at_samples > at_truth[:, None]).to(samples.dtype).mean(-1)
+        x, w = samples[lo : lo + chunk], bw[lo : lo + chunk, None]  # (c, S, h), (c, 1, h)
+        zt = (truth[lo : lo + chunk, None] - x) / w
+        at_truth = torch.logsumexp(-0.5 * (zt**2).sum(-1), -1) - math.log(S)
+        logk = -0.5 * (((x[:, :, None] - x[:, None]) / w[:, None]) ** 2).sum(-1)
+        logk.diagonal(dim1=1, dim2=2).fill_(-math.inf)  # a sample's own kernel would raise its density
+        at_samples = torch.logsumexp(logk, -1) - math.log(S - 1)
+        out[lo : lo + chunk] = (at_samples > at_truth[:, None]).to(samples.dtype).mean(-1)
     return out
 
 
