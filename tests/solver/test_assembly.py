@@ -71,3 +71,16 @@ def test_multi_hypothesis_game_with_shared_controls(intersection_game):
     th = mh.pack_parameters(torch.tensor([[[0.15, 0.5, 0.45, -0.15], [0.15, 0.5, -0.15, -0.45]]]), torch.tensor([[0.3, 0.7]]))
     U = 0.05 * torch.randn(1, mh.game.structure.M)
     _compare(mh.game, x0, th, U)
+
+
+def test_every_scenario_game():
+    # linear (double-integrator) and nonlinear bodies, 2 to 4 players: the same identities
+    import numpy as np
+    from bayes_inverse.envs.scenarios import SCENARIOS, make_scenario
+
+    for name in sorted(SCENARIOS):
+        sc = make_scenario(name)
+        x0, theta, _ = sc.sample_episodes(np.random.default_rng(1), 2)
+        torch.manual_seed(1)
+        U = 0.05 * torch.randn(2, sc.game.structure.M)
+        _compare(sc.game, torch.as_tensor(x0), torch.as_tensor(theta), U)
