@@ -35,6 +35,7 @@ import torch
 from bayes_inverse.inference.observation_model import prediction_game
 from bayes_inverse.solver import SolverOptions, assembly, solve
 from bayes_inverse.solver.interior_point import _direction
+from bayes_inverse.solver.newton import newton_matrix
 from timing import median_time
 
 from solver import SCENARIO, instance_pool
@@ -47,14 +48,14 @@ def profile(game, x0, theta, repeats: int) -> dict:
     U, s, lam = sol.unknowns, sol.slacks.reshape(B, -1), sol.multipliers.reshape(B, -1)
     s3, l3 = s.view(B, T, nc), lam.view(B, T, nc)
     lin = assembly.evaluate(st, x0, theta, U, l3, s3)
-    K = assembly.newton_matrix(st, lin)
+    K = newton_matrix(st, lin)
     rp = lin.c.reshape(B, -1) - s
     mu = (s * lam).mean(-1)
     opts = SolverOptions()
     mono = torch.zeros(B, dtype=torch.bool)
     out = {
         "evaluate": median_time(lambda: assembly.evaluate(st, x0, theta, U, l3, s3), repeats),
-        "newton_matrix": median_time(lambda: assembly.newton_matrix(st, lin), repeats),
+        "newton_matrix": median_time(lambda: newton_matrix(st, lin), repeats),
         "factorize": median_time(lambda: torch.linalg.lu_factor_ex(K), repeats),
         "direction": median_time(lambda: _direction(st, lin, K, s, lam, rp, mu, opts, mono), repeats),
     }

@@ -1,7 +1,8 @@
 """Batched, differentiable open-loop generalized Nash game solver.
 
 Layers: ``dynamics`` (batched models with closed-form derivatives), ``costs`` and
-``constraints`` (stage terms), ``game`` (the ``TrajectoryGame`` description), ``solve`` (the
+``constraints`` (stage terms), ``game`` (the ``TrajectoryGame`` description), ``assembly`` and
+``newton`` (the linearized KKT conditions and their condensed Newton matrix), ``solve`` (the
 interior-point solver), ``implicit`` (gradients by the implicit function theorem) and
 ``multi_hypothesis`` (the contingency game used to plan against a belief).
 """

@@ -38,6 +38,7 @@ from __future__ import annotations
 import torch
 
 from . import assembly
+from .newton import newton_matrix
 from .result import Status
 
 Tensor = torch.Tensor
@@ -69,7 +70,7 @@ class _ImplicitSolution(torch.autograd.Function):
             lin = assembly.evaluate(st, x, th, U, lam.view(B, T, nc), s.view(B, T, nc), D=D.view(B, T, nc))
         with torch.no_grad():
             lin0 = lin.detached()
-            K = assembly.newton_matrix(st, lin0)
+            K = newton_matrix(st, lin0)
             nE = int(active.sum(-1).max()) if nc else 0
             if nE:
                 # the active rows of each instance first, padded with decoupled unit rows
@@ -90,8 +91,8 @@ class _ImplicitSolution(torch.autograd.Function):
             obj = (wU * lin.G).sum()
             if nc:
                 c = lin.c.reshape(B, st.NC)
-                fixed = lin.detached()
-                phi_c = assembly.project(st, fixed, assembly.constraint_transpose(st, fixed, (D * c).view(B, T, nc)))
+                # sensitivities and constraint Jacobians held constant: the detached view built above
+                phi_c = assembly.project(st, lin0, assembly.constraint_transpose(st, lin0, (D * c).view(B, T, nc)))
                 obj = obj + (wU * phi_c).sum()
                 if nE:
                     obj = obj + (w[:, M:] * (c.gather(1, order) * valid)).sum()

@@ -32,6 +32,7 @@ import torch
 from . import assembly
 from .game import TrajectoryGame
 from .implicit import attach_implicit_gradients
+from .newton import newton_matrix
 from .parameters import check_theta
 from .result import GameSolution, SolverOptions, Status, WarmStart
 
@@ -252,7 +253,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
         idx_next = idx[restart]
         if step.any():
             sub = lin if bool(step.all()) else lin.subset(step)
-            K = assembly.newton_matrix(st, sub)
+            K = newton_matrix(st, sub)
             gi = idx[step]
             dU, ds, dl, mu_new, ok = _direction(st, sub, K, sa[step], la[step], rp[step], sel(mu)[step], opts,
                                                 monotone[attempt[gi]], damp[gi])

@@ -3,7 +3,15 @@ import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
 from bayes_inverse.inference.checkpoints import SHIPPED
-from bayes_inverse.inference.report import build_report, coverage, energy_distance, hdr_rank, kde_nll, markdown, reliability_figure
+from bayes_inverse.inference.report import (
+    build_report,
+    coverage,
+    energy_distance,
+    hdr_rank,
+    kde_nll,
+    markdown,
+    reliability_figure,
+)
 
 
 def test_kde_nll_and_energy_distance():

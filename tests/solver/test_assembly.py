@@ -3,6 +3,7 @@ import math
 
 import torch
 from bayes_inverse.solver import assembly, multi_hypothesis_game
+from bayes_inverse.solver.newton import newton_matrix
 
 
 def _reference(st, x0, th, U, lam, s):
@@ -38,14 +39,14 @@ def _reference(st, x0, th, U, lam, s):
     return G.detach(), K, A
 
 
-def _compare(game, x0, th, U):
+def _assert_matches_autograd(game, x0, th, U):
     st = game.structure
     torch.manual_seed(0)
     B = U.shape[0]
     lam = torch.rand(B, st.T, st.nc_stage)
     s = torch.rand(B, st.T, st.nc_stage) + 0.1
     lin = assembly.evaluate(st, x0, th, U, lam, s)
-    K = assembly.newton_matrix(st, lin)
+    K = newton_matrix(st, lin)
     G_ref, K_ref, A = _reference(st, x0, th, U, lam, s)
     torch.testing.assert_close(lin.G, G_ref, atol=1e-12, rtol=1e-10)
     torch.testing.assert_close(K, K_ref, atol=1e-12, rtol=1e-10)
@@ -62,7 +63,7 @@ def test_intersection_near_collision(intersection_game):
     x0 = torch.tensor([[0.15, -0.12, 0.12, 1.4, -0.05, 0.05, 0.15, -1.2], [0.12, -0.3, 0.05, 1.7, -0.2, 0.3, 0.1, -1.57]])
     th = torch.tensor([[0.15, 0.5, 0.45, -0.15], [0.15, 0.5, -0.15, -0.45]])
     U = 0.05 * torch.randn(2, intersection_game.structure.M)
-    _compare(intersection_game, x0, th, U)
+    _assert_matches_autograd(intersection_game, x0, th, U)
 
 
 def test_multi_hypothesis_game_with_shared_controls(intersection_game):
@@ -70,7 +71,7 @@ def test_multi_hypothesis_game_with_shared_controls(intersection_game):
     x0 = mh.initial_states(torch.tensor([[0.15, -0.3, 0.1, math.pi / 2, -0.08, 0.3, 0.1, -math.pi / 2]]))
     th = mh.pack_parameters(torch.tensor([[[0.15, 0.5, 0.45, -0.15], [0.15, 0.5, -0.15, -0.45]]]), torch.tensor([[0.3, 0.7]]))
     U = 0.05 * torch.randn(1, mh.game.structure.M)
-    _compare(mh.game, x0, th, U)
+    _assert_matches_autograd(mh.game, x0, th, U)
 
 
 def test_every_scenario_game():
@@ -83,4 +84,4 @@ def test_every_scenario_game():
         x0, theta, _ = sc.sample_episodes(np.random.default_rng(1), 2)
         torch.manual_seed(1)
         U = 0.05 * torch.randn(2, sc.game.structure.M)
-        _compare(sc.game, torch.as_tensor(x0), torch.as_tensor(theta), U)
+        _assert_matches_autograd(sc.game, torch.as_tensor(x0), torch.as_tensor(theta), U)
