@@ -65,13 +65,20 @@ class Belief:
         (too few observations) get prior samples."""
         n = n or self.num_samples
         windows = torch.as_tensor(windows, dtype=torch.float32)
-        mu, std = self.model.encode(windows)
-        eps = streams.randn(generator, mu.shape[0], n, mu.shape[1])
-        z = mu[:, None] + std[:, None] * eps
+        log_w, mu, std = self.model.encode_mixture(windows)  # (B, K), (B, K, L)
+        B, K, L = mu.shape
+        eps = streams.randn(generator, B, n, L)
+        if K == 1:
+            z = mu[:, :1] + std[:, :1] * eps
+        else:  # the component of each sample, then its Gaussian
+            u = streams.rand(generator, B, n)
+            comp = (u[..., None] > log_w.exp().cumsum(-1)[:, None, :-1]).sum(-1)  # (B, n) in [0, K)
+            pick = lambda t: t.gather(1, comp[..., None].expand(B, n, L))  # noqa: E731
+            z = pick(mu) + pick(std) * eps
         if valid is not None:
             short = torch.as_tensor(np.asarray(valid, dtype=np.float64)).reshape(-1) < self.scenario.window
-            if short.shape[0] != mu.shape[0]:
-                raise ValueError(f"valid must hold one count per window ({mu.shape[0]}), got {short.shape[0]}")
+            if short.shape[0] != B:
+                raise ValueError(f"valid must hold one count per window ({B}), got {short.shape[0]}")
             z = torch.where(short[:, None, None], eps, z)  # prior: z = eps ~ N(0, I)
         return self.model.decode(z)
 

@@ -56,6 +56,8 @@ class TrainConfig:
         latent_dim: overrides the scenario default of the VAE's latent size (0: default).
         prediction_horizon: overrides the horizon of the decoder's game (0: the VAE default).
         likelihood_variance: overrides the observation model's variance (0: the VAE default, 0.5).
+        posterior_components: overrides the number of Gaussian components of the posterior
+            (0: the VAE default, 1); each component costs one game solve per window.
     """
 
     dataset: str
@@ -71,6 +73,7 @@ class TrainConfig:
     latent_dim: int = 0
     prediction_horizon: int = 0
     likelihood_variance: float = 0.0
+    posterior_components: int = 0
 
 
 def feature_statistics(windows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -146,6 +149,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
         vcfg = dataclasses.replace(vcfg, prediction_horizon=cfg.prediction_horizon)
     if cfg.likelihood_variance:
         vcfg = dataclasses.replace(vcfg, likelihood_variance=cfg.likelihood_variance)
+    if cfg.posterior_components:
+        vcfg = dataclasses.replace(vcfg, posterior_components=cfg.posterior_components)
     model = StructuredVAE(scenario, vcfg, mean, std)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     tr = dataset_tensors(train_set)
@@ -158,7 +163,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
     from .observation_model import prediction_game
 
     st = prediction_game(scenario, vcfg.prediction_horizon).structure
-    cache = WarmStartCache(len(tr["windows"]), st) if cfg.warm_start else None
+    K = vcfg.posterior_components  # games per window: one per posterior component
+    cache = WarmStartCache(K * len(tr["windows"]), st) if cfg.warm_start else None
     opts = SolverOptions(tol=cfg.solver_tol)
     history: list[dict] = []
     start_epoch = 0
@@ -187,7 +193,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
             for g in opt.param_groups:
                 g["lr"] = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * step / max(total, 1)))
             idx = perm[k * cfg.batch_size : (k + 1) * cfg.batch_size]
-            warm = cache.get(idx) if cache is not None else None
+            games = (idx[:, None] * K + torch.arange(K)).reshape(-1)  # the cache rows of the batch's games
+            warm = cache.get(games) if cache is not None else None
             terms = model.elbo(tr["windows"][idx], tr["before"][idx], tr["theta"][idx], generator=gen, warm_start=warm,
                                solver_options=opts)
             opt.zero_grad()
@@ -195,7 +202,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
             torch.nn.utils.clip_grad_value_(model.parameters(), cfg.grad_clip)
             opt.step()
             if cache is not None:
-                cache.put(idx, terms.solution)
+                cache.put(games, terms.solution)
             ok = terms.converged
             sums["loss"] += float(terms.loss.detach())
             sums["reconstruction"] += float(terms.reconstruction[ok].mean()) if ok.any() else 0.0
@@ -260,6 +267,8 @@ def main(argv=None) -> None:
     ap.add_argument("--latent-dim", type=non_negative_int, default=d["latent_dim"], help="latent size (0, the default: the scenario's, 16 or 1)")
     ap.add_argument("--prediction-horizon", type=non_negative_int, default=d["prediction_horizon"], help="horizon of the decoder's game (0, the default: the VAE's)")
     ap.add_argument("--likelihood-variance", type=non_negative_float, default=d["likelihood_variance"], help="observation model variance, normalized units (0, the default: 0.5)")
+    ap.add_argument("--posterior-components", type=non_negative_int, default=d["posterior_components"],
+                    help="Gaussian components of the posterior q(z | y) (0, the default: 1, the paper's)")
     ap.add_argument("--no-warm-start", action="store_true", default=not d["warm_start"])
     ap.add_argument("--out", default=None, help="run folder (default runs/<scenario>__vae__<seed>__<time>)")
     ap.add_argument("--resume", default=None, help="checkpoint.pt of an interrupted run (same --out)")
@@ -268,7 +277,7 @@ def main(argv=None) -> None:
     cfg = TrainConfig(args.dataset, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_final=args.lr_final,
                       seed=args.seed, val_windows=args.val_windows, warm_start=not args.no_warm_start,
                       latent_dim=args.latent_dim, prediction_horizon=args.prediction_horizon,
-                      likelihood_variance=args.likelihood_variance)
+                      likelihood_variance=args.likelihood_variance, posterior_components=args.posterior_components)
     if args.out is None:
         name = WindowDataset.load(args.dataset).config["scenario"]
         out = Path("runs") / f"{name}__vae__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"

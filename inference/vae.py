@@ -6,7 +6,9 @@ observation window ``y ~ N(T(theta; x_k), sigma^2 I)`` in normalized units, wher
 ``T(theta; x_k)`` is the equilibrium of the scenario's game from the state just before the
 window ``x_k`` with ``theta`` = the known parameters with the hidden entries set to
 ``theta_h``, observed through the scenario's features. Inference model:
-``q(z | y) = N(mu(y), diag(s(y)^2))`` (encoder MLP; ``s = softplus + 1e-6``).
+``q(z | y) = N(mu(y), diag(s(y)^2))`` (encoder MLP; ``s = softplus + 1e-6``), or with
+``posterior_components = K > 1`` a mixture ``sum_k pi_k(y) N(mu_k(y), diag(s_k(y)^2))`` (the
+encoder also gives the weights' logits), so that a window that two modes explain can keep both.
 
 Per-sample loss (the negative ELBO, Monte Carlo with one reparameterized sample
 ``z = mu + s * eps``)::
@@ -14,7 +16,14 @@ Per-sample loss (the negative ELBO, Monte Carlo with one reparameterized sample
     l = ||y_n - yhat_n||^2 / (2 sigma^2) + beta * KL(N(mu, s^2) || N(0, I))
     KL = 1/2 sum_j (mu_j^2 + s_j^2 - 1 - 2 log s_j)
 
-(the constant of the Gaussian likelihood omitted). ``y_n`` and ``yhat_n`` are z-scored with
+(the constant of the Gaussian likelihood omitted). With K components the expectation over the
+component is exact and each component has one reparameterized sample (K game solves per
+window)::
+
+    l = sum_k pi_k [ ||y_n - yhat_nk||^2 / (2 sigma^2) + beta * (log q(z_k | y_n) - log N(z_k; 0, I)) ]
+
+with ``log q`` the mixture's density (a one-sample estimate of the KL, which has no closed
+form). ``y_n`` and ``yhat_n`` are z-scored with
 the training set's per-feature statistics; ``sigma^2 = 0.5`` reproduces the reference's plain
 squared error. The reference computed the KL as if ``s`` were a variance; this is the correct
 Gaussian KL. Samples whose game solve did not converge are excluded from the loss (and
@@ -25,6 +34,7 @@ Sizes default to the paper's: window features ``W * F`` -> 128 -> 128 -> ``2 * 1
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from types import MappingProxyType
 
@@ -49,6 +59,7 @@ class VAEConfig:
     likelihood_variance: float = 0.5  #: sigma^2 of the observation model, normalized units
     kl_weight: float = 1.0
     std_floor: float = 1e-6
+    posterior_components: int = 1  #: Gaussian components of q(z | y) (1: the paper's)
     prediction_horizon: int = 0  #: horizon of the decoder's game (0: the scenario's; see observation_model)
 
     def to_dict(self) -> dict:
@@ -108,7 +119,10 @@ class StructuredVAE(nn.Module):
         self.scenario = scenario
         self.config = config or default_config(scenario)
         W, Fd, h = scenario.window, scenario.feature_dim, scenario.hidden_dim
-        self.encoder = mlp([W * Fd, *self.config.encoder_hidden, 2 * self.config.latent_dim])
+        K = self.config.posterior_components
+        if not isinstance(K, int) or K < 1:
+            raise ValueError(f"posterior_components must be an integer >= 1, got {K!r}")
+        self.encoder = mlp([W * Fd, *self.config.encoder_hidden, K * 2 * self.config.latent_dim + (K if K > 1 else 0)])
         self.decoder = mlp([self.config.latent_dim, *self.config.decoder_hidden, h])
         mean = torch.zeros(Fd) if feature_mean is None else torch.as_tensor(feature_mean, dtype=torch.float32)
         std = torch.ones(Fd) if feature_std is None else torch.as_tensor(feature_std, dtype=torch.float32)
@@ -124,14 +138,28 @@ class StructuredVAE(nn.Module):
         return (features - self.feature_mean.to(features)) / self.feature_std.to(features)
 
     def encode(self, windows: Tensor) -> tuple[Tensor, Tensor]:
-        """Mean and standard deviation ``(B, latent)`` of ``q(z | y)`` for windows ``(B, W, F)``."""
+        """Mean and standard deviation ``(B, latent)`` of ``q(z | y)`` for windows ``(B, W, F)``
+        (single-component posteriors; see ``encode_mixture``)."""
+        if self.config.posterior_components != 1:
+            raise ValueError(f"this model's posterior has {self.config.posterior_components} components: use encode_mixture")
+        _, mu, std = self.encode_mixture(windows)
+        return mu[:, 0], std[:, 0]
+
+    def encode_mixture(self, windows: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Log weights ``(B, K)`` and the components' means and standard deviations
+        ``(B, K, latent)`` of ``q(z | y)`` for windows ``(B, W, F)`` (``K = 1``: weight 1)."""
         W, Fd = self.scenario.window, self.scenario.feature_dim
         if windows.shape[-2:] != (W, Fd):
             raise ValueError(f"windows must have shape (B, {W}, {Fd}), got {tuple(windows.shape)}")
         x = self.normalize(windows.to(self.feature_mean.dtype)).flatten(-2)
         out = self.encoder(x)
-        mu, raw = out.chunk(2, -1)
-        return mu, F.softplus(raw) + self.config.std_floor
+        K, L = self.config.posterior_components, self.config.latent_dim
+        if K == 1:
+            log_w = out.new_zeros(out.shape[0], 1)
+        else:
+            log_w, out = torch.log_softmax(out[:, :K], -1), out[:, K:]
+        mu, raw = out.reshape(out.shape[0], K, 2 * L).chunk(2, -1)
+        return log_w, mu, F.softplus(raw) + self.config.std_floor
 
     def decode(self, z: Tensor) -> Tensor:
         """Hidden parameters ``(..., h)`` in the scenario's box from latents ``(..., latent)``."""
@@ -153,7 +181,12 @@ class StructuredVAE(nn.Module):
     def elbo(self, windows: Tensor, before: Tensor, theta_known: Tensor, eps: Tensor | None = None,
              generator: torch.Generator | None = None, warm_start: WarmStart | None = None,
              solver_options: SolverOptions | None = None) -> ELBOTerms:
-        """The loss of a batch (see the module docstring)."""
+        """The loss of a batch (see the module docstring). With ``K > 1`` posterior components
+        the games of the batch are ``B * K`` (window-major): ``warm_start`` and the returned
+        solution have that many rows, ``eps`` may be ``(B, latent)`` (shared by the components)
+        or ``(B, K, latent)``, and ``theta_hidden`` is ``(B, K, h)``."""
+        if self.config.posterior_components > 1:
+            return self._mixture_elbo(windows, before, theta_known, eps, generator, warm_start, solver_options)
         mu, std = self.encode(windows)
         z = self.sample_latent(mu, std, eps, generator)
         theta_h = self.decode(z)
@@ -165,3 +198,32 @@ class StructuredVAE(nn.Module):
         per = torch.where(ok, recon.to(kl.dtype) + self.config.kl_weight * kl, torch.zeros_like(kl))
         loss = per.sum() / ok.sum().clamp(min=1)
         return ELBOTerms(loss, recon.detach(), kl.detach(), ok, theta_h.detach(), sol)
+
+    def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options) -> ELBOTerms:
+        log_w, mu, std = self.encode_mixture(windows)
+        B, K, L = mu.shape
+        if eps is None:
+            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+        elif eps.ndim == 2:
+            eps = eps[:, None].expand(B, K, L)
+        z = mu + std * eps.to(mu)
+        theta_h = self.decode(z)  # (B, K, h)
+        rep = lambda t: t.repeat_interleave(K, 0)  # noqa: E731
+        pred, sol = self.predict(theta_h.reshape(B * K, -1), rep(before), rep(theta_known), warm_start, solver_options)
+        err = self.normalize(pred) - self.normalize(rep(windows).to(pred.dtype))
+        recon = (err**2).sum((-1, -2)).view(B, K) / (2 * self.config.likelihood_variance)
+        kl = mixture_log_density(z, log_w, mu, std) - (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)  # (B, K)
+        ok = (sol.converged.view(B, K) & torch.isfinite(recon)).all(-1)
+        w = log_w.exp()
+        per = (w * (torch.where(ok[:, None], recon, torch.zeros_like(recon)).to(kl.dtype) + self.config.kl_weight * kl)).sum(-1)
+        per = torch.where(ok, per, torch.zeros_like(per))
+        loss = per.sum() / ok.sum().clamp(min=1)
+        return ELBOTerms(loss, (w.detach() * recon.detach()).sum(-1), (w * kl).detach().sum(-1), ok, theta_h.detach(), sol)
+
+
+def mixture_log_density(z: Tensor, log_w: Tensor, mu: Tensor, std: Tensor) -> Tensor:
+    """``log q(z)`` of the diagonal Gaussian mixture ``(log_w (B, K), mu, std (B, K, L))`` at
+    points ``z (B, S, L)``: ``(B, S)``."""
+    d = (z[:, :, None] - mu[:, None]) / std[:, None]  # (B, S, K, L)
+    comp = (-0.5 * d**2 - torch.log(std[:, None]) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    return torch.logsumexp(log_w[:, None] + comp, -1)
