@@ -289,33 +289,46 @@ def settle_step(in_mode: np.ndarray, offset: int = 0) -> np.ndarray:
     return np.where(in_mode[..., -1] if T else False, step, np.inf)
 
 
-def estimate_modes(scenario, arrays: dict) -> tuple[np.ndarray, np.ndarray, int, str] | None:
-    """Per trial and step, the mode (``scenario.mode_of``) of the robot's estimate and of the
-    true parameters: ``(estimated (N, T), true (N,), offset, source)``, with ``offset`` the
-    simulation step of the first column; ``None`` if the arrays record no estimate.
+def recorded_estimates(arrays: dict) -> tuple[np.ndarray, str] | None:
+    """The robot's recorded estimate of the hidden parameters per trial and step, ``(N, T', h)``,
+    and what it is (``None`` if the arrays record none): MLE agents' ``estimates`` (the last
+    ``T'`` steps of the episode, after the GT warm-up), St-BP's ``prior_sample``, Bayesian
+    agents' belief centre of largest weight (``belief_centers (N, T, K, h)``,
+    ``belief_weights (N, T, K)``, every step)."""
+    if "estimates" in arrays:
+        return np.asarray(arrays["estimates"], dtype=float), "MLE estimate"
+    if "prior_sample" in arrays:
+        return np.asarray(arrays["prior_sample"], dtype=float), "prior sample"
+    if "belief_centers" in arrays and "belief_weights" in arrays:
+        c, w = np.asarray(arrays["belief_centers"], dtype=float), np.asarray(arrays["belief_weights"])
+        return np.take_along_axis(c, w.argmax(-1)[..., None, None], -2)[..., 0, :], "heaviest belief centre"
+    return None
 
-    MLE agents record ``estimates (N, T', h)`` on the steps after the GT warm-up, i.e. the last
-    ``T'`` of the episode's steps; Bayesian agents ``belief_centers (N, T, K, h)`` and
-    ``belief_weights (N, T, K)`` on every step (the estimate: the centre of largest weight).
-    The full parameters are the trial's true ``theta`` with the hidden entries replaced."""
+
+def estimate_offset(scenario, arrays: dict, recorded_steps: int) -> int:
+    """The simulation step of the first of ``recorded_steps`` recorded estimates (the last ones
+    of the episode)."""
+    episode_steps = arrays["states"].shape[1] - 1 if "states" in arrays else getattr(scenario, "episode_steps", recorded_steps)
+    return int(episode_steps - recorded_steps)
+
+
+def estimate_modes(scenario, arrays: dict) -> tuple[np.ndarray, np.ndarray, int, str] | None:
+    """Per trial and step, the mode (``scenario.mode_of``) of the robot's estimate
+    (``recorded_estimates``) and of the true parameters: ``(estimated (N, T), true (N,),
+    offset, source)``, with ``offset`` the simulation step of the first column; ``None`` if the
+    arrays record no estimate. The full parameters are the trial's true ``theta`` with the
+    hidden entries replaced."""
     import torch
 
-    if "estimates" in arrays:
-        hidden, source = np.asarray(arrays["estimates"], dtype=float), "MLE estimate"
-    elif "prior_sample" in arrays:
-        hidden, source = np.asarray(arrays["prior_sample"], dtype=float), "prior sample"
-    elif "belief_centers" in arrays and "belief_weights" in arrays:
-        c, w = np.asarray(arrays["belief_centers"], dtype=float), np.asarray(arrays["belief_weights"])
-        hidden = np.take_along_axis(c, w.argmax(-1)[..., None, None], -2)[..., 0, :]
-        source = "heaviest belief centre"
-    else:
+    rec = recorded_estimates(arrays)
+    if rec is None:
         return None
+    hidden, source = rec
     theta = np.asarray(arrays["theta"], dtype=float)
     N, T = hidden.shape[:2]
-    episode_steps = arrays["states"].shape[1] - 1 if "states" in arrays else getattr(scenario, "episode_steps", T)
     full = scenario.with_hidden(torch.as_tensor(theta)[:, None].repeat(1, T, 1), torch.as_tensor(hidden))
     est = scenario.mode_of(full.reshape(N * T, -1).numpy()).reshape(N, T)
-    return est, scenario.mode_of(theta), int(episode_steps - T), source
+    return est, scenario.mode_of(theta), estimate_offset(scenario, arrays, T), source
 
 
 def settle_times(scenario, runs: dict[str, dict]) -> dict[str, dict]:
