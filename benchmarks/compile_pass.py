@@ -1,0 +1,59 @@
+"""Would ``torch.compile`` speed up a solver pass? The two big pieces of a pass, compiled
+(inductor, static shapes) against eager, at converged solutions of the mixed instance pool
+(``benchmarks/solver.py``), one thread: ``assembly.evaluate`` and ``newton.newton_matrix``.
+Prints compile seconds, the largest difference to eager, and medians of eager and compiled
+calls; the last line is one JSON object. Needs a C++ compiler (inductor's CPU backend).
+
+    python benchmarks/compile_pass.py [--horizon 20] [--batch 256]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+import numpy as np
+import torch
+from bayes_inverse.inference.observation_model import prediction_game
+from bayes_inverse.solver import assembly, solve
+from bayes_inverse.solver.newton import newton_matrix
+from timing import median_time
+
+from solver import SCENARIO, instance_pool
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--horizon", type=int, default=20)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=9)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    game = prediction_game(SCENARIO, args.horizon)
+    st = game.structure
+    x0, theta, _ = instance_pool(game, args.batch, np.random.default_rng(0))
+    B, T, nc = args.batch, st.T, st.nc_stage
+    sol = solve(game, x0, theta)
+    U, s3, l3 = sol.unknowns, sol.slacks.view(B, T, nc), sol.multipliers.view(B, T, nc)
+    lin = assembly.evaluate(st, x0, theta, U, l3, s3)
+    out = {"machine": platform.processor() or platform.machine(), "torch": torch.__version__, "horizon": args.horizon,
+           "batch": B}
+    pieces = {"evaluate": (lambda a: assembly.evaluate(st, *a), (x0, theta, U, l3, s3), lambda r: r.G),
+              "newton_matrix": (lambda a: newton_matrix(st, a[0]), (lin,), lambda r: r)}
+    for name, (fn, inputs, value) in pieces.items():
+        compiled = torch.compile(fn, dynamic=False)
+        t0 = time.perf_counter()
+        got = compiled(inputs)
+        seconds = time.perf_counter() - t0
+        diff = float((value(got) - value(fn(inputs))).abs().max())
+        eager = 1e3 * median_time(lambda: fn(inputs), args.repeats)
+        fast = 1e3 * median_time(lambda: compiled(inputs), args.repeats)
+        out[name] = {"compile_s": seconds, "max_abs_diff": diff, "eager_ms": eager, "compiled_ms": fast}
+        print(f"{name}: compile {seconds:.1f} s, max |diff| {diff:.1e}, eager {eager:.1f} ms, compiled {fast:.1f} ms "
+              f"({eager / fast:.2f}x)", flush=True)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
