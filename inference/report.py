@@ -18,7 +18,11 @@ For a random subset of the validation windows of a dataset:
   reliability curve (coverage against ``a``; a calibrated posterior lies on the diagonal),
   drawn to ``calibration.png``;
 - the learned prior against the scenario's true prior: the weight of each mode (samples
-  labelled by ``Scenario.mode_of``) and the mean of the hidden parameters within each mode.
+  labelled by ``Scenario.mode_of``) and the mean of the hidden parameters within each mode;
+- the posterior's mass on each mode, averaged over the windows of each group, beside the
+  share of those windows whose truth is in that mode (over all windows of a dataset an exact
+  posterior's average mass is the data's mode share), and on the importance-sampling windows
+  the reference posterior's mass beside the VAE's.
 
 Everything is broken down per mode and by how informative the window is: the window's
 position in the episode (early windows show little of a human's intent), and for the highway
@@ -140,6 +144,18 @@ def energy_distance(x: torch.Tensor, wx: torch.Tensor, y: torch.Tensor) -> torch
     return (2 * xy - xx - yy).clamp(min=0).sqrt()
 
 
+def mode_mass(scenario, samples: torch.Tensor, theta, weights: torch.Tensor | None = None) -> np.ndarray:
+    """Posterior mass on each mode ``(B, modes)`` of samples ``(B, S, h)`` of the hidden
+    parameters (``weights (B, S)``: importance weights; default equal), labelled by
+    ``scenario.mode_of`` with the windows' known parameters ``theta (B, p)``."""
+    B, S, _ = samples.shape
+    th = torch.as_tensor(np.asarray(theta), dtype=torch.float64)
+    full = scenario.with_hidden(th[:, None].expand(B, S, -1), samples.to(torch.float64))
+    modes = scenario.mode_of(full.reshape(B * S, -1).numpy()).reshape(B, S)
+    w = np.full((B, S), 1.0 / S) if weights is None else np.asarray(weights, dtype=float)
+    return np.stack([(w * (modes == k)).sum(-1) for k in range(len(scenario.mode_names))], -1)
+
+
 def informativeness(scenario, data: WindowDataset) -> dict[str, np.ndarray]:
     """Boolean masks of window groups, named (``Scenario.window_groups``)."""
     return scenario.window_groups(np.asarray(data.start), np.asarray(data.theta))
@@ -195,6 +211,7 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     map_err = (cl.heaviest() - truth).norm(dim=-1)
     nll = kde_nll(post, truth)
     ranks = hdr_rank(post, truth)
+    mass = mode_mass(sc, post, sub.theta)
     before = torch.as_tensor(sub.before)
     known = sc.known_parameters(torch.as_tensor(sub.theta))
     mle = MLEstimator(sc)
@@ -215,7 +232,11 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
               "mle_gradient_steps": mle_calls * mle.config.steps, "table": table,
               "calibration": {"levels": [float(a) for a in CALIBRATION_LEVELS],
                               "coverage": {gname: coverage(ranks, mask) for gname, mask in groups.items()}},
-              "prior": prior_summary(belief, sc, seed=seed)}
+              "prior": prior_summary(belief, sc, seed=seed),
+              "mode_mass": {gname: {"windows": int(mask.sum()),
+                                    "posterior": {m: float(mass[mask, k].mean()) for k, m in enumerate(sc.mode_names)},
+                                    "truth": {m: float((sub.modes[mask] == k).mean()) for k, m in enumerate(sc.mode_names)}}
+                            for gname, mask in groups.items() if mask.any()}}
     if is_windows > 0:
         j = np.sort(rng.choice(len(idx), min(is_windows, len(idx)), replace=False))
         ref_s, ref_w = importance_posterior(model, sub, j, is_samples, rng)
@@ -228,6 +249,9 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
             "reference_posterior_mean_error": float((ref_mean - truth[j]).norm(dim=-1).mean()),
             "vae_posterior_mean_error": float(mean_err[j].mean()),
         }
+        ref_mass, vae_mass = mode_mass(sc, ref_s, sub.theta[j], ref_w), mass[j]
+        report["importance_sampling"].update({f"reference_mass_{m}": float(ref_mass[:, k].mean()) for k, m in enumerate(sc.mode_names)})
+        report["importance_sampling"].update({f"vae_mass_{m}": float(vae_mass[:, k].mean()) for k, m in enumerate(sc.mode_names)})
     return report
 
 
@@ -253,6 +277,15 @@ def markdown(report: dict) -> str:
         fmt = lambda v: "-" if v is None else "(" + ", ".join(f"{x:.3f}" for x in v) + ")"  # noqa: E731
         for m, r in report["prior"].items():
             lines.append(f"| {m} | {r['weight']:.3f} | {r['true_weight']:.3f} | {fmt(r['mean'])} | {fmt(r['true_mean'])} |")
+    if report.get("mode_mass"):
+        names = list(next(iter(report["mode_mass"].values()))["posterior"])
+        lines += ["", "Posterior mass per mode, averaged over each group's windows, beside the share of those windows "
+                  "whose truth is in the mode (over a whole dataset, an exact posterior's average is that share).", "",
+                  f"| group | windows | posterior mass {' / '.join(names)} | truth {' / '.join(names)} |", "|---|---:|---:|---:|"]
+        for g, r in report["mode_mass"].items():
+            post = " / ".join(f"{r['posterior'][m]:.3f}" for m in names)
+            true = " / ".join(f"{r['truth'][m]:.3f}" for m in names)
+            lines.append(f"| {g} | {r['windows']} | {post} | {true} |")
     if "importance_sampling" in report:
         lines += ["", "Reference posterior by importance sampling: " + ", ".join(f"{k} {v:.4g}" for k, v in report["importance_sampling"].items())]
     return "\n".join(lines) + "\n"

@@ -10,6 +10,7 @@ from bayes_inverse.inference.report import (
     hdr_rank,
     kde_nll,
     markdown,
+    mode_mass,
     reliability_figure,
 )
 
@@ -53,3 +54,19 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     assert set(prior) == set(sc.mode_names) and abs(sum(r["weight"] for r in prior.values()) - 1) < 1e-9
     assert abs(prior["fast"]["true_mean"][0] - 14) < 0.3  # the true prior's fast mode is 14 m/s
     assert reliability_figure(rep, tmp_path / "cal.png").exists()
+    mm = rep["mode_mass"]
+    assert mm["all"]["windows"] == 12 and abs(sum(mm["all"]["posterior"].values()) - 1) < 1e-9
+    assert abs(sum(mm["all"]["truth"].values()) - 1) < 1e-9 and "posterior mass slow / fast" in md
+    assert abs(sum(rep["importance_sampling"][f"reference_mass_{m}"] for m in sc.mode_names) - 1) < 1e-9
+
+
+def test_mode_mass_counts_samples_and_weights_by_mode():
+    sc = make_scenario("highway")
+    theta, _ = sc.sample_parameters(np.random.default_rng(0), 2)
+    slow, fast = 6.0, 14.0
+    samples = torch.tensor([[[slow], [slow], [fast], [fast]], [[fast], [fast], [fast], [slow]]], dtype=torch.float64)
+    mass = mode_mass(sc, samples, theta)
+    k_fast = sc.mode_names.index("fast")
+    np.testing.assert_allclose(mass[:, k_fast], [0.5, 0.75])
+    w = torch.tensor([[0.1, 0.1, 0.4, 0.4], [0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
+    np.testing.assert_allclose(mode_mass(sc, samples, theta, w)[:, k_fast], [0.8, 0.0])
