@@ -29,12 +29,21 @@ import gymnasium as gym
 import numpy as np
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
+from bayes_inverse.solver import SolverOptions
 
 import bayes_inverse  # noqa: F401
 
 
-def single_env_step_ms(env_id: str, seed: int) -> dict:
-    env = gym.make(env_id)
+def single_env_step_ms(env_id: str, seed: int, compile: bool = False) -> dict:
+    """Median step time over one episode; with ``compile``, the human's solver runs its compiled
+    kernels (``SolverOptions(compile=True)``) and one untimed episode compiles them first."""
+    env = gym.make(env_id, solver_options=SolverOptions(compile=True)) if compile else gym.make(env_id)
+    if compile:
+        single_env_episode(env, seed)
+    return single_env_episode(env, seed)
+
+
+def single_env_episode(env, seed: int) -> dict:
     env.reset(seed=seed)
     env.action_space.seed(seed)
     times, iters = [], []
@@ -101,9 +110,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--only", choices=["highway-env"], help="run one section only")
+    ap.add_argument("--only", choices=["highway-env", "single"], help="run one section only")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time the single environments with the compiled solver kernels (SolverOptions(compile=True))")
     args = ap.parse_args()
     out = {"single_env": {}, "vector_env": {}, "datasets": {}, "highway_env": {}}
+    if args.only == "single":
+        single_envs(args, out)
+        print(json.dumps(out))
+        return
     if args.only != "highway-env":
         native_envs(args, out)
     try:
@@ -123,10 +138,16 @@ def main() -> None:
     print(json.dumps(out))
 
 
-def native_envs(args, out: dict) -> None:
+def single_envs(args, out: dict) -> None:
     for env_id in ("BayesInverse/Intersection-v0", "BayesInverse/Highway-v0") + (() if args.quick else ("BayesInverse/Intersection4-v0",)):
-        out["single_env"][env_id] = r = single_env_step_ms(env_id, args.seed)
-        print(f"{env_id}: median step {r['median_step_ms']:.1f} ms (p90 {r['p90_step_ms']:.1f} ms)", flush=True)
+        for compiled in (False, True) if args.compile else (False,):
+            key = env_id + (" (compiled solver)" if compiled else "")
+            out["single_env"][key] = r = single_env_step_ms(env_id, args.seed, compile=compiled)
+            print(f"{key}: median step {r['median_step_ms']:.1f} ms (p90 {r['p90_step_ms']:.1f} ms)", flush=True)
+
+
+def native_envs(args, out: dict) -> None:
+    single_envs(args, out)
     B = 16 if args.quick else 256
     for env_id in ("BayesInverse/Intersection-v0", "BayesInverse/Highway-v0"):
         out["vector_env"][env_id] = r = vector_env_rate(env_id, B, 5 if args.quick else 20, args.seed)

@@ -124,6 +124,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--reliability", action="store_true", help="only the 4-player and multi-hypothesis converged shares")
     ap.add_argument("--autodiff", action="store_true", help="only the automatic game (torch.func derivatives) vs the hand-written one")
+    ap.add_argument("--compile", action="store_true", help="SolverOptions(compile=True): compiled pass kernels (solver/compiled.py)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=None, help="batch sizes (default 1 16 256 512 1024; --quick: 1 16 64)")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
@@ -134,13 +136,13 @@ def main() -> None:
         print(json.dumps({"autodiff": autodiff_cost(rng)}))
         return
     game = SCENARIO.game
-    sizes = [1, 16, 64] if args.quick else [1, 16, 256, 512, 1024]
+    sizes = args.sizes or ([1, 16, 64] if args.quick else [1, 16, 256, 512, 1024])
     n_pool = max(sizes)
     x_all, th_all, warm_iters = instance_pool(game, max(n_pool, 64 if args.quick else 1024), rng)
     x_all, th_all = x_all.to(args.device), th_all.to(args.device)
-    opts = SolverOptions(tol=1e-6)
+    opts = SolverOptions(tol=1e-6, compile=args.compile)
     out = {"device": args.device, "machine": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-           "torch": torch.__version__, "tol": opts.tol, "per_batch": {}}
+           "torch": torch.__version__, "tol": opts.tol, "compile": args.compile, "per_batch": {}}
     for B in sizes:
         x, th = x_all[:B], th_all[:B]
         repeats = 7 if B <= 16 else 3

@@ -29,10 +29,9 @@ from __future__ import annotations
 
 import torch
 
-from . import assembly
+from . import assembly, compiled
 from .game import TrajectoryGame
 from .implicit import attach_implicit_gradients
-from .newton import newton_matrix
 from .parameters import check_theta
 from .result import GameSolution, SolverOptions, Status, WarmStart
 
@@ -214,6 +213,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
     monotone = torch.tensor([opts.barrier == "monotone"] + [a.barrier == "monotone" for a in retries], device=dev)
     damped = torch.tensor([opts.damping] + [a.damping for a in retries], device=dev)
     taus = torch.tensor([opts.tau] + [opts.tau if a.tau is None else a.tau for a in retries], dtype=x0.dtype, device=dev)
+    evaluate, newton = (compiled.pass_kernels if opts.compile else compiled.eager_kernels)(st)
     U, s, lam, mu = _initial_iterate(game, x0, theta, warm, opts, opts.mu_init)
     status = torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)  # over all attempts
@@ -230,7 +230,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
         sel = (lambda v: v) if idx.numel() == B else (lambda v: v[idx])
         Ua, sa, la = sel(U), sel(s), sel(lam)
         b = Ua.shape[0]
-        lin = assembly.evaluate(st, sel(x0), sel(theta), Ua, la.view(b, T, nc), sa.view(b, T, nc))
+        lin = evaluate(sel(x0), sel(theta), Ua, la.view(b, T, nc), sa.view(b, T, nc))
         rp = lin.c.reshape(b, st.NC) - sa
         r = _residual(lin.G, rp, sa, la)
         res[idx] = r
@@ -253,7 +253,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
         idx_next = idx[restart]
         if step.any():
             sub = lin if bool(step.all()) else lin.subset(step)
-            K = newton_matrix(st, sub)
+            K = newton(sub)
             gi = idx[step]
             dU, ds, dl, mu_new, ok = _direction(st, sub, K, sa[step], la[step], rp[step], sel(mu)[step], opts,
                                                 monotone[attempt[gi]], damp[gi])

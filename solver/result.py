@@ -83,6 +83,10 @@ class SolverOptions:
             (starting at ``damping_min``, at most ``damping_max``; relative to the mean
             magnitude of the diagonal), a step longer than ``damping_above`` divides it by 10
             (below ``damping_min`` it is 0: plain Newton steps near the solution).
+        compile: run the forward passes' evaluation and Newton matrix as ``torch.compile``d
+            kernels (``solver/compiled.py``): faster for single environments and small batches,
+            slower for large ones; compiles on the first solve of each game structure (needs a
+            C++ compiler). Results agree with the eager kernels to rounding.
     """
 
     tol: float = 1e-6
@@ -105,6 +109,7 @@ class SolverOptions:
     damping_max: float = 1e3
     damping_below: float = 0.1
     damping_above: float = 0.5
+    compile: bool = False
 
     def __post_init__(self):
         if self.barrier not in ("mehrotra", "monotone"):
