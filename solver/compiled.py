@@ -14,6 +14,12 @@ The first solve of a game structure compiles them (about half a minute per kerne
 machine; inductor keeps the generated code on disk, so later processes take seconds), and the
 first solve with another batch size recompiles once with dynamic shapes. Compiling needs
 inductor's CPU toolchain (a C++ compiler); without one the first solve raises.
+
+Every structure's kernels are the same Python functions, so dynamo keeps their compiled
+variants in one cache per function (two per structure: static, then dynamic shapes), whose
+default limit of 8 a process with several games (a study: the scenario's, the prediction and
+the multi-hypothesis games) would hit and then run eagerly. The first use therefore raises
+``torch._dynamo.config.recompile_limit`` to at least ``RECOMPILE_LIMIT``.
 """
 from __future__ import annotations
 
@@ -28,6 +34,8 @@ from .newton import newton_matrix
 
 #: the Newton matrix of batches up to this size is compiled, larger ones run eagerly
 NEWTON_MAX_BATCH = 4
+#: compiled variants dynamo keeps per kernel function (see the module docstring)
+RECOMPILE_LIMIT = 64
 
 
 def pass_kernels(struct: GameStructure):
@@ -36,6 +44,9 @@ def pass_kernels(struct: GameStructure):
     key = ("compiled-pass-kernels",)
     k = struct._device_cache.get(key)
     if k is None:
+        import torch._dynamo
+
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, RECOMPILE_LIMIT)
         evaluate = torch.compile(functools.partial(assembly.evaluate, struct))
         small, eager = torch.compile(functools.partial(newton_matrix, struct)), functools.partial(newton_matrix, struct)
 
