@@ -48,11 +48,14 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=20, help="prediction game horizon (the agents': the VAE's, 20)")
     ap.add_argument("--first-warm", choices=("shifted", "unshifted", "controls"), default="shifted")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--compile", action="store_true", help="inner solves with SolverOptions(compile=True)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     data = WindowDataset.load(args.dataset)
     sc = make_scenario(data.config["scenario"])
     mle = MLEstimator(sc, prediction_horizon=args.horizon)
+    if args.compile:
+        mle.solver_options = mle.solver_options.replace(compile=True)
     eps = np.unique(data.episode)[-args.episodes:]
     rows = np.stack([np.nonzero((data.episode == e) & (data.start >= args.start))[0][: args.calls] for e in eps])
     est = mle.uniform_guess(len(eps), torch.Generator().manual_seed(0))
@@ -85,6 +88,7 @@ def main() -> None:
     print(f"first step: forward {ms['first']['forward']:.1f} ms, backward {ms['first']['backward']:.1f} ms; "
           f"later steps: forward {ms['later']['forward']:.1f} ms, backward {ms['later']['backward']:.1f} ms (B = {len(eps)})")
     print(json.dumps({"machine": platform.processor() or platform.machine(), "torch": torch.__version__, "threads": args.threads,
+                      "compile": args.compile,
                       "batch": len(eps), "calls": args.calls, "first_warm": args.first_warm,
                       "iterations_per_step": iters.mean(0).tolist(), "ms": ms}))
 
