@@ -28,6 +28,7 @@ from bayes_inverse.envs.scenarios.profiles import get_profile
 
 from . import analysis
 from .harness import load_arrays
+from .report_cli import run_report
 
 #: the state components reported at the closest approach, when the player's model has them
 ROBOT_STATES = ("px", "py", "p", "v")
@@ -186,13 +187,7 @@ def main(argv=None) -> None:
     ap.add_argument("--loss", type=float, default=0.01, help="the split: trials losing more than this distance against GT")
     ap.add_argument("--json", default=None, help="also write the report as JSON here")
     args = ap.parse_args(argv)
-    try:
-        rep = approach(Path(args.run), args.agents, args.loss)
-    except (ValueError, FileNotFoundError) as e:
-        ap.error(str(e))
-    if args.json:
-        Path(args.json).write_text(json.dumps(rep, indent=2))
-    print(markdown(rep), end="")
+    run_report(ap, args, lambda: approach(Path(args.run), args.agents, args.loss), markdown)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ from bayes_inverse.envs.scenarios.profiles import get_profile
 
 from . import analysis
 from .harness import TrialSpec, load_arrays, load_records
+from .report_cli import run_report
 
 
 def prior_sample_split(run: Path, thresholds=()) -> dict:
@@ -108,13 +109,7 @@ def main(argv=None) -> None:
     ap.add_argument("--json", default=None, help="also write the report as JSON here")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    try:
-        rep = prior_sample_split(Path(args.run), args.thresholds)
-    except (ValueError, FileNotFoundError) as e:
-        ap.error(str(e))
-    if args.json:
-        Path(args.json).write_text(json.dumps(rep, indent=2))
-    print(markdown(rep), end="")
+    run_report(ap, args, lambda: prior_sample_split(Path(args.run), args.thresholds), markdown)
 
 
 if __name__ == "__main__":

@@ -4,16 +4,13 @@ import json
 import numpy as np
 import pytest
 from bayes_inverse.envs.scenarios import make_scenario
-from bayes_inverse.evaluation import analysis, approach_report, study
+from bayes_inverse.evaluation import analysis, approach_report
 from bayes_inverse.evaluation.harness import load_arrays, load_records
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("approach") / "run"
-    study.run_study(study.EvalConfig("intersection", ("St-BP",), trials=4, seed=3, chunk_size=2, figures=False), out,
-                    progress=False)
-    return out
+@pytest.fixture()
+def run(st_bp_run):
+    return st_bp_run
 
 
 def test_closest_approach_and_slowing_on_a_made_up_trajectory():
@@ -34,7 +31,7 @@ def test_closest_approach_and_slowing_on_a_made_up_trajectory():
     assert not approach_report._yields(x, np.array([9]), 2, 0.2)[0]  # never at the limit: not "slowing"
 
 
-def test_the_report_pairs_trials_and_matches_the_records(run, capsys):
+def test_the_report_pairs_trials_and_matches_the_records(run, capsys, tmp_path):
     rep = approach_report.approach(run)
     rows = rep["agents"]["St-BP"]
     assert rep["speed_limit"] == pytest.approx(0.2)
@@ -58,9 +55,9 @@ def test_the_report_pairs_trials_and_matches_the_records(run, capsys):
     wrong = sum(r["estimate"]["wrong_mode"]["count"] for k, r in rows.items() if k.startswith("all/"))
     assert wrong == int((est[:, 0] != true).sum())
     assert all(r["estimate"]["source"] == "prior sample" for r in rows.values())
-    approach_report.main([str(run), "--json", str(run / "approach.json")])
+    approach_report.main([str(run), "--json", str(tmp_path / "approach.json")])
     out = capsys.readouterr().out
-    assert "| St-BP | all |" in out and json.loads((run / "approach.json").read_text())["agents"]["St-BP"]
+    assert "| St-BP | all |" in out and json.loads((tmp_path / "approach.json").read_text())["agents"]["St-BP"]
 
 
 def test_missing_gt_or_agent_is_a_clear_error(tmp_path, run):

@@ -2,16 +2,13 @@
 import numpy as np
 import pytest
 from bayes_inverse.envs.scenarios import make_scenario
-from bayes_inverse.evaluation import analysis, stbp_report, study
+from bayes_inverse.evaluation import analysis, stbp_report
 from bayes_inverse.evaluation.harness import load_arrays
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("stbp") / "run"
-    study.run_study(study.EvalConfig("intersection", ("St-BP",), trials=4, seed=3, chunk_size=2, figures=False), out,
-                    progress=False)
-    return out
+@pytest.fixture()
+def run(st_bp_run):
+    return st_bp_run
 
 
 def test_recomputed_samples_are_the_recorded_ones_and_the_split_adds_up(run, capsys):
