@@ -1,7 +1,9 @@
 """Compiled per-pass kernels of the interior-point solver (``SolverOptions(compile=True)``).
 
 ``torch.compile`` (inductor) fuses the many small per-stage operations of the evaluation
-(``assembly.evaluate``) and of the Newton matrix (``newton.newton_matrix``) into a few
+(``assembly.evaluate``), of the Newton matrix (``newton.newton_matrix``) and of the
+predictor-corrector direction from its factorization (``interior_point._newton_step``: the
+constraint products, the two triangular solves, the step to the boundary) into a few
 generated loops. That pays where a pass is bound by the overhead of launching operations,
 i.e. small batches: on the 2-core CPU of ``BENCHMARKS.md`` (``benchmarks/compile_pass.py``,
 T = 15, one thread) the evaluation runs 6.0x faster at B = 1 and 6.9x at B = 16, and still
@@ -44,9 +46,7 @@ def pass_kernels(struct: GameStructure):
     key = ("compiled-pass-kernels",)
     k = struct._device_cache.get(key)
     if k is None:
-        import torch._dynamo
-
-        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, RECOMPILE_LIMIT)
+        _raise_recompile_limit()
         evaluate = torch.compile(functools.partial(assembly.evaluate, struct))
         small, eager = torch.compile(functools.partial(newton_matrix, struct)), functools.partial(newton_matrix, struct)
 
@@ -60,3 +60,20 @@ def pass_kernels(struct: GameStructure):
 def eager_kernels(struct: GameStructure):
     """The same two kernels, not compiled."""
     return functools.partial(assembly.evaluate, struct), functools.partial(newton_matrix, struct)
+
+
+def step_kernel(struct: GameStructure, newton_step):
+    """``newton_step`` (the interior-point direction from a factorized Newton matrix, called
+    with the structure first), compiled once per structure."""
+    key = ("compiled-newton-step",)
+    k = struct._device_cache.get(key)
+    if k is None:
+        _raise_recompile_limit()
+        k = struct._device_cache[key] = torch.compile(newton_step)
+    return k
+
+
+def _raise_recompile_limit() -> None:
+    import torch._dynamo
+
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, RECOMPILE_LIMIT)

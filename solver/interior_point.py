@@ -214,6 +214,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
     damped = torch.tensor([opts.damping] + [a.damping for a in retries], device=dev)
     taus = torch.tensor([opts.tau] + [opts.tau if a.tau is None else a.tau for a in retries], dtype=x0.dtype, device=dev)
     evaluate, newton = (compiled.pass_kernels if opts.compile else compiled.eager_kernels)(st)
+    newton_step = compiled.step_kernel(st, _newton_step) if opts.compile else _newton_step
     U, s, lam, mu = _initial_iterate(game, x0, theta, warm, opts, opts.mu_init)
     status = torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)  # over all attempts
@@ -256,7 +257,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
             K = newton(sub)
             gi = idx[step]
             dU, ds, dl, mu_new, ok = _direction(st, sub, K, sa[step], la[step], rp[step], sel(mu)[step], opts,
-                                                monotone[attempt[gi]], damp[gi])
+                                                monotone[attempt[gi]], damp[gi], newton_step)
             alpha = _fraction_to_boundary(sa[step], ds, la[step], dl, taus[attempt[gi]])[:, None]
             damp[gi] = torch.where(damped[attempt[gi]], _next_damping(damp[gi], alpha[:, 0], opts), damp[gi])
             U[gi], s[gi], lam[gi] = Ua[step] + alpha * dU, sa[step] + alpha * ds, la[step] + alpha * dl
@@ -279,10 +280,13 @@ def _next_damping(damp: Tensor, alpha: Tensor, opts: SolverOptions) -> Tensor:
     return torch.where(alpha < opts.damping_below, up, torch.where(alpha > opts.damping_above, down, damp))
 
 
-def _direction(st, sub, K, s, lam, rp, mu, opts: SolverOptions, monotone: Tensor, damp: Tensor | None = None):
+def _direction(st, sub, K, s, lam, rp, mu, opts: SolverOptions, monotone: Tensor, damp: Tensor | None = None,
+               newton_step=None):
     """Newton direction from the linearization ``sub`` and its Newton matrix ``K``; instances
     flagged ``monotone`` use the monotone barrier rule, the others the predictor-corrector. ``damp (b,)`` adds ``damp * mean|diag K|``
-    to the diagonal (a Levenberg-Marquardt step in the stationarity rows)."""
+    to the diagonal (a Levenberg-Marquardt step in the stationarity rows). ``newton_step``:
+    ``_newton_step`` or its compiled kernel (``compiled.newton_step_kernel``)."""
+    newton_step = newton_step or _newton_step
     if damp is not None and bool((damp > 0).any()):
         diag = torch.diagonal(K, dim1=-2, dim2=-1)
         K = K.clone()
@@ -297,10 +301,10 @@ def _direction(st, sub, K, s, lam, rp, mu, opts: SolverOptions, monotone: Tensor
         info = info.clone()
         info[sing] = info2
     if monotone.all() or not monotone.any():
-        dU, ds, dl, mu_new = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts, bool(monotone.all()))
+        dU, ds, dl, mu_new = newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts, bool(monotone.all()))
     else:
-        a = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts, False)
-        b = _newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts, True)
+        a = newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts, False)
+        b = newton_step(st, sub, sub.G, LU, piv, s, lam, rp, mu, opts, True)
         pick = lambda x, y: torch.where(monotone.view(-1, *([1] * (x.ndim - 1))), y, x)  # noqa: E731
         dU, ds, dl, mu_new = (pick(x, y) for x, y in zip(a, b))
     ok = (info == 0) & torch.isfinite(dU).all(-1) & torch.isfinite(ds).all(-1) & torch.isfinite(dl).all(-1)

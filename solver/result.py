@@ -83,7 +83,7 @@ class SolverOptions:
             (starting at ``damping_min``, at most ``damping_max``; relative to the mean
             magnitude of the diagonal), a step longer than ``damping_above`` divides it by 10
             (below ``damping_min`` it is 0: plain Newton steps near the solution).
-        compile: run the forward passes' evaluation and Newton matrix as ``torch.compile``d
+        compile: run the forward passes' evaluation, Newton matrix and direction as ``torch.compile``d
             kernels (``solver/compiled.py``): faster for single environments and small batches,
             slower for large ones; compiles on the first solve of each game structure (needs a
             C++ compiler). Results agree with the eager kernels to rounding.
