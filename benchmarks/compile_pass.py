@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 import torch
+from bayes_inverse.cli import positive_int
 from bayes_inverse.inference.observation_model import prediction_game
 from bayes_inverse.solver import SolverOptions, assembly, solve
 from bayes_inverse.solver.newton import newton_matrix
@@ -29,10 +30,10 @@ from solver import SCENARIO, instance_pool
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--horizon", type=int, default=20)
-    ap.add_argument("--batch", type=int, default=256)
-    ap.add_argument("--repeats", type=int, default=9)
-    ap.add_argument("--solves", type=int, nargs="*", default=None, help="time whole solves at these batch sizes instead")
+    ap.add_argument("--horizon", type=positive_int, default=20)
+    ap.add_argument("--batch", type=positive_int, default=256)
+    ap.add_argument("--repeats", type=positive_int, default=9)
+    ap.add_argument("--solves", type=positive_int, nargs="+", default=None, help="time whole solves at these batch sizes instead")
     args = ap.parse_args()
     torch.set_num_threads(1)
     game = prediction_game(SCENARIO, args.horizon)

@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 import torch
+from bayes_inverse.cli import non_negative_int, positive_int
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.envs.scenarios import make_scenario
 from bayes_inverse.inference.mle import MLEstimator
@@ -42,12 +43,12 @@ def first_warm_start(game, previous, kind: str):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", default="data/intersection.npz")
-    ap.add_argument("--episodes", type=int, default=64)
-    ap.add_argument("--calls", type=int, default=6)
-    ap.add_argument("--start", type=int, default=10)
-    ap.add_argument("--horizon", type=int, default=20, help="prediction game horizon (the agents': the VAE's, 20)")
+    ap.add_argument("--episodes", type=positive_int, default=64)
+    ap.add_argument("--calls", type=positive_int, default=6)
+    ap.add_argument("--start", type=non_negative_int, default=10)
+    ap.add_argument("--horizon", type=positive_int, default=20, help="prediction game horizon (the agents': the VAE's, 20)")
     ap.add_argument("--first-warm", choices=("shifted", "unshifted", "controls"), default="shifted")
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=positive_int, default=1)
     ap.add_argument("--compile", action="store_true", help="inner solves with SolverOptions(compile=True)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

@@ -28,6 +28,7 @@ import platform
 
 import numpy as np
 import torch
+from bayes_inverse.cli import positive_int
 from bayes_inverse.envs import BatchedSimulation
 from bayes_inverse.envs.scenarios import IntersectionScenario, make_scenario
 from bayes_inverse.solver import SolverOptions, Status, multi_hypothesis_game, shift_warm_start, solve
@@ -125,7 +126,7 @@ def main() -> None:
     ap.add_argument("--reliability", action="store_true", help="only the 4-player and multi-hypothesis converged shares")
     ap.add_argument("--autodiff", action="store_true", help="only the automatic game (torch.func derivatives) vs the hand-written one")
     ap.add_argument("--compile", action="store_true", help="SolverOptions(compile=True): compiled pass kernels (solver/compiled.py)")
-    ap.add_argument("--sizes", type=int, nargs="+", default=None, help="batch sizes (default 1 16 256 512 1024; --quick: 1 16 64)")
+    ap.add_argument("--sizes", type=positive_int, nargs="+", default=None, help="batch sizes (default 1 16 256 512 1024; --quick: 1 16 64)")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
@@ -136,7 +137,7 @@ def main() -> None:
         print(json.dumps({"autodiff": autodiff_cost(rng)}))
         return
     game = SCENARIO.game
-    sizes = args.sizes or ([1, 16, 64] if args.quick else [1, 16, 256, 512, 1024])
+    sizes = args.sizes if args.sizes is not None else ([1, 16, 64] if args.quick else [1, 16, 256, 512, 1024])
     n_pool = max(sizes)
     x_all, th_all, warm_iters = instance_pool(game, max(n_pool, 64 if args.quick else 1024), rng)
     x_all, th_all = x_all.to(args.device), th_all.to(args.device)

@@ -72,12 +72,11 @@ def _yields(states: np.ndarray, step: np.ndarray, v_index: int, limit: float) ->
     """Whether the robot slows below 95 % of ``limit`` after first reaching 99.5 % of it and
     before ``step``."""
     v = np.abs(states[:, :, v_index])
-    out = np.zeros(len(states), dtype=bool)
-    for i in range(len(states)):
-        at = np.nonzero(v[i] >= 0.995 * limit)[0]
-        if len(at) and at[0] < step[i]:
-            out[i] = (v[i, at[0] : step[i] + 1] < 0.95 * limit).any()
-    return out
+    at = v >= 0.995 * limit
+    first = np.where(at.any(-1), at.argmax(-1), v.shape[1])  # the first step at the limit
+    t = np.arange(v.shape[1])
+    between = (t >= first[:, None]) & (t <= np.asarray(step)[:, None])
+    return (between & (v < 0.95 * limit)).any(-1) & (first < step)
 
 
 def approach(run: Path, agents=None, loss: float = 0.01) -> dict:
@@ -95,6 +94,14 @@ def approach(run: Path, agents=None, loss: float = 0.01) -> dict:
     gt = _sorted_arrays(run / "GT")
     settings = sc.trial_settings(gt["states"], gt["modes"])
     robot = _components(sc, sc.robot, ROBOT_STATES)
+    # per state component every human's model has: its index in the joint state, by player
+    comps = {h: _components(sc, h, HUMAN_STATES) for h in sc.humans}
+    human = {}
+    for name in HUMAN_STATES:
+        if all(name in c for c in comps.values()):
+            human[name] = np.zeros(sc.num_players, dtype=int)
+            for h, c in comps.items():
+                human[name][h] = c[name]
     limit = _speed_limit(sc)
     box = (np.asarray(sc.hidden_low, dtype=float), np.asarray(sc.hidden_high, dtype=float))
     g_step, g_dist, g_who = closest_approach(sc, gt["states"])
@@ -121,15 +128,9 @@ def approach(run: Path, agents=None, loss: float = 0.01) -> dict:
                 for name, i in robot.items():
                     row[f"robot_{name}"] = [float(np.median(gs[np.arange(len(k)), g_step[gi][k], i])),
                                             float(np.median(xs[np.arange(len(k)), step[k], i]))]
-                for name in HUMAN_STATES:
-                    vals = []
-                    for states, st, hu in ((gs, g_step[gi][k], g_who[gi][k]), (xs, step[k], who[k])):
-                        idx = [_components(sc, int(h), (name,)).get(name) for h in hu]
-                        if any(i is None for i in idx):
-                            break
-                        vals.append(float(np.median(states[np.arange(len(k)), st, idx])))
-                    if len(vals) == 2:
-                        row[f"human_{name}"] = vals
+                for name, of_human in human.items():
+                    row[f"human_{name}"] = [float(np.median(states[np.arange(len(k)), st, of_human[hu]]))
+                                            for states, st, hu in ((gs, g_step[gi][k], g_who[gi][k]), (xs, step[k], who[k]))]
                 if limit is not None and "v" in robot:
                     row["slows"] = [analysis._rate(_yields(gs, g_step[gi][k], robot["v"], limit)),
                                     analysis._rate(_yields(xs, step[k], robot["v"], limit))]

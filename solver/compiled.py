@@ -40,37 +40,32 @@ NEWTON_MAX_BATCH = 4
 RECOMPILE_LIMIT = 64
 
 
-def pass_kernels(struct: GameStructure):
-    """``(evaluate, newton_matrix)`` of ``struct``, compiled once per structure: called as
-    ``evaluate(x0, theta, U, lam, s)`` and ``newton_matrix(lin)``."""
-    key = ("compiled-pass-kernels",)
+def kernel(struct: GameStructure, name: str, fn):
+    """``torch.compile(fn)``, made once per structure and ``name`` (kept on the structure)."""
+    key = ("compiled-kernel", name)
     k = struct._device_cache.get(key)
     if k is None:
         _raise_recompile_limit()
-        evaluate = torch.compile(functools.partial(assembly.evaluate, struct))
-        small, eager = torch.compile(functools.partial(newton_matrix, struct)), functools.partial(newton_matrix, struct)
-
-        def newton(lin):
-            return small(lin) if lin.G.shape[0] <= NEWTON_MAX_BATCH else eager(lin)
-
-        k = struct._device_cache[key] = (evaluate, newton)
+        k = struct._device_cache[key] = torch.compile(fn)
     return k
+
+
+def pass_kernels(struct: GameStructure):
+    """``(evaluate, newton_matrix)`` of ``struct``, compiled once per structure: called as
+    ``evaluate(x0, theta, U, lam, s)`` and ``newton_matrix(lin)`` (eager beyond
+    ``NEWTON_MAX_BATCH`` instances)."""
+    evaluate = kernel(struct, "evaluate", functools.partial(assembly.evaluate, struct))
+    small = kernel(struct, "newton_matrix", functools.partial(newton_matrix, struct))
+
+    def newton(lin):
+        return small(lin) if lin.G.shape[0] <= NEWTON_MAX_BATCH else newton_matrix(struct, lin)
+
+    return evaluate, newton
 
 
 def eager_kernels(struct: GameStructure):
     """The same two kernels, not compiled."""
     return functools.partial(assembly.evaluate, struct), functools.partial(newton_matrix, struct)
-
-
-def step_kernel(struct: GameStructure, newton_step):
-    """``newton_step`` (the interior-point direction from a factorized Newton matrix, called
-    with the structure first), compiled once per structure."""
-    key = ("compiled-newton-step",)
-    k = struct._device_cache.get(key)
-    if k is None:
-        _raise_recompile_limit()
-        k = struct._device_cache[key] = torch.compile(newton_step)
-    return k
 
 
 def _raise_recompile_limit() -> None:

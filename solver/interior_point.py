@@ -214,7 +214,7 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
     damped = torch.tensor([opts.damping] + [a.damping for a in retries], device=dev)
     taus = torch.tensor([opts.tau] + [opts.tau if a.tau is None else a.tau for a in retries], dtype=x0.dtype, device=dev)
     evaluate, newton = (compiled.pass_kernels if opts.compile else compiled.eager_kernels)(st)
-    newton_step = compiled.step_kernel(st, _newton_step) if opts.compile else _newton_step
+    newton_step = compiled.kernel(st, "newton_step", _newton_step) if opts.compile else _newton_step
     U, s, lam, mu = _initial_iterate(game, x0, theta, warm, opts, opts.mu_init)
     status = torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)  # over all attempts
@@ -285,7 +285,7 @@ def _direction(st, sub, K, s, lam, rp, mu, opts: SolverOptions, monotone: Tensor
     """Newton direction from the linearization ``sub`` and its Newton matrix ``K``; instances
     flagged ``monotone`` use the monotone barrier rule, the others the predictor-corrector. ``damp (b,)`` adds ``damp * mean|diag K|``
     to the diagonal (a Levenberg-Marquardt step in the stationarity rows). ``newton_step``:
-    ``_newton_step`` or its compiled kernel (``compiled.newton_step_kernel``)."""
+    ``_newton_step`` or its compiled kernel (``compiled.kernel``)."""
     newton_step = newton_step or _newton_step
     if damp is not None and bool((damp > 0).any()):
         diag = torch.diagonal(K, dim1=-2, dim2=-1)

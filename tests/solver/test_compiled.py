@@ -27,7 +27,9 @@ def test_compiled_kernels_solve_as_the_eager_ones():
         assert (a.status == b.status).all() and (a.iterations == b.iterations).all()
         torch.testing.assert_close(b.unknowns, a.unknowns, rtol=0, atol=1e-10)
         torch.testing.assert_close(b.multipliers, a.multipliers, rtol=0, atol=1e-10)
-    assert sc.game.structure._device_cache[("compiled-pass-kernels",)] is compiled.pass_kernels(sc.game.structure)
+    st = sc.game.structure  # compiled once per structure: the same kernel objects on every solve
+    assert compiled.pass_kernels(st)[0] is compiled.pass_kernels(st)[0] is st._device_cache[("compiled-kernel", "evaluate")]
+    assert ("compiled-kernel", "newton_step") in st._device_cache
     # gradients still come from the (eager) implicit backward
     th = theta[:2].clone().requires_grad_()
     (g,) = torch.autograd.grad(solve(sc.game, x0[:2], th, options=fast).states.sum(), th)
