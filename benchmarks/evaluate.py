@@ -2,10 +2,12 @@
 
 Runs the study of ``evaluate.py`` into a temporary folder (or ``--out``) and reports the
 total wall time and the seconds per agent; ``--full`` runs the paper's 1500 trials x six
-agents (about 45 minutes here), the default is the quick run (24 trials). The last line is one
-JSON object.
+agents (about 45 minutes here), the default is the quick run (24 trials); ``--trials`` and
+``--agents`` pick another size, ``--profile`` a profile and ``--compile`` the solver's compiled
+kernels (``evaluate.py --compile``). The last line is one JSON object.
 
     python benchmarks/evaluate.py [--full] [--out runs/bench_eval]
+    python benchmarks/evaluate.py --agents R-MLE --trials 64 [--compile]
 """
 from __future__ import annotations
 
@@ -15,6 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from bayes_inverse.agents import PAPER_AGENTS
+from bayes_inverse.cli import non_negative_int, positive_int
 from bayes_inverse.evaluation.study import EvalConfig, run_study
 
 
@@ -22,10 +26,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--out", default=None)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=non_negative_int, default=0)
+    ap.add_argument("--trials", type=positive_int, default=None, help="trials per agent (default: 24, 1500 with --full)")
+    ap.add_argument("--agents", nargs="+", default=list(PAPER_AGENTS))
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--compile", action="store_true")
     args = ap.parse_args()
-    trials = 1500 if args.full else 24
-    cfg = EvalConfig(trials=trials, seed=args.seed, chunk_size=min(trials, 250))
+    trials = args.trials or (1500 if args.full else 24)
+    cfg = EvalConfig(agents=tuple(args.agents), trials=trials, seed=args.seed, chunk_size=min(trials, 250), profile=args.profile,
+                     compile=args.compile)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.out) if args.out else Path(tmp) / "run"
         t = time.perf_counter()
@@ -35,7 +44,8 @@ def main() -> None:
     for agent, s in per.items():
         print(f"{agent}: {s:.1f} s ({1e3 * s / trials:.0f} ms per trial)")
     print(f"total {total:.1f} s for {trials} trials x {len(per)} agents (figures included)")
-    print(json.dumps({"trials": trials, "agents": list(per), "total_seconds": total, "seconds_per_agent": per}))
+    print(json.dumps({"trials": trials, "agents": list(per), "profile": args.profile, "compile": args.compile,
+                      "total_seconds": total, "seconds_per_agent": per}))
 
 
 if __name__ == "__main__":

@@ -22,6 +22,11 @@ can be evaluated the same way.
 ``original``: the evaluation script of the paper's public code, see the README section
 "Evaluation profiles"); it is stored in ``config.json``.
 
+``--compile`` runs every game solve with the solver's compiled kernels (``torch.compile``,
+``SolverOptions.compile``; a C++ compiler is needed): the same results to rounding, faster per
+step at the study's batch sizes by the factor in ``BENCHMARKS.md``, after a compile of a few
+seconds to a minute per game in each process. It is stored in ``config.json``.
+
 ``--backend ray`` spreads the chunks over Ray workers (extra ``ray``), one torch thread each;
 without ``--ray-address`` Ray starts a local cluster, with it (``auto``, ``ray://host:10001``,
 ...) the run joins that one (``ray.init(address=...)``). The address is not part of the stored
@@ -70,6 +75,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--ray-address", default=None, help="with --backend ray: the address of an existing Ray cluster")
     ap.add_argument("--profile", default=None, choices=sorted(PROFILES),
                     help="evaluation profile (default: default; 'original': the original code's evaluation settings)")
+    ap.add_argument("--compile", action="store_true", default=None,
+                    help="run the game solves with the solver's compiled kernels (SolverOptions.compile; needs a C++ compiler)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--resume", default=None, help="a run folder to finish (its config.json is reused)")
     ap.add_argument("--quick", action="store_true", help=f"{QUICK_TRIALS} trials per agent: the README's quick run")
@@ -129,6 +136,7 @@ def _resume_config(ap: argparse.ArgumentParser, args) -> tuple[EvalConfig, Path]
         "--no-figures": (False if args.no_figures else None, cfg.figures),
         "--plugin": (tuple(args.plugin) if args.plugin else None, cfg.plugins),
         "--profile": (args.profile, cfg.profile),
+        "--compile": (args.compile, cfg.compile),
     }
     for flag, pair in given.items():
         if pair is None or pair[0] is None:
@@ -159,7 +167,7 @@ def main(argv=None) -> None:
         seed = d["seed"] if args.seed is None else args.seed
         given = {k: getattr(args, k) if getattr(args, k) is not None else d[k] for k in ("scenario", "backend", "profile")}
         cfg = EvalConfig(given["scenario"], agents, trials, seed, chunk, given["backend"], not args.no_figures,
-                         tuple(args.plugin), given["profile"])
+                         tuple(args.plugin), given["profile"], bool(args.compile))
         out = Path(args.out) if args.out else Path("runs") / (
             f"{cfg.scenario}__{'-'.join(a.lower() for a in agents) if len(agents) <= 2 else 'agents'}__{cfg.seed}__"
             f"{'' if cfg.profile == 'default' else cfg.profile + '__'}{time.strftime('%Y%m%d-%H%M%S')}")

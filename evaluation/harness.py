@@ -41,6 +41,7 @@ from bayes_inverse.agents import make
 from bayes_inverse.envs.scenarios.profiles import get_profile
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 from bayes_inverse.inference.streams import episode_seed
+from bayes_inverse.solver import compiled_solves
 
 try:
     import fcntl
@@ -57,7 +58,10 @@ class TrialSpec:
 
     ``plugins``: modules imported before the agent is made (they register agents), also in
     Ray workers. ``profile``: the name of the evaluation profile (``envs/scenarios/profiles.py``)
-    that configures the scenario, the environment and the agent."""
+    that configures the scenario, the environment and the agent. ``compile``: every game
+    solve of the chunk runs the solver's compiled kernels (``solver.compiled_solves``; the
+    same iterates to rounding, faster at small batches, a compile on a process's first solve
+    of each game)."""
 
     scenario: str
     agent: str
@@ -67,8 +71,11 @@ class TrialSpec:
     agent_kwargs: tuple = ()  # ((key, value), ...)
     plugins: tuple = ()
     profile: str = "default"
+    compile: bool = False
 
     def __post_init__(self):
+        if not isinstance(self.compile, bool):
+            raise ValueError(f"TrialSpec.compile must be a bool, got {self.compile!r}")
         for name, lo in (("trials", 1), ("chunk_size", 1), ("seed", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -110,6 +117,11 @@ def import_plugins(plugins) -> None:
 
 def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], dict]:
     """Run chunk ``k``: returns the per-trial records and the trajectory arrays."""
+    with compiled_solves(spec.compile):
+        return _run_chunk(spec, k, first, n)
+
+
+def _run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], dict]:
     import_plugins(spec.plugins)
     profile = get_profile(spec.profile)
     env = BayesInverseVectorEnv(num_envs=n, scenario=profile.scenario(spec.scenario), **profile.env_kwargs())

@@ -32,6 +32,9 @@ class EvalConfig:
         profile: the evaluation profile (``envs/scenarios/profiles.py``: ``default``, the
             project's own evaluation; ``original``, the original code's evaluation script),
             which configures the scenario, the environment and the agents.
+        compile: every game solve runs the solver's compiled kernels (``SolverOptions.compile``,
+            ``solver.compiled_solves``): same results to rounding; faster where batches are
+            small, slower to start (each process compiles its games' kernels once).
     """
 
     scenario: str = "intersection"
@@ -43,6 +46,7 @@ class EvalConfig:
     figures: bool = True
     plugins: tuple[str, ...] = ()
     profile: str = "default"
+    compile: bool = False
 
 
 def check_config(cfg: EvalConfig) -> None:
@@ -53,6 +57,8 @@ def check_config(cfg: EvalConfig) -> None:
         v = getattr(cfg, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    if not isinstance(cfg.compile, bool):
+        raise ValueError(f"compile must be a bool, got {cfg.compile!r}")
     if cfg.backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {cfg.backend!r}")
     if not cfg.agents:
@@ -107,7 +113,7 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
     records, timing = {}, {}
     for agent in agents:
         spec = TrialSpec(cfg.scenario, agent, cfg.trials, cfg.seed, cfg.chunk_size, plugins=tuple(cfg.plugins),
-                         profile=cfg.profile)
+                         profile=cfg.profile, compile=cfg.compile)
         t = time.perf_counter()
         records[agent] = run_trials(spec, out, backend=cfg.backend, progress=progress)
         timing[agent] = time.perf_counter() - t

@@ -20,6 +20,7 @@ from .costs import (
 )
 from .dynamics import DoubleIntegrator, Dynamics, KinematicBicycle, LinearDynamics, ProductDynamics
 from .game import Body, Player, PlayerSpec, SharedControls, TrajectoryGame
+from .compiled import compiled_solves
 from .interior_point import constraint_values, player_costs, shift_warm_start, solve, stage_costs
 from .parameters import ParameterBlock, ParameterLayout
 from .result import Attempt, GameSolution, SolverOptions, Status, WarmStart
@@ -60,6 +61,7 @@ __all__ = [
     "WarmStart",
     "box",
     "check_derivatives",
+    "compiled_solves",
     "constraint_values",
     "goal_tracking",
     "half_plane",

@@ -22,9 +22,15 @@ variants in one cache per function (two per structure: static, then dynamic shap
 default limit of 8 a process with several games (a study: the scenario's, the prediction and
 the multi-hypothesis games) would hit and then run eagerly. The first use therefore raises
 ``torch._dynamo.config.recompile_limit`` to at least ``RECOMPILE_LIMIT``.
+
+``compiled_solves()`` turns the kernels on for every solve inside a ``with`` block, whatever
+each call's options say (a study chunk: the environment's, the agents' and the estimators' own
+solves, plugins' included); ``enabled(opts)`` is what the solver asks.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 
 import torch
@@ -38,6 +44,24 @@ from .newton import newton_matrix
 NEWTON_MAX_BATCH = 4
 #: compiled variants dynamo keeps per kernel function (see the module docstring)
 RECOMPILE_LIMIT = 64
+
+_FORCED = contextvars.ContextVar("bayes_inverse_compiled_solves", default=False)
+
+
+@contextlib.contextmanager
+def compiled_solves(enabled: bool = True):
+    """Within the block, every solve runs the compiled kernels (``enabled=False``: as each
+    call's ``SolverOptions.compile`` says). Nests; restored on exit, exceptions included."""
+    token = _FORCED.set(bool(enabled) or _FORCED.get())
+    try:
+        yield
+    finally:
+        _FORCED.reset(token)
+
+
+def enabled(opts) -> bool:
+    """Whether a solve with options ``opts`` runs the compiled kernels."""
+    return bool(opts.compile) or _FORCED.get()
 
 
 def kernel(struct: GameStructure, name: str, fn):

@@ -213,8 +213,9 @@ def _solve_all(game, x0, theta, warm, opts: SolverOptions):
     monotone = torch.tensor([opts.barrier == "monotone"] + [a.barrier == "monotone" for a in retries], device=dev)
     damped = torch.tensor([opts.damping] + [a.damping for a in retries], device=dev)
     taus = torch.tensor([opts.tau] + [opts.tau if a.tau is None else a.tau for a in retries], dtype=x0.dtype, device=dev)
-    evaluate, newton = (compiled.pass_kernels if opts.compile else compiled.eager_kernels)(st)
-    newton_step = compiled.kernel(st, "newton_step", _newton_step) if opts.compile else _newton_step
+    use_compiled = compiled.enabled(opts)
+    evaluate, newton = (compiled.pass_kernels if use_compiled else compiled.eager_kernels)(st)
+    newton_step = compiled.kernel(st, "newton_step", _newton_step) if use_compiled else _newton_step
     U, s, lam, mu = _initial_iterate(game, x0, theta, warm, opts, opts.mu_init)
     status = torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)  # over all attempts

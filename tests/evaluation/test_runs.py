@@ -218,6 +218,7 @@ def _stored(tmp_path, **kw) -> Path:
     (["--chunk-size", "5"], ["--chunk-size 5", "--chunk-size 24"]),
     (["--backend", "ray"], ["--backend ray", "--backend local"]),
     (["--plugin", "json"], ["--plugin json", "--plugin (none)"]),
+    (["--compile"], ["--compile True", "--compile False"]),
 ])
 def test_resume_with_a_conflicting_flag_is_an_error(argv, words, cli, tmp_path, capsys):
     run = _stored(tmp_path)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 from bayes_inverse.envs import make_scenario
-from bayes_inverse.solver import SolverOptions, compiled, solve
+from bayes_inverse.solver import SolverOptions, compiled, compiled_solves, solve
 
 HAS_COMPILER = any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "clang++") if c)
 
@@ -36,3 +36,50 @@ def test_compiled_kernels_solve_as_the_eager_ones():
     th2 = theta[:2].clone().requires_grad_()
     (ref,) = torch.autograd.grad(solve(sc.game, x0[:2], th2).states.sum(), th2)
     torch.testing.assert_close(g, ref, rtol=0, atol=1e-8)
+
+
+def test_compiled_solves_reaches_every_solve_in_its_block_and_is_restored(monkeypatch):
+    """``compiled_solves()`` turns the compiled kernels on for solves whose options say off
+    (an environment's, an agent's), nests, and is undone on exit, also after an exception.
+    The kernels are replaced by recording eager ones: what is checked is which path a solve
+    takes, not torch.compile."""
+    taken = []
+
+    def recording(st):
+        taken.append(True)
+        return compiled.eager_kernels(st)
+
+    monkeypatch.setattr(compiled, "pass_kernels", recording)
+    monkeypatch.setattr(compiled, "kernel", lambda st, name, fn: fn)
+    sc = make_scenario("highway")
+    rng = np.random.default_rng(1)
+    theta, _ = sc.sample_parameters(rng, 2)
+    x0, theta = torch.as_tensor(sc.sample_initial_states(rng, 2)), torch.as_tensor(theta)
+    ref = solve(sc.game, x0, theta)
+    assert taken == [] and not compiled.enabled(SolverOptions())
+    with compiled_solves():
+        assert compiled.enabled(SolverOptions())
+        with compiled_solves(False):  # nested: an outer block stays in force
+            assert compiled.enabled(SolverOptions())
+        got = solve(sc.game, x0, theta, options=SolverOptions(compile=False))
+    assert taken == [True]
+    torch.testing.assert_close(got.unknowns, ref.unknowns, rtol=0, atol=0)
+    with pytest.raises(RuntimeError), compiled_solves():
+        raise RuntimeError("inside")
+    assert not compiled.enabled(SolverOptions()) and compiled.enabled(SolverOptions(compile=True))
+    with compiled_solves(False):
+        assert not compiled.enabled(SolverOptions())
+
+
+def test_a_study_chunk_with_compile_runs_its_solves_in_compiled_solves(monkeypatch):
+    """``TrialSpec(compile=True)`` (``evaluate.py --compile``) runs the whole chunk, the
+    environment's and the agent's solves, inside ``compiled_solves``."""
+    from bayes_inverse.evaluation import harness
+
+    seen = []
+    monkeypatch.setattr(harness, "_run_chunk", lambda spec, k, first, n: seen.append(compiled.enabled(SolverOptions())) or ([], {}))
+    for flag in (True, False):
+        harness.run_chunk(harness.TrialSpec("highway", "GT", 1, compile=flag), 0, 0, 1)
+    assert seen == [True, False]
+    with pytest.raises(ValueError, match="compile must be a bool"):
+        harness.TrialSpec("highway", "GT", 1, compile="yes")
