@@ -88,8 +88,9 @@ class GamePlanner(Agent):
         return self._generator
 
     def pretrained(self):
-        """The shipped VAE of the scenario the profile names for the model (``model_scenario``)."""
-        return load_pretrained(self.scenario.name, self.profile.model_scenario(self.scenario))
+        """The shipped VAE the profile names (``model_name``), for the scenario it names for the
+        model (``model_scenario``)."""
+        return load_pretrained(self.profile.model_name(self.scenario), self.profile.model_scenario(self.scenario))
 
     # -- helpers --------------------------------------------------------------------------
     def parse(self, obs: np.ndarray) -> dict:
@@ -308,7 +309,7 @@ class PriorMLE(_MLE):
     def __init__(self, scenario, model=None, **kw):
         if model is None:
             profile = DEFAULT_PROFILE if kw.get("profile") is None else get_profile(kw["profile"])
-            model = load_pretrained(scenario.name, profile.model_scenario(scenario))
+            model = load_pretrained(profile.model_name(scenario), profile.model_scenario(scenario))
         super().__init__(scenario, model=model, **kw)
         self.belief = Belief(model)
 

@@ -181,7 +181,7 @@ def _mle_landscape(cfg, scenario, out, fig_dir, settings) -> list[str]:
     profile = get_profile(cfg.profile)
     horizon = profile.mle_prediction_horizon
     if horizon is None:
-        horizon = load_pretrained(cfg.scenario, profile.model_scenario(scenario)).config.prediction_horizon
+        horizon = load_pretrained(profile.model_name(scenario), profile.model_scenario(scenario)).config.prediction_horizon
     return [str(figures.mle_landscape(scenario, load_arrays(out / "R-MLE"), _example_trial(settings),
                                       fig_dir / "mle_landscape.png", horizon=horizon))]
 

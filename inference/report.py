@@ -19,6 +19,9 @@ For a random subset of the validation windows of a dataset:
   drawn to ``calibration.png``;
 - the learned prior against the scenario's true prior: the weight of each mode (samples
   labelled by ``Scenario.mode_of``) and the mean of the hidden parameters within each mode;
+- the decoder's saturation: the share of windows whose posterior mean (its heaviest
+  component's) the decoder maps to a pre-``tanh`` output beyond ``SATURATED`` in some entry,
+  where ``tanh`` passes less than 3 % of a gradient back (``VAEConfig.preactivation_bound``);
 - the posterior's mass on each mode, averaged over the windows of each group, beside the
   share of those windows whose truth is in that mode (over all windows of a dataset an exact
   posterior's average mass is the data's mode share), and on the importance-sampling windows
@@ -77,6 +80,7 @@ def hdr_rank(samples: torch.Tensor, truth: torch.Tensor, chunk: int = 8) -> torc
     return out
 
 
+SATURATED = 2.5  #: |pre-tanh output| beyond which the report counts the decoder as saturated (tanh' < 0.027)
 CALIBRATION_LEVELS = tuple(np.round(np.arange(0.05, 1.0, 0.05), 2))  #: levels of the reliability curve
 
 
@@ -87,6 +91,15 @@ def coverage(ranks: torch.Tensor, mask: np.ndarray, levels=CALIBRATION_LEVELS) -
         return None
     r = ranks[m]
     return {f"{a:.2f}": float(100 * (r < a).double().mean()) for a in levels}
+
+
+@torch.no_grad()
+def decoder_saturation(model, windows: torch.Tensor) -> torch.Tensor:
+    """Per window, the largest ``|a|`` of the decoder's pre-``tanh`` output at the posterior
+    mean (its heaviest component's): ``(B,)``."""
+    log_w, mu, _ = model.encode_mixture(windows)
+    top = mu[torch.arange(len(mu)), log_w.argmax(-1)]
+    return model.decoder(top).abs().amax(-1).double()
 
 
 def prior_summary(belief: Belief, scenario, n: int = 20000, seed: int = 0) -> dict:
@@ -212,6 +225,7 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     nll = kde_nll(post, truth)
     ranks = hdr_rank(post, truth)
     mass = mode_mass(sc, post, sub.theta)
+    sat = decoder_saturation(model, w)
     before = torch.as_tensor(sub.before)
     known = sc.known_parameters(torch.as_tensor(sub.theta))
     mle = MLEstimator(sc)
@@ -233,6 +247,10 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
               "calibration": {"levels": [float(a) for a in CALIBRATION_LEVELS],
                               "coverage": {gname: coverage(ranks, mask) for gname, mask in groups.items()}},
               "prior": prior_summary(belief, sc, seed=seed),
+              "saturation": {"level": SATURATED, **{gname: {"windows": int(mask.sum()),
+                                                             "saturated_percent": float(100 * (sat[mask] > SATURATED).double().mean()),
+                                                             "median_max_abs": float(sat[mask].median())}
+                                                    for gname, mask in groups.items() if mask.any()}},
               "mode_mass": {gname: {"windows": int(mask.sum()),
                                     "posterior": {m: float(mass[mask, k].mean()) for k, m in enumerate(sc.mode_names)},
                                     "truth": {m: float((sub.modes[mask] == k).mean()) for k, m in enumerate(sc.mode_names)}}
@@ -277,6 +295,14 @@ def markdown(report: dict) -> str:
         fmt = lambda v: "-" if v is None else "(" + ", ".join(f"{x:.3f}" for x in v) + ")"  # noqa: E731
         for m, r in report["prior"].items():
             lines.append(f"| {m} | {r['weight']:.3f} | {r['true_weight']:.3f} | {fmt(r['mean'])} | {fmt(r['true_mean'])} |")
+    if report.get("saturation"):
+        sat = dict(report["saturation"])
+        level = sat.pop("level")
+        lines += ["", f"Decoder saturation at the posterior means: windows whose largest pre-tanh output |a| exceeds "
+                  f"{level:g} (tanh' < {1 - math.tanh(level) ** 2:.3f}), and the median largest |a|.", "",
+                  "| group | windows | saturated % | median max abs(a) |", "|---|---:|---:|---:|"]
+        for g, r in sat.items():
+            lines.append(f"| {g} | {r['windows']} | {r['saturated_percent']:.1f} | {r['median_max_abs']:.2f} |")
     if report.get("mode_mass"):
         names = list(next(iter(report["mode_mass"].values()))["posterior"])
         lines += ["", "Posterior mass per mode, averaged over each group's windows, beside the share of those windows "

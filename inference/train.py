@@ -58,6 +58,8 @@ class TrainConfig:
         likelihood_variance: overrides the observation model's variance (0: the VAE default, 0.5).
         posterior_components: overrides the number of Gaussian components of the posterior
             (0: the VAE default, 1); each component costs one game solve per window.
+        preactivation_bound: overrides the bound on the decoder's pre-``tanh`` outputs
+            (``VAEConfig.preactivation_bound``; 0: the VAE default, none).
     """
 
     dataset: str
@@ -74,6 +76,7 @@ class TrainConfig:
     prediction_horizon: int = 0
     likelihood_variance: float = 0.0
     posterior_components: int = 0
+    preactivation_bound: float = 0.0
 
 
 def feature_statistics(windows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -151,6 +154,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
         vcfg = dataclasses.replace(vcfg, likelihood_variance=cfg.likelihood_variance)
     if cfg.posterior_components:
         vcfg = dataclasses.replace(vcfg, posterior_components=cfg.posterior_components)
+    if cfg.preactivation_bound:
+        vcfg = dataclasses.replace(vcfg, preactivation_bound=cfg.preactivation_bound)
     model = StructuredVAE(scenario, vcfg, mean, std)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     tr = dataset_tensors(train_set)
@@ -269,6 +274,8 @@ def main(argv=None) -> None:
     ap.add_argument("--likelihood-variance", type=non_negative_float, default=d["likelihood_variance"], help="observation model variance, normalized units (0, the default: 0.5)")
     ap.add_argument("--posterior-components", type=non_negative_int, default=d["posterior_components"],
                     help="Gaussian components of the posterior q(z | y) (0, the default: 1, the paper's)")
+    ap.add_argument("--preactivation-bound", type=non_negative_float, default=d["preactivation_bound"],
+                    help="penalize the decoder's pre-tanh outputs beyond this bound (0, the default: none, the paper's)")
     ap.add_argument("--no-warm-start", action="store_true", default=not d["warm_start"])
     ap.add_argument("--out", default=None, help="run folder (default runs/<scenario>__vae__<seed>__<time>)")
     ap.add_argument("--resume", default=None, help="checkpoint.pt of an interrupted run (same --out)")
@@ -277,7 +284,8 @@ def main(argv=None) -> None:
     cfg = TrainConfig(args.dataset, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_final=args.lr_final,
                       seed=args.seed, val_windows=args.val_windows, warm_start=not args.no_warm_start,
                       latent_dim=args.latent_dim, prediction_horizon=args.prediction_horizon,
-                      likelihood_variance=args.likelihood_variance, posterior_components=args.posterior_components)
+                      likelihood_variance=args.likelihood_variance, posterior_components=args.posterior_components,
+                      preactivation_bound=args.preactivation_bound)
     if args.out is None:
         name = WindowDataset.load(args.dataset).config["scenario"]
         out = Path("runs") / f"{name}__vae__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"

@@ -61,6 +61,10 @@ class VAEConfig:
     std_floor: float = 1e-6
     posterior_components: int = 1  #: Gaussian components of q(z | y) (1: the paper's)
     prediction_horizon: int = 0  #: horizon of the decoder's game (0: the scenario's; see observation_model)
+    #: bound on the decoder's pre-``tanh`` outputs during training (0: none, the paper's): each
+    #: sample's loss gains ``sum relu(|a| - bound)^2``, which keeps decoded parameters off the
+    #: saturated box edges, where ``tanh`` passes almost no gradient back (module docstring)
+    preactivation_bound: float = 0.0
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -163,8 +167,18 @@ class StructuredVAE(nn.Module):
 
     def decode(self, z: Tensor) -> Tensor:
         """Hidden parameters ``(..., h)`` in the scenario's box from latents ``(..., latent)``."""
-        u = torch.tanh(self.decoder(z))
-        return self.box_low + (self.box_high - self.box_low) * (u + 1) / 2
+        return self.squash(self.decoder(z))
+
+    def squash(self, a: Tensor) -> Tensor:
+        """The decoder's pre-activations ``a`` onto the box: ``low + (high - low) (tanh(a) + 1) / 2``."""
+        return self.box_low + (self.box_high - self.box_low) * (torch.tanh(a) + 1) / 2
+
+    def saturation_penalty(self, a: Tensor) -> Tensor:
+        """``sum_j relu(|a_j| - bound)^2`` over the last axis (zeros without a bound)."""
+        bound = self.config.preactivation_bound
+        if not bound:
+            return a.new_zeros(a.shape[:-1])
+        return (F.relu(a.abs() - bound) ** 2).sum(-1)
 
     def sample_latent(self, mu: Tensor, std: Tensor, eps: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
         if eps is None:
@@ -189,13 +203,14 @@ class StructuredVAE(nn.Module):
             return self._mixture_elbo(windows, before, theta_known, eps, generator, warm_start, solver_options)
         mu, std = self.encode(windows)
         z = self.sample_latent(mu, std, eps, generator)
-        theta_h = self.decode(z)
+        a = self.decoder(z)
+        theta_h = self.squash(a)
         pred, sol = self.predict(theta_h, before, theta_known, warm_start, solver_options)
         err = self.normalize(pred) - self.normalize(windows.to(pred.dtype))
         recon = (err**2).sum((-1, -2)) / (2 * self.config.likelihood_variance)
         kl = 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std)).sum(-1)
         ok = sol.converged & torch.isfinite(recon)
-        per = torch.where(ok, recon.to(kl.dtype) + self.config.kl_weight * kl, torch.zeros_like(kl))
+        per = torch.where(ok, recon.to(kl.dtype) + self.config.kl_weight * kl + self.saturation_penalty(a), torch.zeros_like(kl))
         loss = per.sum() / ok.sum().clamp(min=1)
         return ELBOTerms(loss, recon.detach(), kl.detach(), ok, theta_h.detach(), sol)
 
@@ -207,7 +222,8 @@ class StructuredVAE(nn.Module):
         elif eps.ndim == 2:
             eps = eps[:, None].expand(B, K, L)
         z = mu + std * eps.to(mu)
-        theta_h = self.decode(z)  # (B, K, h)
+        a = self.decoder(z)
+        theta_h = self.squash(a)  # (B, K, h)
         rep = lambda t: t.repeat_interleave(K, 0)  # noqa: E731
         pred, sol = self.predict(theta_h.reshape(B * K, -1), rep(before), rep(theta_known), warm_start, solver_options)
         err = self.normalize(pred) - self.normalize(rep(windows).to(pred.dtype))
@@ -215,7 +231,8 @@ class StructuredVAE(nn.Module):
         kl = mixture_log_density(z, log_w, mu, std) - (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)  # (B, K)
         ok = (sol.converged.view(B, K) & torch.isfinite(recon)).all(-1)
         w = log_w.exp()
-        per = (w * (torch.where(ok[:, None], recon, torch.zeros_like(recon)).to(kl.dtype) + self.config.kl_weight * kl)).sum(-1)
+        per = (w * (torch.where(ok[:, None], recon, torch.zeros_like(recon)).to(kl.dtype) + self.config.kl_weight * kl
+                    + self.saturation_penalty(a))).sum(-1)
         per = torch.where(ok, per, torch.zeros_like(per))
         loss = per.sum() / ok.sum().clamp(min=1)
         return ELBOTerms(loss, (w.detach() * recon.detach()).sum(-1), (w * kl).detach().sum(-1), ok, theta_h.detach(), sol)

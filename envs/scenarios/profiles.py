@@ -47,6 +47,9 @@ class EvalProfile:
             and the box of hidden parameters (MLE clamp box and R-MLE initial guesses).
         model_road_width: road width of the scenario the agents' VAE checkpoint was trained
             for (``None``: the evaluated scenario itself).
+        model_checkpoint: the shipped checkpoint the agents' VAE is loaded from
+            (``inference.load_pretrained``), ``{scenario}`` standing for the evaluated
+            scenario's name (``None``: the scenario's own, ``"{scenario}"``).
         human_on_failure: what the simulated human does when its game solve fails (after the
             solver's cold retries): ``"brake"`` (decelerate toward standstill, no steering) or
             ``"unconverged_plan"`` (the first control of the unconverged plan, clipped to the
@@ -79,6 +82,7 @@ class EvalProfile:
     mle: tuple = ()
     mle_solver: tuple = ()
     mle_prediction_horizon: int | None = None
+    model_checkpoint: str | None = None
 
     def __post_init__(self):
         for field, allowed in (("human_on_failure", HUMAN_ON_FAILURE), ("gt_on_failure", GT_ON_FAILURE),
@@ -91,6 +95,14 @@ class EvalProfile:
             v = getattr(self, field)
             if v is not None and not v > 0:
                 raise ValueError(f"profile {self.name!r}: {field} must be positive, got {v!r}")
+        if self.model_checkpoint is not None:
+            try:
+                ok = isinstance(self.model_checkpoint, str) and bool(self.model_checkpoint.format(scenario="x"))
+            except (KeyError, IndexError, ValueError):
+                ok = False
+            if not ok:
+                raise ValueError(f"profile {self.name!r}: model_checkpoint must be a checkpoint name in which only "
+                                 f"'{{scenario}}' is replaced, got {self.model_checkpoint!r}")
         # tuples of pairs, whatever JSON or the caller gave
         object.__setattr__(self, "mle", tuple((str(k), v) for k, v in self.mle))
         object.__setattr__(self, "mle_solver", tuple((str(k), v) for k, v in self.mle_solver))
@@ -122,6 +134,10 @@ class EvalProfile:
         from . import make_scenario
 
         return make_scenario(scenario.name, road_width=self.model_road_width)
+
+    def model_name(self, scenario: Scenario) -> str:
+        """The name of the shipped checkpoint the agents load for the evaluated ``scenario``."""
+        return scenario.name if self.model_checkpoint is None else self.model_checkpoint.format(scenario=scenario.name)
 
     def env_kwargs(self) -> dict:
         """Keyword arguments of ``BayesInverseVectorEnv`` / ``BatchedSimulation``."""
@@ -220,7 +236,20 @@ window and the BP-MLE and St-BP guesses; ours clusters or samples the learned pr
 random streams (one MersenneTwister(26) for all trials there, one seed per trial here).
 """
 
-PROFILES: dict[str, EvalProfile] = {p.name: p for p in (DEFAULT, ORIGINAL)}
+BOUNDED_VAE = EvalProfile(
+    "bounded-vae",
+    "the default evaluation, its VAE agents with the checkpoint trained with a bound on the decoder's "
+    "pre-tanh outputs (VAEConfig.preactivation_bound = 2)",
+    scenarios=("intersection",),
+    model_checkpoint="{scenario}_bounded",
+)
+"""The ``bounded-vae`` profile: the ``default`` evaluation, except that B-PinE, B-MAP, St-BP,
+BP-MLE (and every agent that loads the shipped VAE) load ``intersection_bounded``, trained by
+the README's command with ``--preactivation-bound 2``. Its posteriors are measurably closer to
+the reference posterior (``BENCHMARKS.md``, "The saturated decoder"); the paper's agents keep
+the plain checkpoint unless this profile is asked for."""
+
+PROFILES: dict[str, EvalProfile] = {p.name: p for p in (DEFAULT, ORIGINAL, BOUNDED_VAE)}
 
 
 def get_profile(name: str | EvalProfile) -> EvalProfile:

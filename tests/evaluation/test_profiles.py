@@ -25,7 +25,7 @@ def strip(rs):
 
 
 def test_registry_and_json_round_trip():
-    assert sorted(PROFILES) == ["default", "original"]
+    assert sorted(PROFILES) == ["bounded-vae", "default", "original"]
     for p in PROFILES.values():
         assert EvalProfile.from_dict(json.loads(p.to_json())) == p
     assert get_profile("default").is_default and get_profile("default").agent_kwargs() == {}
@@ -34,6 +34,28 @@ def test_registry_and_json_round_trip():
         get_profile("nope")
     with pytest.raises(ValueError, match="human_on_failure"):
         EvalProfile("bad", human_on_failure="swerve")
+    for bad in ("{road}", 3, "{scenario"):
+        with pytest.raises(ValueError, match="model_checkpoint"):
+            EvalProfile("bad", model_checkpoint=bad)
+
+
+def test_bounded_vae_profile_loads_its_checkpoint_for_every_vae_agent():
+    from bayes_inverse.agents import make
+    from bayes_inverse.inference import load_pretrained
+
+    prof = get_profile("bounded-vae")
+    sc = prof.scenario("intersection")
+    assert prof.model_name(sc) == "intersection_bounded" and get_profile("default").model_name(sc) == "intersection"
+    want = load_pretrained("intersection_bounded").decoder[-1].bias
+    plain = load_pretrained("intersection").decoder[-1].bias
+    assert not torch.equal(want, plain)
+    for name in ("B-PinE", "B-MAP", "St-BP", "BP-MLE"):
+        agent = make(name, sc, **prof.agent_kwargs())
+        torch.testing.assert_close(agent.belief.model.decoder[-1].bias, want, atol=0, rtol=0)
+        default = make(name, sc)
+        torch.testing.assert_close(default.belief.model.decoder[-1].bias, plain, atol=0, rtol=0)
+    with pytest.raises(ValueError, match="applies to the scenarios"):
+        prof.scenario("highway")
 
 
 def test_default_profile_gives_the_records_of_a_run_without_one(cli, tmp_path, capsys):

@@ -87,9 +87,13 @@ def test_round_trip_is_plain_data_with_its_checksum(tmp_path, highway_vae, highw
         save_model(highway_vae, tmp_path / "n.pt", extra={"bad": Touch(tmp_path / "x")})
 
 
-@pytest.mark.parametrize("name", sorted(SCENARIOS))
+@pytest.mark.parametrize("name", sorted(p.stem for p in SHIPPED.glob("*.pt")))
 def test_shipped_checkpoints_load_and_match_their_checksums(name):
     info = json.loads((SHIPPED / f"{name}.json").read_text())
     assert info["sha256"] == file_sha256(SHIPPED / f"{name}.pt")
     model = load_pretrained(name)
-    assert model.scenario.name == name
+    assert name == model.scenario.name or name.startswith(model.scenario.name + "_")  # variants: <scenario>_<what>
+
+
+def test_every_scenario_ships_a_checkpoint():
+    assert set(SCENARIOS) <= {p.stem for p in SHIPPED.glob("*.pt")}

@@ -4,8 +4,10 @@ from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
 from bayes_inverse.inference.checkpoints import SHIPPED
 from bayes_inverse.inference.report import (
+    SATURATED,
     build_report,
     coverage,
+    decoder_saturation,
     energy_distance,
     hdr_rank,
     kde_nll,
@@ -58,6 +60,17 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     assert mm["all"]["windows"] == 12 and abs(sum(mm["all"]["posterior"].values()) - 1) < 1e-9
     assert abs(sum(mm["all"]["truth"].values()) - 1) < 1e-9 and "posterior mass slow / fast" in md
     assert abs(sum(rep["importance_sampling"][f"reference_mass_{m}"] for m in sc.mode_names) - 1) < 1e-9
+    sat = rep["saturation"]
+    assert sat["level"] == SATURATED and sat["all"]["windows"] == 12 and 0 <= sat["all"]["saturated_percent"] <= 100
+    assert "Decoder saturation" in md
+
+
+def test_decoder_saturation_is_the_largest_pre_tanh_output_at_the_posterior_mean(highway_vae, highway_data):
+    w = torch.as_tensor(highway_data.windows[:5])
+    with torch.no_grad():
+        highway_vae.decoder[-1].weight.zero_()
+        highway_vae.decoder[-1].bias.fill_(-3.0)
+    torch.testing.assert_close(decoder_saturation(highway_vae, w), torch.full((5,), 3.0, dtype=torch.float64))
 
 
 def test_mode_mass_counts_samples_and_weights_by_mode():
