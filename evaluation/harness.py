@@ -60,8 +60,8 @@ class TrialSpec:
     Ray workers. ``profile``: the name of the evaluation profile (``envs/scenarios/profiles.py``)
     that configures the scenario, the environment and the agent. ``compile``: every game
     solve of the chunk runs the solver's compiled kernels (``solver.compiled_solves``; the
-    same iterates to rounding, faster at small batches, a compile on a process's first solve
-    of each game)."""
+    same iterates to rounding, a compile on a process's first solve of each game; see
+    ``EvalConfig.compile``)."""
 
     scenario: str
     agent: str

@@ -30,11 +30,13 @@ class EvalConfig:
         plugins: modules imported before the agents are looked up (they register agents);
             stored in ``config.json`` so that a resumed run imports them again.
         profile: the evaluation profile (``envs/scenarios/profiles.py``: ``default``, the
-            project's own evaluation; ``original``, the original code's evaluation script),
+            project's own evaluation; ``original``, the original code's evaluation script;
+            ``bounded-vae``, the default one with the bounded intersection VAE),
             which configures the scenario, the environment and the agents.
         compile: every game solve runs the solver's compiled kernels (``SolverOptions.compile``,
-            ``solver.compiled_solves``): same results to rounding; faster where batches are
-            small, slower to start (each process compiles its games' kernels once).
+            ``solver.compiled_solves``): same results to rounding, a compile (or a trace, with
+            inductor's disk cache warm) per game in each process; at chunks of 64 trials it was
+            measured slower, not faster (``BENCHMARKS.md``, "Performance round 3").
     """
 
     scenario: str = "intersection"
