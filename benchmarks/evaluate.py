@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--profile", default="default")
     ap.add_argument("--compile", action="store_true")
     args = ap.parse_args()
-    trials = args.trials or (1500 if args.full else 24)
+    trials = args.trials if args.trials is not None else (1500 if args.full else 24)
     cfg = EvalConfig(agents=tuple(args.agents), trials=trials, seed=args.seed, chunk_size=min(trials, 250), profile=args.profile,
                      compile=args.compile)
     with tempfile.TemporaryDirectory() as tmp:
