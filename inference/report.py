@@ -48,35 +48,52 @@ from bayes_inverse.envs.datasets import WindowDataset
 from .belief import Belief, kmeans
 from .checkpoints import load_model
 from .mle import MLEstimator
-from .observation_model import predict_window
+from .refinement import RefinementConfig, log_likelihood, refine_posterior
 
 
-def kde_nll(samples: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
-    """``-log p(truth)`` under a Gaussian KDE of ``samples (B, S, h)`` (Scott's rule), ``(B,)``."""
+def kde_nll(samples: torch.Tensor, truth: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """``-log p(truth)`` under a Gaussian KDE of ``samples (B, S, h)`` (Scott's rule), ``(B,)``;
+    ``weights (B, S)``: importance weights (rows summing to 1; the bandwidth then uses the
+    weighted spread and the effective sample size)."""
     B, S, h = samples.shape
-    std = samples.std(1).clamp(min=1e-4)  # (B, h)
-    bw = std * S ** (-1.0 / (h + 4))
+    bw, logw = _bandwidth(samples, weights)
     z = (truth[:, None] - samples) / bw[:, None]
     logk = -0.5 * (z**2).sum(-1) - torch.log(bw).sum(-1, keepdim=True) - 0.5 * h * math.log(2 * math.pi)
-    return -(torch.logsumexp(logk, -1) - math.log(S))
+    return -torch.logsumexp(logw + logk, -1)
 
 
-def hdr_rank(samples: torch.Tensor, truth: torch.Tensor, chunk: int = 8) -> torch.Tensor:
+def _bandwidth(samples: torch.Tensor, weights: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scott's bandwidth ``(B, h)`` and the log weights ``(B, S)`` of (weighted) samples."""
+    B, S, h = samples.shape
+    if weights is None:
+        return samples.std(1).clamp(min=1e-4) * S ** (-1.0 / (h + 4)), samples.new_full((B, S), -math.log(S))
+    w = weights.to(samples.dtype)
+    mean = (w[..., None] * samples).sum(1, keepdim=True)
+    std = ((w[..., None] * (samples - mean) ** 2).sum(1)).sqrt().clamp(min=1e-4)
+    n_eff = 1.0 / (w**2).sum(-1, keepdim=True)
+    return std * n_eff ** (-1.0 / (h + 4)), torch.log(w)
+
+
+def hdr_rank(samples: torch.Tensor, truth: torch.Tensor, chunk: int = 8, weights: torch.Tensor | None = None) -> torch.Tensor:
     """Share of the samples ``(B, S, h)`` whose kernel density (Scott's bandwidth, as
     ``kde_nll``; leave-one-out at the samples) exceeds that of ``truth (B, h)``: ``(B,)``. The
     truth lies in the ``a``-highest-density region of the posterior iff its rank is below
-    ``a``, so for a calibrated posterior the ranks are uniform on [0, 1]."""
+    ``a``, so for a calibrated posterior the ranks are uniform on [0, 1]. ``weights (B, S)``:
+    importance weights (the density is the weighted one, the share is the weighted share)."""
     B, S, h = samples.shape
-    bw = samples.std(1).clamp(min=1e-4) * S ** (-1.0 / (h + 4))
+    bw, logw = _bandwidth(samples, weights)
+    share = logw.exp()
     out = torch.empty(B, dtype=samples.dtype)
     for lo in range(0, B, chunk):  # (chunk, S, S, h) at a time
-        x, w = samples[lo : lo + chunk], bw[lo : lo + chunk, None]  # (c, S, h), (c, 1, h)
+        x, w, lw = samples[lo : lo + chunk], bw[lo : lo + chunk, None], logw[lo : lo + chunk]  # (c, S, h), (c, 1, h), (c, S)
         zt = (truth[lo : lo + chunk, None] - x) / w
-        at_truth = torch.logsumexp(-0.5 * (zt**2).sum(-1), -1) - math.log(S)
-        logk = -0.5 * (((x[:, :, None] - x[:, None]) / w[:, None]) ** 2).sum(-1)
+        at_truth = torch.logsumexp(lw - 0.5 * (zt**2).sum(-1), -1)
+        logk = lw[:, None, :] - 0.5 * (((x[:, :, None] - x[:, None]) / w[:, None]) ** 2).sum(-1)
         logk.diagonal(dim1=1, dim2=2).fill_(-math.inf)  # a sample's own kernel would raise its density
-        at_samples = torch.logsumexp(logk, -1) - math.log(S - 1)
-        out[lo : lo + chunk] = (at_samples > at_truth[:, None]).to(samples.dtype).mean(-1)
+        # leave-one-out: renormalize by the other samples' total weight
+        at_samples = torch.logsumexp(logk, -1) - torch.log1p(-share[lo : lo + chunk].clamp(max=1 - 1e-12))
+        above = (at_samples > at_truth[:, None]).to(samples.dtype)
+        out[lo : lo + chunk] = above.mean(-1) if weights is None else (share[lo : lo + chunk] * above).sum(-1)
     return out
 
 
@@ -138,6 +155,10 @@ def reliability_figure(report: dict, path: Path) -> Path:
         levels = [100 * float(a) for a in cov]
         ax.plot(levels, list(cov.values()), color="black" if g == "all" else f"C{k}", lw=2 if g == "all" else 1,
                 marker="o", ms=2.5, label=f"{g} ({report['table'][g]['windows']})")
+    refined = (report.get("refinement") or {}).get("coverage", {}).get("all")
+    if refined:
+        ax.plot([100 * float(a) for a in refined], list(refined.values()), color="black", ls="--", lw=1.5, marker="s", ms=2.5,
+                label=f"refined, all ({report['refinement']['proposals']} proposals)")
     ax.set_xlabel("nominal level of the highest-density region [%]")
     ax.set_ylabel("windows whose truth it covers [%]")
     ax.set_title(f"Posterior calibration, {report['scenario']}", fontsize=9)
@@ -148,12 +169,15 @@ def reliability_figure(report: dict, path: Path) -> Path:
     return path
 
 
-def energy_distance(x: torch.Tensor, wx: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Energy distance between weighted samples ``x (B, S, h)`` (weights ``wx (B, S)``) and ``y (B, R, h)``."""
-    wy = torch.full(y.shape[:2], 1.0 / y.shape[1], dtype=x.dtype)
-    xy = (wx[:, :, None] * wy[:, None, :] * torch.cdist(x, y.to(x.dtype))).sum((1, 2))
+def energy_distance(x: torch.Tensor, wx: torch.Tensor, y: torch.Tensor, wy: torch.Tensor | None = None) -> torch.Tensor:
+    """Energy distance between weighted samples ``x (B, S, h)`` (weights ``wx (B, S)``) and
+    ``y (B, R, h)`` (weights ``wy (B, R)``, default equal)."""
+    if wy is None:
+        wy = torch.full(y.shape[:2], 1.0 / y.shape[1], dtype=x.dtype)
+    y, wy = y.to(x.dtype), wy.to(x.dtype)
+    xy = (wx[:, :, None] * wy[:, None, :] * torch.cdist(x, y)).sum((1, 2))
     xx = (wx[:, :, None] * wx[:, None, :] * torch.cdist(x, x)).sum((1, 2))
-    yy = (wy[:, :, None] * wy[:, None, :] * torch.cdist(y.to(x.dtype), y.to(x.dtype))).sum((1, 2))
+    yy = (wy[:, :, None] * wy[:, None, :] * torch.cdist(y, y)).sum((1, 2))
     return (2 * xy - xx - yy).clamp(min=0).sqrt()
 
 
@@ -179,31 +203,23 @@ def _summ(values: torch.Tensor, mask: np.ndarray) -> float | None:
     return float(values[m].mean()) if m.any() else None
 
 
-def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rng: np.random.Generator, batch: int = 2048):
-    """Weighted samples ``(B, n, h)``, weights ``(B, n)`` of the reference posterior."""
+def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rng: np.random.Generator, batch: int = 4096):
+    """Weighted samples ``(B, n, h)``, weights ``(B, n)`` of the reference posterior: ``n`` draws
+    of the scenario's true prior per window, weighted by the model's own observation model
+    (``refinement.log_likelihood``: its prediction horizon, its likelihood variance), all the
+    windows' games solved together in calls of ``batch``."""
     sc = model.scenario
-    out_s, out_w = [], []
-    for i in idx:
-        theta, _ = sc.sample_parameters(rng, n)
-        cand = torch.as_tensor(sc.hidden(theta))
-        w = torch.as_tensor(data.windows[i]).expand(n, -1, -1)
-        before = torch.as_tensor(data.before[i]).expand(n, -1)
-        known = sc.known_parameters(torch.as_tensor(data.theta[i : i + 1])).expand(n, -1)
-        logw = torch.empty(n, dtype=torch.float64)
-        for lo in range(0, n, batch):
-            sl = slice(lo, lo + batch)
-            with torch.no_grad():
-                pred, sol = predict_window(sc, cand[sl], before[sl], known[sl])
-            err = model.normalize(pred) - model.normalize(w[sl].to(pred.dtype))
-            lw = -(err**2).sum((-1, -2)) / (2 * model.config.likelihood_variance)
-            logw[sl] = torch.where(sol.converged, lw, torch.full_like(lw, -math.inf))
-        out_s.append(cand)
-        out_w.append(torch.softmax(logw, 0))
-    return torch.stack(out_s), torch.stack(out_w)
+    cand = torch.stack([torch.as_tensor(sc.hidden(sc.sample_parameters(rng, n)[0])) for _ in idx])
+    known = sc.known_parameters(torch.as_tensor(data.theta[idx]))
+    logw = log_likelihood(model, cand, torch.as_tensor(data.windows[idx]), torch.as_tensor(data.before[idx]), known, batch)
+    return cand, torch.softmax(logw, -1)
 
 
 def build_report(model_path: str, dataset: str, windows: int = 500, samples: int = 1000, mle_calls: int = 5,
-                 is_windows: int = 40, is_samples: int = 2000, seed: int = 0) -> dict:
+                 is_windows: int = 40, is_samples: int = 2000, seed: int = 0, refine: int = 0) -> dict:
+    """The report (module docstring) as a dict; ``refine > 0``: also the importance-sampling
+    refinement of the posterior (``refinement.refine_posterior``) with that many proposals per
+    window, reported as the separate method "refined" beside the amortized posterior."""
     data = WindowDataset.load(dataset)
     model = load_model(model_path)
     sc = model.scenario
@@ -235,6 +251,14 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
         for _ in range(mle_calls):
             est, _, sol = mle.update(est, w.double(), before, known, warm_start=sol)
         estimates[name] = (est - truth).norm(dim=-1)
+    refined = None
+    if refine > 0:
+        refined = refine_posterior(model, w, before, known, RefinementConfig(proposals=refine), generator=g)
+        r_err = (refined.mean() - truth).norm(dim=-1)
+        r_nll = kde_nll(refined.samples, truth, refined.weights)
+        r_ranks = hdr_rank(refined.samples, truth, weights=refined.weights)
+        r_ess = refined.effective_sample_size
+        r_mass = mode_mass(sc, refined.samples, sub.theta, refined.weights)
     groups = {"all": np.ones(len(idx), dtype=bool)}
     groups.update({f"mode {m}": sub.modes == k for k, m in enumerate(sc.mode_names) if (sub.modes == k).any()})
     groups.update(informativeness(sc, sub))
@@ -242,6 +266,9 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     for gname, mask in groups.items():
         table[gname] = {"windows": int(mask.sum()), "VAE posterior mean": _summ(mean_err, mask), "VAE MAP": _summ(map_err, mask),
                         "VAE NLL of truth": _summ(nll, mask), **{k: _summ(v, mask) for k, v in estimates.items()}}
+        if refined is not None:
+            table[gname].update({"refined posterior mean": _summ(r_err, mask), "refined NLL of truth": _summ(r_nll, mask),
+                                 "refined median ESS": float(r_ess[torch.as_tensor(mask)].median()) if mask.any() else None})
     report = {"model": model_path, "dataset": dataset, "scenario": sc.name, "windows": len(idx), "samples": samples,
               "mle_gradient_steps": mle_calls * mle.config.steps, "table": table,
               "calibration": {"levels": [float(a) for a in CALIBRATION_LEVELS],
@@ -255,6 +282,12 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
                                     "posterior": {m: float(mass[mask, k].mean()) for k, m in enumerate(sc.mode_names)},
                                     "truth": {m: float((sub.modes[mask] == k).mean()) for k, m in enumerate(sc.mode_names)}}
                             for gname, mask in groups.items() if mask.any()}}
+    if refined is not None:
+        report["refinement"] = {"proposals": refine, **{k: v for k, v in vars(RefinementConfig(proposals=refine)).items() if k != "proposals"},
+                                "converged_percent": float(100 * refined.converged.double().mean()),
+                                "coverage": {gname: coverage(r_ranks, mask) for gname, mask in groups.items()},
+                                "mode_mass": {gname: {m: float(r_mass[mask, k].mean()) for k, m in enumerate(sc.mode_names)}
+                                              for gname, mask in groups.items() if mask.any()}}
     if is_windows > 0:
         j = np.sort(rng.choice(len(idx), min(is_windows, len(idx)), replace=False))
         ref_s, ref_w = importance_posterior(model, sub, j, is_samples, rng)
@@ -267,6 +300,14 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
             "reference_posterior_mean_error": float((ref_mean - truth[j]).norm(dim=-1).mean()),
             "vae_posterior_mean_error": float(mean_err[j].mean()),
         }
+        ref_cov = coverage(hdr_rank(ref_s, truth[j], weights=ref_w), np.ones(len(j), dtype=bool))
+        report["importance_sampling"].update({"reference_coverage_50": ref_cov["0.50"], "reference_coverage_90": ref_cov["0.90"]})
+        if refined is not None:
+            jj = torch.as_tensor(j)
+            report["importance_sampling"].update({
+                "refined_energy_distance_mean": float(energy_distance(ref_s, ref_w, refined.samples[jj], refined.weights[jj]).mean()),
+                "refined_vs_reference_mean_error": float((refined.mean()[jj] - ref_mean).norm(dim=-1).mean()),
+                "refined_posterior_mean_error": float(r_err[jj].mean())})
         ref_mass, vae_mass = mode_mass(sc, ref_s, sub.theta[j], ref_w), mass[j]
         report["importance_sampling"].update({f"reference_mass_{m}": float(ref_mass[:, k].mean()) for k, m in enumerate(sc.mode_names)})
         report["importance_sampling"].update({f"vae_mass_{m}": float(vae_mass[:, k].mean()) for k, m in enumerate(sc.mode_names)})
@@ -275,6 +316,8 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
 
 def markdown(report: dict) -> str:
     cols = ["windows", "VAE posterior mean", "VAE MAP", "VAE NLL of truth", "R-MLE", "BP-MLE"]
+    if "refinement" in report:
+        cols += ["refined posterior mean", "refined NLL of truth", "refined median ESS"]
     lines = [f"Inference quality, {report['scenario']}: {report['windows']} held-out windows, {report['samples']} posterior "
              f"samples, MLE after {report['mle_gradient_steps']} gradient steps. Errors: Euclidean norm of the hidden-parameter "
              "error.", "", "| group | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
@@ -288,6 +331,17 @@ def markdown(report: dict) -> str:
         for g, cov in cal["coverage"].items():
             if cov is not None:
                 lines.append(f"| {g} | {report['table'][g]['windows']} | {cov['0.50']:.1f} | {cov['0.90']:.1f} |")
+    if report.get("refinement"):
+        rf = report["refinement"]
+        lines += ["", f"Refined posterior (importance sampling through the solver, `refinement.py`): {rf['proposals']} proposals "
+                  f"per window from q widened {rf['widen']:g}x with {rf['prior_share']:g} of them from the prior; "
+                  f"{rf['converged_percent']:.1f} % of the proposals' solves converged. Coverage of the truth by its "
+                  "50 % and 90 % highest-density regions, and its mass per mode:", "",
+                  "| group | 50 % HDR | 90 % HDR | mass per mode |", "|---|---:|---:|---|"]
+        for g, cov in rf["coverage"].items():
+            if cov is not None:
+                mass = " / ".join(f"{v:.3f}" for v in rf["mode_mass"][g].values())
+                lines.append(f"| {g} | {cov['0.50']:.1f} | {cov['0.90']:.1f} | {mass} |")
     if report.get("prior"):
         lines += ["", "Learned prior against the true prior (samples labelled by the scenario's `mode_of`): weight, and "
                   "mean of the hidden parameters per mode.", "", "| mode | weight | true weight | mean | true mean |",
@@ -327,9 +381,11 @@ def main(argv=None) -> None:
     ap.add_argument("--is-windows", type=int, default=40)
     ap.add_argument("--is-samples", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--refine", type=int, default=0, help="proposals per window of the refined posterior (0: not reported)")
     ap.add_argument("--out", default=None, help="folder for report.json and report.md")
     args = ap.parse_args(argv)
-    rep = build_report(args.model, args.dataset, args.windows, args.samples, args.mle_calls, args.is_windows, args.is_samples, args.seed)
+    rep = build_report(args.model, args.dataset, args.windows, args.samples, args.mle_calls, args.is_windows, args.is_samples, args.seed,
+                       args.refine)
     md = markdown(rep)
     if args.out:
         out = Path(args.out)

@@ -71,9 +71,12 @@ def randint(generator, batch: int, high: int) -> Tensor:
     return torch.randint(0, high, (batch,), generator=generator)
 
 
-def multinomial(generator, p: Tensor) -> Tensor:
-    """``(B,)`` one draw per row of ``p: (B, S)``; see ``randn``."""
+def multinomial(generator, p: Tensor, n: int | None = None) -> Tensor:
+    """``(B,)`` one draw per row of ``p: (B, S)``, or ``(B, n)`` draws with replacement; see ``randn``."""
+    k, rep = (1, False) if n is None else (n, True)
     if isinstance(generator, EpisodeStreams):
         generator.check_batch(p.shape[0])
-        return torch.cat([torch.multinomial(p[i], 1, generator=g) for i, g in enumerate(generator.generators)])
-    return torch.multinomial(p, 1, generator=generator).squeeze(-1)
+        out = torch.stack([torch.multinomial(p[i], k, replacement=rep, generator=g) for i, g in enumerate(generator.generators)])
+    else:
+        out = torch.multinomial(p, k, replacement=rep, generator=generator)
+    return out[:, 0] if n is None else out

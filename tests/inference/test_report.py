@@ -43,13 +43,20 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     sc = make_scenario("highway")
     data, _ = generate_dataset(sc, episodes=4, train_episodes=2, seed=5, progress=False)
     path = data.save(tmp_path / "h.npz")
-    rep = build_report(str(SHIPPED / "highway.pt"), str(path), windows=12, samples=200, mle_calls=1, is_windows=2, is_samples=64)
+    rep = build_report(str(SHIPPED / "highway.pt"), str(path), windows=12, samples=200, mle_calls=1, is_windows=2, is_samples=64,
+                       refine=16)
     row = rep["table"]["all"]
     assert row["windows"] == 12 and all(row[k] is not None for k in ("VAE posterior mean", "VAE MAP", "R-MLE", "BP-MLE"))
+    assert row["refined posterior mean"] >= 0 and 1 <= row["refined median ESS"] <= 16
+    rf = rep["refinement"]
+    assert rf["proposals"] == 16 and 0 <= rf["coverage"]["all"]["0.50"] <= rf["coverage"]["all"]["0.90"] <= 100
+    assert abs(sum(rf["mode_mass"]["all"].values()) - 1) < 1e-9
+    assert rep["importance_sampling"]["refined_energy_distance_mean"] >= 0
+    assert 0 <= rep["importance_sampling"]["reference_coverage_50"] <= rep["importance_sampling"]["reference_coverage_90"] <= 100
     assert "blocked (v_ref < v_des)" in rep["table"] or "free (v_ref >= v_des)" in rep["table"]
     assert rep["importance_sampling"]["windows"] == 2
     md = markdown(rep)
-    assert "| all | 12 |" in md and "50 % HDR" in md and "true weight" in md
+    assert "| all | 12 |" in md and "50 % HDR" in md and "true weight" in md and "Refined posterior" in md
     cov = rep["calibration"]["coverage"]["all"]
     assert all(0 <= v <= 100 for v in cov.values()) and list(cov.values()) == sorted(cov.values())
     prior = rep["prior"]
@@ -83,3 +90,26 @@ def test_mode_mass_counts_samples_and_weights_by_mode():
     np.testing.assert_allclose(mass[:, k_fast], [0.5, 0.75])
     w = torch.tensor([[0.1, 0.1, 0.4, 0.4], [0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
     np.testing.assert_allclose(mode_mass(sc, samples, theta, w)[:, k_fast], [0.8, 0.0])
+
+
+def test_reference_posterior_weighs_by_the_models_own_observation_model(tmp_path):
+    """The reference's weights come from the model's likelihood: its prediction horizon (20
+    steps for 15-step windows, not the scenario's 15) and its likelihood variance."""
+    from bayes_inverse.inference import load_model
+    from bayes_inverse.inference.observation_model import predict_window
+    from bayes_inverse.inference.report import importance_posterior
+
+    sc = make_scenario("highway")
+    data, _ = generate_dataset(sc, episodes=3, train_episodes=2, seed=6, progress=False)
+    model = load_model(SHIPPED / "highway.pt")
+    assert model.config.prediction_horizon == 20 != sc.game.horizon
+    j = np.array([1, 9])
+    cand, w = importance_posterior(model, data, j, 16, np.random.default_rng(0), batch=5)
+    for r, i in enumerate(j):
+        n = cand.shape[1]
+        pred, sol = predict_window(sc, cand[r], torch.as_tensor(data.before[i]).expand(n, -1),
+                                   sc.known_parameters(torch.as_tensor(data.theta[i : i + 1])).expand(n, -1), horizon=20)
+        err = model.normalize(pred) - model.normalize(torch.as_tensor(data.windows[i]).expand(n, -1, -1).to(pred.dtype))
+        assert sol.converged.all()
+        expected = torch.softmax(-(err**2).sum((-1, -2)) / (2 * model.config.likelihood_variance), 0)
+        torch.testing.assert_close(w[r], expected, rtol=1e-6, atol=1e-12)
