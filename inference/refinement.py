@@ -110,7 +110,6 @@ def refine_posterior(model: StructuredVAE, windows: Tensor, before: Tensor, thet
     ``(B, W, F)`` observed from the states ``before (B, n)`` with known parameters
     ``theta_known (B, p)``."""
     cfg = config or RefinementConfig()
-    sc = model.scenario
     windows = torch.as_tensor(windows)
     before = torch.as_tensor(before, dtype=torch.float64)
     theta_known = torch.as_tensor(theta_known, dtype=torch.float64)

@@ -3,7 +3,12 @@ import math
 
 import pytest
 import torch
-from bayes_inverse.inference.refinement import RefinementConfig, WeightedPosterior, proposal_log_density, refine_posterior
+from bayes_inverse.inference.refinement import (
+    RefinementConfig,
+    WeightedPosterior,
+    proposal_log_density,
+    refine_posterior,
+)
 from bayes_inverse.inference.streams import EpisodeStreams
 from bayes_inverse.solver import SolverOptions
 
