@@ -215,6 +215,19 @@ def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rn
     return cand, torch.softmax(logw, -1)
 
 
+def learned_prior_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, generator: torch.Generator,
+                            batch: int = 4096):
+    """Weighted samples ``(B, n, h)`` and weights ``(B, n)`` of the model's exact posterior under
+    its own learned prior: ``n`` decoded ``z ~ N(0, I)`` per window, weighted by the model's
+    observation model (``refinement.log_likelihood``)."""
+    sc = model.scenario
+    with torch.no_grad():
+        cand = model.decode(torch.randn(len(idx), n, model.config.latent_dim, generator=generator)).double()
+    known = sc.known_parameters(torch.as_tensor(data.theta[idx]))
+    logw = log_likelihood(model, cand, torch.as_tensor(data.windows[idx]), torch.as_tensor(data.before[idx]), known, batch)
+    return cand, torch.softmax(logw, -1)
+
+
 def build_report(model_path: str, dataset: str, windows: int = 500, samples: int = 1000, mle_calls: int = 5,
                  is_windows: int = 40, is_samples: int = 2000, seed: int = 0, refine: int = 0) -> dict:
     """The report (module docstring) as a dict; ``refine > 0``: also the importance-sampling
@@ -311,6 +324,24 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
         ref_mass, vae_mass = mode_mass(sc, ref_s, sub.theta[j], ref_w), mass[j]
         report["importance_sampling"].update({f"reference_mass_{m}": float(ref_mass[:, k].mean()) for k, m in enumerate(sc.mode_names)})
         report["importance_sampling"].update({f"vae_mass_{m}": float(vae_mass[:, k].mean()) for k, m in enumerate(sc.mode_names)})
+        # the exact posterior of the model itself, under its learned prior: what a perfect
+        # encoder would give; its distance to the reference is the learned prior's share
+        lp_s, lp_w = learned_prior_posterior(model, sub, j, is_samples, torch.Generator().manual_seed(seed + 1))
+        vae_j = post[j][:, :500]
+        rows = {"reference (true prior)": (ref_s, ref_w), "exact under the learned prior": (lp_s, lp_w),
+                "VAE": (vae_j, torch.full(vae_j.shape[:2], 1.0 / vae_j.shape[1], dtype=vae_j.dtype))}
+        if refined is not None:
+            rows["refined"] = (refined.samples[jj], refined.weights[jj])
+        table_is = {}
+        for name, (smp, wt) in rows.items():
+            cov = coverage(hdr_rank(smp, truth[j], weights=wt), np.ones(len(j), dtype=bool))
+            mm = mode_mass(sc, smp, sub.theta[j], wt)
+            table_is[name] = {"energy_distance_to_reference": float(energy_distance(ref_s, ref_w, smp, wt).mean()),
+                              "energy_distance_to_learned_prior_exact": float(energy_distance(lp_s, lp_w, smp, wt).mean()),
+                              "posterior_mean_error": float((((wt[..., None] * smp).sum(1)) - truth[j]).norm(dim=-1).mean()),
+                              "coverage_50": cov["0.50"], "coverage_90": cov["0.90"],
+                              **{f"mass_{m}": float(mm[:, k].mean()) for k, m in enumerate(sc.mode_names)}}
+        report["importance_sampling"]["posteriors"] = table_is
     return report
 
 
@@ -367,7 +398,20 @@ def markdown(report: dict) -> str:
             true = " / ".join(f"{r['truth'][m]:.3f}" for m in names)
             lines.append(f"| {g} | {r['windows']} | {post} | {true} |")
     if "importance_sampling" in report:
-        lines += ["", "Reference posterior by importance sampling: " + ", ".join(f"{k} {v:.4g}" for k, v in report["importance_sampling"].items())]
+        isr = dict(report["importance_sampling"])
+        table_is = isr.pop("posteriors", None)
+        lines += ["", "Reference posterior by importance sampling: " + ", ".join(f"{k} {v:.4g}" for k, v in isr.items())]
+        if table_is:
+            names = [k[5:] for k in next(iter(table_is.values())) if k.startswith("mass_")]
+            lines += ["", f"On these {isr['windows']} windows: each posterior's energy distance to the reference (true prior) and "
+                      "to the model's exact posterior under its learned prior (the best an encoder can do), the error of "
+                      "its mean, its coverage of the truth, and its mass per mode.", "",
+                      f"| posterior | ED to reference | ED to exact under learned prior | mean error | 50 % HDR | 90 % HDR | "
+                      f"mass {' / '.join(names)} |", "|---|---:|---:|---:|---:|---:|---:|"]
+            for name, r in table_is.items():
+                mass = " / ".join(f"{r['mass_' + m]:.3f}" for m in names)
+                lines.append(f"| {name} | {r['energy_distance_to_reference']:.4f} | {r['energy_distance_to_learned_prior_exact']:.4f} | "
+                             f"{r['posterior_mean_error']:.4f} | {r['coverage_50']:.1f} | {r['coverage_90']:.1f} | {mass} |")
     return "\n".join(lines) + "\n"
 
 

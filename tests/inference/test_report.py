@@ -53,10 +53,15 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     assert abs(sum(rf["mode_mass"]["all"].values()) - 1) < 1e-9
     assert rep["importance_sampling"]["refined_energy_distance_mean"] >= 0
     assert 0 <= rep["importance_sampling"]["reference_coverage_50"] <= rep["importance_sampling"]["reference_coverage_90"] <= 100
+    table_is = rep["importance_sampling"]["posteriors"]
+    assert set(table_is) == {"reference (true prior)", "exact under the learned prior", "VAE", "refined"}
+    assert table_is["reference (true prior)"]["energy_distance_to_reference"] < 1e-6  # itself
+    assert table_is["exact under the learned prior"]["energy_distance_to_learned_prior_exact"] < 1e-6
     assert "blocked (v_ref < v_des)" in rep["table"] or "free (v_ref >= v_des)" in rep["table"]
     assert rep["importance_sampling"]["windows"] == 2
     md = markdown(rep)
     assert "| all | 12 |" in md and "50 % HDR" in md and "true weight" in md and "Refined posterior" in md
+    assert "| exact under the learned prior |" in md
     cov = rep["calibration"]["coverage"]["all"]
     assert all(0 <= v <= 100 for v in cov.values()) and list(cov.values()) == sorted(cov.values())
     prior = rep["prior"]
