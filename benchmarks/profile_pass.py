@@ -17,7 +17,12 @@ once; every piece is then timed at those solutions (medians of repeats, one thre
   one, divided by three), so ``pass - (evaluate + newton_matrix + factorize + direction)`` is the overhead of
   the loop (bookkeeping of the shrinking batch, step length, damping);
 - ``backward``: the implicit backward of one solve (``autograd.grad`` of the states with
-  respect to ``theta`` through a solution already computed).
+  respect to ``theta`` through a solution already computed); ``active_median`` /
+  ``active_max``: the instances' strongly active rows, which border its system;
+- with ``--compare-buckets`` also ``backward_one_system``: the same backward with all
+  instances in one bordered system padded to the batch's largest active count (the backward
+  before bucketing, ``implicit.BUCKET_ROWS`` set beyond any count), timed alternately with
+  ``backward``.
 
 Run it on a quiet machine: with other jobs on the cores the differences of medians that give
 ``pass`` and ``overhead`` are noise. The last line is one JSON object.
@@ -33,7 +38,7 @@ import platform
 import numpy as np
 import torch
 from bayes_inverse.inference.observation_model import prediction_game
-from bayes_inverse.solver import SolverOptions, assembly, solve
+from bayes_inverse.solver import SolverOptions, assembly, implicit, solve
 from bayes_inverse.solver.interior_point import _direction
 from bayes_inverse.solver.newton import newton_matrix
 from timing import median_time
@@ -41,7 +46,7 @@ from timing import median_time
 from solver import SCENARIO, instance_pool
 
 
-def profile(game, x0, theta, repeats: int) -> dict:
+def profile(game, x0, theta, repeats: int, compare_buckets: bool = False) -> dict:
     st = game.structure
     B, T, nc = x0.shape[0], st.T, st.nc_stage
     sol = solve(game, x0, theta)
@@ -65,8 +70,23 @@ def profile(game, x0, theta, repeats: int) -> dict:
     out["overhead"] = out["pass"] - sum(out[k] for k in ("evaluate", "newton_matrix", "factorize", "direction"))
     th = theta.clone().requires_grad_()
     states = solve(game, x0, th).states
-    out["backward"] = median_time(lambda: torch.autograd.grad(states.sum(), th, retain_graph=True), repeats)
-    return {k: 1e3 * v for k, v in out.items()}
+    def backward():
+        return torch.autograd.grad(states.sum(), th, retain_graph=True)
+
+    if compare_buckets:
+        default, one, two = implicit.BUCKET_ROWS, [], []
+        for _ in range(2):  # alternate the two, so drift of the machine hits both
+            implicit.BUCKET_ROWS = 10**9
+            one.append(median_time(backward, repeats))
+            implicit.BUCKET_ROWS = default
+            two.append(median_time(backward, repeats))
+        out["backward"], out["backward_one_system"] = float(np.median(two)), float(np.median(one))
+    else:
+        out["backward"] = median_time(backward, repeats)
+    res = {k: 1e3 * v for k, v in out.items()}
+    active = (lam > implicit.CONDENSE_BELOW * s).sum(-1).double()
+    res["active_median"], res["active_max"] = float(active.median()), float(active.max())
+    return res
 
 
 def main() -> None:
@@ -75,6 +95,8 @@ def main() -> None:
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64, 256])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--compare-buckets", action="store_true",
+                    help="also time the backward with one bordered system padded to the batch's largest active count")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     game = prediction_game(SCENARIO, args.horizon)
@@ -82,9 +104,9 @@ def main() -> None:
     res = {"machine": platform.processor() or platform.machine(), "torch": torch.__version__, "threads": args.threads,
            "horizon": args.horizon, "unknowns": game.structure.M, "ms_per_call": {}}
     for B in args.batches:
-        r = profile(game, x0[:B], theta[:B], args.repeats)
+        r = profile(game, x0[:B], theta[:B], args.repeats, args.compare_buckets)
         res["ms_per_call"][str(B)] = r
-        print(f"B={B:5d} " + "  ".join(f"{k} {v:7.2f}" for k, v in r.items()) + "  (ms)", flush=True)
+        print(f"B={B:5d} " + "  ".join(f"{k} {v:7.2f}" for k, v in r.items()) + "  (ms; active: rows)", flush=True)
     print(json.dumps(res))
 
 

@@ -23,7 +23,9 @@ vector-Jacobian product of an upstream ``g = dL/dU*`` solves ``J^T w = (g, 0)`` 
 The backward costs about one Newton iteration: one evaluation at the solution (its Hessians
 assemble ``K_D``, its recorded gradient and constraints give the vector-Jacobian product), one
 Newton matrix and one factorization (the forward's factorization of the condensed matrix is not
-reused, because of that conditioning).
+reused, because of that conditioning). The bordered systems are factorized in buckets of
+instances with similar numbers of strongly active rows (``BUCKET_ROWS``), each padded only to
+its bucket's largest count.
 
 Behaviour at constraints: strongly active ones keep the solution on them, inactive ones are
 ignored, weakly active ones (``lam ~ s ~ sqrt(mu)``) get a smooth blend: these are the exact
@@ -45,6 +47,40 @@ Tensor = torch.Tensor
 
 #: rows with ``lam / s`` above this are kept uncondensed in the backward system
 CONDENSE_BELOW = 1e6
+#: instances whose strongly active counts round up to the same multiple of this share one
+#: bordered system, padded to the largest count among them (not the whole batch's)
+BUCKET_ROWS = 8
+
+
+def _bordered_adjoint_solve(K: Tensor, AE: Tensor, E: Tensor, g: Tensor, counts: Tensor) -> tuple[Tensor, Tensor]:
+    """``w`` solving ``J^T w = (g, 0)`` with ``J = [[K, -AE^T], [AE, diag(E)]]`` per instance.
+
+    ``AE: (B, nE, M)`` and ``E: (B, nE)`` hold each instance's ``counts[b]`` strongly active
+    rows first (rows past that are zero in ``AE``). Instances are solved in buckets of similar
+    count, each bordered system padded with decoupled unit rows only to its bucket's largest
+    count, so one instance with many active constraints does not size everyone's system (the
+    LU costs ``(M + n)^3``). Returns ``w: (B, M + nE)`` (zero past each bucket's size) and
+    whether each instance's factorization succeeded.
+    """
+    B, M = g.shape
+    nE = AE.shape[1]
+    w = g.new_zeros(B, M + nE)
+    solved = torch.zeros(B, dtype=torch.bool, device=g.device)
+    keys = (counts + BUCKET_ROWS - 1) // BUCKET_ROWS
+    for key in torch.unique(keys).tolist():
+        idx = (keys == key).nonzero().squeeze(1)
+        n = int(counts[idx].max())
+        Kb, gb = K[idx], g[idx]
+        if n:
+            AEb, Eb = AE[idx, :n], E[idx, :n]
+            J = torch.cat((torch.cat((Kb, -AEb.transpose(1, 2)), 2), torch.cat((AEb, torch.diag_embed(Eb)), 2)), 1)
+            rhs = torch.cat((gb, gb.new_zeros(gb.shape[0], n)), 1)
+        else:
+            J, rhs = Kb, gb
+        LU, piv, info = torch.linalg.lu_factor_ex(J)
+        w[idx, :M + n] = torch.linalg.lu_solve(LU, piv, rhs[..., None], adjoint=True).squeeze(-1)
+        solved[idx] = info == 0
+    return w, solved
 
 
 class _ImplicitSolution(torch.autograd.Function):
@@ -71,20 +107,20 @@ class _ImplicitSolution(torch.autograd.Function):
         with torch.no_grad():
             lin0 = lin.detached()
             K = newton_matrix(st, lin0)
-            nE = int(active.sum(-1).max()) if nc else 0
+            counts = active.sum(-1) if nc else torch.zeros(B, dtype=torch.long, device=U.device)
+            nE = int(counts.max()) if B else 0
             if nE:
-                # the active rows of each instance first, padded with decoupled unit rows
+                # the active rows of each instance first; rows past an instance's count are masked
                 order = torch.argsort((~active).to(torch.int8), dim=-1, stable=True)[:, :nE]
                 valid = active.gather(1, order)
                 AE = assembly.constraint_jacobian(st, lin0, rows=order) * valid[..., None]
                 E = torch.where(valid, (s / lam).gather(1, order), torch.ones_like(valid, dtype=U.dtype))
-                J = torch.cat((torch.cat((K, -AE.transpose(1, 2)), 2), torch.cat((AE, torch.diag_embed(E)), 2)), 1)
-                rhs = torch.cat((g, torch.zeros(B, nE, dtype=U.dtype, device=U.device)), 1)
+                w, solved = _bordered_adjoint_solve(K, AE, E, g, counts)
             else:
-                J, rhs = K, g
-            LU, piv, info = torch.linalg.lu_factor_ex(J)
-            w = torch.linalg.lu_solve(LU, piv, rhs[..., None], adjoint=True).squeeze(-1)
-            good = ok & (info == 0) & torch.isfinite(w).all(-1)
+                LU, piv, info = torch.linalg.lu_factor_ex(K)
+                w = torch.linalg.lu_solve(LU, piv, g[..., None], adjoint=True).squeeze(-1)
+                solved = info == 0
+            good = ok & solved & torch.isfinite(w).all(-1)
             w = torch.where(good[:, None], w, torch.zeros_like(w))
         wU = w[:, :M]
         with torch.enable_grad():

@@ -47,3 +47,47 @@ def test_gradients_flow_to_float32_inputs(intersection_game, instances):
     sol = solve(intersection_game, x0.float(), th)
     sol.states[:, -1, 4:6].sum().backward()
     assert th.grad.dtype == torch.float32 and torch.isfinite(th.grad).all() and th.grad[:, 2:].abs().sum() > 0
+
+
+def test_bucketed_bordered_solve_matches_each_instance_alone():
+    """The backward's bordered systems, padded per bucket of active counts, give each
+    instance the solution of its own unpadded system."""
+    from bayes_inverse.solver.implicit import BUCKET_ROWS, _bordered_adjoint_solve
+
+    gen = torch.Generator().manual_seed(0)
+    B, M, nE = 7, 40, 3 * BUCKET_ROWS + 2  # fewer active rows than unknowns, as at a solution
+    counts = torch.tensor([0, 1, BUCKET_ROWS, BUCKET_ROWS + 1, 2 * BUCKET_ROWS + 3, nE, 5])
+    K = torch.randn(B, M, M, generator=gen) + 4 * torch.eye(M)
+    AE = torch.randn(B, nE, M, generator=gen) * (torch.arange(nE)[None, :, None] < counts[:, None, None])
+    E = torch.where(torch.arange(nE)[None] < counts[:, None], torch.rand(B, nE, generator=gen) * 1e-7, torch.ones(B, nE))
+    g = torch.randn(B, M, generator=gen)
+    w, solved = _bordered_adjoint_solve(K, AE, E, g, counts)
+    assert solved.all() and w.shape == (B, M + nE)
+    for b in range(B):
+        n = int(counts[b])
+        J = torch.cat((torch.cat((K[b], -AE[b, :n].T), 1), torch.cat((AE[b, :n], torch.diag(E[b, :n])), 1)), 0)
+        want = torch.linalg.solve(J.T, torch.cat((g[b], torch.zeros(n))))
+        torch.testing.assert_close(w[b, :M + n], want, atol=1e-10, rtol=1e-8)
+        assert (w[b, M + n:] == 0).all()
+
+
+def test_gradients_alone_and_batched_with_mixed_active_counts(intersection_game, mid_episode, instances):
+    """An instance's implicit gradient does not depend on the active constraints of the
+    others in its batch (the bordered systems are bucketed by active count)."""
+    from bayes_inverse.solver.implicit import CONDENSE_BELOW
+
+    xm, thm = mid_episode
+    xi, thi = instances(4, seed=21)
+    x0, th = torch.cat((xm, xi)), torch.cat((thm, thi))
+    sol = solve(intersection_game, x0, th)
+    counts = (sol.multipliers.reshape(len(x0), -1) > CONDENSE_BELOW * sol.slacks.reshape(len(x0), -1)).sum(-1)
+    assert len(set((counts // 8).tolist())) >= 2  # several buckets are exercised
+
+    def grad(rows):
+        t = th[rows].clone().requires_grad_()
+        out = solve(intersection_game, x0[rows], t).states[:, -1, :2].sum()
+        return torch.autograd.grad(out, t)[0]
+
+    full = grad(list(range(len(x0))))
+    for i in range(len(x0)):
+        torch.testing.assert_close(full[i], grad([i])[0], atol=1e-8, rtol=1e-6)
