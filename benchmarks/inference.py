@@ -5,6 +5,8 @@
   game solves) and scaled to the number of batches of one epoch;
 - time to draw 1000 posterior samples for one window (median), and per window at a batch of
   64 windows;
+- time per window of the importance-sampling refinement (``inference/refinement.py``, 128
+  proposals, one game solve each; 16 with ``--quick``) at 1 and 16 windows;
 - time of one MLE gradient step (one batched solve + implicit backward) at B = 1 and B = 64.
 
 Uses the shipped checkpoint of the scenario when there is one, else an untrained VAE (timings
@@ -29,6 +31,7 @@ from bayes_inverse.inference import load_pretrained
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.mle import MLEstimator
 from bayes_inverse.inference.observation_model import prediction_game
+from bayes_inverse.inference.refinement import RefinementConfig, refine_posterior
 from bayes_inverse.inference.train import WarmStartCache, dataset_tensors, feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE
 from timing import median_time
@@ -98,6 +101,16 @@ def main() -> None:
     t64 = median_time(lambda: belief.posterior_samples(many, generator=g), 10)
     out["posterior_1000_samples_ms"] = {"one_window": 1e3 * t1, "per_window_at_64": 1e3 * t64 / 64}
     print(f"1000 posterior samples: {1e3 * t1:.2f} ms for one window, {1e3 * t64 / 64:.2f} ms per window at 64", flush=True)
+
+    # importance-sampling refinement: one game solve per proposal
+    cfg = RefinementConfig(proposals=16 if args.quick else 128)
+    out["refinement_seconds_per_window"] = {"proposals": cfg.proposals}
+    for B in (1, 16):
+        w, before = torch.as_tensor(train.windows[:B]), torch.as_tensor(train.before[:B])
+        known = sc.known_parameters(torch.as_tensor(train.theta[:B]))
+        t = median_time(lambda: refine_posterior(model, w, before, known, cfg, generator=g), 1 if args.quick else 3)
+        out["refinement_seconds_per_window"][str(B)] = t / B
+        print(f"refined posterior ({cfg.proposals} proposals), {B} windows: {t / B:.3f} s per window", flush=True)
 
     # MLE step
     mle = MLEstimator(sc, prediction_horizon=model.config.prediction_horizon)  # as the MLE agents

@@ -60,6 +60,8 @@ class TrainConfig:
             (0: the VAE default, 1); each component costs one game solve per window.
         preactivation_bound: overrides the bound on the decoder's pre-``tanh`` outputs
             (``VAEConfig.preactivation_bound``; 0: the VAE default, none).
+        free_bits: overrides the free bits per latent dimension (``VAEConfig.free_bits``; 0:
+            the VAE default, none).
     """
 
     dataset: str
@@ -77,6 +79,7 @@ class TrainConfig:
     likelihood_variance: float = 0.0
     posterior_components: int = 0
     preactivation_bound: float = 0.0
+    free_bits: float = 0.0
 
 
 def feature_statistics(windows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -156,6 +159,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
         vcfg = dataclasses.replace(vcfg, posterior_components=cfg.posterior_components)
     if cfg.preactivation_bound:
         vcfg = dataclasses.replace(vcfg, preactivation_bound=cfg.preactivation_bound)
+    if cfg.free_bits:
+        vcfg = dataclasses.replace(vcfg, free_bits=cfg.free_bits)
     model = StructuredVAE(scenario, vcfg, mean, std)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     tr = dataset_tensors(train_set)
@@ -276,6 +281,8 @@ def main(argv=None) -> None:
                     help="Gaussian components of the posterior q(z | y) (0, the default: 1, the paper's)")
     ap.add_argument("--preactivation-bound", type=non_negative_float, default=d["preactivation_bound"],
                     help="penalize the decoder's pre-tanh outputs beyond this bound (0, the default: none, the paper's)")
+    ap.add_argument("--free-bits", type=non_negative_float, default=d["free_bits"],
+                    help="nats per latent dimension of KL not charged in the training loss (0, the default: none, the paper's)")
     ap.add_argument("--no-warm-start", action="store_true", default=not d["warm_start"])
     ap.add_argument("--out", default=None, help="run folder (default runs/<scenario>__vae__<seed>__<time>)")
     ap.add_argument("--resume", default=None, help="checkpoint.pt of an interrupted run (same --out)")
@@ -285,7 +292,7 @@ def main(argv=None) -> None:
                       seed=args.seed, val_windows=args.val_windows, warm_start=not args.no_warm_start,
                       latent_dim=args.latent_dim, prediction_horizon=args.prediction_horizon,
                       likelihood_variance=args.likelihood_variance, posterior_components=args.posterior_components,
-                      preactivation_bound=args.preactivation_bound)
+                      preactivation_bound=args.preactivation_bound, free_bits=args.free_bits)
     if args.out is None:
         name = WindowDataset.load(args.dataset).config["scenario"]
         out = Path("runs") / f"{name}__vae__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"

@@ -23,7 +23,10 @@ window)::
     l = sum_k pi_k [ ||y_n - yhat_nk||^2 / (2 sigma^2) + beta * (log q(z_k | y_n) - log N(z_k; 0, I)) ]
 
 with ``log q`` the mixture's density (a one-sample estimate of the KL, which has no closed
-form). ``y_n`` and ``yhat_n`` are z-scored with
+form). With ``free_bits = lambda > 0`` (single component) the training loss replaces the batch
+mean of ``beta * KL`` by ``beta * sum_j max(mean_n KL_nj, lambda)``: a latent dimension whose
+average KL is below ``lambda`` costs nothing, which counters the collapse of all but one
+dimension onto the prior. ``y_n`` and ``yhat_n`` are z-scored with
 the training set's per-feature statistics; ``sigma^2 = 0.5`` reproduces the reference's plain
 squared error. The reference computed the KL as if ``s`` were a variance; this is the correct
 Gaussian KL. Samples whose game solve did not converge are excluded from the loss (and
@@ -65,6 +68,11 @@ class VAEConfig:
     #: sample's loss gains ``sum relu(|a| - bound)^2``, which keeps decoded parameters off the
     #: saturated box edges, where ``tanh`` passes almost no gradient back (module docstring)
     preactivation_bound: float = 0.0
+    #: free bits (Kingma et al., 2016) in nats per latent dimension (0: none, the paper's): the
+    #: training loss charges each dimension's KL averaged over the batch only above this
+    #: floor, so the encoder may use a dimension up to that much information for free
+    #: (single-component posteriors; the validation loss stays the plain negative ELBO)
+    free_bits: float = 0.0
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -126,6 +134,10 @@ class StructuredVAE(nn.Module):
         K = self.config.posterior_components
         if not isinstance(K, int) or K < 1:
             raise ValueError(f"posterior_components must be an integer >= 1, got {K!r}")
+        if not self.config.free_bits >= 0:
+            raise ValueError(f"free_bits must be >= 0, got {self.config.free_bits!r}")
+        if self.config.free_bits and K > 1:
+            raise ValueError(f"free_bits needs a single-component posterior, got posterior_components={K}")
         self.encoder = mlp([W * Fd, *self.config.encoder_hidden, K * 2 * self.config.latent_dim + (K if K > 1 else 0)])
         self.decoder = mlp([self.config.latent_dim, *self.config.decoder_hidden, h])
         mean = torch.zeros(Fd) if feature_mean is None else torch.as_tensor(feature_mean, dtype=torch.float32)
@@ -208,10 +220,17 @@ class StructuredVAE(nn.Module):
         pred, sol = self.predict(theta_h, before, theta_known, warm_start, solver_options)
         err = self.normalize(pred) - self.normalize(windows.to(pred.dtype))
         recon = (err**2).sum((-1, -2)) / (2 * self.config.likelihood_variance)
-        kl = 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std)).sum(-1)
+        kl_dims = 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std))  # (B, latent)
+        kl = kl_dims.sum(-1)
         ok = sol.converged & torch.isfinite(recon)
-        per = torch.where(ok, recon.to(kl.dtype) + self.config.kl_weight * kl + self.saturation_penalty(a), torch.zeros_like(kl))
-        loss = per.sum() / ok.sum().clamp(min=1)
+        n = ok.sum().clamp(min=1)
+        if self.config.free_bits:  # each dimension's batch-mean KL, charged above the floor only
+            per = torch.where(ok, recon.to(kl.dtype) + self.saturation_penalty(a), torch.zeros_like(kl))
+            kl_mean = torch.where(ok[:, None], kl_dims, torch.zeros_like(kl_dims)).sum(0) / n
+            loss = per.sum() / n + self.config.kl_weight * kl_mean.clamp(min=self.config.free_bits).sum()
+        else:
+            per = torch.where(ok, recon.to(kl.dtype) + self.config.kl_weight * kl + self.saturation_penalty(a), torch.zeros_like(kl))
+            loss = per.sum() / n
         return ELBOTerms(loss, recon.detach(), kl.detach(), ok, theta_h.detach(), sol)
 
     def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options) -> ELBOTerms:
