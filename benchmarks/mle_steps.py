@@ -12,6 +12,10 @@ step index and the median forward (solve) and backward (implicit gradient) times
 and the later steps; the last line is one JSON object.
 
     python benchmarks/mle_steps.py --dataset data/intersection.npz [--calls 6] [--first-warm shifted]
+
+``--bucket-rows 0`` times the backward with one bordered system padded to the batch's largest
+strongly active count (the backward before ``implicit.BUCKET_ROWS``); ``N > 0`` sets buckets
+of ``N`` rows.
 """
 from __future__ import annotations
 
@@ -22,11 +26,12 @@ import time
 
 import numpy as np
 import torch
-from bayes_inverse.cli import non_negative_int, positive_int
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.envs.scenarios import make_scenario
 from bayes_inverse.inference.mle import MLEstimator
-from bayes_inverse.solver import WarmStart, shift_warm_start
+from bayes_inverse.solver import WarmStart, implicit, shift_warm_start
+
+from bayes_inverse.cli import non_negative_int, positive_int
 
 
 def first_warm_start(game, previous, kind: str):
@@ -50,8 +55,12 @@ def main() -> None:
     ap.add_argument("--first-warm", choices=("shifted", "unshifted", "controls"), default="shifted")
     ap.add_argument("--threads", type=positive_int, default=1)
     ap.add_argument("--compile", action="store_true", help="inner solves with SolverOptions(compile=True)")
+    ap.add_argument("--bucket-rows", type=non_negative_int, default=None,
+                    help="implicit.BUCKET_ROWS for the backward (0: one system for the whole batch; default: the library's)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.bucket_rows is not None:
+        implicit.BUCKET_ROWS = args.bucket_rows or 10**9
     data = WindowDataset.load(args.dataset)
     sc = make_scenario(data.config["scenario"])
     mle = MLEstimator(sc, prediction_horizon=args.horizon)
@@ -89,7 +98,7 @@ def main() -> None:
     print(f"first step: forward {ms['first']['forward']:.1f} ms, backward {ms['first']['backward']:.1f} ms; "
           f"later steps: forward {ms['later']['forward']:.1f} ms, backward {ms['later']['backward']:.1f} ms (B = {len(eps)})")
     print(json.dumps({"machine": platform.processor() or platform.machine(), "torch": torch.__version__, "threads": args.threads,
-                      "compile": args.compile,
+                      "compile": args.compile, "bucket_rows": implicit.BUCKET_ROWS,
                       "batch": len(eps), "calls": args.calls, "first_warm": args.first_warm,
                       "iterations_per_step": iters.mean(0).tolist(), "ms": ms}))
 
