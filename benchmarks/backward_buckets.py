@@ -57,7 +57,7 @@ def main() -> None:
         one, buckets = [], []
         try:
             for _ in range(3):
-                implicit.BUCKET_ROWS = 10**9
+                implicit.BUCKET_ROWS = 0  # one system for the whole batch
                 one.append(median_time(backward, args.repeats))
                 g_one = backward()
                 implicit.BUCKET_ROWS = default

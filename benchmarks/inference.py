@@ -45,7 +45,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     sc = make_scenario(args.scenario)
-    path = Path(args.dataset or f"data/{args.scenario}.npz")
+    path = Path(args.dataset if args.dataset is not None else f"data/{args.scenario}.npz")
     if path.exists():
         data = WindowDataset.load(path, sc)
     else:

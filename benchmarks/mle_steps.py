@@ -60,7 +60,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.bucket_rows is not None:
-        implicit.BUCKET_ROWS = args.bucket_rows or 10**9
+        implicit.BUCKET_ROWS = args.bucket_rows
     data = WindowDataset.load(args.dataset)
     sc = make_scenario(data.config["scenario"])
     mle = MLEstimator(sc, prediction_horizon=args.horizon)

@@ -21,7 +21,7 @@ once; every piece is then timed at those solutions (medians of repeats, one thre
   ``active_max``: the instances' strongly active rows, which border its system;
 - with ``--compare-buckets`` also ``backward_one_system``: the same backward with all
   instances in one bordered system padded to the batch's largest active count (the backward
-  before bucketing, ``implicit.BUCKET_ROWS`` set beyond any count), timed alternately with
+  before bucketing, ``implicit.BUCKET_ROWS = 0``), timed alternately with
   ``backward``.
 
 Run it on a quiet machine: with other jobs on the cores the differences of medians that give
@@ -76,7 +76,7 @@ def profile(game, x0, theta, repeats: int, compare_buckets: bool = False) -> dic
     if compare_buckets:
         default, one, two = implicit.BUCKET_ROWS, [], []
         for _ in range(2):  # alternate the two, so drift of the machine hits both
-            implicit.BUCKET_ROWS = 10**9
+            implicit.BUCKET_ROWS = 0  # one system for the whole batch
             one.append(median_time(backward, repeats))
             implicit.BUCKET_ROWS = default
             two.append(median_time(backward, repeats))

@@ -224,13 +224,13 @@ class StructuredVAE(nn.Module):
         kl = kl_dims.sum(-1)
         ok = sol.converged & torch.isfinite(recon)
         n = ok.sum().clamp(min=1)
-        if self.config.free_bits:  # each dimension's batch-mean KL, charged above the floor only
-            per = torch.where(ok, recon.to(kl.dtype) + self.saturation_penalty(a), torch.zeros_like(kl))
+        fb = self.config.free_bits
+        kl_charged = torch.zeros_like(kl) if fb else self.config.kl_weight * kl  # with free bits: per dimension, below
+        per = torch.where(ok, recon.to(kl.dtype) + kl_charged + self.saturation_penalty(a), torch.zeros_like(kl))
+        loss = per.sum() / n
+        if fb:  # each dimension's batch-mean KL, charged above the floor only
             kl_mean = torch.where(ok[:, None], kl_dims, torch.zeros_like(kl_dims)).sum(0) / n
-            loss = per.sum() / n + self.config.kl_weight * kl_mean.clamp(min=self.config.free_bits).sum()
-        else:
-            per = torch.where(ok, recon.to(kl.dtype) + self.config.kl_weight * kl + self.saturation_penalty(a), torch.zeros_like(kl))
-            loss = per.sum() / n
+            loss = loss + self.config.kl_weight * kl_mean.clamp(min=fb).sum()
         return ELBOTerms(loss, recon.detach(), kl.detach(), ok, theta_h.detach(), sol)
 
     def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options) -> ELBOTerms:

@@ -48,7 +48,8 @@ Tensor = torch.Tensor
 #: rows with ``lam / s`` above this are kept uncondensed in the backward system
 CONDENSE_BELOW = 1e6
 #: instances whose strongly active counts round up to the same multiple of this share one
-#: bordered system, padded to the largest count among them (not the whole batch's)
+#: bordered system, padded to the largest count among them (not the whole batch's); 0: one
+#: system for the whole batch, padded to its largest count (the backward before buckets)
 BUCKET_ROWS = 8
 
 
@@ -66,7 +67,7 @@ def _bordered_adjoint_solve(K: Tensor, AE: Tensor, E: Tensor, g: Tensor, counts:
     nE = AE.shape[1]
     w = g.new_zeros(B, M + nE)
     solved = torch.zeros(B, dtype=torch.bool, device=g.device)
-    keys = (counts + BUCKET_ROWS - 1) // BUCKET_ROWS
+    keys = (counts + BUCKET_ROWS - 1) // BUCKET_ROWS if BUCKET_ROWS > 0 else torch.zeros_like(counts)
     for key in torch.unique(keys).tolist():
         idx = (keys == key).nonzero().squeeze(1)
         n = int(counts[idx].max())
@@ -107,7 +108,7 @@ class _ImplicitSolution(torch.autograd.Function):
         with torch.no_grad():
             lin0 = lin.detached()
             K = newton_matrix(st, lin0)
-            counts = active.sum(-1) if nc else torch.zeros(B, dtype=torch.long, device=U.device)
+            counts = active.sum(-1)  # (B,), zeros without constraints
             nE = int(counts.max()) if B else 0
             if nE:
                 # the active rows of each instance first; rows past an instance's count are masked
@@ -115,11 +116,9 @@ class _ImplicitSolution(torch.autograd.Function):
                 valid = active.gather(1, order)
                 AE = assembly.constraint_jacobian(st, lin0, rows=order) * valid[..., None]
                 E = torch.where(valid, (s / lam).gather(1, order), torch.ones_like(valid, dtype=U.dtype))
-                w, solved = _bordered_adjoint_solve(K, AE, E, g, counts)
-            else:
-                LU, piv, info = torch.linalg.lu_factor_ex(K)
-                w = torch.linalg.lu_solve(LU, piv, g[..., None], adjoint=True).squeeze(-1)
-                solved = info == 0
+            else:  # no strongly active row anywhere: the condensed system alone
+                AE, E = K.new_zeros(B, 0, M), K.new_zeros(B, 0)
+            w, solved = _bordered_adjoint_solve(K, AE, E, g, counts)
             good = ok & solved & torch.isfinite(w).all(-1)
             w = torch.where(good[:, None], w, torch.zeros_like(w))
         wU = w[:, :M]

@@ -1,4 +1,5 @@
 """Implicit gradients of the equilibrium against finite differences."""
+import pytest
 import torch
 from bayes_inverse.solver import SolverOptions, solve
 
@@ -49,11 +50,15 @@ def test_gradients_flow_to_float32_inputs(intersection_game, instances):
     assert th.grad.dtype == torch.float32 and torch.isfinite(th.grad).all() and th.grad[:, 2:].abs().sum() > 0
 
 
-def test_bucketed_bordered_solve_matches_each_instance_alone():
-    """The backward's bordered systems, padded per bucket of active counts, give each
-    instance the solution of its own unpadded system."""
-    from bayes_inverse.solver.implicit import BUCKET_ROWS, _bordered_adjoint_solve
+@pytest.mark.parametrize("bucket_rows", [8, 0], ids=["buckets", "one-system"])
+def test_bucketed_bordered_solve_matches_each_instance_alone(bucket_rows, monkeypatch):
+    """The backward's bordered systems, padded per bucket of active counts (or all to the
+    batch's largest count), give each instance the solution of its own unpadded system."""
+    from bayes_inverse.solver import implicit
+    from bayes_inverse.solver.implicit import _bordered_adjoint_solve
 
+    monkeypatch.setattr(implicit, "BUCKET_ROWS", bucket_rows)
+    BUCKET_ROWS = 8  # the counts below span several buckets of 8
     gen = torch.Generator().manual_seed(0)
     B, M, nE = 7, 40, 3 * BUCKET_ROWS + 2  # fewer active rows than unknowns, as at a solution
     counts = torch.tensor([0, 1, BUCKET_ROWS, BUCKET_ROWS + 1, 2 * BUCKET_ROWS + 3, nE, 5])
