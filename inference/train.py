@@ -62,6 +62,9 @@ class TrainConfig:
             (``VAEConfig.preactivation_bound``; 0: the VAE default, none).
         free_bits: overrides the free bits per latent dimension (``VAEConfig.free_bits``; 0:
             the VAE default, none).
+        kl_warmup_epochs: KL annealing: the KL term's weight in the training loss rises
+            linearly from 0 to ``kl_weight`` over this many epochs (counted in steps), then stays
+            (0: none, the paper's loss throughout). The validation loss is the plain negative ELBO.
     """
 
     dataset: str
@@ -80,6 +83,18 @@ class TrainConfig:
     posterior_components: int = 0
     preactivation_bound: float = 0.0
     free_bits: float = 0.0
+    kl_warmup_epochs: float = 0.0
+
+    def __post_init__(self):
+        if not self.kl_warmup_epochs >= 0:
+            raise ValueError(f"kl_warmup_epochs must be >= 0, got {self.kl_warmup_epochs!r}")
+
+
+def kl_scale(cfg: TrainConfig, step: int, steps_per_epoch: int) -> float:
+    """The KL annealing factor of training step ``step`` (``TrainConfig.kl_warmup_epochs``)."""
+    if cfg.kl_warmup_epochs <= 0:
+        return 1.0
+    return min(1.0, step / (cfg.kl_warmup_epochs * steps_per_epoch))
 
 
 def feature_statistics(windows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -206,7 +221,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
             games = (idx[:, None] * K + torch.arange(K)).reshape(-1)  # the cache rows of the batch's games
             warm = cache.get(games) if cache is not None else None
             terms = model.elbo(tr["windows"][idx], tr["before"][idx], tr["theta"][idx], generator=gen, warm_start=warm,
-                               solver_options=opts)
+                               solver_options=opts, kl_scale=kl_scale(cfg, step, steps_per_epoch))
             opt.zero_grad()
             terms.loss.backward()
             torch.nn.utils.clip_grad_value_(model.parameters(), cfg.grad_clip)
@@ -283,6 +298,8 @@ def main(argv=None) -> None:
                     help="penalize the decoder's pre-tanh outputs beyond this bound (0, the default: none, the paper's)")
     ap.add_argument("--free-bits", type=non_negative_float, default=d["free_bits"],
                     help="nats per latent dimension of KL not charged in the training loss (0, the default: none, the paper's)")
+    ap.add_argument("--kl-warmup-epochs", type=non_negative_float, default=d["kl_warmup_epochs"],
+                    help="KL annealing: the KL weight rises linearly from 0 over this many epochs (0, the default: none, the paper's)")
     ap.add_argument("--no-warm-start", action="store_true", default=not d["warm_start"])
     ap.add_argument("--out", default=None, help="run folder (default runs/<scenario>__vae__<seed>__<time>)")
     ap.add_argument("--resume", default=None, help="checkpoint.pt of an interrupted run (same --out)")
@@ -292,7 +309,8 @@ def main(argv=None) -> None:
                       seed=args.seed, val_windows=args.val_windows, warm_start=not args.no_warm_start,
                       latent_dim=args.latent_dim, prediction_horizon=args.prediction_horizon,
                       likelihood_variance=args.likelihood_variance, posterior_components=args.posterior_components,
-                      preactivation_bound=args.preactivation_bound, free_bits=args.free_bits)
+                      preactivation_bound=args.preactivation_bound, free_bits=args.free_bits,
+                      kl_warmup_epochs=args.kl_warmup_epochs)
     if args.out is None:
         name = WindowDataset.load(args.dataset).config["scenario"]
         out = Path("runs") / f"{name}__vae__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"

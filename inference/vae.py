@@ -206,13 +206,14 @@ class StructuredVAE(nn.Module):
 
     def elbo(self, windows: Tensor, before: Tensor, theta_known: Tensor, eps: Tensor | None = None,
              generator: torch.Generator | None = None, warm_start: WarmStart | None = None,
-             solver_options: SolverOptions | None = None) -> ELBOTerms:
-        """The loss of a batch (see the module docstring). With ``K > 1`` posterior components
+             solver_options: SolverOptions | None = None, kl_scale: float = 1.0) -> ELBOTerms:
+        """The loss of a batch (see the module docstring); ``kl_scale`` multiplies ``beta`` in the
+        loss (KL annealing during training; the returned ``kl`` is unscaled). With ``K > 1`` posterior components
         the games of the batch are ``B * K`` (window-major): ``warm_start`` and the returned
         solution have that many rows, ``eps`` may be ``(B, latent)`` (shared by the components)
         or ``(B, K, latent)``, and ``theta_hidden`` is ``(B, K, h)``."""
         if self.config.posterior_components > 1:
-            return self._mixture_elbo(windows, before, theta_known, eps, generator, warm_start, solver_options)
+            return self._mixture_elbo(windows, before, theta_known, eps, generator, warm_start, solver_options, kl_scale)
         mu, std = self.encode(windows)
         z = self.sample_latent(mu, std, eps, generator)
         a = self.decoder(z)
@@ -224,16 +225,17 @@ class StructuredVAE(nn.Module):
         kl = kl_dims.sum(-1)
         ok = sol.converged & torch.isfinite(recon)
         n = ok.sum().clamp(min=1)
-        fb = self.config.free_bits
-        kl_charged = torch.zeros_like(kl) if fb else self.config.kl_weight * kl  # with free bits: per dimension, below
+        fb, beta = self.config.free_bits, kl_scale * self.config.kl_weight
+        kl_charged = torch.zeros_like(kl) if fb else beta * kl  # with free bits: per dimension, below
         per = torch.where(ok, recon.to(kl.dtype) + kl_charged + self.saturation_penalty(a), torch.zeros_like(kl))
         loss = per.sum() / n
         if fb:  # each dimension's batch-mean KL, charged above the floor only
             kl_mean = torch.where(ok[:, None], kl_dims, torch.zeros_like(kl_dims)).sum(0) / n
-            loss = loss + self.config.kl_weight * kl_mean.clamp(min=fb).sum()
+            loss = loss + beta * kl_mean.clamp(min=fb).sum()
         return ELBOTerms(loss, recon.detach(), kl.detach(), ok, theta_h.detach(), sol)
 
-    def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options) -> ELBOTerms:
+    def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options,
+                      kl_scale: float = 1.0) -> ELBOTerms:
         log_w, mu, std = self.encode_mixture(windows)
         B, K, L = mu.shape
         if eps is None:
@@ -250,7 +252,7 @@ class StructuredVAE(nn.Module):
         kl = mixture_log_density(z, log_w, mu, std) - (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)  # (B, K)
         ok = (sol.converged.view(B, K) & torch.isfinite(recon)).all(-1)
         w = log_w.exp()
-        per = (w * (torch.where(ok[:, None], recon, torch.zeros_like(recon)).to(kl.dtype) + self.config.kl_weight * kl
+        per = (w * (torch.where(ok[:, None], recon, torch.zeros_like(recon)).to(kl.dtype) + kl_scale * self.config.kl_weight * kl
                     + self.saturation_penalty(a))).sum(-1)
         per = torch.where(ok, per, torch.zeros_like(per))
         loss = per.sum() / ok.sum().clamp(min=1)
