@@ -5,6 +5,7 @@
     python evaluate.py --agents GT B-PinE --trials 200 --out runs/mine
     python evaluate.py --resume runs/<folder>         # finish an interrupted run
     python evaluate.py --profile original --quick     # the original code's evaluation settings
+    python evaluate.py --trials 1500 --backend processes   # the study on every core of this machine
     python evaluate.py --backend ray --ray-address auto --trials 1500   # on an existing Ray cluster
 
 All trials of an agent run in lockstep through the native vector environment, in chunks
@@ -26,6 +27,10 @@ can be evaluated the same way.
 ``SolverOptions.compile``; a C++ compiler is needed): the same results to rounding, faster per
 step at the study's batch sizes by the factor in ``BENCHMARKS.md``, after a compile of a few
 seconds to a minute per game in each process. It is stored in ``config.json``.
+
+``--backend processes`` runs the chunks in worker processes on this machine (``--workers N``,
+default one per core), one torch thread each, and writes the records a local run writes; the
+number of workers is not part of the stored configuration.
 
 ``--backend ray`` spreads the chunks over Ray workers (extra ``ray``), one torch thread each;
 without ``--ray-address`` Ray starts a local cluster, with it (``auto``, ``ray://host:10001``,
@@ -54,7 +59,7 @@ from bayes_inverse.envs.scenarios.profiles import PROFILES
 
 from bayes_inverse.cli import non_negative_int, positive_int
 
-from .harness import RunFolderInUse
+from .harness import BACKENDS, RunFolderInUse
 from .study import EvalConfig, check_config, config_from_json, run_study
 
 QUICK_TRIALS = 24
@@ -71,7 +76,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--trials", type=positive_int, default=None, help=f"trials per agent (default: {FULL_TRIALS}, {QUICK_TRIALS} with --quick)")
     ap.add_argument("--seed", type=non_negative_int, default=None, help="default: 0")
     ap.add_argument("--chunk-size", type=positive_int, default=None, help=f"trials run in lockstep (default: min(trials, {MAX_CHUNK}))")
-    ap.add_argument("--backend", default=None, choices=["local", "ray"], help="default: local")
+    ap.add_argument("--backend", default=None, choices=list(BACKENDS),
+                    help="default: local (chunks one after the other); processes: worker processes on this machine")
+    ap.add_argument("--workers", type=positive_int, default=None,
+                    help="with --backend processes: worker processes (default: one per core)")
     ap.add_argument("--ray-address", default=None, help="with --backend ray: the address of an existing Ray cluster")
     ap.add_argument("--profile", default=None, choices=sorted(PROFILES),
                     help="evaluation profile (default: default; 'original': the original code's evaluation settings)")
@@ -182,6 +190,8 @@ def main(argv=None) -> None:
             same = False
         if not same:
             ap.error(f"--out {out} holds a run with another configuration; resume it with --resume {out} or choose a new --out")
+    if args.workers is not None and cfg.backend != "processes":
+        ap.error("argument --workers: needs --backend processes")
     if args.ray_address is not None:
         if cfg.backend != "ray":
             ap.error("argument --ray-address: needs --backend ray")
@@ -195,7 +205,7 @@ def main(argv=None) -> None:
     torch.manual_seed(cfg.seed)
     t = time.perf_counter()
     try:
-        result = run_study(cfg, out, progress=not args.quiet)
+        result = run_study(cfg, out, progress=not args.quiet, workers=args.workers)
     except KeyboardInterrupt:
         print(f"interrupted; resume with: python evaluate.py --resume {out}", file=sys.stderr, flush=True)
         raise SystemExit(130) from None

@@ -19,9 +19,10 @@ chunk) are still read, and resumed: their complete chunks are kept.
 While it runs, a run holds an exclusive lock on its folder (``<run>/.lock``, ``fcntl.flock``);
 a second process that tries to run into the same folder gets ``RunFolderInUse``.
 
-Backends: ``local`` runs the chunks one after the other; ``ray`` (extra ``ray``) runs them as
-Ray tasks on a cluster (``ray.init(address=...)`` is the caller's business), one torch thread
-per task, and writes the same records.
+Backends: ``local`` runs the chunks one after the other; ``processes`` runs them in worker
+processes on this machine (``process_backend.py``, one per core by default, one torch thread
+each); ``ray`` (extra ``ray``) runs them as Ray tasks on a cluster (``ray.init(address=...)`` is
+the caller's business), one torch thread per task. All three write the same records.
 """
 from __future__ import annotations
 
@@ -339,12 +340,21 @@ def _remove_temporaries(agent_dir: Path) -> None:
             p.unlink()
 
 
-def run_trials(spec: TrialSpec, out_dir: Path, backend: str = "local", progress: bool = True) -> list[dict]:
+BACKENDS = ("local", "processes", "ray")
+
+
+def run_trials(spec: TrialSpec, out_dir: Path, backend: str = "local", progress: bool = True,
+               workers: int | None = None) -> list[dict]:
     """Run (or resume) ``spec`` into ``out_dir/<agent>/``; returns its records, one per trial in order.
 
+    ``workers``: processes of the ``processes`` backend (default: one per core).
     Holds the lock of ``out_dir`` (``RunFolderInUse`` if another process holds it)."""
-    if backend not in ("local", "ray"):
-        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend == "processes":
+        from .process_backend import check_workers
+
+        workers = check_workers(workers)
     out_dir = Path(out_dir)
     with run_folder_lock(out_dir):
         agent_dir = out_dir / spec.agent
@@ -352,26 +362,29 @@ def run_trials(spec: TrialSpec, out_dir: Path, backend: str = "local", progress:
         _remove_temporaries(agent_dir)
         done = completed_chunks(agent_dir, spec)
         todo = [c for c in spec.chunks if c[0] not in done]
-        if backend == "local":
-            bar = None
-            if progress and todo:
-                from tqdm import tqdm
+        bar = None
+        if progress and todo and backend != "ray":
+            from tqdm import tqdm
 
-                bar = tqdm(total=sum(c[2] for c in todo), desc=f"{spec.agent}", unit="trial")
-            try:
-                for k, first, n in todo:
-                    records, arrays = run_chunk(spec, k, first, n)
-                    _write(agent_dir, k, records, arrays)
-                    if bar is not None:
-                        bar.update(n)
-            finally:
-                if bar is not None:
-                    bar.close()
-        else:
-            from .ray_backend import run_chunks_on_ray
+            bar = tqdm(total=sum(c[2] for c in todo), desc=f"{spec.agent}", unit="trial")
+        try:
+            if backend == "local":
+                finished = ((k, *run_chunk(spec, k, first, n)) for k, first, n in todo)
+            elif backend == "processes":
+                from .process_backend import run_chunks_in_processes
 
-            for k, records, arrays in run_chunks_on_ray(spec, todo):
+                finished = run_chunks_in_processes(spec, todo, workers)
+            else:
+                from .ray_backend import run_chunks_on_ray
+
+                finished = run_chunks_on_ray(spec, todo)
+            for k, records, arrays in finished:
                 _write(agent_dir, k, records, arrays)
+                if bar is not None:
+                    bar.update(len(records))
+        finally:
+            if bar is not None:
+                bar.close()
         done = verified_chunks(agent_dir, spec)
     missing = [k for k, _, _ in spec.chunks if k not in done]
     if missing:  # pragma: no cover - a bug or another writer, not a state a run leaves

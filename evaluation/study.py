@@ -12,7 +12,7 @@ from bayes_inverse.envs import SCENARIOS
 from bayes_inverse.envs.scenarios.profiles import PROFILES, get_profile
 
 from . import analysis, figures, tables
-from .harness import TrialSpec, import_plugins, load_arrays, run_folder_lock, run_trials
+from .harness import BACKENDS, TrialSpec, import_plugins, load_arrays, run_folder_lock, run_trials
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,7 +25,8 @@ class EvalConfig:
         trials: trials per agent.
         seed: seeds every chunk of trials (see ``harness``).
         chunk_size: trials run in lockstep per chunk (and resumed per chunk).
-        backend: ``local`` or ``ray``.
+        backend: ``local`` (chunks one after the other), ``processes`` (worker processes on this
+            machine, one torch thread each) or ``ray``.
         figures: write the figures.
         plugins: modules imported before the agents are looked up (they register agents);
             stored in ``config.json`` so that a resumed run imports them again.
@@ -61,8 +62,8 @@ def check_config(cfg: EvalConfig) -> None:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     if not isinstance(cfg.compile, bool):
         raise ValueError(f"compile must be a bool, got {cfg.compile!r}")
-    if cfg.backend not in ("local", "ray"):
-        raise ValueError(f"backend must be 'local' or 'ray', got {cfg.backend!r}")
+    if cfg.backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {cfg.backend!r}")
     if not cfg.agents:
         raise ValueError("no agents to evaluate")
     if cfg.profile not in PROFILES:
@@ -87,8 +88,9 @@ def config_from_json(d: dict) -> EvalConfig:
     return EvalConfig(**d)
 
 
-def run_study(cfg: EvalConfig, out: Path, progress: bool = True) -> dict:
-    """Run (or resume) the study ``cfg`` into the run folder ``out``.
+def run_study(cfg: EvalConfig, out: Path, progress: bool = True, workers: int | None = None) -> dict:
+    """Run (or resume) the study ``cfg`` into the run folder ``out`` (``workers``: processes of
+    the ``processes`` backend, default one per core; not part of the stored configuration).
 
     The configuration is checked before ``out`` is created; ``out/config.json`` holds it, and a
     folder holding another configuration is refused. The folder is locked for the whole run
@@ -96,10 +98,10 @@ def run_study(cfg: EvalConfig, out: Path, progress: bool = True) -> dict:
     check_config(cfg)
     out = Path(out)
     with run_folder_lock(out):
-        return _run_study(cfg, out, progress)
+        return _run_study(cfg, out, progress, workers)
 
 
-def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
+def _run_study(cfg: EvalConfig, out: Path, progress: bool, workers: int | None = None) -> dict:
     cfg_path = out / "config.json"
     if cfg_path.exists():
         stored = json.loads(cfg_path.read_text())
@@ -117,7 +119,7 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool) -> dict:
         spec = TrialSpec(cfg.scenario, agent, cfg.trials, cfg.seed, cfg.chunk_size, plugins=tuple(cfg.plugins),
                          profile=cfg.profile, compile=cfg.compile)
         t = time.perf_counter()
-        records[agent] = run_trials(spec, out, backend=cfg.backend, progress=progress)
+        records[agent] = run_trials(spec, out, backend=cfg.backend, progress=progress, workers=workers)
         timing[agent] = time.perf_counter() - t
     gt_arrays = load_arrays(out / "GT")
     threshold, thr = None, None

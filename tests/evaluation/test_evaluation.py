@@ -106,3 +106,18 @@ def test_ray_backend_gives_the_records_of_a_local_run(tmp_path):
         ray.shutdown()
     strip = lambda rs: [{k: v for k, v in r.items() if k != "seconds_per_trial"} for r in rs]  # noqa: E731
     assert strip(sorted(remote, key=lambda r: r["trial"])) == strip(local)
+
+
+def test_process_backend_gives_the_records_of_a_local_run(tmp_path):
+    spec = TrialSpec("highway", "GT", trials=6, seed=5, chunk_size=2)
+    local = run_trials(spec, tmp_path / "local", progress=False)
+    spread = run_trials(spec, tmp_path / "processes", backend="processes", progress=False, workers=2)
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "seconds_per_trial"} for r in rs]  # noqa: E731
+    assert strip(spread) == strip(local)
+    for k in range(3):  # the trajectories too
+        with np.load(tmp_path / "local" / "GT" / f"chunk_{k}.npz") as a, np.load(tmp_path / "processes" / "GT" / f"chunk_{k}.npz") as b:
+            assert a.files == b.files and all(np.array_equal(a[f], b[f]) for f in a.files)
+    with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+        run_trials(spec, tmp_path / "bad", backend="processes", progress=False, workers=0)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        run_trials(spec, tmp_path / "bad", backend="threads", progress=False)

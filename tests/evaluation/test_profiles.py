@@ -218,7 +218,7 @@ def test_profile_round_trips_through_config_json_and_a_conflicting_resume_is_ref
     assert sorted(p.name for p in run.iterdir()) == ["config.json"]
     seen = []
 
-    def interrupted(cfg, out, progress=True):
+    def interrupted(cfg, out, progress=True, workers=None):
         seen.append(cfg)
         raise KeyboardInterrupt
 

@@ -234,7 +234,7 @@ def test_resume_with_agreeing_flags_runs_the_stored_config_and_ctrl_c_says_how_t
     run = _stored(tmp_path, trials=3, chunk_size=3)
     seen = []
 
-    def interrupted(cfg, out, progress=True):
+    def interrupted(cfg, out, progress=True, workers=None):
         seen.append(cfg)
         raise KeyboardInterrupt
 
@@ -290,11 +290,27 @@ def test_ray_address_needs_the_ray_backend_and_is_passed_to_ray(cli, tmp_path, m
     assert "needs --backend ray" in capsys.readouterr().err
     seen = []
     monkeypatch.setattr(ray_backend, "connect", lambda address: seen.append(address))
-    monkeypatch.setattr(cli, "run_study", lambda cfg, out, progress: (_ for _ in ()).throw(KeyboardInterrupt()))
+    monkeypatch.setattr(cli, "run_study", lambda cfg, out, progress, workers=None: (_ for _ in ()).throw(KeyboardInterrupt()))
     with pytest.raises(SystemExit):
         cli.main(["--backend", "ray", "--ray-address", "ray://head:10001", "--scenario", "highway", "--agents", "GT",
                   "--trials", "1", "--out", str(tmp_path / "b")])
     assert seen == ["ray://head:10001"]
+
+
+def test_workers_need_the_process_backend_and_reach_the_study(cli, tmp_path, monkeypatch, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--workers", "2", "--scenario", "highway", "--agents", "GT", "--trials", "1", "--out", str(tmp_path / "a")])
+    assert "needs --backend processes" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["--workers", "0", "--backend", "processes", "--scenario", "highway", "--agents", "GT", "--trials", "1",
+                  "--out", str(tmp_path / "b")])
+    seen = []
+    monkeypatch.setattr(cli, "run_study", lambda cfg, out, progress, workers=None: (seen.append((cfg.backend, workers)),
+                                                                                      (_ for _ in ()).throw(KeyboardInterrupt())))
+    with pytest.raises(SystemExit):
+        cli.main(["--backend", "processes", "--workers", "3", "--scenario", "highway", "--agents", "GT", "--trials", "1",
+                  "--out", str(tmp_path / "c")])
+    assert seen == [("processes", 3)]
 
 
 def test_an_empty_ray_address_is_refused():
