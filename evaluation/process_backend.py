@@ -9,7 +9,9 @@ and more busy torch threads than cores slow everything down many times (``BENCHM
 Nothing beyond the standard library is needed (the ``ray`` backend does the same on a
 cluster). As with Ray, a worker knows the registry's agents and those of the spec's plugin
 modules (imported in the worker); an agent registered by code in the calling process only
-(``register_policy`` in a script) is unknown there: put it in a plugin module.
+(``register_policy`` in a script) is unknown there: put it in a plugin module. A script that
+calls ``run_study`` or ``run_trials`` with this backend must do so under ``if __name__ ==
+"__main__":`` (spawned workers import the main module).
 """
 from __future__ import annotations
 
