@@ -43,6 +43,7 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference import streams
+from bayes_inverse.inference.belief import kmeans, q_latents
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.report import energy_distance, hdr_rank, importance_posterior, mode_mass, prior_summary
 from bayes_inverse.inference.vae import StructuredVAE
@@ -74,10 +75,6 @@ class LatentMixture:
             raise ValueError(f"latent mixture weights must sum to 1, got {float(lw.exp().sum())}")
 
     @property
-    def components(self) -> int:
-        return self.mean.shape[0]
-
-    @property
     def latent_dim(self) -> int:
         return self.mean.shape[1]
 
@@ -87,12 +84,14 @@ class LatentMixture:
         z = torch.zeros(1, latent_dim, dtype=torch.float64)
         return LatentMixture(torch.zeros(1, dtype=torch.float64), z, torch.ones_like(z))
 
+    def component_log_prob(self, z: Tensor) -> Tensor:
+        """``log N(z; m_k, s_k)`` of every component at ``z (..., L)``: ``(..., K)``."""
+        d = (z.to(self.mean.dtype)[..., None, :] - self.mean) / self.std  # (..., K, L)
+        return (-0.5 * d**2 - torch.log(self.std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
     def log_prob(self, z: Tensor) -> Tensor:
         """``log pi(z)`` at ``z (..., L)``: ``(...)``."""
-        z = z.to(self.mean.dtype)
-        d = (z[..., None, :] - self.mean) / self.std  # (..., K, L)
-        comp = (-0.5 * d**2 - torch.log(self.std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-        return torch.logsumexp(self.log_weights + comp, -1)
+        return torch.logsumexp(self.log_weights + self.component_log_prob(z), -1)
 
     def sample(self, generator, batch: int | None, n: int) -> Tensor:
         """``(n, L)`` draws (``batch=None``; ``generator``: a ``torch.Generator`` or ``None``) or
@@ -104,32 +103,6 @@ class LatentMixture:
         comp = (u[..., None] > cdf).sum(-1)  # (rows, n) in [0, K)
         z = self.mean[comp] + self.std[comp] * eps
         return z[0] if batch is None else z
-
-    def to_dict(self) -> dict:
-        """Plain tensors (what a checkpoint stores)."""
-        return {"log_weights": self.log_weights.clone(), "mean": self.mean.clone(), "std": self.std.clone()}
-
-    @staticmethod
-    def from_dict(d: dict) -> LatentMixture:
-        try:
-            parts = [torch.as_tensor(d[k], dtype=torch.float64) for k in ("log_weights", "mean", "std")]
-        except (KeyError, TypeError) as e:
-            raise ValueError(f"a latent mixture needs tensors log_weights, mean and std, got {d!r:.200}") from e
-        return LatentMixture(*parts)
-
-
-@torch.no_grad()
-def q_latents(model: StructuredVAE, windows: Tensor, n: int, generator=None) -> Tensor:
-    """``(B, n, L)`` draws of the amortized posterior ``q(z | y)`` (any number of components)."""
-    log_w, mu, std = model.encode_mixture(torch.as_tensor(windows, dtype=torch.float32))
-    B, K, L = mu.shape
-    eps = streams.randn(generator, B, n, L)
-    if K == 1:
-        return mu[:, :1] + std[:, :1] * eps
-    u = streams.rand(generator, B, n)
-    comp = (u[..., None] > log_w.exp().cumsum(-1)[:, None, :-1]).sum(-1)  # (B, n) in [0, K)
-    pick = lambda t: t.gather(1, comp[..., None].expand(B, n, L))  # noqa: E731
-    return pick(mu) + pick(std) * eps
 
 
 @dataclass
@@ -163,20 +136,13 @@ def fit_latent_prior(model: StructuredVAE, windows: Tensor, components: int = 4,
     if not std_floor > 0:
         raise ValueError(f"std_floor must be > 0, got {std_floor!r}")
     g = torch.Generator().manual_seed(seed)
-    z = q_latents(model, windows, draws, g).double()  # (N, S, L)
+    z = q_latents(model, windows, draws, g)[0].double()  # (N, S, L)
     N, S, L = z.shape
     base = _log_normal(z)  # (N, S)
-    zh = None if held_out is None or len(held_out) == 0 else q_latents(model, held_out, draws, g).double()
-    # initial components: k-means++ seeds among the windows' posterior means, unit spread
-    mu_n = z.mean(1)
-    first = int(torch.randint(0, N, (1,), generator=g))
-    centres = [mu_n[first]]
-    d2 = ((mu_n - centres[0]) ** 2).sum(-1)
-    for _ in range(1, components):
-        nxt = int(torch.multinomial(d2 / d2.sum() if d2.sum() > 0 else torch.full_like(d2, 1.0 / N), 1, generator=g))
-        centres.append(mu_n[nxt])
-        d2 = torch.minimum(d2, ((mu_n - centres[-1]) ** 2).sum(-1))
-    prior = LatentMixture(torch.full((components,), -math.log(components), dtype=torch.float64), torch.stack(centres),
+    zh = None if held_out is None or len(held_out) == 0 else q_latents(model, held_out, draws, g)[0].double()
+    # initial components: k-means (``belief.kmeans``) of the windows' posterior means, unit spread
+    centres = kmeans(z.mean(1)[None], components, generator=g).centers[0]
+    prior = LatentMixture(torch.full((components,), -math.log(components), dtype=torch.float64), centres,
                           torch.ones(components, L, dtype=torch.float64))
 
     def objective(zz, bb, p):
@@ -190,9 +156,7 @@ def fit_latent_prior(model: StructuredVAE, windows: Tensor, components: int = 4,
         gz, gzz = z.new_zeros(components, L), z.new_zeros(components, L)
         for lo in range(0, N, chunk):
             zc, bc = z[lo : lo + chunk], base[lo : lo + chunk]
-            d = (zc[:, :, None] - prior.mean) / prior.std  # (c, S, K, L)
-            comp = (-0.5 * d**2 - torch.log(prior.std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-            logr = (prior.log_weights + comp - bc[..., None]).flatten(1)  # (c, S K)
+            logr = (prior.log_weights + prior.component_log_prob(zc) - bc[..., None]).flatten(1)  # (c, S K)
             total += float((torch.logsumexp(logr, -1) - math.log(S)).sum())
             gamma = torch.softmax(logr, -1).view(zc.shape[0], S, components)
             mass += gamma.sum((0, 1))
@@ -258,7 +222,7 @@ def main() -> None:
     g = torch.Generator().manual_seed(args.seed)
     early = torch.as_tensor(sub.start[j] < 15)
     n = args.samples
-    zq = q_latents(model, w, 4 * n, g)  # the fitted prior's posterior as weighted draws (no duplicates from resampling)
+    zq = q_latents(model, w, 4 * n, g)[0]  # the fitted prior's posterior as weighted draws (no duplicates from resampling)
     wq = torch.softmax(fit.prior.log_prob(zq) - _log_normal(zq.double()), -1)
     rows = {"reference": (ref_s, ref_w),
             "q (standard prior)": (model.decode(zq[:, :n]).double(), torch.full((len(j), n), 1.0 / n, dtype=torch.float64)),

@@ -122,6 +122,20 @@ def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], 
         return _run_chunk(spec, k, first, n)
 
 
+#: torch threads of a chunk run by a worker process (``processes`` and ``ray`` backends): a
+#: second thread buys nothing for one solver process, and more busy threads than cores slow
+#: every process down many times (``BENCHMARKS.md``, "Threads")
+TASK_THREADS = 1
+
+
+def run_chunk_task(spec: TrialSpec, k: int, first: int, n: int, threads: int = TASK_THREADS) -> tuple[list[dict], dict]:
+    """``run_chunk`` in a worker process, with ``threads`` torch threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    return run_chunk(spec, k, first, n)
+
+
 def _run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], dict]:
     import_plugins(spec.plugins)
     profile = get_profile(spec.profile)

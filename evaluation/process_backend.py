@@ -3,9 +3,8 @@
 Each chunk runs ``harness.run_chunk`` in a worker with the chunk's own seeds, so the records
 are the ones a local run writes; the parent writes each chunk's files as it arrives. Workers
 are started with ``spawn`` (a forked copy of a process whose torch thread pool already runs is
-unsafe) and use one torch thread each: a second thread buys nothing for one solver process,
-and more busy torch threads than cores slow everything down many times (``BENCHMARKS.md``,
-"Threads"). The default number of workers is the number of cores this process may use.
+unsafe) and run ``harness.run_chunk_task``: one torch thread each (``harness.TASK_THREADS``).
+The default number of workers is the number of cores this process may use.
 Nothing beyond the standard library is needed (the ``ray`` backend does the same on a
 cluster). As with Ray, a worker knows the registry's agents and those of the spec's plugin
 modules (imported in the worker); an agent registered by code in the calling process only
@@ -19,7 +18,7 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 
-WORKER_THREADS = 1
+from .harness import run_chunk_task
 
 
 def default_workers() -> int:
@@ -39,18 +38,6 @@ def check_workers(workers) -> int:
     return workers
 
 
-def _init_worker(threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(threads)
-
-
-def _run_chunk(spec, k: int, first: int, n: int):
-    from .harness import run_chunk
-
-    return run_chunk(spec, k, first, n)
-
-
 def run_chunks_in_processes(spec, chunks, workers: int | None = None):
     """Yield ``(k, records, arrays)`` for every chunk ``(k, first, n)`` of ``chunks``, in the
     order they finish, computed by up to ``workers`` processes. An error in a chunk is raised
@@ -59,10 +46,9 @@ def run_chunks_in_processes(spec, chunks, workers: int | None = None):
     if not chunks:
         return
     workers = min(check_workers(workers), len(chunks))
-    pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
-                                  initargs=(WORKER_THREADS,))
+    pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
     try:
-        futures = {pool.submit(_run_chunk, spec, k, first, n): k for k, first, n in chunks}
+        futures = {pool.submit(run_chunk_task, spec, k, first, n): k for k, first, n in chunks}
         for f in cf.as_completed(futures):
             records, arrays = f.result()
             yield futures[f], records, arrays

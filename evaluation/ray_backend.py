@@ -10,17 +10,7 @@ plugin modules are imported in the workers before the agent is made.
 """
 from __future__ import annotations
 
-TASK_THREADS = 1
-
-
-def run_chunk_task(spec, k: int, first: int, n: int, threads: int = TASK_THREADS):
-    """One chunk in a Ray worker: ``harness.run_chunk`` with ``threads`` torch threads."""
-    import torch
-
-    torch.set_num_threads(threads)
-    from .harness import run_chunk
-
-    return run_chunk(spec, k, first, n)
+from .harness import TASK_THREADS, run_chunk_task  # noqa: F401  (the task each chunk runs)
 
 
 def _ray():

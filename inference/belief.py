@@ -64,17 +64,8 @@ class Belief:
         """``(B, n, h)`` posterior samples for windows ``(B, W, F)``; rows with ``valid < W``
         (too few observations) get prior samples."""
         n = n or self.num_samples
-        windows = torch.as_tensor(windows, dtype=torch.float32)
-        log_w, mu, std = self.model.encode_mixture(windows)  # (B, K), (B, K, L)
-        B, K, L = mu.shape
-        eps = streams.randn(generator, B, n, L)
-        if K == 1:
-            z = mu[:, :1] + std[:, :1] * eps
-        else:  # the component of each sample, then its Gaussian
-            u = streams.rand(generator, B, n)
-            comp = (u[..., None] > log_w.exp().cumsum(-1)[:, None, :-1]).sum(-1)  # (B, n) in [0, K)
-            pick = lambda t: t.gather(1, comp[..., None].expand(B, n, L))  # noqa: E731
-            z = pick(mu) + pick(std) * eps
+        z, eps = q_latents(self.model, windows, n, generator)
+        B = z.shape[0]
         if valid is not None:
             short = torch.as_tensor(np.asarray(valid, dtype=np.float64)).reshape(-1) < self.scenario.window
             if short.shape[0] != B:
@@ -87,6 +78,22 @@ class Belief:
 
     def map_estimate(self, samples: Tensor, k: int = 2, generator: torch.Generator | None = None) -> Tensor:
         return self.clusters(samples, k, generator).heaviest()
+
+
+@torch.no_grad()
+def q_latents(model: StructuredVAE, windows: Tensor, n: int, generator=None) -> tuple[Tensor, Tensor]:
+    """``(B, n, L)`` latents drawn from the amortized posterior ``q(z | y)`` of windows
+    ``(B, W, F)`` (any number of components), and the standard-normal draws ``eps`` they were
+    made from (``generator``: ``torch.Generator``, ``EpisodeStreams`` or ``None``)."""
+    log_w, mu, std = model.encode_mixture(torch.as_tensor(windows, dtype=torch.float32))  # (B, K), (B, K, L)
+    B, K, L = mu.shape
+    eps = streams.randn(generator, B, n, L)
+    if K == 1:
+        return mu[:, :1] + std[:, :1] * eps, eps
+    u = streams.rand(generator, B, n)  # the component of each sample, then its Gaussian
+    comp = (u[..., None] > log_w.exp().cumsum(-1)[:, None, :-1]).sum(-1)  # (B, n) in [0, K)
+    pick = lambda t: t.gather(1, comp[..., None].expand(B, n, L))  # noqa: E731
+    return pick(mu) + pick(std) * eps, eps
 
 
 @torch.no_grad()
