@@ -45,6 +45,12 @@ class _Cache:
             t = self._t[key] = torch.as_tensor(values() if callable(values) else values, dtype=torch.long, device=self.device)
         return t
 
+    def value(self, key, make):
+        """Any per-(structure, device) constant: ``make()`` on the first call for ``key``."""
+        if key not in self._t:
+            self._t[key] = make()
+        return self._t[key]
+
 
 def _cache(struct: GameStructure, device) -> _Cache:
     key = ("assembly-cache", str(device))

@@ -85,3 +85,21 @@ def test_every_scenario_game():
         torch.manual_seed(1)
         U = 0.05 * torch.randn(2, sc.game.structure.M)
         _assert_matches_autograd(sc.game, torch.as_tensor(x0), torch.as_tensor(theta), U)
+
+
+def test_diagonal_blocks_without_state_rows_or_without_any_rows():
+    # player 0's terms read its controls (and body 1's position), player 1's only body 0's
+    # position: the diagonal block of body 0 has control rows and the dynamics curvature, that
+    # of body 1 the curvature alone (no term of its player touches the body)
+    from bayes_inverse.solver import ControlEffort, KinematicBicycle, ParameterLayout, PlayerSpec, TrajectoryGame, goal_tracking
+
+    game = TrajectoryGame.from_players(6, [
+        PlayerSpec("a", KinematicBicycle(control_lower=(-1.0, -0.5), control_upper=(1.0, 0.5)),
+                   (ControlEffort.of(0, 2), goal_tracking(1, (0, 1)))),
+        PlayerSpec("b", KinematicBicycle(), (goal_tracking(0, (2, 3)),)),
+    ], ParameterLayout.of(("goal", 2, "a"), ("goal", 2, "b")))
+    torch.manual_seed(2)
+    x0 = torch.tensor([[0.1, -0.3, 0.1, 1.5, -0.1, 0.3, 0.15, -1.6]], dtype=torch.float64)
+    th = torch.tensor([[0.2, 0.4, -0.3, -0.2]], dtype=torch.float64)
+    U = 0.3 * torch.randn(1, game.structure.M, dtype=torch.float64)
+    _assert_matches_autograd(game, x0, th, U)
