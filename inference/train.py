@@ -34,7 +34,7 @@ from bayes_inverse.solver import SolverOptions, WarmStart
 
 from bayes_inverse.cli import non_negative_float, non_negative_int, positive_float, positive_int
 
-from .checkpoints import load_checkpoint, save_model
+from .checkpoints import load_checkpoint, load_model, save_model
 from .vae import StructuredVAE, VAEConfig, default_config
 
 
@@ -62,6 +62,16 @@ class TrainConfig:
             (``VAEConfig.preactivation_bound``; 0: the VAE default, none).
         free_bits: overrides the free bits per latent dimension (``VAEConfig.free_bits``; 0:
             the VAE default, none).
+        importance_samples: overrides the importance samples of the training bound
+            (``VAEConfig.importance_samples``; 0: the VAE default, 1, the ELBO); each costs one
+            game solve per window.
+        init: a model file (``checkpoints.load_model``) whose weights and feature statistics
+            start the run instead of a random initialization (fine-tuning, e.g. on another
+            bound); its scenario and network sizes must be this run's ("": none).
+        freeze_decoder: train the encoder only, the decoder (so the generative model) held
+            fixed: with ``init``, the second stage of a two-stage fit whose first stage trained
+            the decoder on a tighter bound (``importance_samples``), so that the amortized
+            posterior becomes the ELBO's approximation of that model's posterior again.
         kl_warmup_epochs: KL annealing: the KL term's weight in the training loss rises
             linearly from 0 to ``kl_weight`` over this many epochs (counted in steps), then stays
             (0: none, the paper's loss throughout). The validation loss is the plain negative ELBO.
@@ -83,7 +93,10 @@ class TrainConfig:
     posterior_components: int = 0
     preactivation_bound: float = 0.0
     free_bits: float = 0.0
+    importance_samples: int = 0
     kl_warmup_epochs: float = 0.0
+    init: str = ""
+    freeze_decoder: bool = False
 
     def __post_init__(self):
         if not self.kl_warmup_epochs >= 0:
@@ -129,12 +142,15 @@ class WarmStartCache:
 
 
 def evaluate_loss(model: StructuredVAE, data: dict, eps: torch.Tensor, opts: SolverOptions, batch_size: int = 512) -> dict:
-    """Mean negative ELBO and its terms over ``data`` with fixed noise ``eps``."""
+    """Mean negative ELBO and its terms over ``data`` with fixed noise ``eps`` (the plain
+    one-sample ELBO also for a model trained on an importance-weighted bound, so that
+    validation losses compare across models)."""
     tot, rec, kl, ok_n, n = 0.0, 0.0, 0.0, 0, len(data["windows"])
     with torch.no_grad():
         for lo in range(0, n, batch_size):
             sl = slice(lo, lo + batch_size)
-            t = model.elbo(data["windows"][sl], data["before"][sl], data["theta"][sl], eps=eps[sl], solver_options=opts)
+            t = model.elbo(data["windows"][sl], data["before"][sl], data["theta"][sl], eps=eps[sl], solver_options=opts,
+                           importance_samples=1)
             ok = t.converged
             tot += float((t.reconstruction[ok] + model.config.kl_weight * t.kl[ok].double()).sum())
             rec += float(t.reconstruction[ok].sum())
@@ -142,6 +158,17 @@ def evaluate_loss(model: StructuredVAE, data: dict, eps: torch.Tensor, opts: Sol
             ok_n += int(ok.sum())
     m = max(ok_n, 1)
     return {"loss": tot / m, "reconstruction": rec / m, "kl": kl / m, "unconverged": n - ok_n}
+
+
+def _initialize_from(model: StructuredVAE, path: str) -> None:
+    """Copy the weights and feature statistics of the model file ``path`` into ``model``
+    (``TrainConfig.init``); refuses a model of another scenario or other network sizes."""
+    src = load_model(path, model.scenario)
+    mine, theirs = model.config, src.config
+    for f in ("latent_dim", "encoder_hidden", "decoder_hidden", "posterior_components"):
+        if getattr(mine, f) != getattr(theirs, f):
+            raise ValueError(f"init model {path} has {f}={getattr(theirs, f)!r}, this run {getattr(mine, f)!r}")
+    model.load_state_dict(src.state_dict())
 
 
 def dataset_tensors(d: WindowDataset) -> dict:
@@ -176,8 +203,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
         vcfg = dataclasses.replace(vcfg, preactivation_bound=cfg.preactivation_bound)
     if cfg.free_bits:
         vcfg = dataclasses.replace(vcfg, free_bits=cfg.free_bits)
+    if cfg.importance_samples:
+        vcfg = dataclasses.replace(vcfg, importance_samples=cfg.importance_samples)
     model = StructuredVAE(scenario, vcfg, mean, std)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    if cfg.init:
+        _initialize_from(model, cfg.init)
+    if cfg.freeze_decoder:
+        model.decoder.requires_grad_(False)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
     tr = dataset_tensors(train_set)
     tr["theta"] = scenario.known_parameters(tr["theta"])  # the loss never sees the hidden entries
     va = dataset_tensors(val_set if len(val_set) else train_set)
@@ -188,7 +221,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
     from .observation_model import prediction_game
 
     st = prediction_game(scenario, vcfg.prediction_horizon).structure
-    K = vcfg.posterior_components  # games per window: one per posterior component
+    K = model.games_per_window()  # games per window: one per posterior component and importance sample
     cache = WarmStartCache(K * len(tr["windows"]), st) if cfg.warm_start else None
     opts = SolverOptions(tol=cfg.solver_tol)
     history: list[dict] = []
@@ -298,8 +331,13 @@ def main(argv=None) -> None:
                     help="penalize the decoder's pre-tanh outputs beyond this bound (0, the default: none, the paper's)")
     ap.add_argument("--free-bits", type=non_negative_float, default=d["free_bits"],
                     help="nats per latent dimension of KL not charged in the training loss (0, the default: none, the paper's)")
+    ap.add_argument("--importance-samples", type=non_negative_int, default=d["importance_samples"],
+                    help="importance samples of the training bound (0, the default: 1, the ELBO, the paper's; k > 1: IWAE, k solves per window)")
     ap.add_argument("--kl-warmup-epochs", type=non_negative_float, default=d["kl_warmup_epochs"],
                     help="KL annealing: the KL weight rises linearly from 0 over this many epochs (0, the default: none, the paper's)")
+    ap.add_argument("--init", default=d["init"], help="start from this model file's weights (fine-tuning; default: random init)")
+    ap.add_argument("--freeze-decoder", action="store_true", default=d["freeze_decoder"],
+                    help="train the encoder only (e.g. after --init from a model trained with --importance-samples)")
     ap.add_argument("--no-warm-start", action="store_true", default=not d["warm_start"])
     ap.add_argument("--out", default=None, help="run folder (default runs/<scenario>__vae__<seed>__<time>)")
     ap.add_argument("--resume", default=None, help="checkpoint.pt of an interrupted run (same --out)")
@@ -310,7 +348,8 @@ def main(argv=None) -> None:
                       latent_dim=args.latent_dim, prediction_horizon=args.prediction_horizon,
                       likelihood_variance=args.likelihood_variance, posterior_components=args.posterior_components,
                       preactivation_bound=args.preactivation_bound, free_bits=args.free_bits,
-                      kl_warmup_epochs=args.kl_warmup_epochs)
+                      importance_samples=args.importance_samples, kl_warmup_epochs=args.kl_warmup_epochs, init=args.init,
+                      freeze_decoder=args.freeze_decoder)
     if args.out is None:
         name = WindowDataset.load(args.dataset).config["scenario"]
         out = Path("runs") / f"{name}__vae__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"

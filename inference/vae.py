@@ -23,7 +23,15 @@ window)::
     l = sum_k pi_k [ ||y_n - yhat_nk||^2 / (2 sigma^2) + beta * (log q(z_k | y_n) - log N(z_k; 0, I)) ]
 
 with ``log q`` the mixture's density (a one-sample estimate of the KL, which has no closed
-form). With ``free_bits = lambda > 0`` (single component) the training loss replaces the batch
+form). With ``importance_samples = k > 1`` (single component) the loss is the negative
+importance-weighted bound (IWAE; Burda et al., 2016), ``k`` reparameterized samples ``z_j`` and
+``k`` game solves per window::
+
+    l = -log (1/k) sum_j exp( -||y_n - yhat_nj||^2 / (2 sigma^2) + beta * (log N(z_j; 0, I) - log q(z_j | y_n)) )
+
+It is a tighter bound on ``log p(y)`` than the ELBO (equal at ``k = 1``), so it penalizes a
+generative model less for posteriors that a Gaussian ``q`` cannot fit (e.g. a window that two
+modes explain), which is what biases the ELBO's learned prior toward shapes easy to invert. With ``free_bits = lambda > 0`` (single component) the training loss replaces the batch
 mean of ``beta * KL`` by ``beta * sum_j max(mean_n KL_nj, lambda)``: a latent dimension whose
 average KL is below ``lambda`` costs nothing, which counters the collapse of all but one
 dimension onto the prior. ``y_n`` and ``yhat_n`` are z-scored with
@@ -73,6 +81,10 @@ class VAEConfig:
     #: floor, so the encoder may use a dimension up to that much information for free
     #: (single-component posteriors; the validation loss stays the plain negative ELBO)
     free_bits: float = 0.0
+    #: importance samples ``k`` of the training bound (1: the ELBO, the paper's; ``k > 1``: the
+    #: importance-weighted bound of Burda et al., 2016, ``k`` game solves per window; single-
+    #: component posteriors; see the module docstring)
+    importance_samples: int = 1
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -138,6 +150,12 @@ class StructuredVAE(nn.Module):
             raise ValueError(f"free_bits must be >= 0, got {self.config.free_bits!r}")
         if self.config.free_bits and K > 1:
             raise ValueError(f"free_bits needs a single-component posterior, got posterior_components={K}")
+        k = self.config.importance_samples
+        if not isinstance(k, int) or k < 1:
+            raise ValueError(f"importance_samples must be an integer >= 1, got {k!r}")
+        if k > 1 and (K > 1 or self.config.free_bits):
+            raise ValueError(f"importance_samples > 1 needs a single-component posterior without free bits, got "
+                             f"posterior_components={K}, free_bits={self.config.free_bits}")
         self.encoder = mlp([W * Fd, *self.config.encoder_hidden, K * 2 * self.config.latent_dim + (K if K > 1 else 0)])
         self.decoder = mlp([self.config.latent_dim, *self.config.decoder_hidden, h])
         mean = torch.zeros(Fd) if feature_mean is None else torch.as_tensor(feature_mean, dtype=torch.float32)
@@ -204,14 +222,33 @@ class StructuredVAE(nn.Module):
         return predict_window(self.scenario, theta_hidden, before, theta_known, warm_start, solver_options,
                               self.config.prediction_horizon)
 
+    def games_per_window(self, importance_samples: int | None = None) -> int:
+        """Game solves per window of one ``elbo`` call: the posterior's components times the
+        importance samples (``importance_samples``: as passed to ``elbo``)."""
+        k = self.config.importance_samples if importance_samples is None else importance_samples
+        return self.config.posterior_components * k
+
     def elbo(self, windows: Tensor, before: Tensor, theta_known: Tensor, eps: Tensor | None = None,
              generator: torch.Generator | None = None, warm_start: WarmStart | None = None,
-             solver_options: SolverOptions | None = None, kl_scale: float = 1.0) -> ELBOTerms:
+             solver_options: SolverOptions | None = None, kl_scale: float = 1.0,
+             importance_samples: int | None = None) -> ELBOTerms:
         """The loss of a batch (see the module docstring); ``kl_scale`` multiplies ``beta`` in the
         loss (KL annealing during training; the returned ``kl`` is unscaled). With ``K > 1`` posterior components
         the games of the batch are ``B * K`` (window-major): ``warm_start`` and the returned
         solution have that many rows, ``eps`` may be ``(B, latent)`` (shared by the components)
-        or ``(B, K, latent)``, and ``theta_hidden`` is ``(B, K, h)``."""
+        or ``(B, K, latent)``, and ``theta_hidden`` is ``(B, K, h)``. ``importance_samples``
+        overrides the configuration's ``k`` (1: the plain ELBO, e.g. for a validation loss
+        comparable across models); with ``k > 1`` the games are ``B * k`` (window-major), ``eps``
+        is ``(B, k, latent)``, ``theta_hidden`` ``(B, k, h)``, ``reconstruction`` the mean over the
+        samples and ``kl`` the closed-form KL of ``q``."""
+        k = self.config.importance_samples if importance_samples is None else importance_samples
+        if not isinstance(k, int) or k < 1:
+            raise ValueError(f"importance_samples must be an integer >= 1, got {k!r}")
+        if k > 1:
+            if self.config.posterior_components > 1 or self.config.free_bits:
+                raise ValueError("importance_samples > 1 needs a single-component posterior without free bits")
+            return self._importance_weighted_elbo(windows, before, theta_known, k, eps, generator, warm_start,
+                                                  solver_options, kl_scale)
         if self.config.posterior_components > 1:
             return self._mixture_elbo(windows, before, theta_known, eps, generator, warm_start, solver_options, kl_scale)
         mu, std = self.encode(windows)
@@ -233,6 +270,35 @@ class StructuredVAE(nn.Module):
             kl_mean = torch.where(ok[:, None], kl_dims, torch.zeros_like(kl_dims)).sum(0) / n
             loss = loss + beta * kl_mean.clamp(min=fb).sum()
         return ELBOTerms(loss, recon.detach(), kl.detach(), ok, theta_h.detach(), sol)
+
+    def _importance_weighted_elbo(self, windows, before, theta_known, k: int, eps, generator, warm_start, solver_options,
+                                  kl_scale: float = 1.0) -> ELBOTerms:
+        mu, std = self.encode(windows)
+        B, L = mu.shape
+        if eps is None:
+            eps = torch.randn(B, k, L, generator=generator, dtype=mu.dtype, device=mu.device)
+        if eps.shape != (B, k, L):
+            raise ValueError(f"eps must have shape ({B}, {k}, {L}) for {k} importance samples, got {tuple(eps.shape)}")
+        eps = eps.to(mu)
+        z = mu[:, None] + std[:, None] * eps
+        a = self.decoder(z)
+        theta_h = self.squash(a)  # (B, k, h)
+        rep = lambda t: t.repeat_interleave(k, 0)  # noqa: E731
+        pred, sol = self.predict(theta_h.reshape(B * k, -1), rep(before), rep(theta_known), warm_start, solver_options)
+        err = self.normalize(pred) - self.normalize(rep(windows).to(pred.dtype))
+        recon = (err**2).sum((-1, -2)).view(B, k) / (2 * self.config.likelihood_variance)
+        half_log_2pi = 0.5 * math.log(2 * math.pi)
+        log_q = (-0.5 * eps**2 - torch.log(std)[:, None] - half_log_2pi).sum(-1)  # (B, k)
+        log_p = (-0.5 * z**2 - half_log_2pi).sum(-1)
+        ok_k = sol.converged.view(B, k) & torch.isfinite(recon)
+        ok = ok_k.all(-1)  # a window counts only with all its samples (as the mixture's)
+        beta = kl_scale * self.config.kl_weight
+        log_iw = torch.where(ok_k, -recon.to(log_q.dtype) + beta * (log_p - log_q), torch.zeros_like(log_q))
+        bound = torch.logsumexp(log_iw, -1) - math.log(k)
+        per = torch.where(ok, -bound + self.saturation_penalty(a).mean(-1), torch.zeros_like(bound))
+        loss = per.sum() / ok.sum().clamp(min=1)
+        kl = 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std)).sum(-1)
+        return ELBOTerms(loss, recon.detach().mean(-1), kl.detach(), ok, theta_h.detach(), sol)
 
     def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options,
                       kl_scale: float = 1.0) -> ELBOTerms:

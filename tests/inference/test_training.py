@@ -33,3 +33,29 @@ def test_learned_prior_recovers_a_known_unimodal_prior(tmp_path):
     prior = Belief(model).prior_samples(5000, torch.Generator().manual_seed(0))[:, 0]
     assert abs(prior.mean().item() - 10.0) < 0.5
     assert prior.std().item() < 2.0
+
+
+def test_init_starts_from_a_trained_models_weights(tmp_path, highway_data):
+    """``TrainConfig.init``: the run starts at the given model's weights (a tiny learning rate
+    leaves them there), and a model of other network sizes is refused."""
+    path = highway_data.save(tmp_path / "hw.npz")
+    first = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=16), tmp_path / "a", progress=False)
+    cfg = TrainConfig(str(path), epochs=1, batch_size=64, val_windows=16, lr=1e-12, lr_final=1e-12, seed=5,
+                      init=first["model_path"])
+    second = train(cfg, tmp_path / "b", progress=False)
+    a, b = load_model(first["model_path"]), load_model(second["model_path"])
+    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        torch.testing.assert_close(x, y, atol=1e-8, rtol=0, msg=name)
+    with pytest.raises(ValueError, match=r"init model .* has latent_dim=1, this run 2"):
+        train(dataclasses.replace(cfg, latent_dim=2), tmp_path / "c", progress=False)
+
+
+def test_freeze_decoder_trains_the_encoder_only(tmp_path, highway_data):
+    path = highway_data.save(tmp_path / "hw.npz")
+    first = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=16), tmp_path / "a", progress=False)
+    second = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=16, lr=3e-3, init=first["model_path"],
+                               freeze_decoder=True), tmp_path / "b", progress=False)
+    a, b = load_model(first["model_path"]), load_model(second["model_path"])
+    for x, y in zip(a.decoder.parameters(), b.decoder.parameters()):
+        torch.testing.assert_close(x, y, atol=0, rtol=0)
+    assert any((x - y).abs().max() > 1e-4 for x, y in zip(a.encoder.parameters(), b.encoder.parameters()))

@@ -1,0 +1,206 @@
+"""Experiment (issue: inference quality): which prior does the VAE's observation model favour?
+
+The VAE learns its prior by maximizing the marginal likelihood of the windows under its own
+observation model (the open-loop equilibrium of the prediction game, Gaussian with variance
+``likelihood_variance``). The data come from a closed-loop receding-horizon game, so that
+observation model is misspecified, and the prior that maximizes the windows' marginal
+likelihood under it need not be the true one. This script measures that ceiling directly, with
+no network in the loop (for the two-mode scenarios: the intersection, the highway, the merge):
+
+1. ``n`` held-out windows; per window ``S`` candidates of the hidden parameters drawn from a
+   proposal ``r``: each mode's true Gaussian, its standard deviation times ``--widen``, equal
+   shares; ``log p(y | theta)`` of every candidate by one batched solve each
+   (``refinement.log_likelihood``: the model's prediction horizon and variance).
+2. The marginal log-likelihood of the windows under any mixture prior ``pi`` of diagonal
+   Gaussians follows by importance sampling, ``log p_pi(y_n) ~ log mean_j pi(theta_nj) /
+   r(theta_nj) p(y_n | theta_nj)``, without another solve. The script fits ``pi`` (mode weights,
+   means, standard deviations) by EM on that estimate, starting at the true prior.
+3. It prints the fitted prior beside the true one, and the held-out mean log-likelihood per
+   window under the true prior, the fitted one and (``--model``'s own) learned prior (decoded
+   ``z ~ N(0, I)``, another ``S`` solves per window).
+
+If the fitted prior is close to the truth, a VAE that fitted the data perfectly would recover
+the true prior, and the distance of the learned prior is the training's; if it is far, the
+observation model itself sets the learned prior's bias. ``--compare M1 M2 ...`` adds other
+models' learned priors on the same windows (trained variants; the first ``--model`` sets the
+observation model of steps 1-2); ``--no-fit`` skips steps 1-2 (the learned priors only).
+
+    python benchmarks/prior_ceiling.py --model inference/checkpoints/intersection_bounded.pt \
+        --dataset data/intersection.npz [--windows 300] [--candidates 400] [--widen 3]
+
+Result (2026-12-17, ``BENCHMARKS.md``): on the intersection the observation model's best
+two-mode prior is close to the truth (means within 0.003 / 0.02, weights the windows' mode
+share), and the VAE's learned prior explains the held-out windows 0.16 nats per window worse
+than the true prior does: the training, not the observation model, sets the prior's distance.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+import torch
+from bayes_inverse.envs.datasets import WindowDataset
+from bayes_inverse.inference.checkpoints import load_model
+from bayes_inverse.inference.refinement import log_likelihood
+
+Tensor = torch.Tensor
+
+
+def _log_gauss(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """``log N(x; mean_k, diag std_k^2)`` for ``x (..., h)``, ``mean, std (K, h)``: ``(..., K)``."""
+    d = (x[..., None, :] - mean) / std
+    return (-0.5 * d**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def mixture_log_density(x: Tensor, log_w: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    return torch.logsumexp(log_w + _log_gauss(x, mean, std), -1)
+
+
+def true_prior(scenario) -> tuple[Tensor, Tensor, Tensor]:
+    """The scenario's true prior as ``(log weights (K,), means (K, h), stds (K, h))``, estimated
+    from 200,000 draws of ``sample_parameters`` labelled by ``mode_of`` (no scenario exposes its
+    table in one form; the draws' moments are the table's up to clamping and sampling error)."""
+    theta, modes = scenario.sample_parameters(np.random.default_rng(12345), 200_000)
+    hid = np.asarray(scenario.hidden(theta), dtype=np.float64)
+    K = len(scenario.mode_names)
+    w = np.array([(modes == k).mean() for k in range(K)])
+    mean = np.stack([hid[modes == k].mean(0) for k in range(K)])
+    std = np.stack([hid[modes == k].std(0) for k in range(K)])
+    return torch.as_tensor(np.log(w)), torch.as_tensor(mean), torch.as_tensor(std)
+
+
+def fit_prior(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Tensor, Tensor], iterations: int,
+              std_floor: float) -> tuple[tuple[Tensor, Tensor, Tensor], list[float]]:
+    """EM on the importance-sampling estimate of the marginal likelihood (module docstring);
+    ``cand (N, S, h)``, ``log_r, log_lik (N, S)``. Returns the prior and the mean log-likelihood
+    per window after each iteration."""
+    log_w, mean, std = (t.clone() for t in init)
+    trace = []
+    for _ in range(iterations):
+        comp = log_w + _log_gauss(cand, mean, std)  # (N, S, K)
+        joint = comp + (log_lik - log_r)[..., None]
+        log_py = torch.logsumexp(joint.flatten(1), -1) - math.log(cand.shape[1])
+        trace.append(float(log_py.mean()))
+        g = torch.softmax(joint.flatten(1), -1).view_as(joint)  # responsibilities over (j, k), per window
+        nk = g.sum((0, 1))  # (K,)
+        log_w = torch.log(nk / nk.sum())
+        mean = torch.einsum("nsk,nsh->kh", g, cand) / nk[:, None]
+        var = torch.einsum("nsk,nskh->kh", g, (cand[:, :, None] - mean) ** 2) / nk[:, None]
+        std = var.sqrt().clamp(min=std_floor)
+    comp = log_w + _log_gauss(cand, mean, std)
+    trace.append(float((torch.logsumexp((comp + (log_lik - log_r)[..., None]).flatten(1), -1) - math.log(cand.shape[1])).mean()))
+    return (log_w, mean, std), trace
+
+
+def marginal(cand: Tensor, log_r: Tensor, log_lik: Tensor, prior: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+    """Per-window IS estimate of ``log p_pi(y)`` ``(N,)``."""
+    log_pi = mixture_log_density(cand, *prior)
+    return torch.logsumexp(log_pi - log_r + log_lik, -1) - math.log(cand.shape[1])
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--windows", type=int, default=300)
+    ap.add_argument("--candidates", type=int, default=400)
+    ap.add_argument("--widen", type=float, default=3.0)
+    ap.add_argument("--iterations", type=int, default=50)
+    ap.add_argument("--std-floor", type=float, default=1e-3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--compare", nargs="*", default=[], help="more model files whose learned priors to score on the same windows")
+    ap.add_argument("--no-fit", action="store_true", help="score the learned priors only (no true-prior candidates, no fit)")
+    ap.add_argument("--out", default=None, help="write the result as JSON here")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model = load_model(args.model)
+    sc = model.scenario
+    data = WindowDataset.load(args.dataset)
+    sc.check_config(data.config, what=f"dataset {args.dataset}")
+    _, val = data.split()
+    rng = np.random.default_rng(args.seed)
+    idx = np.sort(rng.choice(len(val), min(args.windows, len(val)), replace=False))
+    sub = val.subset(idx)
+    N, S = len(idx), args.candidates
+    truth = true_prior(sc)
+    K, h = truth[1].shape
+    # the proposal: each mode's Gaussian widened, equal shares
+    prop = (torch.full((K,), -math.log(K), dtype=torch.float64), truth[1], args.widen * truth[2])
+    g = torch.Generator().manual_seed(args.seed)
+    k_of = torch.arange(S) % K
+    cand = prop[1][k_of] + prop[2][k_of] * torch.randn(N, S, h, generator=g, dtype=torch.float64)
+    log_r = mixture_log_density(cand, *prop)
+    w = torch.as_tensor(sub.windows)
+    before = torch.as_tensor(sub.before, dtype=torch.float64)
+    known = sc.known_parameters(torch.as_tensor(sub.theta, dtype=torch.float64))
+
+    def learned(path: str) -> dict:
+        """Mean held-out log-likelihood per window under a model's learned prior (decoded
+        ``z ~ N(0, I)``, ``S`` draws per window: its own samples, so no density is needed),
+        observed through ``model``'s observation model, and its prior's mode weights."""
+        m = load_model(path, sc)
+        gm = torch.Generator().manual_seed(args.seed + 7)
+        with torch.no_grad():
+            lp = m.decode(torch.randn(N, S, m.config.latent_dim, generator=gm)).double()
+        ll = log_likelihood(model, lp, w, before, known)
+        full = sc.with_hidden(known[:, None].expand(N, S, -1), lp)
+        modes = sc.mode_of(full.reshape(N * S, -1).numpy())
+        return {"mean_log_likelihood_per_window": float((torch.logsumexp(ll, -1) - math.log(S)).mean()),
+                "prior_weights": [float((modes == k).mean()) for k in range(K)]}
+
+    if args.no_fit:
+        results = {"model": args.model, "dataset": args.dataset, "windows": N, "candidates": S,
+                   "learned_priors": {p: learned(p) for p in [args.model, *args.compare]}}
+        text = json.dumps(results, indent=1)
+        if args.out:
+            from pathlib import Path
+
+            Path(args.out).write_text(text)
+        print(text)
+        return
+    t0 = time.perf_counter()
+    log_lik = log_likelihood(model, cand, w, before, known)
+    t_prop = time.perf_counter() - t0
+    fitted, trace = fit_prior(cand, log_r, log_lik, truth, args.iterations, args.std_floor)
+    with torch.no_grad():
+        lp = model.decode(torch.randn(N, S, model.config.latent_dim, generator=g)).double()
+    ll_lp = log_likelihood(model, lp, w, before, known)
+    lp_marg = torch.logsumexp(ll_lp, -1) - math.log(S)
+    results = {
+        "model": args.model, "dataset": args.dataset, "windows": N, "candidates": S, "widen": args.widen,
+        "seconds_first_solves": t_prop, "converged_percent": float(100 * torch.isfinite(log_lik).double().mean()),
+        "modes": list(sc.mode_names),
+        "true_prior": {"weights": truth[0].exp().tolist(), "means": truth[1].tolist(), "stds": truth[2].tolist()},
+        "fitted_prior": {"weights": fitted[0].exp().tolist(), "means": fitted[1].tolist(), "stds": fitted[2].tolist()},
+        "window_mode_share": [float((sub.modes == k).mean()) for k in range(K)],
+        "mean_log_likelihood_per_window": {"true prior": float(marginal(cand, log_r, log_lik, truth).mean()),
+                                           "fitted prior": trace[-1], "learned prior (the model's)": float(lp_marg.mean())},
+        "em_trace": trace[:: max(1, len(trace) // 10)],
+        "learned_priors": {p: learned(p) for p in args.compare},
+    }
+    # the same, per group of windows: does the likelihood favour another prior where windows are informative?
+    groups = sc.window_groups(np.asarray(sub.start), np.asarray(sub.theta))
+    results["groups"] = {}
+    for name, mask in groups.items():
+        m = torch.as_tensor(mask)
+        if int(m.sum()) < 20:
+            continue
+        f, tr = fit_prior(cand[m], log_r[m], log_lik[m], truth, args.iterations, args.std_floor)
+        results["groups"][name] = {"windows": int(m.sum()), "fitted_weights": f[0].exp().tolist(), "fitted_means": f[1].tolist(),
+                                   "fitted_stds": f[2].tolist(), "window_mode_share": [float((sub.modes[mask] == k).mean()) for k in range(K)],
+                                   "gain_over_true_prior": tr[-1] - float(marginal(cand[m], log_r[m], log_lik[m], truth).mean())}
+    text = json.dumps(results, indent=1)
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

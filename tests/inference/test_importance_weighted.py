@@ -1,0 +1,78 @@
+"""The importance-weighted training bound of the VAE (``VAEConfig.importance_samples``)."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from bayes_inverse.inference.train import TrainConfig, feature_statistics, train
+from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
+
+
+@pytest.fixture()
+def iw_vae(highway, highway_data):
+    torch.manual_seed(0)
+    mean, std = feature_statistics(highway_data.windows)
+    return StructuredVAE(highway, VAEConfig(latent_dim=1, importance_samples=3), mean, std)
+
+
+def _log_weights(model, w, before, theta, eps):
+    """``log p(y | z_j) + log N(z_j) - log q(z_j | y)`` per window and sample, one solve per sample."""
+    mu, std = model.encode(w)
+    out = []
+    for j in range(eps.shape[1]):
+        z = mu + std * eps[:, j]
+        pred, _ = model.predict(model.decode(z), before, theta)
+        err = model.normalize(pred) - model.normalize(w.double())
+        recon = (err**2).sum((-1, -2)) / (2 * model.config.likelihood_variance)
+        log_q = torch.distributions.Normal(mu, std).log_prob(z).sum(-1)
+        log_p = torch.distributions.Normal(0.0, 1.0).log_prob(z).sum(-1)
+        out.append(-recon + (log_p - log_q).double())
+    return torch.stack(out, -1)
+
+
+def test_bound_is_the_log_mean_of_the_importance_weights(iw_vae, highway_data, batch):
+    w, before, theta = batch(highway_data, np.arange(0, 200, 20))
+    B = len(w)
+    eps = torch.randn(B, 3, 1, generator=torch.Generator().manual_seed(0))
+    terms = iw_vae.elbo(w, before, theta, eps=eps)
+    assert terms.converged.all() and terms.solution.unknowns.shape[0] == 3 * B and terms.theta_hidden.shape == (B, 3, 1)
+    log_w = _log_weights(iw_vae, w, before, theta, eps)
+    bound = torch.logsumexp(log_w, -1) - math.log(3)
+    torch.testing.assert_close(terms.loss.double(), -bound.mean(), rtol=1e-4, atol=1e-5)
+    # tighter than the ELBO of the same samples (Jensen), and equal to it with k = 1
+    assert (bound >= log_w.mean(-1) - 1e-9).all()
+    one = iw_vae.elbo(w, before, theta, eps=eps[:, 0], importance_samples=1)
+    kl = 0.5 * (iw_vae.encode(w)[0] ** 2 + iw_vae.encode(w)[1] ** 2 - 1 - 2 * torch.log(iw_vae.encode(w)[1])).sum(-1)
+    torch.testing.assert_close(one.kl, kl.detach())
+    terms.loss.backward()
+    for net in (iw_vae.encoder, iw_vae.decoder):
+        g = torch.cat([p.grad.flatten() for p in net.parameters()])
+        assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+def test_a_window_is_its_own_problem(iw_vae, highway_data, batch):
+    """A window's bound does not depend on the others in its batch: alone vs batched."""
+    w, before, theta = batch(highway_data, np.arange(0, 120, 15))
+    eps = torch.randn(len(w), 3, 1, generator=torch.Generator().manual_seed(1))
+    full = _log_weights(iw_vae, w, before, theta, eps)
+    alone = iw_vae.elbo(w[3:4], before[3:4], theta[3:4], eps=eps[3:4])
+    torch.testing.assert_close(alone.loss.double(), -(torch.logsumexp(full[3], -1) - math.log(3)), rtol=1e-4, atol=1e-5)
+
+
+def test_bad_settings_are_refused(highway, highway_vae, highway_data, batch):
+    with pytest.raises(ValueError, match="importance_samples must be an integer >= 1"):
+        StructuredVAE(highway, VAEConfig(latent_dim=1, importance_samples=0))
+    with pytest.raises(ValueError, match="single-component posterior"):
+        StructuredVAE(highway, VAEConfig(latent_dim=1, importance_samples=2, posterior_components=2))
+    w, before, theta = batch(highway_data, np.arange(2))
+    with pytest.raises(ValueError, match=r"eps must have shape \(2, 4, 1\)"):
+        highway_vae.elbo(w, before, theta, eps=torch.zeros(2, 1), importance_samples=4)
+
+
+def test_training_with_the_bound_runs_and_keeps_the_elbo_as_validation(tmp_path, highway_data):
+    path = highway_data.save(tmp_path / "hw.npz")
+    out = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=32, importance_samples=2), tmp_path / "run",
+                progress=False)
+    h = out["history"][-1]
+    assert math.isfinite(h["train_loss"]) and math.isfinite(h["val_loss"])
+    assert h["val_loss"] == pytest.approx(h["val_reconstruction"] + h["val_kl"], rel=1e-6)
