@@ -39,6 +39,7 @@ import argparse
 import json
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -90,8 +91,7 @@ def fit_prior(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, 
         mean = torch.einsum("nsk,nsh->kh", g, cand) / nk[:, None]
         var = torch.einsum("nsk,nskh->kh", g, (cand[:, :, None] - mean) ** 2) / nk[:, None]
         std = var.sqrt().clamp(min=std_floor)
-    comp = log_w + _log_gauss(cand, mean, std)
-    trace.append(float((torch.logsumexp((comp + (log_lik - log_r)[..., None]).flatten(1), -1) - math.log(cand.shape[1])).mean()))
+    trace.append(float(marginal(cand, log_r, log_lik, (log_w, mean, std)).mean()))
     return (log_w, mean, std), trace
 
 
@@ -154,23 +154,13 @@ def main(argv=None) -> None:
                 "prior_weights": [float((modes == k).mean()) for k in range(K)]}
 
     if args.no_fit:
-        results = {"model": args.model, "dataset": args.dataset, "windows": N, "candidates": S,
-                   "learned_priors": {p: learned(p) for p in [args.model, *args.compare]}}
-        text = json.dumps(results, indent=1)
-        if args.out:
-            from pathlib import Path
-
-            Path(args.out).write_text(text)
-        print(text)
+        _emit({"model": args.model, "dataset": args.dataset, "windows": N, "candidates": S,
+               "learned_priors": {p: learned(p) for p in [args.model, *args.compare]}}, args.out)
         return
     t0 = time.perf_counter()
     log_lik = log_likelihood(model, cand, w, before, known)
     t_prop = time.perf_counter() - t0
     fitted, trace = fit_prior(cand, log_r, log_lik, truth, args.iterations, args.std_floor)
-    with torch.no_grad():
-        lp = model.decode(torch.randn(N, S, model.config.latent_dim, generator=g)).double()
-    ll_lp = log_likelihood(model, lp, w, before, known)
-    lp_marg = torch.logsumexp(ll_lp, -1) - math.log(S)
     results = {
         "model": args.model, "dataset": args.dataset, "windows": N, "candidates": S, "widen": args.widen,
         "seconds_first_solves": t_prop, "converged_percent": float(100 * torch.isfinite(log_lik).double().mean()),
@@ -179,7 +169,8 @@ def main(argv=None) -> None:
         "fitted_prior": {"weights": fitted[0].exp().tolist(), "means": fitted[1].tolist(), "stds": fitted[2].tolist()},
         "window_mode_share": [float((sub.modes == k).mean()) for k in range(K)],
         "mean_log_likelihood_per_window": {"true prior": float(marginal(cand, log_r, log_lik, truth).mean()),
-                                           "fitted prior": trace[-1], "learned prior (the model's)": float(lp_marg.mean())},
+                                           "fitted prior": trace[-1],
+                                           "learned prior (the model's)": learned(args.model)["mean_log_likelihood_per_window"]},
         "em_trace": trace[:: max(1, len(trace) // 10)],
         "learned_priors": {p: learned(p) for p in args.compare},
     }
@@ -194,11 +185,14 @@ def main(argv=None) -> None:
         results["groups"][name] = {"windows": int(m.sum()), "fitted_weights": f[0].exp().tolist(), "fitted_means": f[1].tolist(),
                                    "fitted_stds": f[2].tolist(), "window_mode_share": [float((sub.modes[mask] == k).mean()) for k in range(K)],
                                    "gain_over_true_prior": tr[-1] - float(marginal(cand[m], log_r[m], log_lik[m], truth).mean())}
-    text = json.dumps(results, indent=1)
-    if args.out:
-        from pathlib import Path
+    _emit(results, args.out)
 
-        Path(args.out).write_text(text)
+
+def _emit(results: dict, out: str | None) -> None:
+    """Print the result as JSON, and write it to ``out`` if given."""
+    text = json.dumps(results, indent=1)
+    if out:
+        Path(out).write_text(text)
     print(text)
 
 

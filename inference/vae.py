@@ -271,6 +271,19 @@ class StructuredVAE(nn.Module):
             loss = loss + beta * kl_mean.clamp(min=fb).sum()
         return ELBOTerms(loss, recon.detach(), kl.detach(), ok, theta_h.detach(), sol)
 
+    def _reconstruct(self, z: Tensor, windows, before, theta_known, warm_start, solver_options):
+        """Decode latents ``z (B, R, latent)`` (``R`` per window) and solve the ``B * R`` games
+        (window-major): the pre-activations ``a`` and parameters ``theta_h (B, R, h)``, the
+        reconstruction term ``(B, R)`` and the solution."""
+        B, R = z.shape[:2]
+        a = self.decoder(z)
+        theta_h = self.squash(a)
+        rep = lambda t: t.repeat_interleave(R, 0)  # noqa: E731
+        pred, sol = self.predict(theta_h.reshape(B * R, -1), rep(before), rep(theta_known), warm_start, solver_options)
+        err = self.normalize(pred) - self.normalize(rep(windows).to(pred.dtype))
+        recon = (err**2).sum((-1, -2)).view(B, R) / (2 * self.config.likelihood_variance)
+        return a, theta_h, recon, sol
+
     def _importance_weighted_elbo(self, windows, before, theta_known, k: int, eps, generator, warm_start, solver_options,
                                   kl_scale: float = 1.0) -> ELBOTerms:
         mu, std = self.encode(windows)
@@ -281,12 +294,7 @@ class StructuredVAE(nn.Module):
             raise ValueError(f"eps must have shape ({B}, {k}, {L}) for {k} importance samples, got {tuple(eps.shape)}")
         eps = eps.to(mu)
         z = mu[:, None] + std[:, None] * eps
-        a = self.decoder(z)
-        theta_h = self.squash(a)  # (B, k, h)
-        rep = lambda t: t.repeat_interleave(k, 0)  # noqa: E731
-        pred, sol = self.predict(theta_h.reshape(B * k, -1), rep(before), rep(theta_known), warm_start, solver_options)
-        err = self.normalize(pred) - self.normalize(rep(windows).to(pred.dtype))
-        recon = (err**2).sum((-1, -2)).view(B, k) / (2 * self.config.likelihood_variance)
+        a, theta_h, recon, sol = self._reconstruct(z, windows, before, theta_known, warm_start, solver_options)
         half_log_2pi = 0.5 * math.log(2 * math.pi)
         log_q = (-0.5 * eps**2 - torch.log(std)[:, None] - half_log_2pi).sum(-1)  # (B, k)
         log_p = (-0.5 * z**2 - half_log_2pi).sum(-1)
@@ -309,12 +317,7 @@ class StructuredVAE(nn.Module):
         elif eps.ndim == 2:
             eps = eps[:, None].expand(B, K, L)
         z = mu + std * eps.to(mu)
-        a = self.decoder(z)
-        theta_h = self.squash(a)  # (B, K, h)
-        rep = lambda t: t.repeat_interleave(K, 0)  # noqa: E731
-        pred, sol = self.predict(theta_h.reshape(B * K, -1), rep(before), rep(theta_known), warm_start, solver_options)
-        err = self.normalize(pred) - self.normalize(rep(windows).to(pred.dtype))
-        recon = (err**2).sum((-1, -2)).view(B, K) / (2 * self.config.likelihood_variance)
+        a, theta_h, recon, sol = self._reconstruct(z, windows, before, theta_known, warm_start, solver_options)
         kl = mixture_log_density(z, log_w, mu, std) - (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)  # (B, K)
         ok = (sol.converged.view(B, K) & torch.isfinite(recon)).all(-1)
         w = log_w.exp()

@@ -42,7 +42,8 @@ def test_bound_is_the_log_mean_of_the_importance_weights(iw_vae, highway_data, b
     # tighter than the ELBO of the same samples (Jensen), and equal to it with k = 1
     assert (bound >= log_w.mean(-1) - 1e-9).all()
     one = iw_vae.elbo(w, before, theta, eps=eps[:, 0], importance_samples=1)
-    kl = 0.5 * (iw_vae.encode(w)[0] ** 2 + iw_vae.encode(w)[1] ** 2 - 1 - 2 * torch.log(iw_vae.encode(w)[1])).sum(-1)
+    mu, std = iw_vae.encode(w)
+    kl = 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std)).sum(-1)
     torch.testing.assert_close(one.kl, kl.detach())
     terms.loss.backward()
     for net in (iw_vae.encoder, iw_vae.decoder):
