@@ -35,7 +35,7 @@ from bayes_inverse.solver import SolverOptions, WarmStart
 from bayes_inverse.cli import non_negative_float, non_negative_int, positive_float, positive_int
 
 from .checkpoints import load_checkpoint, load_model, save_model
-from .vae import StructuredVAE, VAEConfig, default_config
+from .vae import ENCODER_BOUNDS, StructuredVAE, VAEConfig, default_config
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,8 @@ class TrainConfig:
         importance_samples: overrides the importance samples of the training bound
             (``VAEConfig.importance_samples``; 0: the VAE default, 1, the ELBO); each costs one
             game solve per window.
+        encoder_bound: overrides the bound that trains the encoder of an importance-weighted
+            model (``VAEConfig.encoder_bound``: ``"iwae"`` or ``"elbo"``; "": the VAE default, ``"iwae"``).
         init: a model file (``checkpoints.load_model``) whose weights and feature statistics
             start the run instead of a random initialization (fine-tuning, e.g. on another
             bound); its scenario and network sizes must be this run's ("": none).
@@ -94,6 +96,7 @@ class TrainConfig:
     preactivation_bound: float = 0.0
     free_bits: float = 0.0
     importance_samples: int = 0
+    encoder_bound: str = ""
     kl_warmup_epochs: float = 0.0
     init: str = ""
     freeze_decoder: bool = False
@@ -205,6 +208,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
         vcfg = dataclasses.replace(vcfg, free_bits=cfg.free_bits)
     if cfg.importance_samples:
         vcfg = dataclasses.replace(vcfg, importance_samples=cfg.importance_samples)
+    if cfg.encoder_bound:
+        vcfg = dataclasses.replace(vcfg, encoder_bound=cfg.encoder_bound)
     model = StructuredVAE(scenario, vcfg, mean, std)
     if cfg.init:
         _initialize_from(model, cfg.init)
@@ -333,6 +338,9 @@ def main(argv=None) -> None:
                     help="nats per latent dimension of KL not charged in the training loss (0, the default: none, the paper's)")
     ap.add_argument("--importance-samples", type=non_negative_int, default=d["importance_samples"],
                     help="importance samples of the training bound (0, the default: 1, the ELBO, the paper's; k > 1: IWAE, k solves per window)")
+    ap.add_argument("--encoder-bound", choices=ENCODER_BOUNDS, default=d["encoder_bound"] or None,
+                    help="with --importance-samples k > 1: the bound that trains the encoder (iwae, the default: the "
+                         "decoder's; elbo: the ELBO of the same k samples, PIWAE; no extra solves)")
     ap.add_argument("--kl-warmup-epochs", type=non_negative_float, default=d["kl_warmup_epochs"],
                     help="KL annealing: the KL weight rises linearly from 0 over this many epochs (0, the default: none, the paper's)")
     ap.add_argument("--init", default=d["init"], help="start from this model file's weights (fine-tuning; default: random init)")
@@ -348,7 +356,8 @@ def main(argv=None) -> None:
                       latent_dim=args.latent_dim, prediction_horizon=args.prediction_horizon,
                       likelihood_variance=args.likelihood_variance, posterior_components=args.posterior_components,
                       preactivation_bound=args.preactivation_bound, free_bits=args.free_bits,
-                      importance_samples=args.importance_samples, kl_warmup_epochs=args.kl_warmup_epochs, init=args.init,
+                      importance_samples=args.importance_samples, encoder_bound=args.encoder_bound or "",
+                      kl_warmup_epochs=args.kl_warmup_epochs, init=args.init,
                       freeze_decoder=args.freeze_decoder)
     if args.out is None:
         name = WindowDataset.load(args.dataset).config["scenario"]

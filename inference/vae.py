@@ -29,6 +29,8 @@ importance-weighted bound (IWAE; Burda et al., 2016), ``k`` reparameterized samp
 
     l = -log (1/k) sum_j exp( -||y_n - yhat_nj||^2 / (2 sigma^2) + beta * (log N(z_j; 0, I) - log q(z_j | y_n)) )
 
+(with ``encoder_bound = "elbo"`` that loss trains the decoder only, and the encoder's gradient is
+that of the ELBO of the same samples, ``-(1/k) sum_j log w_j``: one solve and one backward per sample).
 It is a tighter bound on ``log p(y)`` than the ELBO (equal at ``k = 1``), so it penalizes a
 generative model less for posteriors that a Gaussian ``q`` cannot fit (e.g. a window that two
 modes explain), which is what biases the ELBO's learned prior toward shapes easy to invert. With ``free_bits = lambda > 0`` (single component) the training loss replaces the batch
@@ -59,6 +61,9 @@ from .observation_model import predict_window
 
 Tensor = torch.Tensor
 
+#: the bounds that may train the encoder of an importance-weighted model (``VAEConfig.encoder_bound``)
+ENCODER_BOUNDS = ("iwae", "elbo")
+
 
 @dataclass(frozen=True)
 class VAEConfig:
@@ -85,6 +90,12 @@ class VAEConfig:
     #: importance-weighted bound of Burda et al., 2016, ``k`` game solves per window; single-
     #: component posteriors; see the module docstring)
     importance_samples: int = 1
+    #: the bound that trains the encoder when ``importance_samples > 1``: ``"iwae"`` (the
+    #: importance-weighted bound, as the decoder; the encoder becomes a wide proposal) or
+    #: ``"elbo"`` (the ELBO of the same ``k`` samples, so the encoder stays an approximation of
+    #: the posterior while the decoder trains on the tighter bound; PIWAE, Rainforth et al.,
+    #: 2018, with the encoder on the ELBO). The same ``k`` solves per window either way.
+    encoder_bound: str = "iwae"
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -156,6 +167,8 @@ class StructuredVAE(nn.Module):
         if k > 1 and (K > 1 or self.config.free_bits):
             raise ValueError(f"importance_samples > 1 needs a single-component posterior without free bits, got "
                              f"posterior_components={K}, free_bits={self.config.free_bits}")
+        if self.config.encoder_bound not in ENCODER_BOUNDS:
+            raise ValueError(f"encoder_bound must be one of {ENCODER_BOUNDS}, got {self.config.encoder_bound!r}")
         self.encoder = mlp([W * Fd, *self.config.encoder_hidden, K * 2 * self.config.latent_dim + (K if K > 1 else 0)])
         self.decoder = mlp([self.config.latent_dim, *self.config.decoder_hidden, h])
         mean = torch.zeros(Fd) if feature_mean is None else torch.as_tensor(feature_mean, dtype=torch.float32)
@@ -271,13 +284,26 @@ class StructuredVAE(nn.Module):
             loss = loss + beta * kl_mean.clamp(min=fb).sum()
         return ELBOTerms(loss, recon.detach(), kl.detach(), ok, theta_h.detach(), sol)
 
-    def _reconstruct(self, z: Tensor, windows, before, theta_known, warm_start, solver_options):
+    def _reconstruct(self, z: Tensor, windows, before, theta_known, warm_start, solver_options,
+                     decoder_scale: dict | None = None):
         """Decode latents ``z (B, R, latent)`` (``R`` per window) and solve the ``B * R`` games
         (window-major): the pre-activations ``a`` and parameters ``theta_h (B, R, h)``, the
-        reconstruction term ``(B, R)`` and the solution."""
+        reconstruction term ``(B, R)`` and the solution.
+
+        ``decoder_scale``: a dict whose ``"c"`` entry, a ``(B, R)`` tensor set after this call and
+        before the backward pass, multiplies the reconstruction's gradient that reaches the
+        decoder's weights (the gradient reaching ``z`` is unchanged): the games' parameters are
+        ``d(z) + (c - 1) (d(sg(z)) - sg(d(sg(z))))``, equal to ``d(z)`` in value (``sg``: stop
+        gradient). One solve and one backward give the two networks different sample weights."""
         B, R = z.shape[:2]
         a = self.decoder(z)
-        theta_h = self.squash(a)
+        a_game = a
+        if decoder_scale is not None:
+            a_w = self.decoder(z.detach())
+            branch = a_w - a_w.detach()  # zero; carries the decoder weights' extra gradient
+            branch.register_hook(lambda g: g * (decoder_scale["c"] - 1)[..., None].to(g))
+            a_game = a + branch
+        theta_h = self.squash(a_game)
         rep = lambda t: t.repeat_interleave(R, 0)  # noqa: E731
         pred, sol = self.predict(theta_h.reshape(B * R, -1), rep(before), rep(theta_known), warm_start, solver_options)
         err = self.normalize(pred) - self.normalize(rep(windows).to(pred.dtype))
@@ -294,7 +320,9 @@ class StructuredVAE(nn.Module):
             raise ValueError(f"eps must have shape ({B}, {k}, {L}) for {k} importance samples, got {tuple(eps.shape)}")
         eps = eps.to(mu)
         z = mu[:, None] + std[:, None] * eps
-        a, theta_h, recon, sol = self._reconstruct(z, windows, before, theta_known, warm_start, solver_options)
+        elbo_encoder = self.config.encoder_bound == "elbo"
+        scale = {} if elbo_encoder else None
+        a, theta_h, recon, sol = self._reconstruct(z, windows, before, theta_known, warm_start, solver_options, scale)
         half_log_2pi = 0.5 * math.log(2 * math.pi)
         log_q = (-0.5 * eps**2 - torch.log(std)[:, None] - half_log_2pi).sum(-1)  # (B, k)
         log_p = (-0.5 * z**2 - half_log_2pi).sum(-1)
@@ -303,8 +331,14 @@ class StructuredVAE(nn.Module):
         beta = kl_scale * self.config.kl_weight
         log_iw = torch.where(ok_k, -recon.to(log_q.dtype) + beta * (log_p - log_q), torch.zeros_like(log_q))
         bound = torch.logsumexp(log_iw, -1) - math.log(k)
-        per = torch.where(ok, -bound + self.saturation_penalty(a).mean(-1), torch.zeros_like(bound))
-        loss = per.sum() / ok.sum().clamp(min=1)
+        penalty = self.saturation_penalty(a).mean(-1)
+        n = ok.sum().clamp(min=1)
+        loss = torch.where(ok, -bound + penalty, torch.zeros_like(bound)).sum() / n
+        if elbo_encoder:  # the value of the IW bound, the gradient of the ELBO but for the decoder's IW weights
+            weights = torch.softmax(log_iw.detach(), -1)  # each sample's weight in the IW bound's gradient
+            scale["c"] = k * weights  # the ELBO weighs each sample 1/k: the decoder gets k w_j times that
+            surrogate = torch.where(ok, -log_iw.mean(-1) + penalty, torch.zeros_like(bound)).sum() / n
+            loss = loss.detach() + surrogate - surrogate.detach()
         kl = 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std)).sum(-1)
         return ELBOTerms(loss, recon.detach().mean(-1), kl.detach(), ok, theta_h.detach(), sol)
 

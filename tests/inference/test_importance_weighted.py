@@ -77,3 +77,28 @@ def test_training_with_the_bound_runs_and_keeps_the_elbo_as_validation(tmp_path,
     h = out["history"][-1]
     assert math.isfinite(h["train_loss"]) and math.isfinite(h["val_loss"])
     assert h["val_loss"] == pytest.approx(h["val_reconstruction"] + h["val_kl"], rel=1e-6)
+
+
+def _grads(net, loss):
+    return torch.cat([g.flatten() for g in torch.autograd.grad(loss, list(net.parameters()), retain_graph=True)])
+
+
+def test_elbo_encoder_gets_the_elbo_gradient_and_the_decoder_the_iw_one(iw_vae, highway, highway_data, batch):
+    """``encoder_bound="elbo"``: the loss's value is the IW bound; its gradient is the IW bound's for
+    the decoder's weights and the ELBO's (of the same samples) for the encoder's."""
+    w, before, theta = batch(highway_data, np.arange(0, 200, 25))
+    eps = torch.randn(len(w), 3, 1, generator=torch.Generator().manual_seed(2))
+    mixed = StructuredVAE(highway, VAEConfig(latent_dim=1, importance_samples=3, encoder_bound="elbo"),
+                          iw_vae.feature_mean, iw_vae.feature_std)
+    mixed.load_state_dict(iw_vae.state_dict())
+    terms = mixed.elbo(w, before, theta, eps=eps)
+    iw = iw_vae.elbo(w, before, theta, eps=eps)
+    assert terms.converged.all()
+    torch.testing.assert_close(terms.loss, iw.loss)
+    elbo = -_log_weights(iw_vae, w, before, theta, eps).mean()  # the ELBO of the same samples, per-sample solves
+    torch.testing.assert_close(_grads(mixed.decoder, terms.loss), _grads(iw_vae.decoder, iw.loss), rtol=1e-4, atol=1e-6)
+    g_enc = _grads(mixed.encoder, terms.loss)
+    torch.testing.assert_close(g_enc, _grads(iw_vae.encoder, elbo).to(g_enc), rtol=1e-4, atol=1e-6)
+    assert not torch.allclose(g_enc, _grads(iw_vae.encoder, iw.loss), rtol=1e-3, atol=1e-6)  # not the IW bound's
+    with pytest.raises(ValueError, match="encoder_bound must be one of"):
+        StructuredVAE(highway, VAEConfig(latent_dim=1, importance_samples=3, encoder_bound="iw"))
