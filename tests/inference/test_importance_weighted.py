@@ -4,6 +4,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.train import TrainConfig, feature_statistics, train
 from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
 
@@ -70,13 +71,15 @@ def test_bad_settings_are_refused(highway, highway_vae, highway_data, batch):
         highway_vae.elbo(w, before, theta, eps=torch.zeros(2, 1), importance_samples=4)
 
 
-def test_training_with_the_bound_runs_and_keeps_the_elbo_as_validation(tmp_path, highway_data):
+@pytest.mark.parametrize("encoder_bound", ["", "elbo"])
+def test_training_with_the_bound_runs_and_keeps_the_elbo_as_validation(tmp_path, highway_data, encoder_bound):
     path = highway_data.save(tmp_path / "hw.npz")
-    out = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=32, importance_samples=2), tmp_path / "run",
-                progress=False)
+    out = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=32, importance_samples=2,
+                            encoder_bound=encoder_bound), tmp_path / "run", progress=False)
     h = out["history"][-1]
     assert math.isfinite(h["train_loss"]) and math.isfinite(h["val_loss"])
     assert h["val_loss"] == pytest.approx(h["val_reconstruction"] + h["val_kl"], rel=1e-6)
+    assert load_model(out["model_path"]).config.encoder_bound == (encoder_bound or "iwae")  # saved with the model
 
 
 def _grads(net, loss):
