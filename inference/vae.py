@@ -298,11 +298,12 @@ class StructuredVAE(nn.Module):
         B, R = z.shape[:2]
         a = self.decoder(z)
         a_game = a
-        if decoder_scale is not None:
+        if decoder_scale is not None and torch.is_grad_enabled():
             a_w = self.decoder(z.detach())
             branch = a_w - a_w.detach()  # zero; carries the decoder weights' extra gradient
-            branch.register_hook(lambda g: g * (decoder_scale["c"] - 1)[..., None].to(g))
-            a_game = a + branch
+            if branch.requires_grad:  # not with a frozen decoder
+                branch.register_hook(lambda g: g * (decoder_scale["c"] - 1)[..., None].to(g))
+                a_game = a + branch
         theta_h = self.squash(a_game)
         rep = lambda t: t.repeat_interleave(R, 0)  # noqa: E731
         pred, sol = self.predict(theta_h.reshape(B * R, -1), rep(before), rep(theta_known), warm_start, solver_options)

@@ -103,5 +103,9 @@ def test_elbo_encoder_gets_the_elbo_gradient_and_the_decoder_the_iw_one(iw_vae, 
     g_enc = _grads(mixed.encoder, terms.loss)
     torch.testing.assert_close(g_enc, _grads(iw_vae.encoder, elbo).to(g_enc), rtol=1e-4, atol=1e-6)
     assert not torch.allclose(g_enc, _grads(iw_vae.encoder, iw.loss), rtol=1e-3, atol=1e-6)  # not the IW bound's
+    with torch.no_grad():  # evaluating the bound without gradients: the same value
+        torch.testing.assert_close(mixed.elbo(w, before, theta, eps=eps).loss, iw.loss.detach())
+    mixed.decoder.requires_grad_(False)  # a frozen decoder: the encoder still gets the ELBO's gradient
+    torch.testing.assert_close(_grads(mixed.encoder, mixed.elbo(w, before, theta, eps=eps).loss), g_enc)
     with pytest.raises(ValueError, match="encoder_bound must be one of"):
         StructuredVAE(highway, VAEConfig(latent_dim=1, importance_samples=3, encoder_bound="iw"))
