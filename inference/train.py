@@ -338,7 +338,7 @@ def main(argv=None) -> None:
                     help="nats per latent dimension of KL not charged in the training loss (0, the default: none, the paper's)")
     ap.add_argument("--importance-samples", type=non_negative_int, default=d["importance_samples"],
                     help="importance samples of the training bound (0, the default: 1, the ELBO, the paper's; k > 1: IWAE, k solves per window)")
-    ap.add_argument("--encoder-bound", choices=ENCODER_BOUNDS, default=d["encoder_bound"] or None,
+    ap.add_argument("--encoder-bound", choices=ENCODER_BOUNDS, default=d["encoder_bound"],
                     help="with --importance-samples k > 1: the bound that trains the encoder (iwae, the default: the "
                          "decoder's; elbo: the ELBO of the same k samples, PIWAE; no extra solves)")
     ap.add_argument("--kl-warmup-epochs", type=non_negative_float, default=d["kl_warmup_epochs"],
@@ -356,7 +356,7 @@ def main(argv=None) -> None:
                       latent_dim=args.latent_dim, prediction_horizon=args.prediction_horizon,
                       likelihood_variance=args.likelihood_variance, posterior_components=args.posterior_components,
                       preactivation_bound=args.preactivation_bound, free_bits=args.free_bits,
-                      importance_samples=args.importance_samples, encoder_bound=args.encoder_bound or "",
+                      importance_samples=args.importance_samples, encoder_bound=args.encoder_bound,
                       kl_warmup_epochs=args.kl_warmup_epochs, init=args.init,
                       freeze_decoder=args.freeze_decoder)
     if args.out is None:

@@ -298,10 +298,10 @@ class StructuredVAE(nn.Module):
         B, R = z.shape[:2]
         a = self.decoder(z)
         a_game = a
-        if decoder_scale is not None and torch.is_grad_enabled():
+        if decoder_scale is not None:
             a_w = self.decoder(z.detach())
             branch = a_w - a_w.detach()  # zero; carries the decoder weights' extra gradient
-            if branch.requires_grad:  # not with a frozen decoder
+            if branch.requires_grad:  # none flows under no_grad or with a frozen decoder
                 branch.register_hook(lambda g: g * (decoder_scale["c"] - 1)[..., None].to(g))
                 a_game = a + branch
         theta_h = self.squash(a_game)
