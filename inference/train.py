@@ -35,7 +35,7 @@ from bayes_inverse.solver import SolverOptions, WarmStart
 from bayes_inverse.cli import non_negative_float, non_negative_int, positive_float, positive_int
 
 from .checkpoints import load_checkpoint, load_model, save_model
-from .vae import ENCODER_BOUNDS, StructuredVAE, VAEConfig, default_config
+from .vae import DECODERS, ENCODER_BOUNDS, StructuredVAE, VAEConfig, default_config
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,8 @@ class TrainConfig:
             game solve per window.
         encoder_bound: overrides the bound that trains the encoder of an importance-weighted
             model (``VAEConfig.encoder_bound``: ``"iwae"`` or ``"elbo"``; "": the VAE default, ``"iwae"``).
+        decoder: overrides the decoder (``VAEConfig.decoder``: ``"mlp"`` or ``"flow"``; "": the VAE
+            default, ``"mlp"``); a flow's latent is the hidden parameters' size unless ``latent_dim`` says otherwise.
         init: a model file (``checkpoints.load_model``) whose weights and feature statistics
             start the run instead of a random initialization (fine-tuning, e.g. on another
             bound); its scenario and network sizes must be this run's ("": none).
@@ -97,6 +99,7 @@ class TrainConfig:
     free_bits: float = 0.0
     importance_samples: int = 0
     encoder_bound: str = ""
+    decoder: str = ""
     kl_warmup_epochs: float = 0.0
     init: str = ""
     freeze_decoder: bool = False
@@ -168,7 +171,7 @@ def _initialize_from(model: StructuredVAE, path: str) -> None:
     (``TrainConfig.init``); refuses a model of another scenario or other network sizes."""
     src = load_model(path, model.scenario)
     mine, theirs = model.config, src.config
-    for f in ("latent_dim", "encoder_hidden", "decoder_hidden", "posterior_components"):
+    for f in ("latent_dim", "encoder_hidden", "decoder_hidden", "posterior_components", "decoder", "flow_layers"):
         if getattr(mine, f) != getattr(theirs, f):
             raise ValueError(f"init model {path} has {f}={getattr(theirs, f)!r}, this run {getattr(mine, f)!r}")
     model.load_state_dict(src.state_dict())
@@ -210,6 +213,10 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
         vcfg = dataclasses.replace(vcfg, importance_samples=cfg.importance_samples)
     if cfg.encoder_bound:
         vcfg = dataclasses.replace(vcfg, encoder_bound=cfg.encoder_bound)
+    if cfg.decoder:
+        vcfg = dataclasses.replace(vcfg, decoder=cfg.decoder)
+        if cfg.decoder == "flow" and not cfg.latent_dim:
+            vcfg = dataclasses.replace(vcfg, latent_dim=scenario.hidden_dim)
     model = StructuredVAE(scenario, vcfg, mean, std)
     if cfg.init:
         _initialize_from(model, cfg.init)
@@ -341,6 +348,9 @@ def main(argv=None) -> None:
     ap.add_argument("--encoder-bound", choices=ENCODER_BOUNDS, default=d["encoder_bound"],
                     help="with --importance-samples k > 1: the bound that trains the encoder (iwae, the default: the "
                          "decoder's; elbo: the ELBO of the same k samples, PIWAE; no extra solves)")
+    ap.add_argument("--decoder", choices=DECODERS, default=d["decoder"],
+                    help="the decoder (mlp, the default: the paper's; flow: a bijection from a latent of the hidden "
+                         "parameters' size, so the learned prior has a density on the whole box)")
     ap.add_argument("--kl-warmup-epochs", type=non_negative_float, default=d["kl_warmup_epochs"],
                     help="KL annealing: the KL weight rises linearly from 0 over this many epochs (0, the default: none, the paper's)")
     ap.add_argument("--init", default=d["init"], help="start from this model file's weights (fine-tuning; default: random init)")
@@ -356,7 +366,7 @@ def main(argv=None) -> None:
                       latent_dim=args.latent_dim, prediction_horizon=args.prediction_horizon,
                       likelihood_variance=args.likelihood_variance, posterior_components=args.posterior_components,
                       preactivation_bound=args.preactivation_bound, free_bits=args.free_bits,
-                      importance_samples=args.importance_samples, encoder_bound=args.encoder_bound,
+                      importance_samples=args.importance_samples, encoder_bound=args.encoder_bound, decoder=args.decoder,
                       kl_warmup_epochs=args.kl_warmup_epochs, init=args.init,
                       freeze_decoder=args.freeze_decoder)
     if args.out is None:

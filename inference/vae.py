@@ -43,7 +43,9 @@ Gaussian KL. Samples whose game solve did not converge are excluded from the los
 counted), never trained on.
 
 Sizes default to the paper's: window features ``W * F`` -> 128 -> 128 -> ``2 * 16`` and
-16 -> 80 -> 80 -> ``h`` (ReLU). The highway uses a 1-d latent.
+16 -> 80 -> 80 -> ``h`` (ReLU). The highway uses a 1-d latent. With ``decoder = "flow"`` the
+decoder is a bijection from an ``h``-dimensional latent (``flow_decoder``): the learned prior
+then has a density on the whole box instead of on the image of a lower-dimensional map.
 """
 from __future__ import annotations
 
@@ -57,12 +59,16 @@ from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart
 from torch import nn
 from torch.nn import functional as F
 
+from .flow_decoder import CouplingFlow
+from .networks import mlp
 from .observation_model import predict_window
 
 Tensor = torch.Tensor
 
 #: the bounds that may train the encoder of an importance-weighted model (``VAEConfig.encoder_bound``)
 ENCODER_BOUNDS = ("iwae", "elbo")
+#: the decoders (``VAEConfig.decoder``)
+DECODERS = ("mlp", "flow")
 
 
 @dataclass(frozen=True)
@@ -96,6 +102,12 @@ class VAEConfig:
     #: the posterior while the decoder trains on the tighter bound; PIWAE, Rainforth et al.,
     #: 2018, with the encoder on the ELBO). The same ``k`` solves per window either way.
     encoder_bound: str = "iwae"
+    #: the decoder from the latent to the pre-activations: ``"mlp"`` (the paper's, sizes
+    #: ``decoder_hidden``) or ``"flow"`` (``flow_decoder.CouplingFlow``: a bijection, so the learned
+    #: prior has a density on the whole box; needs ``latent_dim`` = the hidden parameters' number;
+    #: ``flow_layers`` coupling layers whose networks have sizes ``decoder_hidden``)
+    decoder: str = "mlp"
+    flow_layers: int = 4
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -118,15 +130,6 @@ def default_config(scenario) -> VAEConfig:
 #: per scenario name, ``default_config`` of its class (a read-only view: a scenario's
 #: ``vae_defaults`` is where its configuration is set)
 DEFAULT_CONFIGS = MappingProxyType({name: default_config(cls) for name, cls in SCENARIOS.items()})
-
-
-def mlp(sizes: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
 
 
 @dataclass
@@ -169,8 +172,16 @@ class StructuredVAE(nn.Module):
                              f"posterior_components={K}, free_bits={self.config.free_bits}")
         if self.config.encoder_bound not in ENCODER_BOUNDS:
             raise ValueError(f"encoder_bound must be one of {ENCODER_BOUNDS}, got {self.config.encoder_bound!r}")
+        if self.config.decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {DECODERS}, got {self.config.decoder!r}")
+        if self.config.decoder == "flow" and self.config.latent_dim != h:
+            raise ValueError(f"a flow decoder maps the latent one to one onto the {h} hidden parameters: latent_dim must be "
+                             f"{h}, got {self.config.latent_dim}")
         self.encoder = mlp([W * Fd, *self.config.encoder_hidden, K * 2 * self.config.latent_dim + (K if K > 1 else 0)])
-        self.decoder = mlp([self.config.latent_dim, *self.config.decoder_hidden, h])
+        if self.config.decoder == "flow":
+            self.decoder = CouplingFlow(h, self.config.flow_layers, self.config.decoder_hidden)
+        else:
+            self.decoder = mlp([self.config.latent_dim, *self.config.decoder_hidden, h])
         mean = torch.zeros(Fd) if feature_mean is None else torch.as_tensor(feature_mean, dtype=torch.float32)
         std = torch.ones(Fd) if feature_std is None else torch.as_tensor(feature_std, dtype=torch.float32)
         if mean.shape != (Fd,) or std.shape != (Fd,) or (std <= 0).any():
@@ -211,6 +222,16 @@ class StructuredVAE(nn.Module):
     def decode(self, z: Tensor) -> Tensor:
         """Hidden parameters ``(..., h)`` in the scenario's box from latents ``(..., latent)``."""
         return self.squash(self.decoder(z))
+
+    def latent_of(self, theta_hidden: Tensor) -> Tensor:
+        """The latent whose decoding is ``theta_hidden (..., h)``, strictly inside the box (a flow
+        decoder only: an MLP decoder is not one to one). No gradient."""
+        if self.config.decoder != "flow":
+            raise ValueError(f"latent_of needs a flow decoder (one to one), this model's is {self.config.decoder!r}")
+        u = 2 * (theta_hidden - self.box_low) / (self.box_high - self.box_low) - 1
+        if not ((u > -1) & (u < 1)).all():
+            raise ValueError("theta_hidden must lie strictly inside the box of hidden parameters")
+        return self.decoder.inverse(torch.atanh(u))
 
     def squash(self, a: Tensor) -> Tensor:
         """The decoder's pre-activations ``a`` onto the box: ``low + (high - low) (tanh(a) + 1) / 2``."""
