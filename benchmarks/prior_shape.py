@@ -18,9 +18,11 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
+from bayes_inverse.inference.report import modes_of_hidden
+from bayes_inverse.inference.vae import gaussian_kl
 
 
-def _modes(scenario, hidden: np.ndarray, theta: np.ndarray, labels: np.ndarray) -> dict:
+def _modes(scenario, hidden: np.ndarray, labels: np.ndarray) -> dict:
     out = {}
     for k, name in enumerate(scenario.mode_names):
         x = hidden[labels == k]
@@ -36,12 +38,10 @@ def prior_shape(model, windows: torch.Tensor, n: int = 20000, seed: int = 0) -> 
     theta, true_modes = sc.sample_parameters(np.random.default_rng(seed), n)
     z = torch.randn(n, model.config.latent_dim, generator=torch.Generator().manual_seed(seed))
     learned = model.decode(z).double().numpy()
-    placed = np.array(theta, dtype=np.float64)
-    placed[:, list(sc.hidden_indices)] = learned
     mu, std = model.encode(windows)
-    kl = 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std))
-    return {"learned": _modes(sc, learned, placed, sc.mode_of(placed)),
-            "true": _modes(sc, np.asarray(sc.hidden(theta), dtype=np.float64), theta, np.asarray(true_modes)),
+    kl = gaussian_kl(mu, std)
+    return {"learned": _modes(sc, learned, modes_of_hidden(sc, theta, learned)),
+            "true": _modes(sc, np.asarray(sc.hidden(theta), dtype=np.float64), np.asarray(true_modes)),
             "kl_per_latent_dim": kl.mean(0).tolist(), "posterior_mean_spread": mu.std(0).tolist()}
 
 

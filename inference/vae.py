@@ -292,7 +292,7 @@ class StructuredVAE(nn.Module):
         pred, sol = self.predict(theta_h, before, theta_known, warm_start, solver_options)
         err = self.normalize(pred) - self.normalize(windows.to(pred.dtype))
         recon = (err**2).sum((-1, -2)) / (2 * self.config.likelihood_variance)
-        kl_dims = 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std))  # (B, latent)
+        kl_dims = gaussian_kl(mu, std)  # (B, latent)
         kl = kl_dims.sum(-1)
         ok = sol.converged & torch.isfinite(recon)
         n = ok.sum().clamp(min=1)
@@ -361,7 +361,7 @@ class StructuredVAE(nn.Module):
             scale["c"] = k * weights  # the ELBO weighs each sample 1/k: the decoder gets k w_j times that
             surrogate = torch.where(ok, -log_iw.mean(-1) + penalty, torch.zeros_like(bound)).sum() / n
             loss = loss.detach() + surrogate - surrogate.detach()
-        kl = 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std)).sum(-1)
+        kl = gaussian_kl(mu, std).sum(-1)
         return ELBOTerms(loss, recon.detach().mean(-1), kl.detach(), ok, theta_h.detach(), sol)
 
     def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options,
@@ -382,6 +382,11 @@ class StructuredVAE(nn.Module):
         per = torch.where(ok, per, torch.zeros_like(per))
         loss = per.sum() / ok.sum().clamp(min=1)
         return ELBOTerms(loss, (w.detach() * recon.detach()).sum(-1), (w * kl).detach().sum(-1), ok, theta_h.detach(), sol)
+
+
+def gaussian_kl(mu: Tensor, std: Tensor) -> Tensor:
+    """``KL(N(mu, std^2) || N(0, 1))`` per element (per latent dimension of diagonal posteriors)."""
+    return 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std))
 
 
 def mixture_log_density(z: Tensor, log_w: Tensor, mu: Tensor, std: Tensor) -> Tensor:
