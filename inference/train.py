@@ -66,7 +66,7 @@ class TrainConfig:
             (``VAEConfig.importance_samples``; 0: the VAE default, 1, the ELBO); each costs one
             game solve per window.
         encoder_bound: overrides the bound that trains the encoder of an importance-weighted
-            model (``VAEConfig.encoder_bound``: ``"iwae"`` or ``"elbo"``; "": the VAE default, ``"iwae"``).
+            model (``VAEConfig.encoder_bound``: ``"iwae"``, ``"elbo"`` or ``"dreg"``; "": the VAE default, ``"iwae"``).
         decoder: overrides the decoder (``VAEConfig.decoder``: ``"mlp"`` or ``"flow"``; "": the VAE
             default, ``"mlp"``); a flow's latent is the hidden parameters' size unless ``latent_dim`` says otherwise.
         init: a model file (``checkpoints.load_model``) whose weights and feature statistics
@@ -347,7 +347,8 @@ def main(argv=None) -> None:
                     help="importance samples of the training bound (0, the default: 1, the ELBO, the paper's; k > 1: IWAE, k solves per window)")
     ap.add_argument("--encoder-bound", choices=ENCODER_BOUNDS, default=d["encoder_bound"],
                     help="with --importance-samples k > 1: the bound that trains the encoder (iwae, the default: the "
-                         "decoder's; elbo: the ELBO of the same k samples, PIWAE; no extra solves)")
+                         "decoder's; elbo: the ELBO of the same k samples, PIWAE; dreg: the decoder's bound with the doubly "
+                         "reparameterized gradient estimator; no extra solves)")
     ap.add_argument("--decoder", choices=DECODERS, default=d["decoder"],
                     help="the decoder (mlp, the default: the paper's; flow: a bijection from a latent of the hidden "
                          "parameters' size, so the learned prior has a density on the whole box)")

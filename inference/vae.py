@@ -30,7 +30,12 @@ importance-weighted bound (IWAE; Burda et al., 2016), ``k`` reparameterized samp
     l = -log (1/k) sum_j exp( -||y_n - yhat_nj||^2 / (2 sigma^2) + beta * (log N(z_j; 0, I) - log q(z_j | y_n)) )
 
 (with ``encoder_bound = "elbo"`` that loss trains the decoder only, and the encoder's gradient is
-that of the ELBO of the same samples, ``-(1/k) sum_j log w_j``: one solve and one backward per sample).
+that of the ELBO of the same samples, ``-(1/k) sum_j log w_j``: one solve and one backward per sample;
+with ``encoder_bound = "dreg"`` the encoder's gradient is the doubly reparameterized estimator of the
+same bound's, ``-sum_j wbar_j^2 d log w_j / d z_j * d z_j / d phi`` with ``log q``'s parameters held
+fixed in ``log w_j`` and ``wbar`` the normalized weights (Tucker et al., 2019): unbiased, and its
+signal-to-noise ratio grows with ``k``, where the plain estimator's falls as ``1 / sqrt(k)``, Rainforth
+et al., 2018; the decoder's gradient is unchanged).
 It is a tighter bound on ``log p(y)`` than the ELBO (equal at ``k = 1``), so it penalizes a
 generative model less for posteriors that a Gaussian ``q`` cannot fit (e.g. a window that two
 modes explain), which is what biases the ELBO's learned prior toward shapes easy to invert. With ``free_bits = lambda > 0`` (single component) the training loss replaces the batch
@@ -66,7 +71,7 @@ from .observation_model import predict_window
 Tensor = torch.Tensor
 
 #: the bounds that may train the encoder of an importance-weighted model (``VAEConfig.encoder_bound``)
-ENCODER_BOUNDS = ("iwae", "elbo")
+ENCODER_BOUNDS = ("iwae", "elbo", "dreg")
 #: the decoders (``VAEConfig.decoder``)
 DECODERS = ("mlp", "flow")
 
@@ -100,7 +105,10 @@ class VAEConfig:
     #: importance-weighted bound, as the decoder; the encoder becomes a wide proposal) or
     #: ``"elbo"`` (the ELBO of the same ``k`` samples, so the encoder stays an approximation of
     #: the posterior while the decoder trains on the tighter bound; PIWAE, Rainforth et al.,
-    #: 2018, with the encoder on the ELBO). The same ``k`` solves per window either way.
+    #: 2018, with the encoder on the ELBO) or ``"dreg"`` (the importance-weighted bound, as
+    #: ``"iwae"``, with the doubly reparameterized gradient estimator of Tucker et al., 2019,
+    #: whose signal-to-noise ratio grows with ``k`` where the plain estimator's falls). The same
+    #: ``k`` solves per window in each case.
     encoder_bound: str = "iwae"
     #: the decoder from the latent to the pre-activations: ``"mlp"`` (the paper's, sizes
     #: ``decoder_hidden``) or ``"flow"`` (``flow_decoder.CouplingFlow``: a bijection, so the learned
@@ -343,17 +351,29 @@ class StructuredVAE(nn.Module):
         eps = eps.to(mu)
         z = mu[:, None] + std[:, None] * eps
         elbo_encoder = self.config.encoder_bound == "elbo"
+        dreg = self.config.encoder_bound == "dreg" and z.requires_grad
         scale = {} if elbo_encoder else None
-        a, theta_h, recon, sol = self._reconstruct(z, windows, before, theta_known, warm_start, solver_options, scale)
+        z_w = z.clone() if dreg else z  # DReG: the gradient reaching the encoder through z_w is reweighted (below)
+        a, theta_h, recon, sol = self._reconstruct(z_w, windows, before, theta_known, warm_start, solver_options, scale)
         half_log_2pi = 0.5 * math.log(2 * math.pi)
-        log_q = (-0.5 * eps**2 - torch.log(std)[:, None] - half_log_2pi).sum(-1)  # (B, k)
-        log_p = (-0.5 * z**2 - half_log_2pi).sum(-1)
+        if dreg:  # log q with its parameters held fixed: log w depends on the encoder through z only
+            log_q = (-0.5 * ((z_w - mu.detach()[:, None]) / std.detach()[:, None])**2
+                     - torch.log(std.detach())[:, None] - half_log_2pi).sum(-1)
+        else:
+            log_q = (-0.5 * eps**2 - torch.log(std)[:, None] - half_log_2pi).sum(-1)  # (B, k)
+        log_p = (-0.5 * z_w**2 - half_log_2pi).sum(-1)
         ok_k = sol.converged.view(B, k) & torch.isfinite(recon)
         ok = ok_k.all(-1)  # a window counts only with all its samples (as the mixture's)
         beta = kl_scale * self.config.kl_weight
         log_iw = torch.where(ok_k, -recon.to(log_q.dtype) + beta * (log_p - log_q), torch.zeros_like(log_q))
         bound = torch.logsumexp(log_iw, -1) - math.log(k)
-        penalty = self.saturation_penalty(a).mean(-1)
+        if dreg:  # the bound's gradient at z_j is wbar_j d log w_j / d z_j; the estimator wants wbar_j^2
+            weights = torch.softmax(log_iw.detach(), -1)
+            z_w.register_hook(lambda g: g * weights[..., None].to(g))
+            # the penalty's gradient reaches the encoder unweighted: a second (cheap) pass of the decoder
+            penalty = self.saturation_penalty(self.decoder(z)).mean(-1) if self.config.preactivation_bound else 0.0
+        else:
+            penalty = self.saturation_penalty(a).mean(-1)
         n = ok.sum().clamp(min=1)
         loss = torch.where(ok, -bound + penalty, torch.zeros_like(bound)).sum() / n
         if elbo_encoder:  # the value of the IW bound, the gradient of the ELBO but for the decoder's IW weights

@@ -71,7 +71,7 @@ def test_bad_settings_are_refused(highway, highway_vae, highway_data, batch):
         highway_vae.elbo(w, before, theta, eps=torch.zeros(2, 1), importance_samples=4)
 
 
-@pytest.mark.parametrize("encoder_bound", ["", "elbo"])
+@pytest.mark.parametrize("encoder_bound", ["", "elbo", "dreg"])
 def test_training_with_the_bound_runs_and_keeps_the_elbo_as_validation(tmp_path, highway_data, encoder_bound):
     path = highway_data.save(tmp_path / "hw.npz")
     out = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=32, importance_samples=2,
@@ -109,3 +109,67 @@ def test_elbo_encoder_gets_the_elbo_gradient_and_the_decoder_the_iw_one(iw_vae, 
     torch.testing.assert_close(_grads(mixed.encoder, mixed.elbo(w, before, theta, eps=eps).loss), g_enc)
     with pytest.raises(ValueError, match="encoder_bound must be one of"):
         StructuredVAE(highway, VAEConfig(latent_dim=1, importance_samples=3, encoder_bound="iw"))
+
+
+def _with_encoder_bound(model, highway, encoder_bound):
+    other = StructuredVAE(highway, VAEConfig(latent_dim=1, importance_samples=3, encoder_bound=encoder_bound),
+                          model.feature_mean, model.feature_std)
+    other.load_state_dict(model.state_dict())
+    return other
+
+
+def test_dreg_encoder_gets_the_doubly_reparameterized_gradient(iw_vae, highway, highway_data, batch):
+    """``encoder_bound="dreg"``: the loss's value and the decoder's gradient are the IW bound's; the
+    encoder's gradient is ``sum_j sg(wbar_j^2) d log w_j / d phi`` with ``log q``'s parameters held
+    fixed inside ``log w_j`` (Tucker et al., 2019, eq. 8), here against per-sample solves."""
+    w, before, theta = batch(highway_data, np.arange(0, 200, 25))
+    eps = torch.randn(len(w), 3, 1, generator=torch.Generator().manual_seed(3))
+    dreg = _with_encoder_bound(iw_vae, highway, "dreg")
+    terms = dreg.elbo(w, before, theta, eps=eps)
+    iw = iw_vae.elbo(w, before, theta, eps=eps)
+    assert terms.converged.all()
+    torch.testing.assert_close(terms.loss, iw.loss)
+    torch.testing.assert_close(_grads(dreg.decoder, terms.loss), _grads(iw_vae.decoder, iw.loss), rtol=1e-4, atol=1e-6)
+    # the estimator written out: log w_j with log q(z_j; sg(mu), sg(std)), z_j = mu + std eps_j reparameterized
+    mu, std = iw_vae.encode(w)
+    log_w = []
+    for j in range(3):
+        z = mu + std * eps[:, j]
+        pred, _ = iw_vae.predict(iw_vae.decode(z), before, theta)
+        recon = ((iw_vae.normalize(pred) - iw_vae.normalize(w.double()))**2).sum((-1, -2)) / (2 * iw_vae.config.likelihood_variance)
+        log_q = torch.distributions.Normal(mu.detach(), std.detach()).log_prob(z).sum(-1)
+        log_p = torch.distributions.Normal(0.0, 1.0).log_prob(z).sum(-1)
+        log_w.append(-recon + (log_p - log_q).double())
+    log_w = torch.stack(log_w, -1)
+    wbar = torch.softmax(log_w.detach(), -1)
+    surrogate = -(wbar**2 * log_w).sum(-1).mean()
+    g_enc = _grads(dreg.encoder, terms.loss)
+    torch.testing.assert_close(g_enc, _grads(iw_vae.encoder, surrogate).to(g_enc), rtol=1e-4, atol=1e-6)
+    assert not torch.allclose(g_enc, _grads(iw_vae.encoder, iw.loss), rtol=1e-3, atol=1e-6)  # not the plain estimator
+    with torch.no_grad():
+        torch.testing.assert_close(dreg.elbo(w, before, theta, eps=eps).loss, iw.loss.detach())
+
+
+def test_dreg_is_unbiased(iw_vae, highway, highway_data, batch):
+    """Both estimators of the IW bound's gradient in the posterior's mean and std agree in
+    expectation (one window, 600 independent draws of ``eps``: each copy of the window in the batch is
+    one draw). (Its lower variance holds near the posterior, where ``log w`` is flat in ``z``, not at
+    this random initialization: not asserted.)"""
+    R = 600
+    w, before, theta = batch(highway_data, np.full(R, 40))
+    eps = torch.randn(R, 3, 1, generator=torch.Generator().manual_seed(4))
+    draws = {}
+    for bound in ("iwae", "dreg"):
+        model = _with_encoder_bound(iw_vae, highway, bound)
+        with torch.no_grad():
+            mu0, std0 = model.encode(w)
+        mu, std = mu0.clone().requires_grad_(), std0.clone().requires_grad_()
+        model.encode = lambda windows, mu=mu, std=std: (mu, std)
+        terms = model.elbo(w, before, theta, eps=eps)
+        assert terms.converged.all()
+        g_mu, g_std = torch.autograd.grad(terms.loss * R, [mu, std])
+        draws[bound] = torch.cat([g_mu, g_std], -1).double()  # (R, 2): one draw of the estimator per copy
+    d, i = draws["dreg"], draws["iwae"]
+    se = ((d.var(0) + i.var(0)) / R).sqrt()
+    assert ((d.mean(0) - i.mean(0)).abs() < 4 * se).all(), (d.mean(0), i.mean(0), se)
+    assert not torch.allclose(d, i)  # different estimators, draw by draw
