@@ -19,6 +19,12 @@ no network in the loop (for the two-mode scenarios: the intersection, the highwa
    window under the true prior, the fitted one and (``--model``'s own) learned prior (decoded
    ``z ~ N(0, I)``, another ``S`` solves per window).
 
+``--profile`` adds how sharply the windows pin each of the true prior's numbers: the change in
+the held-out mean log-likelihood per window (the same candidates, so no further solve) when one
+mode's mean moves along one coordinate by ``c`` of that mode's true standard deviations, when
+one mode's standard deviations are scaled, and when the first mode's weight changes. A flat
+profile is a prior number that unlabeled windows cannot recover, whatever the training.
+
 If the fitted prior is close to the truth, a VAE that fitted the data perfectly would recover
 the true prior, and the distance of the learned prior is the training's; if it is far, the
 observation model itself sets the learned prior's bias. ``--compare M1 M2 ...`` adds other
@@ -101,6 +107,42 @@ def marginal(cand: Tensor, log_r: Tensor, log_lik: Tensor, prior: tuple[Tensor, 
     return torch.logsumexp(log_pi - log_r + log_lik, -1) - math.log(cand.shape[1])
 
 
+#: the perturbations of ``--profile``: mean shifts in true standard deviations, std factors, first-mode weights
+PROFILE_SHIFTS = (-2.0, -1.0, -0.5, 0.5, 1.0, 2.0)
+PROFILE_STD_FACTORS = (0.5, 0.75, 1.5, 2.0)
+PROFILE_WEIGHTS = (0.3, 0.4, 0.45, 0.55, 0.6, 0.7)
+
+
+def likelihood_profile(cand: Tensor, log_r: Tensor, log_lik: Tensor, prior: tuple[Tensor, Tensor, Tensor],
+                       modes: list[str]) -> dict:
+    """The change of the mean log-likelihood per window from ``prior``'s under each one-number
+    perturbation of it (module docstring, ``--profile``), with the perturbation's size."""
+    base = float(marginal(cand, log_r, log_lik, prior).mean())
+    log_w, mean, std = prior
+    K, h = mean.shape
+    delta = lambda p: float(marginal(cand, log_r, log_lik, p).mean()) - base  # noqa: E731
+    out = {"base_mean_log_likelihood_per_window": base, "mean_shift": {}, "std_factor": {}, "first_mode_weight": {}}
+    for k in range(K):
+        out["mean_shift"][modes[k]] = {}
+        for i in range(h):
+            row = {}
+            for c in PROFILE_SHIFTS:
+                m = mean.clone()
+                m[k, i] += c * std[k, i]
+                row[f"{c:+g} std ({float(c * std[k, i]):+.4g})"] = delta((log_w, m, std))
+            out["mean_shift"][modes[k]][f"coordinate {i}"] = row
+        row = {}
+        for f in PROFILE_STD_FACTORS:
+            sd = std.clone()
+            sd[k] *= f
+            row[f"x{f:g}"] = delta((log_w, mean, sd))
+        out["std_factor"][modes[k]] = row
+    if K == 2:
+        for w0 in PROFILE_WEIGHTS:
+            out["first_mode_weight"][f"{w0:g}"] = delta((torch.log(torch.tensor([w0, 1 - w0], dtype=log_w.dtype)), mean, std))
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", required=True)
@@ -114,6 +156,7 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--compare", nargs="*", default=[], help="more model files whose learned priors to score on the same windows")
     ap.add_argument("--no-fit", action="store_true", help="score the learned priors only (no true-prior candidates, no fit)")
+    ap.add_argument("--profile", action="store_true", help="also the log-likelihood's change under one-number perturbations of the true prior")
     ap.add_argument("--out", default=None, help="write the result as JSON here")
     args = ap.parse_args(argv)
     if args.threads:
@@ -174,6 +217,8 @@ def main(argv=None) -> None:
         "em_trace": trace[:: max(1, len(trace) // 10)],
         "learned_priors": {p: learned(p) for p in args.compare},
     }
+    if args.profile:
+        results["profile"] = likelihood_profile(cand, log_r, log_lik, truth, list(sc.mode_names))
     # the same, per group of windows: does the likelihood favour another prior where windows are informative?
     groups = sc.window_groups(np.asarray(sub.start), np.asarray(sub.theta))
     results["groups"] = {}
