@@ -38,6 +38,9 @@ Result (2026-12-17, ``BENCHMARKS.md``): on the intersection the observation mode
 two-mode prior is close to the truth (means within 0.003 / 0.02, weights the windows' mode
 share), and the VAE's learned prior explains the held-out windows 0.16 nats per window worse
 than the true prior does: the training, not the observation model, sets the prior's distance.
+``--profile`` (2026-12-17): every intersection mean is pinned but the straight goal's y, whose
+profile is flat and leans below the truth; the highway's windows favour modes of 0.4 m/s (truth
+1.0) at the shipped likelihood variance 0.5, and near-true widths at 0.1.
 """
 from __future__ import annotations
 
