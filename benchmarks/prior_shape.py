@@ -18,7 +18,6 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.report import modes_of_hidden
 from bayes_inverse.inference.vae import gaussian_kl
 
 
@@ -40,7 +39,8 @@ def prior_shape(model, windows: torch.Tensor, n: int = 20000, seed: int = 0) -> 
     learned = model.decode(z).double().numpy()
     mu, std = model.encode(windows)
     kl = gaussian_kl(mu, std)
-    return {"learned": _modes(sc, learned, modes_of_hidden(sc, theta, learned)),
+    labels = sc.mode_of(sc.with_hidden(torch.as_tensor(theta, dtype=torch.float64), torch.as_tensor(learned)).numpy())
+    return {"learned": _modes(sc, learned, labels),
             "true": _modes(sc, np.asarray(sc.hidden(theta), dtype=np.float64), np.asarray(true_modes)),
             "kl_per_latent_dim": kl.mean(0).tolist(), "posterior_mean_spread": mu.std(0).tolist()}
 

@@ -119,14 +119,6 @@ def decoder_saturation(model, windows: torch.Tensor) -> torch.Tensor:
     return model.decoder(top).abs().amax(-1).double()
 
 
-def modes_of_hidden(scenario, theta: np.ndarray, hidden: np.ndarray) -> np.ndarray:
-    """``scenario.mode_of`` of hidden parameters ``hidden (n, h)`` placed into full parameter
-    vectors ``theta (n, p)`` (which supply the known entries): ``(n,)``."""
-    placed = np.array(theta, dtype=np.float64)
-    placed[:, list(scenario.hidden_indices)] = hidden
-    return scenario.mode_of(placed)
-
-
 def prior_summary(belief: Belief, scenario, n: int = 20000, seed: int = 0) -> dict:
     """The learned prior against the true one: per mode, its weight and the mean of the hidden
     parameters (learned-prior samples labelled with ``scenario.mode_of``)."""
@@ -135,7 +127,7 @@ def prior_summary(belief: Belief, scenario, n: int = 20000, seed: int = 0) -> di
     learned = belief.prior_samples(n, g).double().numpy()
     theta, true_modes = scenario.sample_parameters(rng, n)
     true_hidden = np.asarray(scenario.hidden(theta))
-    modes = modes_of_hidden(scenario, theta, learned)
+    modes = scenario.mode_of(scenario.with_hidden(torch.as_tensor(theta, dtype=torch.float64), torch.as_tensor(learned)).numpy())
     out = {}
     for k, name in enumerate(scenario.mode_names):
         lm, tm = modes == k, true_modes == k

@@ -367,8 +367,8 @@ class StructuredVAE(nn.Module):
         beta = kl_scale * self.config.kl_weight
         log_iw = torch.where(ok_k, -recon.to(log_q.dtype) + beta * (log_p - log_q), torch.zeros_like(log_q))
         bound = torch.logsumexp(log_iw, -1) - math.log(k)
+        weights = torch.softmax(log_iw.detach(), -1)  # wbar_j: each sample's weight in the IW bound's gradient
         if dreg:  # the bound's gradient at z_j is wbar_j d log w_j / d z_j; the estimator wants wbar_j^2
-            weights = torch.softmax(log_iw.detach(), -1)
             z_w.register_hook(lambda g: g * weights[..., None].to(g))
             # the penalty's gradient reaches the encoder unweighted: a second (cheap) pass of the decoder
             penalty = self.saturation_penalty(self.decoder(z)).mean(-1) if self.config.preactivation_bound else 0.0
@@ -377,7 +377,6 @@ class StructuredVAE(nn.Module):
         n = ok.sum().clamp(min=1)
         loss = torch.where(ok, -bound + penalty, torch.zeros_like(bound)).sum() / n
         if elbo_encoder:  # the value of the IW bound, the gradient of the ELBO but for the decoder's IW weights
-            weights = torch.softmax(log_iw.detach(), -1)  # each sample's weight in the IW bound's gradient
             scale["c"] = k * weights  # the ELBO weighs each sample 1/k: the decoder gets k w_j times that
             surrogate = torch.where(ok, -log_iw.mean(-1) + penalty, torch.zeros_like(bound)).sum() / n
             loss = loss.detach() + surrogate - surrogate.detach()

@@ -16,16 +16,19 @@ def iw_vae(highway, highway_data):
     return StructuredVAE(highway, VAEConfig(latent_dim=1, importance_samples=3), mean, std)
 
 
-def _log_weights(model, w, before, theta, eps):
-    """``log p(y | z_j) + log N(z_j) - log q(z_j | y)`` per window and sample, one solve per sample."""
+def _log_weights(model, w, before, theta, eps, fixed_q: bool = False):
+    """``log p(y | z_j) + log N(z_j) - log q(z_j | y)`` per window and sample, one solve per sample
+    (``fixed_q``: ``log q`` with its parameters held fixed, so that ``log w_j`` depends on the
+    encoder through ``z_j = mu + std eps_j`` only: the doubly reparameterized estimator's)."""
     mu, std = model.encode(w)
+    q = torch.distributions.Normal(mu.detach(), std.detach()) if fixed_q else torch.distributions.Normal(mu, std)
     out = []
     for j in range(eps.shape[1]):
         z = mu + std * eps[:, j]
         pred, _ = model.predict(model.decode(z), before, theta)
         err = model.normalize(pred) - model.normalize(w.double())
         recon = (err**2).sum((-1, -2)) / (2 * model.config.likelihood_variance)
-        log_q = torch.distributions.Normal(mu, std).log_prob(z).sum(-1)
+        log_q = q.log_prob(z).sum(-1)
         log_p = torch.distributions.Normal(0.0, 1.0).log_prob(z).sum(-1)
         out.append(-recon + (log_p - log_q).double())
     return torch.stack(out, -1)
@@ -131,16 +134,7 @@ def test_dreg_encoder_gets_the_doubly_reparameterized_gradient(iw_vae, highway, 
     torch.testing.assert_close(terms.loss, iw.loss)
     torch.testing.assert_close(_grads(dreg.decoder, terms.loss), _grads(iw_vae.decoder, iw.loss), rtol=1e-4, atol=1e-6)
     # the estimator written out: log w_j with log q(z_j; sg(mu), sg(std)), z_j = mu + std eps_j reparameterized
-    mu, std = iw_vae.encode(w)
-    log_w = []
-    for j in range(3):
-        z = mu + std * eps[:, j]
-        pred, _ = iw_vae.predict(iw_vae.decode(z), before, theta)
-        recon = ((iw_vae.normalize(pred) - iw_vae.normalize(w.double()))**2).sum((-1, -2)) / (2 * iw_vae.config.likelihood_variance)
-        log_q = torch.distributions.Normal(mu.detach(), std.detach()).log_prob(z).sum(-1)
-        log_p = torch.distributions.Normal(0.0, 1.0).log_prob(z).sum(-1)
-        log_w.append(-recon + (log_p - log_q).double())
-    log_w = torch.stack(log_w, -1)
+    log_w = _log_weights(iw_vae, w, before, theta, eps, fixed_q=True)
     wbar = torch.softmax(log_w.detach(), -1)
     surrogate = -(wbar**2 * log_w).sum(-1).mean()
     g_enc = _grads(dreg.encoder, terms.loss)
