@@ -192,7 +192,9 @@ def main(argv=None) -> None:
         m = load_model(path, sc)
         gm = torch.Generator().manual_seed(args.seed + 7)
         with torch.no_grad():
-            lp = m.decode(torch.randn(N, S, m.config.latent_dim, generator=gm)).double()
+            eps = torch.randn(N, S, m.config.latent_dim, generator=gm)
+            u = torch.rand(N, S, generator=gm) if m.config.latent_prior != "normal" else None
+            lp = m.decode(m.prior_latents(eps, u)).double()
         ll = log_likelihood(model, lp, w, before, known)
         full = sc.with_hidden(known[:, None].expand(N, S, -1), lp)
         modes = sc.mode_of(full.reshape(N * S, -1).numpy())

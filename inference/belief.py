@@ -1,6 +1,6 @@
 """Beliefs from a trained structured VAE: samples, clusters, MAP. No game is solved here.
 
-- prior samples: ``theta_h = d(z)``, ``z ~ N(0, I)``;
+- prior samples: ``theta_h = d(z)``, ``z ~ N(0, I)`` (or the model's mixture prior);
 - posterior samples for a batch of windows: ``z ~ q(z | y)`` then ``d(z)`` (1000 per window
   by default); windows with fewer observed steps than the window needs (``valid < W``) get
   prior samples instead;
@@ -52,11 +52,14 @@ class Belief:
         n = n or self.num_samples
         if batch is None and isinstance(generator, streams.EpisodeStreams):
             batch = len(generator)
+        mixture = self.model.config.latent_prior != "normal"
         if batch is None:
             z = torch.randn(n, self.model.config.latent_dim, generator=generator)
+            u = torch.rand(n, generator=generator) if mixture else None
         else:
             z = streams.randn(generator, batch, n, self.model.config.latent_dim)
-        return self.model.decode(z)
+            u = streams.rand(generator, batch, n) if mixture else None
+        return self.model.decode(self.model.prior_latents(z, u))
 
     @torch.no_grad()
     def posterior_samples(self, windows: Tensor, n: int | None = None, generator=None,
@@ -70,7 +73,9 @@ class Belief:
             short = torch.as_tensor(np.asarray(valid, dtype=np.float64)).reshape(-1) < self.scenario.window
             if short.shape[0] != B:
                 raise ValueError(f"valid must hold one count per window ({B}), got {short.shape[0]}")
-            z = torch.where(short[:, None, None], eps, z)  # prior: z = eps ~ N(0, I)
+            if short.any():  # the prior's latents, from the same draws (a mixture's component by a second draw)
+                u = streams.rand(generator, B, n) if self.model.config.latent_prior != "normal" else None
+                z = torch.where(short[:, None, None], self.model.prior_latents(eps, u), z)
         return self.model.decode(z)
 
     def clusters(self, samples: Tensor, k: int = 2, generator: torch.Generator | None = None, iterations: int = 20) -> Clusters:

@@ -18,7 +18,8 @@ solve per proposal: the ``S`` proposals of all ``B`` windows are ``B * S`` indep
 solved in chunks of ``batch``. Proposals whose solve did not converge get weight 0 (counted in
 ``WeightedPosterior.converged``). The target is the model's posterior under its *learned*
 prior ``N(0, I)`` pushed through the decoder, so the refinement removes the encoder's error,
-not the prior's.
+not the prior's. (A model with a mixture latent prior, ``VAEConfig.latent_prior``, uses that
+prior in place of ``N(0, I)``, as proposal share and as target.)
 
 The result is a weighted sample set (``WeightedPosterior``); ``resample`` turns it into the
 equal-weight samples that the belief interface uses (``Belief.posterior_samples``).
@@ -90,10 +91,15 @@ class WeightedPosterior:
         return self.samples.gather(1, idx[..., None].expand(-1, -1, self.samples.shape[-1]))
 
 
-def proposal_log_density(z: Tensor, log_w: Tensor, mu: Tensor, std: Tensor, prior_share: float) -> Tensor:
+def proposal_log_density(z: Tensor, log_w: Tensor, mu: Tensor, std: Tensor, prior_share: float,
+                         log_prior_fn=None) -> Tensor:
     """``log r(z | y)`` of the defensive mixture at ``z (B, S, L)`` for ``q``'s (widened)
-    components ``log_w (B, K)``, ``mu, std (B, K, L)``: ``(B, S)``."""
-    log_prior = (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)
+    components ``log_w (B, K)``, ``mu, std (B, K, L)``: ``(B, S)``. ``log_prior_fn``: the latent
+    prior's log density (default ``N(0, I)``; a model's ``log_prior``)."""
+    if log_prior_fn is None:
+        log_prior = (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)
+    else:
+        log_prior = log_prior_fn(z)
     if prior_share >= 1:
         return log_prior
     log_q = mixture_log_density(z, log_w, mu, std)
@@ -128,12 +134,14 @@ def refine_posterior(model: StructuredVAE, windows: Tensor, before: Tensor, thet
     v = ((u - cfg.prior_share) / max(1 - cfg.prior_share, 1e-300)).clamp(0, 1)
     comp = (v[..., None] > log_w.exp().cumsum(-1)[:, None, :-1]).sum(-1)  # (B, S) in [0, K)
     pick = lambda t: t.gather(1, comp[..., None].expand(B, S, L))  # noqa: E731
-    z = torch.where(from_prior[..., None], eps, pick(mu) + pick(std) * eps)
+    # a prior proposal's latent (a mixture prior's component by the rescaled uniform of [0, prior_share))
+    z_prior = model.prior_latents(eps, (u / max(cfg.prior_share, 1e-300)).clamp(0, 1 - 1e-12))
+    z = torch.where(from_prior[..., None], z_prior, pick(mu) + pick(std) * eps)
     theta_h = model.decode(z.to(model.box_low.dtype)).double()  # (B, S, h)
     log_lik = log_likelihood(model, theta_h, windows, before, theta_known, cfg.batch, solver_options)
     ok = torch.isfinite(log_lik)
-    log_target = (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1) + log_lik
-    logw = log_target - proposal_log_density(z, log_w, mu, std, cfg.prior_share)
+    log_target = model.log_prior(z) + log_lik
+    logw = log_target - proposal_log_density(z, log_w, mu, std, cfg.prior_share, model.log_prior)
     logw = torch.where(ok, logw, torch.full_like(logw, -math.inf))
     weights = torch.softmax(logw, -1)
     none = ~ok.any(-1)  # no proposal converged: equal weights, flagged by ``converged``

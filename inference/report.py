@@ -10,7 +10,10 @@ For a random subset of the validation windows of a dataset:
 - beyond the paper, on ``is_windows`` of them: a reference posterior by importance sampling
   (``is_samples`` draws from the scenario's true prior, one batched game solve each, weights
   from the same Gaussian observation model as the VAE's), and its distance to the VAE's
-  posterior (energy distance; error of the VAE's posterior mean against the reference's).
+  posterior (energy distance; error of the VAE's posterior mean against the reference's). The
+  energy distance is reported as the plain V-statistic (the issue's figure) and unbiased
+  (``energy_distance(unbiased=True)``), beside the estimator's floor: the distance between the
+  two halves of the reference's own draws, which the plain figure puts above 0.
 
 - calibration: for each window the share of posterior samples whose density (the same kernel
   density) exceeds the truth's, so that the truth lies in the ``a``-highest-density region
@@ -167,15 +170,26 @@ def reliability_figure(report: dict, path: Path) -> Path:
     return path
 
 
-def energy_distance(x: torch.Tensor, wx: torch.Tensor, y: torch.Tensor, wy: torch.Tensor | None = None) -> torch.Tensor:
-    """Energy distance between weighted samples ``x (B, S, h)`` (weights ``wx (B, S)``) and
-    ``y (B, R, h)`` (weights ``wy (B, R)``, default equal)."""
+def energy_distance(x: torch.Tensor, wx: torch.Tensor, y: torch.Tensor, wy: torch.Tensor | None = None,
+                    unbiased: bool = False) -> torch.Tensor:
+    """Energy distance between weighted samples ``x (B, S, h)`` (weights ``wx (B, S)``, rows
+    summing to 1) and ``y (B, R, h)`` (weights ``wy (B, R)``, default equal), per row ``(B,)``.
+
+    The plain estimate (the V-statistic, ``unbiased=False``: the report's figure) counts every
+    sample's zero distance to itself in ``E|X - X'|`` and ``E|Y - Y'|``, so two finite samples
+    of one distribution score above 0, the more the fewer their effective samples. With
+    ``unbiased=True`` those within-sample terms are the U-statistic's,
+    ``sum_{i != j} w_i w_j d_ij / (1 - sum_i w_i^2)``, an (up to self-normalization) unbiased
+    estimate of the squared distance, clamped at 0 before the square root."""
     if wy is None:
         wy = torch.full(y.shape[:2], 1.0 / y.shape[1], dtype=x.dtype)
     y, wy = y.to(x.dtype), wy.to(x.dtype)
     xy = (wx[:, :, None] * wy[:, None, :] * torch.cdist(x, y)).sum((1, 2))
     xx = (wx[:, :, None] * wx[:, None, :] * torch.cdist(x, x)).sum((1, 2))
     yy = (wy[:, :, None] * wy[:, None, :] * torch.cdist(y, y)).sum((1, 2))
+    if unbiased:
+        xx = xx / (1 - (wx**2).sum(-1)).clamp(min=1e-12)
+        yy = yy / (1 - (wy**2).sum(-1)).clamp(min=1e-12)
     return (2 * xy - xx - yy).clamp(min=0).sqrt()
 
 
@@ -220,7 +234,9 @@ def learned_prior_posterior(model, data: WindowDataset, idx: np.ndarray, n: int,
     observation model (``refinement.log_likelihood``)."""
     sc = model.scenario
     with torch.no_grad():
-        cand = model.decode(torch.randn(len(idx), n, model.config.latent_dim, generator=generator)).double()
+        eps = torch.randn(len(idx), n, model.config.latent_dim, generator=generator)
+        u = torch.rand(len(idx), n, generator=generator) if model.config.latent_prior != "normal" else None
+        cand = model.decode(model.prior_latents(eps, u)).double()
     known = sc.known_parameters(torch.as_tensor(data.theta[idx]))
     logw = log_likelihood(model, cand, torch.as_tensor(data.windows[idx]), torch.as_tensor(data.before[idx]), known, batch)
     return cand, torch.softmax(logw, -1)
@@ -311,6 +327,13 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
             "reference_posterior_mean_error": float((ref_mean - truth[j]).norm(dim=-1).mean()),
             "vae_posterior_mean_error": float(mean_err[j].mean()),
         }
+        # the estimator's floor: two halves of the reference's draws (independent references of half the size)
+        h2 = is_samples // 2
+        halves = [(ref_s[:, sl], ref_w[:, sl] / ref_w[:, sl].sum(-1, keepdim=True).clamp(min=1e-300))
+                  for sl in (slice(0, h2), slice(h2, None))]
+        report["importance_sampling"]["reference_halves_energy_distance"] = float(energy_distance(*halves[0], *halves[1]).mean())
+        report["importance_sampling"]["reference_halves_energy_distance_unbiased"] = float(
+            energy_distance(*halves[0], *halves[1], unbiased=True).mean())
         ref_cov = coverage(hdr_rank(ref_s, truth[j], weights=ref_w), np.ones(len(j), dtype=bool))
         report["importance_sampling"].update({"reference_coverage_50": ref_cov["0.50"], "reference_coverage_90": ref_cov["0.90"]})
         if refined is not None:
@@ -335,6 +358,7 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
             cov = coverage(hdr_rank(smp, truth[j], weights=wt), np.ones(len(j), dtype=bool))
             mm = mode_mass(sc, smp, sub.theta[j], wt)
             table_is[name] = {"energy_distance_to_reference": float(energy_distance(ref_s, ref_w, smp, wt).mean()),
+                              "energy_distance_to_reference_unbiased": float(energy_distance(ref_s, ref_w, smp, wt, unbiased=True).mean()),
                               "energy_distance_to_learned_prior_exact": float(energy_distance(lp_s, lp_w, smp, wt).mean()),
                               "posterior_mean_error": float((((wt[..., None] * smp).sum(1)) - truth[j]).norm(dim=-1).mean()),
                               "coverage_50": cov["0.50"], "coverage_90": cov["0.90"],
@@ -404,11 +428,12 @@ def markdown(report: dict) -> str:
             lines += ["", f"On these {isr['windows']} windows: each posterior's energy distance to the reference (true prior) and "
                       "to the model's exact posterior under its learned prior (the best an encoder can do), the error of "
                       "its mean, its coverage of the truth, and its mass per mode.", "",
-                      f"| posterior | ED to reference | ED to exact under learned prior | mean error | 50 % HDR | 90 % HDR | "
-                      f"mass {' / '.join(names)} |", "|---|---:|---:|---:|---:|---:|---:|"]
+                      f"| posterior | ED to reference | the same, unbiased | ED to exact under learned prior | mean error | 50 % HDR | "
+                      f"90 % HDR | mass {' / '.join(names)} |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
             for name, r in table_is.items():
                 mass = " / ".join(f"{r['mass_' + m]:.3f}" for m in names)
-                lines.append(f"| {name} | {r['energy_distance_to_reference']:.4f} | {r['energy_distance_to_learned_prior_exact']:.4f} | "
+                lines.append(f"| {name} | {r['energy_distance_to_reference']:.4f} | {r['energy_distance_to_reference_unbiased']:.4f} | "
+                             f"{r['energy_distance_to_learned_prior_exact']:.4f} | "
                              f"{r['posterior_mean_error']:.4f} | {r['coverage_50']:.1f} | {r['coverage_90']:.1f} | {mass} |")
     return "\n".join(lines) + "\n"
 

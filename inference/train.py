@@ -35,7 +35,7 @@ from bayes_inverse.solver import SolverOptions, WarmStart
 from bayes_inverse.cli import non_negative_float, non_negative_int, positive_float, positive_int
 
 from .checkpoints import load_checkpoint, load_model, save_model
-from .vae import DECODERS, ENCODER_BOUNDS, StructuredVAE, VAEConfig, default_config
+from .vae import DECODERS, ENCODER_BOUNDS, LATENT_PRIORS, StructuredVAE, VAEConfig, default_config
 
 
 @dataclass(frozen=True)
@@ -67,8 +67,13 @@ class TrainConfig:
             game solve per window.
         encoder_bound: overrides the bound that trains the encoder of an importance-weighted
             model (``VAEConfig.encoder_bound``: ``"iwae"``, ``"elbo"`` or ``"dreg"``; "": the VAE default, ``"iwae"``).
-        decoder: overrides the decoder (``VAEConfig.decoder``: ``"mlp"`` or ``"flow"``; "": the VAE
-            default, ``"mlp"``); a flow's latent is the hidden parameters' size unless ``latent_dim`` says otherwise.
+        decoder: overrides the decoder (``VAEConfig.decoder``: ``"mlp"``, ``"flow"`` or ``"identity"``; "":
+            the VAE default, ``"mlp"``); a flow's or identity's latent is the hidden parameters' size unless
+            ``latent_dim`` says otherwise.
+        latent_prior: overrides the latent prior (``VAEConfig.latent_prior``: ``"normal"`` or
+            ``"mixture"``; "": the VAE default, ``"normal"``). A mixture's components are the
+            ``init`` model's (e.g. ``empirical_prior``'s fit); gradient training leaves them fixed.
+        prior_components: overrides a mixture prior's number of components (0: the VAE default, 2).
         init: a model file (``checkpoints.load_model``) whose weights and feature statistics
             start the run instead of a random initialization (fine-tuning, e.g. on another
             bound); its scenario and network sizes must be this run's ("": none).
@@ -100,6 +105,8 @@ class TrainConfig:
     importance_samples: int = 0
     encoder_bound: str = ""
     decoder: str = ""
+    latent_prior: str = ""
+    prior_components: int = 0
     kl_warmup_epochs: float = 0.0
     init: str = ""
     freeze_decoder: bool = False
@@ -171,7 +178,8 @@ def _initialize_from(model: StructuredVAE, path: str) -> None:
     (``TrainConfig.init``); refuses a model of another scenario or other network sizes."""
     src = load_model(path, model.scenario)
     mine, theirs = model.config, src.config
-    for f in ("latent_dim", "encoder_hidden", "decoder_hidden", "posterior_components", "decoder", "flow_layers"):
+    for f in ("latent_dim", "encoder_hidden", "decoder_hidden", "posterior_components", "decoder", "flow_layers",
+              "latent_prior", "prior_components"):
         if getattr(mine, f) != getattr(theirs, f):
             raise ValueError(f"init model {path} has {f}={getattr(theirs, f)!r}, this run {getattr(mine, f)!r}")
     model.load_state_dict(src.state_dict())
@@ -215,8 +223,12 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
         vcfg = dataclasses.replace(vcfg, encoder_bound=cfg.encoder_bound)
     if cfg.decoder:
         vcfg = dataclasses.replace(vcfg, decoder=cfg.decoder)
-        if cfg.decoder == "flow" and not cfg.latent_dim:
+        if cfg.decoder in ("flow", "identity") and not cfg.latent_dim:
             vcfg = dataclasses.replace(vcfg, latent_dim=scenario.hidden_dim)
+    if cfg.latent_prior:
+        vcfg = dataclasses.replace(vcfg, latent_prior=cfg.latent_prior)
+    if cfg.prior_components:
+        vcfg = dataclasses.replace(vcfg, prior_components=cfg.prior_components)
     model = StructuredVAE(scenario, vcfg, mean, std)
     if cfg.init:
         _initialize_from(model, cfg.init)
@@ -351,7 +363,13 @@ def main(argv=None) -> None:
                          "reparameterized gradient estimator; no extra solves)")
     ap.add_argument("--decoder", choices=DECODERS, default=d["decoder"],
                     help="the decoder (mlp, the default: the paper's; flow: a bijection from a latent of the hidden "
-                         "parameters' size, so the learned prior has a density on the whole box)")
+                         "parameters' size, so the learned prior has a density on the whole box; identity: the latent is "
+                         "the pre-activations, for a mixture prior fitted by empirical_prior)")
+    ap.add_argument("--latent-prior", choices=LATENT_PRIORS, default=d["latent_prior"],
+                    help="the latent prior (normal, the default: N(0, I), the paper's; mixture: the --init model's "
+                         "Gaussian mixture, held fixed)")
+    ap.add_argument("--prior-components", type=non_negative_int, default=d["prior_components"],
+                    help="components of a mixture prior (0, the default: 2)")
     ap.add_argument("--kl-warmup-epochs", type=non_negative_float, default=d["kl_warmup_epochs"],
                     help="KL annealing: the KL weight rises linearly from 0 over this many epochs (0, the default: none, the paper's)")
     ap.add_argument("--init", default=d["init"], help="start from this model file's weights (fine-tuning; default: random init)")
@@ -368,6 +386,7 @@ def main(argv=None) -> None:
                       likelihood_variance=args.likelihood_variance, posterior_components=args.posterior_components,
                       preactivation_bound=args.preactivation_bound, free_bits=args.free_bits,
                       importance_samples=args.importance_samples, encoder_bound=args.encoder_bound, decoder=args.decoder,
+                      latent_prior=args.latent_prior, prior_components=args.prior_components,
                       kl_warmup_epochs=args.kl_warmup_epochs, init=args.init,
                       freeze_decoder=args.freeze_decoder)
     if args.out is None:

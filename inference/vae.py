@@ -51,6 +51,15 @@ Sizes default to the paper's: window features ``W * F`` -> 128 -> 128 -> ``2 * 1
 16 -> 80 -> 80 -> ``h`` (ReLU). The highway uses a 1-d latent. With ``decoder = "flow"`` the
 decoder is a bijection from an ``h``-dimensional latent (``flow_decoder``): the learned prior
 then has a density on the whole box instead of on the image of a lower-dimensional map.
+
+With ``latent_prior = "mixture"`` the latent prior ``N(0, I)`` is replaced by a diagonal Gaussian
+mixture ``p(z)`` held in the model's buffers (``set_latent_prior``; gradient training leaves it
+fixed), and every ``log N(z; 0, I)`` above by ``log p(z)`` (the single-component KL, which has
+no closed form then, by the one-sample estimate ``log q(z | y) - log p(z)``). With ``decoder =
+"identity"`` as well, ``theta_h = squash(z)``: the prior of the hidden parameters is the mixture
+itself on the decoder's pre-activation scale, which ``empirical_prior`` fits to the training
+windows' marginal likelihood directly (Monte Carlo EM through batched solves) rather than
+through the ELBO's bound; the encoder is then trained on the ELBO with that prior fixed.
 """
 from __future__ import annotations
 
@@ -73,7 +82,9 @@ Tensor = torch.Tensor
 #: the bounds that may train the encoder of an importance-weighted model (``VAEConfig.encoder_bound``)
 ENCODER_BOUNDS = ("iwae", "elbo", "dreg")
 #: the decoders (``VAEConfig.decoder``)
-DECODERS = ("mlp", "flow")
+DECODERS = ("mlp", "flow", "identity")
+#: the latent priors (``VAEConfig.latent_prior``)
+LATENT_PRIORS = ("normal", "mixture")
 
 
 @dataclass(frozen=True)
@@ -116,6 +127,14 @@ class VAEConfig:
     #: ``flow_layers`` coupling layers whose networks have sizes ``decoder_hidden``)
     decoder: str = "mlp"
     flow_layers: int = 4
+    #: the latent prior: ``"normal"`` (``N(0, I)``, the paper's) or ``"mixture"`` (a diagonal
+    #: Gaussian mixture of ``prior_components`` components, held in the model's buffers and set by
+    #: ``set_latent_prior``, e.g. fitted by ``empirical_prior``; training by gradient leaves it
+    #: fixed). With ``decoder = "identity"`` (the latent is the decoder's pre-activations, one to
+    #: one: ``theta_h = squash(z)``, ``latent_dim`` = the hidden parameters' number) the prior on
+    #: the hidden parameters is that mixture squashed onto the box.
+    latent_prior: str = "normal"
+    prior_components: int = 2
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -182,12 +201,21 @@ class StructuredVAE(nn.Module):
             raise ValueError(f"encoder_bound must be one of {ENCODER_BOUNDS}, got {self.config.encoder_bound!r}")
         if self.config.decoder not in DECODERS:
             raise ValueError(f"decoder must be one of {DECODERS}, got {self.config.decoder!r}")
-        if self.config.decoder == "flow" and self.config.latent_dim != h:
-            raise ValueError(f"a flow decoder maps the latent one to one onto the {h} hidden parameters: latent_dim must be "
-                             f"{h}, got {self.config.latent_dim}")
+        if self.config.decoder in ("flow", "identity") and self.config.latent_dim != h:
+            raise ValueError(f"a {self.config.decoder} decoder maps the latent one to one onto the {h} hidden parameters: "
+                             f"latent_dim must be {h}, got {self.config.latent_dim}")
+        if self.config.latent_prior not in LATENT_PRIORS:
+            raise ValueError(f"latent_prior must be one of {LATENT_PRIORS}, got {self.config.latent_prior!r}")
+        P = self.config.prior_components
+        if not isinstance(P, int) or P < 1:
+            raise ValueError(f"prior_components must be an integer >= 1, got {P!r}")
+        if self.config.latent_prior == "mixture" and self.config.free_bits:
+            raise ValueError("free_bits charges the closed-form KL to N(0, I) per dimension: it needs latent_prior 'normal'")
         self.encoder = mlp([W * Fd, *self.config.encoder_hidden, K * 2 * self.config.latent_dim + (K if K > 1 else 0)])
         if self.config.decoder == "flow":
             self.decoder = CouplingFlow(h, self.config.flow_layers, self.config.decoder_hidden)
+        elif self.config.decoder == "identity":
+            self.decoder = nn.Identity()
         else:
             self.decoder = mlp([self.config.latent_dim, *self.config.decoder_hidden, h])
         mean = torch.zeros(Fd) if feature_mean is None else torch.as_tensor(feature_mean, dtype=torch.float32)
@@ -198,6 +226,52 @@ class StructuredVAE(nn.Module):
         self.register_buffer("feature_std", std)
         self.register_buffer("box_low", torch.as_tensor(scenario.hidden_low, dtype=torch.float32))
         self.register_buffer("box_high", torch.as_tensor(scenario.hidden_high, dtype=torch.float32))
+        if self.config.latent_prior == "mixture":  # N(0, I) until set_latent_prior
+            L = self.config.latent_dim
+            self.register_buffer("prior_log_weights", torch.full((P,), -math.log(P)))
+            self.register_buffer("prior_means", torch.zeros(P, L))
+            self.register_buffer("prior_stds", torch.ones(P, L))
+
+    # -- the latent prior --------------------------------------------------------------------
+    def log_prior(self, z: Tensor) -> Tensor:
+        """``log p(z)`` of the latent prior at ``z (..., latent)``: ``(...)``."""
+        if self.config.latent_prior == "normal":
+            return (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)
+        mean, std = self.prior_means.to(z), self.prior_stds.to(z)
+        d = (z[..., None, :] - mean) / std
+        comp = (-0.5 * d**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return torch.logsumexp(self.prior_log_weights.to(z) + comp, -1)
+
+    def prior_latents(self, eps: Tensor, u: Tensor | None = None) -> Tensor:
+        """Latents of the prior from standard-normal draws ``eps (..., latent)`` and, for a mixture
+        prior, uniform draws ``u (...)`` in ``[0, 1)`` that pick each draw's component (a normal
+        prior ignores ``u``: its latents are ``eps``)."""
+        if self.config.latent_prior == "normal":
+            return eps
+        if u is None or u.shape != eps.shape[:-1]:
+            raise ValueError(f"a mixture prior needs one uniform draw per latent: u of shape {tuple(eps.shape[:-1])}, got "
+                             f"{None if u is None else tuple(u.shape)}")
+        cum = self.prior_log_weights.exp().cumsum(-1)[:-1].to(u)
+        comp = (u[..., None] > cum).sum(-1)
+        return self.prior_means.to(eps)[comp] + self.prior_stds.to(eps)[comp] * eps
+
+    def set_latent_prior(self, log_weights: Tensor, means: Tensor, stds: Tensor) -> None:
+        """Set a mixture prior's components: ``log_weights (K,)``, ``means, stds (K, latent)``."""
+        if self.config.latent_prior != "mixture":
+            raise ValueError(f"set_latent_prior needs latent_prior 'mixture', this model's is {self.config.latent_prior!r}")
+        K, L = self.config.prior_components, self.config.latent_dim
+        log_weights, means, stds = (torch.as_tensor(t, dtype=torch.float32) for t in (log_weights, means, stds))
+        if log_weights.shape != (K,) or means.shape != (K, L) or stds.shape != (K, L):
+            raise ValueError(f"a prior of {K} components in {L} dimensions needs log_weights ({K},), means and stds ({K}, {L}); "
+                             f"got {tuple(log_weights.shape)}, {tuple(means.shape)}, {tuple(stds.shape)}")
+        if not (torch.isfinite(means).all() and (stds > 0).all() and torch.isfinite(stds).all()):
+            raise ValueError("the prior's means must be finite and its stds positive and finite")
+        w = log_weights.exp()
+        if not (torch.isfinite(w).all() and abs(float(w.sum()) - 1) < 1e-4):
+            raise ValueError(f"the prior's weights must sum to 1, got {w.tolist()}")
+        self.prior_log_weights.copy_(torch.log(w / w.sum()))
+        self.prior_means.copy_(means)
+        self.prior_stds.copy_(stds)
 
     # -- the two networks ------------------------------------------------------------------
     def normalize(self, features: Tensor) -> Tensor:
@@ -233,13 +307,14 @@ class StructuredVAE(nn.Module):
 
     def latent_of(self, theta_hidden: Tensor) -> Tensor:
         """The latent whose decoding is ``theta_hidden (..., h)``, strictly inside the box (a flow
-        decoder only: an MLP decoder is not one to one). No gradient."""
-        if self.config.decoder != "flow":
-            raise ValueError(f"latent_of needs a flow decoder (one to one), this model's is {self.config.decoder!r}")
+        or identity decoder only: an MLP decoder is not one to one). No gradient."""
+        if self.config.decoder not in ("flow", "identity"):
+            raise ValueError(f"latent_of needs a one-to-one decoder (flow, identity), this model's is {self.config.decoder!r}")
         u = 2 * (theta_hidden - self.box_low) / (self.box_high - self.box_low) - 1
         if not ((u > -1) & (u < 1)).all():
             raise ValueError("theta_hidden must lie strictly inside the box of hidden parameters")
-        return self.decoder.inverse(torch.atanh(u))
+        a = torch.atanh(u)
+        return a if self.config.decoder == "identity" else self.decoder.inverse(a)
 
     def squash(self, a: Tensor) -> Tensor:
         """The decoder's pre-activations ``a`` onto the box: ``low + (high - low) (tanh(a) + 1) / 2``."""
@@ -282,7 +357,8 @@ class StructuredVAE(nn.Module):
         overrides the configuration's ``k`` (1: the plain ELBO, e.g. for a validation loss
         comparable across models); with ``k > 1`` the games are ``B * k`` (window-major), ``eps``
         is ``(B, k, latent)``, ``theta_hidden`` ``(B, k, h)``, ``reconstruction`` the mean over the
-        samples and ``kl`` the closed-form KL of ``q``."""
+        samples and ``kl`` the closed-form KL of ``q`` (a normal prior) or the samples' mean of
+        ``log q - log p`` (a mixture prior)."""
         k = self.config.importance_samples if importance_samples is None else importance_samples
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"importance_samples must be an integer >= 1, got {k!r}")
@@ -300,8 +376,12 @@ class StructuredVAE(nn.Module):
         pred, sol = self.predict(theta_h, before, theta_known, warm_start, solver_options)
         err = self.normalize(pred) - self.normalize(windows.to(pred.dtype))
         recon = (err**2).sum((-1, -2)) / (2 * self.config.likelihood_variance)
-        kl_dims = gaussian_kl(mu, std)  # (B, latent)
-        kl = kl_dims.sum(-1)
+        if self.config.latent_prior == "normal":
+            kl_dims = gaussian_kl(mu, std)  # (B, latent)
+            kl = kl_dims.sum(-1)
+        else:  # no closed form: the one-sample estimate log q(z | y) - log p(z)
+            log_q = (-0.5 * ((z - mu) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+            kl = log_q - self.log_prior(z)
         ok = sol.converged & torch.isfinite(recon)
         n = ok.sum().clamp(min=1)
         fb, beta = self.config.free_bits, kl_scale * self.config.kl_weight
@@ -361,7 +441,7 @@ class StructuredVAE(nn.Module):
                      - torch.log(std.detach())[:, None] - half_log_2pi).sum(-1)
         else:
             log_q = (-0.5 * eps**2 - torch.log(std)[:, None] - half_log_2pi).sum(-1)  # (B, k)
-        log_p = (-0.5 * z_w**2 - half_log_2pi).sum(-1)
+        log_p = self.log_prior(z_w)
         ok_k = sol.converged.view(B, k) & torch.isfinite(recon)
         ok = ok_k.all(-1)  # a window counts only with all its samples (as the mixture's)
         beta = kl_scale * self.config.kl_weight
@@ -380,7 +460,7 @@ class StructuredVAE(nn.Module):
             scale["c"] = k * weights  # the ELBO weighs each sample 1/k: the decoder gets k w_j times that
             surrogate = torch.where(ok, -log_iw.mean(-1) + penalty, torch.zeros_like(bound)).sum() / n
             loss = loss.detach() + surrogate - surrogate.detach()
-        kl = gaussian_kl(mu, std).sum(-1)
+        kl = gaussian_kl(mu, std).sum(-1) if self.config.latent_prior == "normal" else (log_q - log_p).mean(-1)
         return ELBOTerms(loss, recon.detach().mean(-1), kl.detach(), ok, theta_h.detach(), sol)
 
     def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options,
@@ -393,7 +473,7 @@ class StructuredVAE(nn.Module):
             eps = eps[:, None].expand(B, K, L)
         z = mu + std * eps.to(mu)
         a, theta_h, recon, sol = self._reconstruct(z, windows, before, theta_known, warm_start, solver_options)
-        kl = mixture_log_density(z, log_w, mu, std) - (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)  # (B, K)
+        kl = mixture_log_density(z, log_w, mu, std) - self.log_prior(z)  # (B, K)
         ok = (sol.converged.view(B, K) & torch.isfinite(recon)).all(-1)
         w = log_w.exp()
         per = (w * (torch.where(ok[:, None], recon, torch.zeros_like(recon)).to(kl.dtype) + kl_scale * self.config.kl_weight * kl

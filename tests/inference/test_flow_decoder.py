@@ -69,7 +69,7 @@ def test_bad_decoder_settings_are_refused(intersection):
         StructuredVAE(intersection, VAEConfig(decoder="flow"))
     with pytest.raises(ValueError, match="decoder must be one of"):
         StructuredVAE(intersection, VAEConfig(decoder="realnvp"))
-    with pytest.raises(ValueError, match="needs a flow decoder"):
+    with pytest.raises(ValueError, match="needs a one-to-one decoder"):
         StructuredVAE(intersection, VAEConfig()).latent_of(torch.zeros(1, 2))
 
 

@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import torch
 from bayes_inverse.envs import make_scenario
@@ -25,6 +27,26 @@ def test_kde_nll_and_energy_distance():
     w = torch.full((2, 4000), 1 / 4000, dtype=torch.float64)
     assert energy_distance(s, w, s + 0.0).max() < 1e-6
     assert energy_distance(s, w, s + 1.0).min() > 0.5
+
+
+def test_unbiased_energy_distance_removes_the_finite_sample_bias():
+    # 4000 pairs of 20-sample sets: N(0, 1) against N(1, 1), whose squared energy distance is
+    # 2 E|X - Y| - E|X - X'| - E|Y - Y'| with X - Y ~ N(-1, 2) and X - X' ~ N(0, 2)
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(4000, 20, 1, generator=g, dtype=torch.float64)
+    y = 1.0 + torch.randn(4000, 20, 1, generator=g, dtype=torch.float64)
+    w = torch.full((4000, 20), 1 / 20, dtype=torch.float64)
+    e_xy = math.sqrt(2) * math.sqrt(2 / math.pi) * math.exp(-0.25) + (1 - 2 * 0.5 * math.erfc(1 / 2))
+    truth = 2 * e_xy - 2 * (2 / math.sqrt(math.pi))
+    plain = energy_distance(x, w, y) ** 2
+    fixed = energy_distance(x, w, y, unbiased=True) ** 2
+    se = float(fixed.std()) / math.sqrt(4000)
+    assert abs(float(fixed.mean()) - truth) < 4 * se  # unbiased
+    assert float(plain.mean()) - truth > 0.08  # the V-statistic: + 2 (1/20) E|X - X'| = +0.113
+    # weighted samples: the correction uses the weights' effective size
+    wx = torch.softmax(torch.randn(4000, 20, generator=g, dtype=torch.float64), -1)
+    fixed_w = energy_distance(x, wx, y, unbiased=True) ** 2
+    assert abs(float(fixed_w.mean()) - truth) < 4 * float(fixed_w.std()) / math.sqrt(4000)
 
 
 def test_hdr_rank_is_uniform_for_a_calibrated_posterior_and_not_for_an_overconfident_one():

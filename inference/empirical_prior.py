@@ -1,0 +1,220 @@
+"""An empirical-Bayes prior: a mixture fitted to the training windows' marginal likelihood by Monte Carlo EM.
+
+The paper's VAE learns its prior through the ELBO, a bound that is loose where a Gaussian
+``q`` cannot follow the model's posterior, and whose optimum trades marginal likelihood for
+posteriors easy to fit (``BENCHMARKS.md``: the intersection's learned prior explains held-out
+windows 0.16 nats per window worse than the true prior; the observation model's best two-mode
+prior is close to the truth). This module fits the prior of a VAE with ``decoder = "identity"``
+and ``latent_prior = "mixture"`` (``theta_h = squash(z)``, ``z ~ sum_k w_k N(m_k, diag s_k^2)``)
+to the windows' marginal likelihood itself, with no encoder in the loop:
+
+1. Round ``r`` takes ``windows`` training windows (fresh ones each round) and ``candidates``
+   latents per window from a proposal ``r_r``: round 0 the box's uniform distribution (``z =
+   atanh(u)``, ``u`` uniform on ``(-1, 1)^h``), later rounds the previous round's fit with its
+   standard deviations times ``widen``, mixed with a ``defensive`` share of the uniform one. The
+   log-likelihood of every candidate is one game solve (``refinement.log_likelihood``: the
+   model's observation model), all of a round's solves batched.
+2. With the candidates fixed, EM on the importance-sampling estimate of the marginal likelihood
+   ``log p_pi(y_n) ~ log mean_j pi(z_nj) p(y_n | z_nj) / r(z_nj)`` (``em_fit``): the
+   responsibilities of the pairs (candidate, component) per window, then each component's
+   weight, mean and variance; from the previous round's fit (round 0: k-means of the windows'
+   posterior means under the uniform prior). No gradient goes through the solver.
+
+The encoder is then trained on the ELBO with that prior fixed (``train --init <this file>
+--decoder identity --latent-prior mixture --freeze-decoder``).
+
+    python -m bayes_inverse.inference.empirical_prior --dataset data/intersection.npz \\
+        --out runs/intersection_eb/prior.pt [--windows 300] [--candidates 300] [--rounds 3]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from bayes_inverse.envs import make_scenario
+from bayes_inverse.envs.datasets import WindowDataset
+
+from .belief import kmeans
+from .checkpoints import save_model
+from .refinement import log_likelihood
+from .vae import StructuredVAE, default_config
+
+Tensor = torch.Tensor
+#: ``|u| < 1 - U_EDGE`` for the box's uniform latents ``atanh(u)``
+U_EDGE = 1e-6
+
+
+def log_gauss(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """``log N(x; mean_k, diag std_k^2)`` for ``x (..., h)``, ``mean, std (K, h)``: ``(..., K)``."""
+    d = (x[..., None, :] - mean) / std
+    return (-0.5 * d**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def mixture_log_density(x: Tensor, log_w: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """``log sum_k w_k N(x; mean_k, diag std_k^2)`` of a diagonal Gaussian mixture at ``x (..., h)``."""
+    return torch.logsumexp(log_w + log_gauss(x, mean, std), -1)
+
+
+def box_uniform_log_density(z: Tensor) -> Tensor:
+    """Log density of ``z = atanh(u)``, ``u`` uniform on ``(-1, 1)^h``: ``sum log((1 - tanh^2 z) / 2)``."""
+    return (torch.log1p(-torch.tanh(z) ** 2) - math.log(2)).sum(-1)
+
+
+def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Tensor, Tensor], iterations: int,
+           std_floor: float) -> tuple[tuple[Tensor, Tensor, Tensor], list[float]]:
+    """EM for a diagonal Gaussian mixture prior on the importance-sampling estimate of the
+    marginal likelihood (module docstring, step 2); candidates ``cand (N, S, h)`` with proposal
+    and observation log densities ``log_r, log_lik (N, S)`` (``-inf``: a failed solve, weight 0),
+    ``init = (log weights (K,), means (K, h), stds (K, h))``. Returns the fit and the mean
+    log-likelihood per window before each iteration and after the last."""
+    log_w, mean, std = (t.clone() for t in init)
+    lik = torch.where(torch.isfinite(log_lik), log_lik - log_r, torch.full_like(log_lik, -math.inf))
+    keep = torch.isfinite(lik).any(-1)  # windows with no converged candidate carry no information
+    cand, lik = cand[keep], lik[keep]
+    trace = []
+    for _ in range(iterations):
+        joint = log_w + log_gauss(cand, mean, std) + lik[..., None]  # (N, S, K)
+        trace.append(float((torch.logsumexp(joint.flatten(1), -1) - math.log(cand.shape[1])).mean()))
+        g = torch.softmax(joint.flatten(1), -1).view_as(joint)  # responsibilities over (j, k), per window
+        nk = g.sum((0, 1)).clamp(min=1e-12)  # (K,)
+        log_w = torch.log(nk / nk.sum())
+        mean = torch.einsum("nsk,nsh->kh", g, cand) / nk[:, None]
+        var = torch.einsum("nsk,nskh->kh", g, (cand[:, :, None] - mean) ** 2) / nk[:, None]
+        std = var.sqrt().clamp(min=std_floor)
+    final = log_w + log_gauss(cand, mean, std) + lik[..., None]
+    trace.append(float((torch.logsumexp(final.flatten(1), -1) - math.log(cand.shape[1])).mean()))
+    return (log_w, mean, std), trace
+
+
+@dataclass(frozen=True)
+class EmpiricalPriorConfig:
+    """Sizes of the fit (module docstring)."""
+
+    windows: int = 300  #: training windows per round
+    candidates: int = 300  #: candidates per window and round (one solve each)
+    rounds: int = 3
+    widen: float = 2.0  #: later rounds' proposal: the fit's stds times this
+    defensive: float = 0.1  #: later rounds' share of the box's uniform proposal
+    iterations: int = 50  #: EM iterations per round
+    std_floor: float = 1e-3
+    batch: int = 4096  #: games per solver call
+
+    def __post_init__(self):
+        if min(self.windows, self.candidates, self.rounds, self.iterations, self.batch) < 1:
+            raise ValueError(f"windows, candidates, rounds, iterations and batch must be >= 1, got {self}")
+        if not (self.widen > 0 and 0 < self.defensive < 1 and self.std_floor > 0):
+            raise ValueError(f"widen and std_floor must be > 0 and defensive in (0, 1), got {self}")
+
+
+def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: EmpiricalPriorConfig | None = None,
+                        generator: torch.Generator | None = None) -> dict:
+    """Fit ``model``'s mixture prior to the windows of ``data`` (module docstring) and set it
+    (``set_latent_prior``); returns the record of the fit: per round the windows, the solves'
+    convergence, the median effective sample size of the candidates and the EM trace, and the
+    prior's components."""
+    cfg = config or EmpiricalPriorConfig()
+    mc = model.config
+    if mc.decoder != "identity" or mc.latent_prior != "mixture":
+        raise ValueError(f"an empirical prior is fitted for decoder 'identity' and latent_prior 'mixture', this model has "
+                         f"{mc.decoder!r} and {mc.latent_prior!r}")
+    g = generator or torch.Generator().manual_seed(0)
+    sc, K, h = model.scenario, mc.prior_components, mc.latent_dim
+    order = torch.randperm(len(data), generator=g).numpy()
+    fit, rounds = None, []
+    for r in range(cfg.rounds):
+        rows = order[(r * cfg.windows) % len(data):][: cfg.windows]
+        if len(rows) < cfg.windows:  # wrap around a small dataset
+            rows = np.concatenate([rows, order[: cfg.windows - len(rows)]])
+        sub = data.subset(np.sort(rows))
+        N, S = len(rows), cfg.candidates
+        u = (2 * torch.rand(N, S, h, generator=g, dtype=torch.float64) - 1).clamp(-1 + U_EDGE, 1 - U_EDGE)
+        z = torch.atanh(u)
+        log_r = box_uniform_log_density(z)
+        if fit is not None:  # the previous fit widened, with a defensive share of the box's uniform
+            lw, m, s = fit[0], fit[1], cfg.widen * fit[2]
+            comp = torch.multinomial(lw.exp(), N * S, replacement=True, generator=g).view(N, S)
+            zq = m[comp] + s[comp] * torch.randn(N, S, h, generator=g, dtype=torch.float64)
+            from_q = torch.rand(N, S, generator=g, dtype=torch.float64) >= cfg.defensive
+            z = torch.where(from_q[..., None], zq, z)
+            log_r = torch.logaddexp(math.log1p(-cfg.defensive) + mixture_log_density(z, lw, m, s),
+                                    math.log(cfg.defensive) + box_uniform_log_density(z))
+        known = sc.known_parameters(torch.as_tensor(sub.theta, dtype=torch.float64))
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            theta_h = model.decode(z.to(model.box_low.dtype)).double()
+        ll = log_likelihood(model, theta_h, torch.as_tensor(sub.windows), torch.as_tensor(sub.before, dtype=torch.float64),
+                            known, cfg.batch)
+        seconds = time.perf_counter() - t0
+        if fit is None:  # start: k-means of the windows' posterior means under the uniform prior
+            w = torch.softmax(torch.where(torch.isfinite(ll), ll, torch.full_like(ll, -math.inf)), -1)
+            ok = torch.isfinite(ll).any(-1)
+            means = (w[..., None] * z).sum(1)[ok]
+            cl = kmeans(means[None], K, generator=torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=g))))
+            spread = torch.stack([means[cl.labels[0] == k].std(0) if (cl.labels[0] == k).sum() > 1 else means.std(0)
+                                  for k in range(K)])
+            fit = (torch.log(cl.weights[0].clamp(min=1e-3) / cl.weights[0].clamp(min=1e-3).sum()), cl.centers[0],
+                   spread.clamp(min=cfg.std_floor))
+        fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
+        lw_is = torch.where(torch.isfinite(ll), ll - log_r + mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
+        ess = 1.0 / (torch.softmax(lw_is, -1) ** 2).sum(-1)
+        rounds.append({"round": r, "windows": N, "candidates": S, "seconds_solves": seconds,
+                       "converged_percent": float(100 * torch.isfinite(ll).double().mean()),
+                       "median_effective_sample_size": float(ess[torch.isfinite(ess)].median()),
+                       "mean_log_likelihood_per_window": trace[-1], "em_trace": trace[:: max(1, len(trace) // 10)],
+                       "weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()})
+    model.set_latent_prior(*fit)
+    return {"config": dataclasses.asdict(cfg), "rounds": rounds,
+            "prior": {"weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()}}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    d = {f.name: f.default for f in dataclasses.fields(EmpiricalPriorConfig)}
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--out", required=True, help="model file to write (untrained encoder, fitted prior)")
+    ap.add_argument("--components", type=int, default=2)
+    for name in ("windows", "candidates", "rounds", "iterations"):
+        ap.add_argument(f"--{name}", type=int, default=d[name])
+    for name in ("widen", "defensive"):
+        ap.add_argument(f"--{name}", type=float, default=d[name])
+    ap.add_argument("--likelihood-variance", type=float, default=0.0, help="observation model variance (0: the VAE default)")
+    ap.add_argument("--prediction-horizon", type=int, default=0, help="horizon of the decoder's game (0: the VAE default)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from .train import feature_statistics
+
+    raw = WindowDataset.load(args.dataset)
+    sc = make_scenario(raw.config["scenario"])
+    sc.check_config(raw.config, what=f"dataset {args.dataset}")
+    train_set, _ = raw.split()
+    vcfg = dataclasses.replace(default_config(sc), decoder="identity", latent_prior="mixture", latent_dim=sc.hidden_dim,
+                               prior_components=args.components)
+    if args.likelihood_variance:
+        vcfg = dataclasses.replace(vcfg, likelihood_variance=args.likelihood_variance)
+    if args.prediction_horizon:
+        vcfg = dataclasses.replace(vcfg, prediction_horizon=args.prediction_horizon)
+    torch.manual_seed(args.seed)
+    model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
+    cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive")})
+    t0 = time.perf_counter()
+    record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed))
+    record["seconds"] = time.perf_counter() - t0
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_model(model, out, extra={"empirical_prior": record})
+    (out.with_suffix(".fit.json")).write_text(json.dumps(record, indent=1))
+    print(json.dumps({"model": str(out), "seconds": record["seconds"], "prior": record["prior"]}))
+
+
+if __name__ == "__main__":
+    main()

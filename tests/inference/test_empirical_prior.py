@@ -1,0 +1,175 @@
+"""The mixture latent prior (``VAEConfig.latent_prior = "mixture"``), the identity decoder, and
+the empirical-Bayes fit of the prior (``inference/empirical_prior.py``)."""
+import itertools
+import math
+
+import pytest
+import torch
+from bayes_inverse.inference.belief import Belief
+from bayes_inverse.inference.checkpoints import load_model, save_model
+from bayes_inverse.inference.empirical_prior import (
+    EmpiricalPriorConfig,
+    box_uniform_log_density,
+    em_fit,
+    fit_empirical_prior,
+    mixture_log_density,
+)
+from bayes_inverse.inference.refinement import RefinementConfig, refine_posterior
+from bayes_inverse.inference.train import feature_statistics
+from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
+
+PRIOR = (torch.log(torch.tensor([0.3, 0.7])), torch.tensor([[-0.8], [0.9]]), torch.tensor([[0.2], [0.3]]))
+
+
+@pytest.fixture()
+def eb_vae(highway, highway_data):
+    """A highway VAE with the identity decoder and a two-component mixture prior (PRIOR)."""
+    torch.manual_seed(0)
+    cfg = VAEConfig(latent_dim=1, decoder="identity", latent_prior="mixture", prior_components=2)
+    model = StructuredVAE(highway, cfg, *feature_statistics(highway_data.windows))
+    model.set_latent_prior(*PRIOR)
+    return model
+
+
+def test_mixture_prior_density_and_draws(eb_vae):
+    z = torch.linspace(-3, 3, 7)[:, None]
+    w, m, s = PRIOR[0].exp(), PRIOR[1][:, 0], PRIOR[2][:, 0]
+    by_hand = torch.log((w * torch.exp(-0.5 * ((z - m) / s) ** 2) / (s * math.sqrt(2 * math.pi))).sum(-1))
+    torch.testing.assert_close(eb_vae.log_prior(z), by_hand)
+    g = torch.Generator().manual_seed(0)
+    draws = eb_vae.prior_latents(torch.randn(200_000, 1, generator=g), torch.rand(200_000, generator=g))[:, 0]
+    low = draws < 0
+    assert abs(float(low.double().mean()) - 0.3) < 0.005
+    assert abs(float(draws[low].mean()) + 0.8) < 0.005 and abs(float(draws[~low].std()) - 0.3) < 0.005
+    # the prior of the hidden parameters is the mixture squashed onto the box (identity decoder)
+    theta = Belief(eb_vae).prior_samples(50_000, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(eb_vae.latent_of(theta.clamp(eb_vae.box_low + 1e-4, eb_vae.box_high - 1e-4)).mean(),
+                               torch.tensor(0.3 * -0.8 + 0.7 * 0.9), atol=0.02, rtol=0)
+
+
+def test_a_normal_prior_keeps_its_draws_and_density(highway_vae):
+    eps = torch.randn(5, 3, 1)
+    assert highway_vae.prior_latents(eps) is eps  # the paper's models draw exactly as before
+    torch.testing.assert_close(highway_vae.log_prior(eps), (-0.5 * eps**2 - 0.5 * math.log(2 * math.pi)).sum(-1))
+
+
+def test_set_latent_prior_rejects_bad_components(eb_vae, highway_vae):
+    with pytest.raises(ValueError, match="needs log_weights"):
+        eb_vae.set_latent_prior(torch.zeros(3), torch.zeros(3, 1), torch.ones(3, 1))
+    with pytest.raises(ValueError, match="sum to 1"):
+        eb_vae.set_latent_prior(torch.zeros(2), torch.zeros(2, 1), torch.ones(2, 1))
+    with pytest.raises(ValueError, match="stds positive"):
+        eb_vae.set_latent_prior(PRIOR[0], PRIOR[1], -PRIOR[2])
+    with pytest.raises(ValueError, match="latent_prior 'mixture'"):
+        highway_vae.set_latent_prior(*PRIOR)
+    with pytest.raises(ValueError, match="one uniform draw"):
+        eb_vae.prior_latents(torch.zeros(4, 1))
+    torch.testing.assert_close(eb_vae.prior_means, PRIOR[1])  # a refused call changed nothing
+    with pytest.raises(ValueError, match="latent_dim must be 1"):
+        StructuredVAE(eb_vae.scenario, VAEConfig(latent_dim=3, decoder="identity"))
+    with pytest.raises(ValueError, match="free_bits"):
+        StructuredVAE(eb_vae.scenario, VAEConfig(latent_dim=1, latent_prior="mixture", free_bits=0.1))
+
+
+def test_the_elbo_charges_the_mixture_prior(eb_vae, highway_data, batch):
+    w, before, known = batch(highway_data, [3, 40, 77])
+    eps = torch.randn(3, 1, generator=torch.Generator().manual_seed(2))
+    t = eb_vae.elbo(w, before, known, eps=eps)
+    mu, std = eb_vae.encode(w)
+    z = mu + std * eps
+    log_q = (-0.5 * eps**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    torch.testing.assert_close(t.kl, (log_q - eb_vae.log_prior(z)).detach())
+    torch.testing.assert_close(t.theta_hidden, eb_vae.squash(z).detach())
+
+
+def test_saved_and_loaded_the_prior_is_the_same(eb_vae, tmp_path):
+    path = save_model(eb_vae, tmp_path / "eb.pt")
+    back = load_model(path)
+    assert back.config.latent_prior == "mixture" and back.config.decoder == "identity"
+    for name in ("prior_log_weights", "prior_means", "prior_stds"):
+        torch.testing.assert_close(getattr(back, name), getattr(eb_vae, name))
+
+
+def test_refinement_targets_the_posterior_under_the_mixture_prior(eb_vae, highway_data, batch):
+    """Importance sampling with the mixture prior as target: against quadrature over the 1-d
+    latent of ``prior(z) p(y | squash(z))``."""
+    idx = [3, 40, 77]
+    w, before, known = batch(highway_data, idx)
+    z = torch.linspace(-3, 3, 1201, dtype=torch.float64)
+    theta = eb_vae.decode(z[:, None].float()).double()
+    rep = lambda t: t.repeat_interleave(len(z), 0)  # noqa: E731
+    with torch.no_grad():
+        pred, sol = eb_vae.predict(theta.repeat(len(idx), 1), rep(before), rep(known))
+    assert sol.converged.all()
+    err = eb_vae.normalize(pred) - eb_vae.normalize(rep(w).to(pred.dtype))
+    log_post = (-(err**2).sum((-1, -2)) / (2 * eb_vae.config.likelihood_variance)).view(len(idx), -1) + eb_vae.log_prior(z[:, None]).double()
+    pw = torch.softmax(log_post, -1)
+    exact = (pw * theta[:, 0]).sum(-1)
+    spread = ((pw * theta[:, 0] ** 2).sum(-1) - exact**2).clamp(min=0).sqrt()
+    post = refine_posterior(eb_vae, w, before, known, RefinementConfig(proposals=1024, widen=3.0, prior_share=0.5),
+                            generator=torch.Generator().manual_seed(1))
+    assert post.converged.all()
+    tol = 5 * spread / post.effective_sample_size.sqrt() + 1e-3
+    assert ((post.mean()[:, 0] - exact).abs() <= tol).all(), (post.mean(), exact, tol)
+
+
+def test_em_recovers_a_known_prior():
+    """Windows observed as ``y = theta + N(0, 0.1^2)`` of a known two-mode prior; EM on the
+    importance-sampling estimate from a wide proposal recovers weights, means and stds."""
+    g = torch.Generator().manual_seed(0)
+    N, S = 3000, 200
+    k = (torch.rand(N, generator=g) < 0.35).long()  # component 1 with probability 0.35
+    mean, std = torch.tensor([[-1.0, 0.5], [1.0, -0.5]], dtype=torch.float64), torch.tensor([[0.3, 0.2], [0.2, 0.4]], dtype=torch.float64)
+    theta = mean[k] + std[k] * torch.randn(N, 2, generator=g, dtype=torch.float64)
+    y = theta + 0.1 * torch.randn(N, 2, generator=g, dtype=torch.float64)
+    cand = 2.0 * torch.randn(N, S, 2, generator=g, dtype=torch.float64)
+    log_r = (-0.5 * (cand / 2) ** 2 - math.log(2) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    log_lik = -((cand - y[:, None]) ** 2).sum(-1) / (2 * 0.01)
+    log_lik[0, :5] = -math.inf  # failed solves weigh nothing
+    init = (torch.log(torch.tensor([0.5, 0.5], dtype=torch.float64)), torch.tensor([[-0.5, 0.0], [0.5, 0.0]], dtype=torch.float64),
+            torch.ones(2, 2, dtype=torch.float64))
+    (lw, m, s), trace = em_fit(cand, log_r, log_lik, init, 100, 1e-3)
+    assert all(b >= a - 1e-9 for a, b in itertools.pairwise(trace))  # EM never lowers its objective
+    order = m[:, 0].argsort()
+    torch.testing.assert_close(lw.exp()[order], torch.tensor([0.65, 0.35], dtype=torch.float64), atol=0.03, rtol=0)
+    torch.testing.assert_close(m[order], mean, atol=0.05, rtol=0)
+    torch.testing.assert_close(s[order], std, atol=0.05, rtol=0)
+    # the box's uniform proposal of round 0 is a density on the latent line
+    zz = torch.linspace(-12, 12, 20001, dtype=torch.float64)[:, None]
+    assert abs(float(box_uniform_log_density(zz).exp().sum() * (zz[1] - zz[0])) - 1) < 1e-4
+    torch.testing.assert_close(mixture_log_density(zz[:3], lw, m[:, :1], s[:, :1]).exp(),
+                               (lw.exp() * torch.exp(-0.5 * ((zz[:3] - m[:, 0]) / s[:, 0]) ** 2) / (s[:, 0] * math.sqrt(2 * math.pi))).sum(-1))
+
+
+def test_fit_empirical_prior_sets_a_prior_from_windows(eb_vae, highway_data):
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=24, candidates=24, rounds=2, iterations=20)
+    record = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0))
+    assert len(record["rounds"]) == 2 and all(r["converged_percent"] > 95 for r in record["rounds"])
+    torch.testing.assert_close(eb_vae.prior_log_weights.exp().sum(), torch.tensor(1.0))
+    assert not torch.allclose(eb_vae.prior_means, PRIOR[1])  # the fit replaced the prior it started with
+    assert record["rounds"][1]["mean_log_likelihood_per_window"] > record["rounds"][1]["em_trace"][0] - 1e-9
+    with pytest.raises(ValueError, match="identity"):
+        fit_empirical_prior(StructuredVAE(eb_vae.scenario, VAEConfig(latent_dim=1)), train, cfg)
+    with pytest.raises(ValueError, match="defensive"):
+        EmpiricalPriorConfig(defensive=1.0)
+
+
+def test_the_encoder_trains_against_the_fixed_prior(eb_vae, highway_data, tmp_path):
+    """``train --init <fitted model> --decoder identity --latent-prior mixture --freeze-decoder``:
+    the encoder moves, the prior stays; a model of another prior is refused as ``init``."""
+    from bayes_inverse.inference.train import TrainConfig, train
+
+    data = highway_data.save(tmp_path / "hw.npz")
+    init = save_model(eb_vae, tmp_path / "eb.pt")
+    cfg = TrainConfig(str(data), epochs=1, batch_size=64, val_windows=32, lr=3e-3, init=str(init), decoder="identity",
+                      latent_prior="mixture", freeze_decoder=True)
+    out = train(cfg, tmp_path / "run", progress=False)
+    after = load_model(out["model_path"])
+    torch.testing.assert_close(after.prior_means, eb_vae.prior_means)
+    torch.testing.assert_close(after.prior_stds, eb_vae.prior_stds)
+    moved = [not torch.equal(a, b) for a, b in zip(after.encoder.parameters(), eb_vae.encoder.parameters())]
+    assert any(moved)
+    assert math.isfinite(out["history"][-1]["val_loss"])
+    with pytest.raises(ValueError, match="latent_prior"):
+        train(TrainConfig(str(data), epochs=1, val_windows=8, init=str(init), decoder="identity"), tmp_path / "bad", progress=False)
