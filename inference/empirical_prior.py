@@ -114,11 +114,12 @@ class EmpiricalPriorConfig:
 
 
 def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: EmpiricalPriorConfig | None = None,
-                        generator: torch.Generator | None = None) -> dict:
+                        generator: torch.Generator | None = None, init: tuple[Tensor, Tensor, Tensor] | None = None) -> dict:
     """Fit ``model``'s mixture prior to the windows of ``data`` (module docstring) and set it
     (``set_latent_prior``); returns the record of the fit: per round the windows, the solves'
     convergence, the median effective sample size of the candidates and the EM trace, and the
-    prior's components."""
+    prior's components. ``init``: ``(log weights, means, stds)`` to start from (e.g. an earlier
+    fit, to continue it) instead of the box's uniform proposal and k-means."""
     cfg = config or EmpiricalPriorConfig()
     mc = model.config
     if mc.decoder != "identity" or mc.latent_prior != "mixture":
@@ -128,6 +129,10 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
     sc, K, h = model.scenario, mc.prior_components, mc.latent_dim
     order = torch.randperm(len(data), generator=g).numpy()
     fit, rounds = None, []
+    if init is not None:
+        fit = tuple(torch.as_tensor(t, dtype=torch.float64) for t in init)
+        if fit[0].shape != (K,) or fit[1].shape != (K, h) or fit[2].shape != (K, h):
+            raise ValueError(f"init must be log weights ({K},), means and stds ({K}, {h}); got {[tuple(t.shape) for t in fit]}")
     for r in range(cfg.rounds):
         rows = order[(r * cfg.windows) % len(data):][: cfg.windows]
         if len(rows) < cfg.windows:  # wrap around a small dataset
@@ -186,6 +191,7 @@ def main(argv=None) -> None:
         ap.add_argument(f"--{name}", type=float, default=d[name])
     ap.add_argument("--likelihood-variance", type=float, default=0.0, help="observation model variance (0: the VAE default)")
     ap.add_argument("--prediction-horizon", type=int, default=0, help="horizon of the decoder's game (0: the VAE default)")
+    ap.add_argument("--init-prior", default=None, help="a model file whose mixture prior starts the fit (continue a fit)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)
@@ -207,7 +213,16 @@ def main(argv=None) -> None:
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive")})
     t0 = time.perf_counter()
-    record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed))
+    init = None
+    if args.init_prior:
+        from .checkpoints import load_model
+
+        src = load_model(args.init_prior, sc)
+        if src.config.latent_prior != "mixture" or src.config.prior_components != args.components:
+            raise SystemExit(f"--init-prior {args.init_prior}: needs a mixture prior of {args.components} components")
+        init = (src.prior_log_weights, src.prior_means, src.prior_stds)
+    record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed), init=init)
+    record["init_prior"] = args.init_prior
     record["seconds"] = time.perf_counter() - t0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,5 +1,6 @@
 """The mixture latent prior (``VAEConfig.latent_prior = "mixture"``), the identity decoder, and
 the empirical-Bayes fit of the prior (``inference/empirical_prior.py``)."""
+import dataclasses
 import itertools
 import math
 
@@ -149,6 +150,12 @@ def test_fit_empirical_prior_sets_a_prior_from_windows(eb_vae, highway_data):
     torch.testing.assert_close(eb_vae.prior_log_weights.exp().sum(), torch.tensor(1.0))
     assert not torch.allclose(eb_vae.prior_means, PRIOR[1])  # the fit replaced the prior it started with
     assert record["rounds"][1]["mean_log_likelihood_per_window"] > record["rounds"][1]["em_trace"][0] - 1e-9
+    # continuing from a given prior: round 0 proposes from it (no uniform start)
+    again = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, rounds=1), torch.Generator().manual_seed(1),
+                                init=(eb_vae.prior_log_weights, eb_vae.prior_means, eb_vae.prior_stds))
+    assert again["rounds"][0]["median_effective_sample_size"] > record["rounds"][0]["median_effective_sample_size"]
+    with pytest.raises(ValueError, match="init must be"):
+        fit_empirical_prior(eb_vae, train, cfg, init=(torch.zeros(3), torch.zeros(3, 1), torch.ones(3, 1)))
     with pytest.raises(ValueError, match="identity"):
         fit_empirical_prior(StructuredVAE(eb_vae.scenario, VAEConfig(latent_dim=1)), train, cfg)
     with pytest.raises(ValueError, match="defensive"):
