@@ -14,7 +14,7 @@ network in the loop:
 2. The estimator's floor: the energy distance between the two halves of each window's
    reference draws (each half's weights renormalized): what two independent references of
    ``is-samples / 2`` draws differ by (plain and unbiased, ``report.energy_distance``).
-3. The observation model's best two-mode prior *on training windows*: ``prior_ceiling.fit_prior``
+3. The observation model's best two-mode prior *on training windows*: ``empirical_prior.em_fit``
    (EM on the importance-sampling estimate of the training windows' marginal likelihood,
    candidates from the true prior widened ``--widen`` times, one solve each). This is what a
    generative model that fitted its training windows perfectly would learn, if its prior family
@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
+from bayes_inverse.inference.empirical_prior import em_fit, mixture_log_density
 from bayes_inverse.inference.refinement import log_likelihood
 from bayes_inverse.inference.report import (
     CALIBRATION_LEVELS,
@@ -144,7 +145,7 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     ll = log_likelihood(model, cand, torch.as_tensor(tsub.windows), torch.as_tensor(tsub.before, dtype=torch.float64), known_t)
     t_fit = time.perf_counter() - t0
-    fitted, trace = pc.fit_prior(cand, pc.mixture_log_density(cand, *prop), ll, truth_prior, args.iterations, 1e-3)
+    fitted, trace = em_fit(cand, mixture_log_density(cand, *prop), ll, truth_prior, args.iterations, 1e-3)
     results["fit"] = {"training_windows": N, "candidates": S, "seconds_solves": t_fit,
                       "converged_percent": float(100 * torch.isfinite(ll).double().mean()),
                       "training_windows_mode_share": [float((tsub.modes == k).mean()) for k in range(K)],
@@ -154,7 +155,7 @@ def main(argv=None) -> None:
                                        "stds": fitted[2].tolist()},
                       "em_trace": trace[:: max(1, len(trace) // 10)]}
     # 4a. the reference's draws reweighted to the fitted prior
-    log_ratio = pc.mixture_log_density(ref_s, *fitted) - pc.mixture_log_density(ref_s, *truth_prior)
+    log_ratio = mixture_log_density(ref_s, *fitted) - mixture_log_density(ref_s, *truth_prior)
     w_a = torch.softmax(torch.log(ref_w.clamp(min=1e-300)) + log_ratio, -1)
     results["posteriors"]["fitted prior, the reference's draws reweighted"] = summarize(sc, ref_s, w_a, ref, truth, theta_j)
     # 4b. fresh draws of the fitted prior, weighted by the observation model

@@ -54,19 +54,11 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
+from bayes_inverse.inference.empirical_prior import em_fit as fit_prior
+from bayes_inverse.inference.empirical_prior import mixture_log_density
 from bayes_inverse.inference.refinement import log_likelihood
 
 Tensor = torch.Tensor
-
-
-def _log_gauss(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-    """``log N(x; mean_k, diag std_k^2)`` for ``x (..., h)``, ``mean, std (K, h)``: ``(..., K)``."""
-    d = (x[..., None, :] - mean) / std
-    return (-0.5 * d**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-
-
-def mixture_log_density(x: Tensor, log_w: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-    return torch.logsumexp(log_w + _log_gauss(x, mean, std), -1)
 
 
 def true_prior(scenario) -> tuple[Tensor, Tensor, Tensor]:
@@ -80,28 +72,6 @@ def true_prior(scenario) -> tuple[Tensor, Tensor, Tensor]:
     mean = np.stack([hid[modes == k].mean(0) for k in range(K)])
     std = np.stack([hid[modes == k].std(0) for k in range(K)])
     return torch.as_tensor(np.log(w)), torch.as_tensor(mean), torch.as_tensor(std)
-
-
-def fit_prior(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Tensor, Tensor], iterations: int,
-              std_floor: float) -> tuple[tuple[Tensor, Tensor, Tensor], list[float]]:
-    """EM on the importance-sampling estimate of the marginal likelihood (module docstring);
-    ``cand (N, S, h)``, ``log_r, log_lik (N, S)``. Returns the prior and the mean log-likelihood
-    per window after each iteration."""
-    log_w, mean, std = (t.clone() for t in init)
-    trace = []
-    for _ in range(iterations):
-        comp = log_w + _log_gauss(cand, mean, std)  # (N, S, K)
-        joint = comp + (log_lik - log_r)[..., None]
-        log_py = torch.logsumexp(joint.flatten(1), -1) - math.log(cand.shape[1])
-        trace.append(float(log_py.mean()))
-        g = torch.softmax(joint.flatten(1), -1).view_as(joint)  # responsibilities over (j, k), per window
-        nk = g.sum((0, 1))  # (K,)
-        log_w = torch.log(nk / nk.sum())
-        mean = torch.einsum("nsk,nsh->kh", g, cand) / nk[:, None]
-        var = torch.einsum("nsk,nskh->kh", g, (cand[:, :, None] - mean) ** 2) / nk[:, None]
-        std = var.sqrt().clamp(min=std_floor)
-    trace.append(float(marginal(cand, log_r, log_lik, (log_w, mean, std)).mean()))
-    return (log_w, mean, std), trace
 
 
 def marginal(cand: Tensor, log_r: Tensor, log_lik: Tensor, prior: tuple[Tensor, Tensor, Tensor]) -> Tensor:
