@@ -12,7 +12,7 @@
 Uses the shipped checkpoint of the scenario when there is one, else an untrained VAE (timings
 do not depend on the weights). The last line is one JSON object.
 
-    python benchmarks/inference.py [--scenario intersection] [--quick]
+    python benchmarks/inference.py [--scenario intersection] [--model intersection_bounded] [--quick]
 """
 from __future__ import annotations
 
@@ -43,6 +43,7 @@ def main() -> None:
     ap.add_argument("--dataset", default=None, help="default data/<scenario>.npz (generated if missing)")
     ap.add_argument("--train-batches", type=int, default=12)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--model", default=None, help="a shipped checkpoint's name (default: the scenario's)")
     args = ap.parse_args()
     sc = make_scenario(args.scenario)
     path = Path(args.dataset if args.dataset is not None else f"data/{args.scenario}.npz")
@@ -54,8 +55,8 @@ def main() -> None:
             data.save(path)
     train, _ = data.split()
     try:
-        model = load_pretrained(args.scenario, sc)
-        weights = "shipped"
+        model = load_pretrained(args.model or args.scenario, sc)
+        weights = f"shipped {args.model or args.scenario}"
     except FileNotFoundError:
         mean, std = feature_statistics(train.windows)
         model = StructuredVAE(sc, None, mean, std)
