@@ -86,3 +86,20 @@ def test_a_planner_used_before_reset_says_so_and_the_bases_are_abstract():
         Agent(env.scenario)
     with pytest.raises(TypeError, match="abstract"):
         GamePlanner(env.scenario)
+
+
+@pytest.mark.parametrize("agent", ["B-PinE", "B-MAP", "BP-MLE", "St-BP"])
+def test_the_vae_agents_take_the_empirical_bayes_model(agent):
+    """``highway_eb`` (mixture prior, identity decoder) plugs into every agent that samples a VAE."""
+    from bayes_inverse.inference import load_pretrained
+
+    env = BayesInverseVectorEnv(num_envs=2, scenario="highway")
+    model = load_pretrained("highway_eb", env.scenario)
+    assert model.config.latent_prior == "mixture"
+    a = make(agent, env.scenario, seed=0, model=model)
+    obs, info = env.reset(seed=1)
+    a.reset(obs, info)
+    for _ in range(env.scenario.window + 2):
+        u = a.act(obs, info)
+        assert u.shape == env.action_space.shape and np.isfinite(u).all()
+        obs, rew, term, trunc, info = env.step(u)
