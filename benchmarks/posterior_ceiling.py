@@ -125,7 +125,9 @@ def main(argv=None) -> None:
                "posteriors": {"reference (true prior)": summarize(sc, ref_s, ref_w, ref, truth, theta_j)}}
     # 2. the floor: the two halves of the reference's draws
     half = args.is_samples // 2
-    a, b = (ref_s[:, :half], _normalized(ref_w[:, :half])), (ref_s[:, half:], _normalized(ref_w[:, half:]))
+    both = (ref_w[:, :half].sum(-1) > 0) & (ref_w[:, half:].sum(-1) > 0)  # windows whose halves both carry weight
+    a = (ref_s[both][:, :half], _normalized(ref_w[both][:, :half]))
+    b = (ref_s[both][:, half:], _normalized(ref_w[both][:, half:]))
     ed_halves = energy_distance(a[0], a[1], b[0], b[1])
     results["floor"] = {"draws_per_half": half, "energy_distance_between_halves": float(ed_halves.mean()),
                         "energy_distance_between_halves_unbiased": float(energy_distance(*a, *b, unbiased=True).mean()),

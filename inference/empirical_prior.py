@@ -63,8 +63,10 @@ def mixture_log_density(x: Tensor, log_w: Tensor, mean: Tensor, std: Tensor) -> 
 
 
 def box_uniform_log_density(z: Tensor) -> Tensor:
-    """Log density of ``z = atanh(u)``, ``u`` uniform on ``(-1, 1)^h``: ``sum log((1 - tanh^2 z) / 2)``."""
-    return (torch.log1p(-torch.tanh(z) ** 2) - math.log(2)).sum(-1)
+    """Log density of ``z = atanh(u)``, ``u`` uniform on ``(-1, 1)^h``: ``sum log((1 - tanh^2 z) / 2)``,
+    as ``2 log sech z - log 2`` with ``log sech z = log 2 - |z| - log1p(exp(-2 |z|))`` (finite far out)."""
+    a = z.abs()
+    return (2 * (math.log(2) - a - torch.log1p(torch.exp(-2 * a))) - math.log(2)).sum(-1)
 
 
 def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Tensor, Tensor], iterations: int,
@@ -75,7 +77,8 @@ def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Ten
     ``init = (log weights (K,), means (K, h), stds (K, h))``. Returns the fit and the mean
     log-likelihood per window before each iteration and after the last."""
     log_w, mean, std = (t.clone() for t in init)
-    lik = torch.where(torch.isfinite(log_lik), log_lik - log_r, torch.full_like(log_lik, -math.inf))
+    ok = torch.isfinite(log_lik) & torch.isfinite(log_r)
+    lik = torch.where(ok, log_lik - log_r, torch.full_like(log_lik, -math.inf))
     keep = torch.isfinite(lik).any(-1)  # windows with no converged candidate carry no information
     cand, lik = cand[keep], lik[keep]
     trace = []

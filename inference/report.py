@@ -187,9 +187,9 @@ def energy_distance(x: torch.Tensor, wx: torch.Tensor, y: torch.Tensor, wy: torc
     xy = (wx[:, :, None] * wy[:, None, :] * torch.cdist(x, y)).sum((1, 2))
     xx = (wx[:, :, None] * wx[:, None, :] * torch.cdist(x, x)).sum((1, 2))
     yy = (wy[:, :, None] * wy[:, None, :] * torch.cdist(y, y)).sum((1, 2))
-    if unbiased:
-        xx = xx / (1 - (wx**2).sum(-1)).clamp(min=1e-12)
-        yy = yy / (1 - (wy**2).sum(-1)).clamp(min=1e-12)
+    if unbiased:  # sum_{i != j} w_i w_j = (sum w)^2 - sum w^2
+        xx = xx / (wx.sum(-1) ** 2 - (wx**2).sum(-1)).clamp(min=1e-12)
+        yy = yy / (wy.sum(-1) ** 2 - (wy**2).sum(-1)).clamp(min=1e-12)
     return (2 * xy - xx - yy).clamp(min=0).sqrt()
 
 
@@ -329,7 +329,8 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
         }
         # the estimator's floor: two halves of the reference's draws (independent references of half the size)
         h2 = is_samples // 2
-        halves = [(ref_s[:, sl], ref_w[:, sl] / ref_w[:, sl].sum(-1, keepdim=True).clamp(min=1e-300))
+        both = (ref_w[:, :h2].sum(-1) > 0) & (ref_w[:, h2:].sum(-1) > 0)  # windows whose halves both carry weight
+        halves = [(ref_s[both][:, sl], ref_w[both][:, sl] / ref_w[both][:, sl].sum(-1, keepdim=True))
                   for sl in (slice(0, h2), slice(h2, None))]
         report["importance_sampling"]["reference_halves_energy_distance"] = float(energy_distance(*halves[0], *halves[1]).mean())
         report["importance_sampling"]["reference_halves_energy_distance_unbiased"] = float(

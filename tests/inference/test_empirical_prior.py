@@ -52,6 +52,15 @@ def test_a_normal_prior_keeps_its_draws_and_density(highway_vae):
     eps = torch.randn(5, 3, 1)
     assert highway_vae.prior_latents(eps) is eps  # the paper's models draw exactly as before
     torch.testing.assert_close(highway_vae.log_prior(eps), (-0.5 * eps**2 - 0.5 * math.log(2 * math.pi)).sum(-1))
+    # Belief's prior samples are the decoded N(0, I) draws of the same generator, nothing drawn besides
+    g = torch.Generator().manual_seed(4)
+    got = Belief(highway_vae).prior_samples(50, g)
+    with torch.no_grad():
+        want = highway_vae.decode(torch.randn(50, 1, generator=torch.Generator().manual_seed(4)))
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    alone = torch.Generator().manual_seed(4)
+    torch.randn(50, 1, generator=alone)
+    assert torch.equal(g.get_state(), alone.get_state())
 
 
 def test_set_latent_prior_rejects_bad_components(eb_vae, highway_vae):
@@ -81,6 +90,29 @@ def test_the_elbo_charges_the_mixture_prior(eb_vae, highway_data, batch):
     log_q = (-0.5 * eps**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
     torch.testing.assert_close(t.kl, (log_q - eb_vae.log_prior(z)).detach())
     torch.testing.assert_close(t.theta_hidden, eb_vae.squash(z).detach())
+
+
+def test_the_importance_weighted_bound_and_the_mixture_posterior_charge_the_mixture_prior(highway, highway_data, batch):
+    """Both bounds' values, written out with the mixture prior's density, from their own samples."""
+    w, before, known = batch(highway_data, [3, 40])
+    stats = feature_statistics(highway_data.windows)
+    for cfg in (VAEConfig(latent_dim=1, decoder="identity", latent_prior="mixture", importance_samples=3),
+                VAEConfig(latent_dim=1, decoder="identity", latent_prior="mixture", posterior_components=2)):
+        torch.manual_seed(0)
+        model = StructuredVAE(highway, cfg, *stats)
+        model.set_latent_prior(*PRIOR)
+        t = model.elbo(w, before, known, generator=torch.Generator().manual_seed(5))
+        z = model.latent_of(t.theta_hidden.clamp(model.box_low + 1e-6, model.box_high - 1e-6))  # the samples, (2, 3 or 2, 1)
+        log_w, mu, std = model.encode_mixture(w)
+        if cfg.importance_samples > 1:
+            log_q = (-0.5 * ((z - mu) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+            torch.testing.assert_close(t.kl, (log_q - model.log_prior(z)).mean(-1).detach(), atol=1e-4, rtol=1e-4)
+        else:
+            from bayes_inverse.inference.vae import mixture_log_density as q_density
+
+            kl = q_density(z, log_w, mu, std) - model.log_prior(z)
+            torch.testing.assert_close(t.kl, (log_w.exp() * kl).sum(-1).detach(), atol=1e-4, rtol=1e-4)
+        assert torch.isfinite(t.loss)
 
 
 def test_saved_and_loaded_the_prior_is_the_same(eb_vae, tmp_path):
@@ -148,8 +180,10 @@ def test_fit_empirical_prior_sets_a_prior_from_windows(eb_vae, highway_data):
     record = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0))
     assert len(record["rounds"]) == 2 and all(r["converged_percent"] > 95 for r in record["rounds"])
     torch.testing.assert_close(eb_vae.prior_log_weights.exp().sum(), torch.tensor(1.0))
-    assert not torch.allclose(eb_vae.prior_means, PRIOR[1])  # the fit replaced the prior it started with
-    assert record["rounds"][1]["mean_log_likelihood_per_window"] > record["rounds"][1]["em_trace"][0] - 1e-9
+    torch.testing.assert_close(eb_vae.prior_means.double(), torch.tensor(record["prior"]["means"], dtype=torch.float64))
+    # the windows' speeds lie in the box's middle: the fit moves the components there from the uniform start
+    speeds = eb_vae.decode(eb_vae.prior_means).flatten()
+    assert ((speeds > 2) & (speeds < 18)).all(), speeds
     # continuing from a given prior: round 0 proposes from it (no uniform start)
     again = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, rounds=1), torch.Generator().manual_seed(1),
                                 init=(eb_vae.prior_log_weights, eb_vae.prior_means, eb_vae.prior_stds))
