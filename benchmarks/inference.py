@@ -55,8 +55,9 @@ def main() -> None:
             data.save(path)
     train, _ = data.split()
     try:
-        model = load_pretrained(args.model or args.scenario, sc)
-        weights = f"shipped {args.model or args.scenario}"
+        name = args.scenario if args.model is None else args.model
+        model = load_pretrained(name, sc)
+        weights = f"shipped {name}"
     except FileNotFoundError:
         mean, std = feature_statistics(train.windows)
         model = StructuredVAE(sc, None, mean, std)

@@ -139,15 +139,12 @@ def main(argv=None) -> None:
     tidx = np.sort(frng.choice(len(train), min(args.fit_windows, len(train)), replace=False))
     tsub = train.subset(tidx)
     N, S = len(tidx), args.candidates
-    prop = (torch.full((K,), -math.log(K), dtype=torch.float64), truth_prior[1], args.widen * truth_prior[2])
-    g = torch.Generator().manual_seed(args.seed + 2)
-    k_of = torch.arange(S) % K
-    cand = prop[1][k_of] + prop[2][k_of] * torch.randn(N, S, h, generator=g, dtype=torch.float64)
+    cand, log_r = pc.widened_candidates(truth_prior, N, S, args.widen, torch.Generator().manual_seed(args.seed + 2))
     known_t = sc.known_parameters(torch.as_tensor(tsub.theta, dtype=torch.float64))
     t0 = time.perf_counter()
     ll = log_likelihood(model, cand, torch.as_tensor(tsub.windows), torch.as_tensor(tsub.before, dtype=torch.float64), known_t)
     t_fit = time.perf_counter() - t0
-    fitted, trace = em_fit(cand, mixture_log_density(cand, *prop), ll, truth_prior, args.iterations, 1e-3)
+    fitted, trace = em_fit(cand, log_r, ll, truth_prior, args.iterations, 1e-3)
     results["fit"] = {"training_windows": N, "candidates": S, "seconds_solves": t_fit,
                       "converged_percent": float(100 * torch.isfinite(ll).double().mean()),
                       "training_windows_mode_share": [float((tsub.modes == k).mean()) for k in range(K)],

@@ -74,6 +74,18 @@ def true_prior(scenario) -> tuple[Tensor, Tensor, Tensor]:
     return torch.as_tensor(np.log(w)), torch.as_tensor(mean), torch.as_tensor(std)
 
 
+def widened_candidates(truth: tuple[Tensor, Tensor, Tensor], N: int, S: int, widen: float,
+                       generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    """``S`` candidates per window for ``N`` windows ``(N, S, h)`` from the proposal: each mode of
+    ``truth`` (``true_prior``) with its standard deviations times ``widen``, equal shares (the
+    candidates alternate between the modes), and their log proposal density ``(N, S)``."""
+    K, h = truth[1].shape
+    prop = (torch.full((K,), -math.log(K), dtype=torch.float64), truth[1], widen * truth[2])
+    k_of = torch.arange(S) % K
+    cand = prop[1][k_of] + prop[2][k_of] * torch.randn(N, S, h, generator=generator, dtype=torch.float64)
+    return cand, mixture_log_density(cand, *prop)
+
+
 def marginal(cand: Tensor, log_r: Tensor, log_lik: Tensor, prior: tuple[Tensor, Tensor, Tensor]) -> Tensor:
     """Per-window IS estimate of ``log p_pi(y)`` ``(N,)``."""
     log_pi = mixture_log_density(cand, *prior)
@@ -145,12 +157,7 @@ def main(argv=None) -> None:
     N, S = len(idx), args.candidates
     truth = true_prior(sc)
     K, h = truth[1].shape
-    # the proposal: each mode's Gaussian widened, equal shares
-    prop = (torch.full((K,), -math.log(K), dtype=torch.float64), truth[1], args.widen * truth[2])
-    g = torch.Generator().manual_seed(args.seed)
-    k_of = torch.arange(S) % K
-    cand = prop[1][k_of] + prop[2][k_of] * torch.randn(N, S, h, generator=g, dtype=torch.float64)
-    log_r = mixture_log_density(cand, *prop)
+    cand, log_r = widened_candidates(truth, N, S, args.widen, torch.Generator().manual_seed(args.seed))
     w = torch.as_tensor(sub.windows)
     before = torch.as_tensor(sub.before, dtype=torch.float64)
     known = sc.known_parameters(torch.as_tensor(sub.theta, dtype=torch.float64))
@@ -162,9 +169,7 @@ def main(argv=None) -> None:
         m = load_model(path, sc)
         gm = torch.Generator().manual_seed(args.seed + 7)
         with torch.no_grad():
-            eps = torch.randn(N, S, m.config.latent_dim, generator=gm)
-            u = torch.rand(N, S, generator=gm) if m.config.latent_prior != "normal" else None
-            lp = m.decode(m.prior_latents(eps, u)).double()
+            lp = m.decode(m.draw_prior_latents(gm, N, S)).double()
         ll = log_likelihood(model, lp, w, before, known)
         full = sc.with_hidden(known[:, None].expand(N, S, -1), lp)
         modes = sc.mode_of(full.reshape(N * S, -1).numpy())

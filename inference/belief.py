@@ -52,14 +52,8 @@ class Belief:
         n = n or self.num_samples
         if batch is None and isinstance(generator, streams.EpisodeStreams):
             batch = len(generator)
-        mixture = self.model.config.latent_prior != "normal"
-        if batch is None:
-            z = torch.randn(n, self.model.config.latent_dim, generator=generator)
-            u = torch.rand(n, generator=generator) if mixture else None
-        else:
-            z = streams.randn(generator, batch, n, self.model.config.latent_dim)
-            u = streams.rand(generator, batch, n) if mixture else None
-        return self.model.decode(self.model.prior_latents(z, u))
+        z = self.model.draw_prior_latents(generator, 1 if batch is None else batch, n)
+        return self.model.decode(z[0] if batch is None else z)
 
     @torch.no_grad()
     def posterior_samples(self, windows: Tensor, n: int | None = None, generator=None,

@@ -234,9 +234,7 @@ def learned_prior_posterior(model, data: WindowDataset, idx: np.ndarray, n: int,
     observation model (``refinement.log_likelihood``)."""
     sc = model.scenario
     with torch.no_grad():
-        eps = torch.randn(len(idx), n, model.config.latent_dim, generator=generator)
-        u = torch.rand(len(idx), n, generator=generator) if model.config.latent_prior != "normal" else None
-        cand = model.decode(model.prior_latents(eps, u)).double()
+        cand = model.decode(model.draw_prior_latents(generator, len(idx), n)).double()
     known = sc.known_parameters(torch.as_tensor(data.theta[idx]))
     logw = log_likelihood(model, cand, torch.as_tensor(data.windows[idx]), torch.as_tensor(data.before[idx]), known, batch)
     return cand, torch.softmax(logw, -1)

@@ -73,6 +73,7 @@ from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart
 from torch import nn
 from torch.nn import functional as F
 
+from . import streams
 from .flow_decoder import CouplingFlow
 from .networks import mlp
 from .observation_model import predict_window
@@ -237,10 +238,9 @@ class StructuredVAE(nn.Module):
         """``log p(z)`` of the latent prior at ``z (..., latent)``: ``(...)``."""
         if self.config.latent_prior == "normal":
             return (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)
-        mean, std = self.prior_means.to(z), self.prior_stds.to(z)
-        d = (z[..., None, :] - mean) / std
-        comp = (-0.5 * d**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-        return torch.logsumexp(self.prior_log_weights.to(z) + comp, -1)
+        flat = z.reshape(1, -1, z.shape[-1])  # one "window" holding every point, the prior's components
+        lw, mean, std = (t.to(z)[None] for t in (self.prior_log_weights, self.prior_means, self.prior_stds))
+        return mixture_log_density(flat, lw, mean, std).view(z.shape[:-1])
 
     def prior_latents(self, eps: Tensor, u: Tensor | None = None) -> Tensor:
         """Latents of the prior from standard-normal draws ``eps (..., latent)`` and, for a mixture
@@ -254,6 +254,15 @@ class StructuredVAE(nn.Module):
         cum = self.prior_log_weights.exp().cumsum(-1)[:-1].to(u)
         comp = (u[..., None] > cum).sum(-1)
         return self.prior_means.to(eps)[comp] + self.prior_stds.to(eps)[comp] * eps
+
+    def draw_prior_latents(self, generator, batch: int, n: int) -> Tensor:
+        """``(batch, n, latent)`` latents of the prior: standard-normal draws ``streams.randn``, then
+        (a mixture prior only) one uniform draw per latent for its component (``prior_latents``);
+        ``generator``: a ``torch.Generator``, ``EpisodeStreams`` or ``None``. A normal prior draws
+        exactly ``randn(batch, n, latent)``."""
+        eps = streams.randn(generator, batch, n, self.config.latent_dim)
+        u = streams.rand(generator, batch, n) if self.config.latent_prior == "mixture" else None
+        return self.prior_latents(eps, u)
 
     def set_latent_prior(self, log_weights: Tensor, means: Tensor, stds: Tensor) -> None:
         """Set a mixture prior's components: ``log_weights (K,)``, ``means, stds (K, latent)``."""
