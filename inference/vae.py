@@ -73,8 +73,8 @@ from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart
 from torch import nn
 from torch.nn import functional as F
 
-from . import streams
 from .flow_decoder import CouplingFlow
+from .latent_prior import LatentPrior, mixture_log_density
 from .networks import mlp
 from .observation_model import predict_window
 
@@ -170,7 +170,7 @@ class ELBOTerms:
     solution: GameSolution
 
 
-class StructuredVAE(nn.Module):
+class StructuredVAE(LatentPrior, nn.Module):
     """Structured VAE of one scenario (see the module docstring).
 
     Args:
@@ -227,60 +227,7 @@ class StructuredVAE(nn.Module):
         self.register_buffer("feature_std", std)
         self.register_buffer("box_low", torch.as_tensor(scenario.hidden_low, dtype=torch.float32))
         self.register_buffer("box_high", torch.as_tensor(scenario.hidden_high, dtype=torch.float32))
-        if self.config.latent_prior == "mixture":  # N(0, I) until set_latent_prior
-            L = self.config.latent_dim
-            self.register_buffer("prior_log_weights", torch.full((P,), -math.log(P)))
-            self.register_buffer("prior_means", torch.zeros(P, L))
-            self.register_buffer("prior_stds", torch.ones(P, L))
-
-    # -- the latent prior --------------------------------------------------------------------
-    def log_prior(self, z: Tensor) -> Tensor:
-        """``log p(z)`` of the latent prior at ``z (..., latent)``: ``(...)``."""
-        if self.config.latent_prior == "normal":
-            return (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)
-        flat = z.reshape(1, -1, z.shape[-1])  # one "window" holding every point, the prior's components
-        lw, mean, std = (t.to(z)[None] for t in (self.prior_log_weights, self.prior_means, self.prior_stds))
-        return mixture_log_density(flat, lw, mean, std).view(z.shape[:-1])
-
-    def prior_latents(self, eps: Tensor, u: Tensor | None = None) -> Tensor:
-        """Latents of the prior from standard-normal draws ``eps (..., latent)`` and, for a mixture
-        prior, uniform draws ``u (...)`` in ``[0, 1)`` that pick each draw's component (a normal
-        prior ignores ``u``: its latents are ``eps``)."""
-        if self.config.latent_prior == "normal":
-            return eps
-        if u is None or u.shape != eps.shape[:-1]:
-            raise ValueError(f"a mixture prior needs one uniform draw per latent: u of shape {tuple(eps.shape[:-1])}, got "
-                             f"{None if u is None else tuple(u.shape)}")
-        cum = self.prior_log_weights.exp().cumsum(-1)[:-1].to(u)
-        comp = (u[..., None] > cum).sum(-1)
-        return self.prior_means.to(eps)[comp] + self.prior_stds.to(eps)[comp] * eps
-
-    def draw_prior_latents(self, generator, batch: int, n: int) -> Tensor:
-        """``(batch, n, latent)`` latents of the prior: standard-normal draws ``streams.randn``, then
-        (a mixture prior only) one uniform draw per latent for its component (``prior_latents``);
-        ``generator``: a ``torch.Generator``, ``EpisodeStreams`` or ``None``. A normal prior draws
-        exactly ``randn(batch, n, latent)``."""
-        eps = streams.randn(generator, batch, n, self.config.latent_dim)
-        u = streams.rand(generator, batch, n) if self.config.latent_prior == "mixture" else None
-        return self.prior_latents(eps, u)
-
-    def set_latent_prior(self, log_weights: Tensor, means: Tensor, stds: Tensor) -> None:
-        """Set a mixture prior's components: ``log_weights (K,)``, ``means, stds (K, latent)``."""
-        if self.config.latent_prior != "mixture":
-            raise ValueError(f"set_latent_prior needs latent_prior 'mixture', this model's is {self.config.latent_prior!r}")
-        K, L = self.config.prior_components, self.config.latent_dim
-        log_weights, means, stds = (torch.as_tensor(t, dtype=torch.float32) for t in (log_weights, means, stds))
-        if log_weights.shape != (K,) or means.shape != (K, L) or stds.shape != (K, L):
-            raise ValueError(f"a prior of {K} components in {L} dimensions needs log_weights ({K},), means and stds ({K}, {L}); "
-                             f"got {tuple(log_weights.shape)}, {tuple(means.shape)}, {tuple(stds.shape)}")
-        if not (torch.isfinite(means).all() and (stds > 0).all() and torch.isfinite(stds).all()):
-            raise ValueError("the prior's means must be finite and its stds positive and finite")
-        w = log_weights.exp()
-        if not (torch.isfinite(w).all() and abs(float(w.sum()) - 1) < 1e-4):
-            raise ValueError(f"the prior's weights must sum to 1, got {w.tolist()}")
-        self.prior_log_weights.copy_(torch.log(w / w.sum()))
-        self.prior_means.copy_(means)
-        self.prior_stds.copy_(stds)
+        self._register_latent_prior()
 
     # -- the two networks ------------------------------------------------------------------
     def normalize(self, features: Tensor) -> Tensor:
@@ -495,11 +442,3 @@ class StructuredVAE(nn.Module):
 def gaussian_kl(mu: Tensor, std: Tensor) -> Tensor:
     """``KL(N(mu, std^2) || N(0, 1))`` per element (per latent dimension of diagonal posteriors)."""
     return 0.5 * (mu**2 + std**2 - 1 - 2 * torch.log(std))
-
-
-def mixture_log_density(z: Tensor, log_w: Tensor, mu: Tensor, std: Tensor) -> Tensor:
-    """``log q(z)`` of the diagonal Gaussian mixture ``(log_w (B, K), mu, std (B, K, L))`` at
-    points ``z (B, S, L)``: ``(B, S)``."""
-    d = (z[:, :, None] - mu[:, None]) / std[:, None]  # (B, S, K, L)
-    comp = (-0.5 * d**2 - torch.log(std[:, None]) - 0.5 * math.log(2 * math.pi)).sum(-1)
-    return torch.logsumexp(log_w[:, None] + comp, -1)
