@@ -249,7 +249,21 @@ the README's command with ``--preactivation-bound 2``. Its posteriors are measur
 the reference posterior (``BENCHMARKS.md``, "The saturated decoder"); the paper's agents keep
 the plain checkpoint unless this profile is asked for."""
 
-PROFILES: dict[str, EvalProfile] = {p.name: p for p in (DEFAULT, ORIGINAL, BOUNDED_VAE)}
+EMPIRICAL_BAYES = EvalProfile(
+    "empirical-bayes",
+    "the default evaluation, its VAE agents with the empirical-Bayes checkpoint (a mixture prior fitted to the "
+    "windows' marginal likelihood, likelihood variance 0.1)",
+    scenarios=("highway",),
+    model_checkpoint="{scenario}_eb",
+)
+"""The ``empirical-bayes`` profile: the ``default`` evaluation, except that every agent that
+loads the shipped VAE loads ``highway_eb`` (``inference/empirical_prior.py``, then the encoder
+trained against that fixed prior; the README's commands). It is the only highway model that
+meets the posterior targets of the inference report (``BENCHMARKS.md``, "The posterior
+ceiling, and an empirical-Bayes prior"); the paper's agents keep ``highway`` unless this
+profile is asked for."""
+
+PROFILES: dict[str, EvalProfile] = {p.name: p for p in (DEFAULT, ORIGINAL, BOUNDED_VAE, EMPIRICAL_BAYES)}
 
 
 def get_profile(name: str | EvalProfile) -> EvalProfile:

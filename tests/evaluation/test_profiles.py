@@ -25,7 +25,7 @@ def strip(rs):
 
 
 def test_registry_and_json_round_trip():
-    assert sorted(PROFILES) == ["bounded-vae", "default", "original"]
+    assert sorted(PROFILES) == ["bounded-vae", "default", "empirical-bayes", "original"]
     for p in PROFILES.values():
         assert EvalProfile.from_dict(json.loads(p.to_json())) == p
     assert get_profile("default").is_default and get_profile("default").agent_kwargs() == {}
@@ -56,6 +56,24 @@ def test_bounded_vae_profile_loads_its_checkpoint_for_every_vae_agent():
         torch.testing.assert_close(default.belief.model.decoder[-1].bias, plain, atol=0, rtol=0)
     with pytest.raises(ValueError, match="applies to the scenarios"):
         prof.scenario("highway")
+
+
+def test_empirical_bayes_profile_loads_the_highway_eb_checkpoint():
+    from bayes_inverse.agents import make
+    from bayes_inverse.inference import load_pretrained
+
+    prof = get_profile("empirical-bayes")
+    sc = prof.scenario("highway")
+    assert prof.model_name(sc) == "highway_eb"
+    eb = load_pretrained("highway_eb")
+    assert eb.config.latent_prior == "mixture" and load_pretrained("highway").config.latent_prior == "normal"
+    for name in ("B-PinE", "St-BP"):
+        model = make(name, sc, **prof.agent_kwargs()).belief.model
+        assert model.config == eb.config
+        for (k, a), b in zip(model.state_dict().items(), eb.state_dict().values()):
+            torch.testing.assert_close(a, b, atol=0, rtol=0, msg=k)
+    with pytest.raises(ValueError, match="applies to the scenarios"):
+        prof.scenario("intersection")
 
 
 def test_default_profile_gives_the_records_of_a_run_without_one(cli, tmp_path, capsys):
