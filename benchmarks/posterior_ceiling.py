@@ -13,7 +13,7 @@ network in the loop:
    seed and sizes (the draws of its generator are replayed in order).
 2. The estimator's floor: the energy distance between the two halves of each window's
    reference draws (each half's weights renormalized): what two independent references of
-   ``is-samples / 2`` draws differ by (plain and unbiased, ``report.energy_distance``).
+   ``is-samples / 2`` draws differ by (plain and unbiased, ``posterior_metrics.energy_distance``).
 3. The observation model's best two-mode prior *on training windows*: ``empirical_prior.em_fit``
    (EM on the importance-sampling estimate of the training windows' marginal likelihood,
    candidates from the true prior widened ``--widen`` times, one solve each). This is what a
@@ -46,15 +46,9 @@ import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.empirical_prior import em_fit, mixture_log_density
+from bayes_inverse.inference.posterior_metrics import CALIBRATION_LEVELS, coverage, energy_distance, hdr_rank, mode_mass
 from bayes_inverse.inference.refinement import log_likelihood
-from bayes_inverse.inference.report import (
-    CALIBRATION_LEVELS,
-    coverage,
-    energy_distance,
-    hdr_rank,
-    importance_posterior,
-    mode_mass,
-)
+from bayes_inverse.inference.report import importance_posterior
 
 Tensor = torch.Tensor
 

@@ -5,18 +5,8 @@ import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
 from bayes_inverse.inference.checkpoints import SHIPPED
-from bayes_inverse.inference.report import (
-    SATURATED,
-    build_report,
-    coverage,
-    decoder_saturation,
-    energy_distance,
-    hdr_rank,
-    kde_nll,
-    markdown,
-    mode_mass,
-    reliability_figure,
-)
+from bayes_inverse.inference.posterior_metrics import coverage, energy_distance, hdr_rank, kde_nll, mode_mass
+from bayes_inverse.inference.report import SATURATED, build_report, decoder_saturation, markdown, reliability_figure
 
 
 def test_kde_nll_and_energy_distance():
