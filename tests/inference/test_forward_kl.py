@@ -1,18 +1,20 @@
-"""The encoder trained on the model's own simulations (``inference/sleep_phase.py``)."""
+"""The encoder fitted by the forward KL to a fixed model: sleep and wake phases (``inference/forward_kl.py``)."""
 import json
 import math
 
 import pytest
 import torch
 from bayes_inverse.inference.checkpoints import load_model, save_model
-from bayes_inverse.inference.sleep_phase import (
-    SleepPhaseConfig,
+from bayes_inverse.inference.forward_kl import (
+    ForwardKLConfig,
     main,
-    posterior_nll,
+    posterior_log_density,
     simulate,
     train_encoder,
+    wake_targets,
     with_posterior_components,
 )
+from bayes_inverse.inference.refinement import log_likelihood
 from bayes_inverse.inference.train import feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
 
@@ -47,13 +49,30 @@ def test_simulations_are_the_models_predictions_whatever_the_batch(highway, high
     torch.testing.assert_close(sims["z"], model.draw_prior_latents(g, 40, 1)[:, 0].float(), rtol=0, atol=0)
 
 
-def test_posterior_nll_is_the_encoders_mixture_density(highway, highway_data):
+def test_the_loss_density_is_the_encoders_mixture(highway, highway_data):
     model = eb_model(highway, highway_data, k=2)
     y = torch.as_tensor(highway_data.windows[:6], dtype=torch.float32)
-    z = torch.randn(6, 1)
+    z = torch.randn(6, 3, 1)
     log_w, mu, std = model.encode_mixture(y)
-    dens = (log_w.exp() * torch.exp(-0.5 * ((z - mu[..., 0]) / std[..., 0]) ** 2) / (std[..., 0] * math.sqrt(2 * math.pi))).sum(-1)
-    torch.testing.assert_close(posterior_nll(model, y, z), -torch.log(dens))
+    w, m, s = log_w.exp()[:, None], mu[:, None, :, 0], std[:, None, :, 0]
+    dens = (w * torch.exp(-0.5 * ((z - m) / s) ** 2) / (s * math.sqrt(2 * math.pi))).sum(-1)
+    torch.testing.assert_close(posterior_log_density(model, y, z), torch.log(dens))
+
+
+def test_wake_targets_are_the_likelihood_weighted_prior_draws(highway, highway_data):
+    model = eb_model(highway, highway_data)
+    tg = wake_targets(model, highway_data, 5, 30, torch.Generator().manual_seed(2), solve_batch=17)
+    assert tg["ok"].all() and tg["z"].shape == (5, 30, 1) and len(set(tg["rows"].tolist())) == 5
+    g = torch.Generator().manual_seed(2)
+    rows = torch.randperm(len(highway_data), generator=g)[:5]
+    torch.testing.assert_close(tg["rows"], rows, rtol=0, atol=0)
+    torch.testing.assert_close(tg["z"], model.draw_prior_latents(g, 5, 30).float(), rtol=0, atol=0)
+    known = highway.known_parameters(torch.as_tensor(highway_data.theta[rows.numpy()], dtype=torch.float64))
+    ll = log_likelihood(model, model.decode(tg["z"]).double(), torch.as_tensor(highway_data.windows[rows.numpy()]),
+                        torch.as_tensor(highway_data.before[rows.numpy()]), known)
+    torch.testing.assert_close(tg["w"], torch.softmax(ll, -1).float())
+    torch.testing.assert_close(tg["w"].sum(-1), torch.ones(5))
+    assert ((tg["ess"] >= 1) & (tg["ess"] <= 30)).all()
 
 
 def test_sleep_phase_recovers_the_latents_and_keeps_the_generative_model(highway, highway_data):
@@ -61,10 +80,10 @@ def test_sleep_phase_recovers_the_latents_and_keeps_the_generative_model(highway
     assert model.config.posterior_components == 2
     kept = {k: v.clone() for k, v in model.state_dict().items() if not k.startswith("encoder.")}
     enc0 = [p.detach().clone() for p in model.encoder.parameters()]
-    cfg = SleepPhaseConfig(simulations=3000, epochs=15, batch_size=256, lr=3e-3)
+    cfg = ForwardKLConfig(objective="sleep", simulations=3000, epochs=15, batch_size=256, lr=3e-3)
     record = train_encoder(model, highway_data, cfg, torch.Generator().manual_seed(0))
-    assert record["converged"] == 3000 and len(record["history"]) == 15
-    assert record["history"][-1]["val_nll"] < record["history"][0]["val_nll"] - 0.3
+    assert record["sleep"]["converged"] == 3000 and len(record["history"]) == 15
+    assert record["history"][-1]["sleep_val"] < record["history"][0]["sleep_val"] - 0.3
     for k, v in model.state_dict().items():
         if k in kept:
             torch.testing.assert_close(v, kept[k], rtol=0, atol=0, msg=k)
@@ -81,13 +100,37 @@ def test_sleep_phase_recovers_the_latents_and_keeps_the_generative_model(highway
     assert float((post_mean - z).abs().mean()) < 0.4 * float((prior_mean - z).abs().mean())
 
 
+def test_the_wake_phase_fits_the_importance_sampled_posteriors(highway, highway_data):
+    """On held-out windows, q trained by the wake phase matches the importance-sampled posterior
+    mean of those windows far better than the prior does, and ``both`` trains the two losses."""
+    model = with_posterior_components(eb_model(highway, highway_data), 2)
+    train, held_out = highway_data.split()
+    cfg = ForwardKLConfig(objective="both", simulations=1000, wake_windows=len(train), candidates=40, epochs=20,
+                          batch_size=32, lr=3e-3)
+    record = train_encoder(model, train, cfg, torch.Generator().manual_seed(0))
+    first, last = record["history"][0], record["history"][-1]
+    assert last["wake_val"] < first["wake_val"] - 0.3 and last["sleep_val"] < first["sleep_val"]
+    assert record["wake"]["windows_used"] == len(train) and 1 <= record["wake"]["median_effective_sample_size"] <= 40
+    tg = wake_targets(model, held_out, len(held_out), 60, torch.Generator().manual_seed(9))
+    is_mean = (tg["w"][..., None] * tg["z"]).sum(1)[:, 0]
+    y = torch.as_tensor(held_out.windows[tg["rows"].numpy()], dtype=torch.float32)
+    with torch.no_grad():
+        log_w, mu, _ = model.encode_mixture(y)
+    q_mean = (log_w.exp()[..., None] * mu).sum(1)[:, 0]
+    prior_mean = float((PRIOR[0].exp() * PRIOR[1][:, 0]).sum())
+    assert float((q_mean - is_mean).abs().mean()) < 0.4 * float((prior_mean - is_mean).abs().mean())
+
+
 def test_bad_settings_are_refused(highway, highway_data):
-    for bad in ({"simulations": 0}, {"epochs": 0}, {"lr": 0.0}, {"lr_final": 1.0, "lr": 0.1}, {"val_share": 1.0}):
+    for bad in ({"simulations": 0}, {"candidates": 0}, {"epochs": 0}, {"lr": 0.0}, {"lr_final": 1.0, "lr": 0.1},
+                {"val_share": 1.0}, {"objective": "dream"}):
         with pytest.raises(ValueError):
-            SleepPhaseConfig(**bad)
+            ForwardKLConfig(**bad)
     model = eb_model(highway, highway_data)
     with pytest.raises(ValueError, match="too few"):
-        train_encoder(model, highway_data, SleepPhaseConfig(simulations=1, epochs=1))
+        train_encoder(model, highway_data, ForwardKLConfig(objective="sleep", simulations=1, epochs=1))
+    with pytest.raises(ValueError, match="too few"):
+        train_encoder(model, highway_data, ForwardKLConfig(objective="wake", wake_windows=1, candidates=2, epochs=1))
 
 
 def test_cli_writes_a_loadable_model(highway, highway_data, tmp_path, capsys):
@@ -95,10 +138,11 @@ def test_cli_writes_a_loadable_model(highway, highway_data, tmp_path, capsys):
     save_model(model, tmp_path / "prior.pt")
     data = highway_data.save(tmp_path / "hw.npz")
     main(["--model", str(tmp_path / "prior.pt"), "--dataset", str(data), "--out", str(tmp_path / "sleep"),
-          "--simulations", "300", "--epochs", "2", "--posterior-components", "2", "--quiet"])
+          "--objective", "both", "--simulations", "300", "--wake-windows", "40", "--candidates", "8", "--epochs", "2",
+          "--posterior-components", "2", "--quiet"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     loaded = load_model(out["model"])
     assert loaded.config.posterior_components == 2 and loaded.config.latent_prior == "mixture"
     torch.testing.assert_close(loaded.prior_means, model.prior_means)
     record = json.loads((tmp_path / "sleep" / "record.json").read_text())
-    assert record["converged"] <= 300 and len(record["history"]) == 2
+    assert record["sleep"]["converged"] <= 300 and record["wake"]["windows"] == 40 and len(record["history"]) == 2

@@ -1,0 +1,269 @@
+"""The encoder fitted by the forward KL to a fixed generative model: wake and sleep phases.
+
+The ELBO trains ``q(z | y)`` by the reverse KL to the posterior, which is mode-seeking: a
+one-component ``q`` picks one mode of a two-mode posterior and is overconfident there. When
+the generative model is fixed (an empirical-Bayes prior, ``inference/empirical_prior.py``, or
+any trained model whose decoder and prior are kept), the encoder can instead be fitted by the
+*forward* KL, ``E_y KL(p(z | y) || q(z | y))``, which is mass-covering: a ``K``-component
+``q`` keeps every mode a window leaves open, which is what calibration needs. Two estimates of
+it, as in reweighted wake-sleep (Bornschein and Bengio, 2015):
+
+- ``sleep``: the average over the model's own joint. ``z ~ p(z)``, the start state and known
+  parameters of a training window drawn uniformly, ``y`` the predicted window plus the
+  observation model's noise (Gaussian in z-scored feature units, variance
+  ``likelihood_variance``); loss ``-log q(z | y)``. Its minimizer over all ``q`` is the
+  model's exact posterior (the encoder sees the window only; its first step carries the start
+  state). The windows it trains on are the model's, not the data's.
+- ``wake``: the average over the training windows themselves. Per window, ``candidates``
+  draws ``z_j`` of the prior, weighted by the observation likelihood (self-normalized
+  importance sampling of the exact posterior); loss ``-sum_j w_j log q(z_j | y)``.
+
+Both cost one batched game solve per simulation or candidate, made once before training
+(``simulate``, ``wake_targets``); the training is then the encoder's MLP only (fresh noise
+every epoch for the sleep phase), so it runs in minutes for as many epochs as wanted.
+``objective = "both"`` adds the two losses. Solves that did not converge are dropped
+(simulations) or weighted 0 (candidates), and counted in the record. Nothing of the decoder
+or the prior changes.
+
+    python -m bayes_inverse.inference.forward_kl --model runs/eb/prior.pt --dataset data/highway.npz \\
+        --out runs/eb/wake --objective wake [--posterior-components 3]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+from bayes_inverse.envs.datasets import WindowDataset
+
+from .checkpoints import load_model, save_model
+from .latent_prior import mixture_log_density
+from .refinement import log_likelihood
+from .vae import StructuredVAE
+
+Tensor = torch.Tensor
+
+OBJECTIVES = ("sleep", "wake", "both")
+
+
+@dataclasses.dataclass(frozen=True)
+class ForwardKLConfig:
+    """Sizes of the targets and of the encoder's training (module docstring)."""
+
+    objective: str = "wake"  #: one of OBJECTIVES
+    simulations: int = 50_000  #: sleep: simulated windows (one game solve each)
+    wake_windows: int = 4000  #: wake: training windows
+    candidates: int = 100  #: wake: prior draws per window (one game solve each)
+    epochs: int = 40
+    batch_size: int = 512
+    lr: float = 1e-3
+    lr_final: float = 1e-5  #: cosine decay to this
+    val_share: float = 0.1  #: share of the simulations / windows held out for the validation loss
+    solve_batch: int = 4096  #: games per solver call
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if min(self.simulations, self.wake_windows, self.candidates, self.epochs, self.batch_size, self.solve_batch) < 1:
+            raise ValueError(f"simulations, wake_windows, candidates, epochs, batch_size and solve_batch must be >= 1, "
+                             f"got {self}")
+        if not (self.lr > 0 and 0 <= self.lr_final <= self.lr and 0 < self.val_share < 1):
+            raise ValueError(f"need lr > 0, 0 <= lr_final <= lr and val_share in (0, 1), got {self}")
+
+
+def _known(model: StructuredVAE, data: WindowDataset, rows: Tensor) -> tuple[Tensor, Tensor]:
+    before = torch.as_tensor(data.before, dtype=torch.float64)[rows]
+    known = model.scenario.known_parameters(torch.as_tensor(data.theta, dtype=torch.float64))[rows]
+    return before, known
+
+
+@torch.no_grad()
+def simulate(model: StructuredVAE, data: WindowDataset, n: int, generator: torch.Generator,
+             solve_batch: int = 4096) -> dict:
+    """``n`` draws of the model's joint: latents ``z (n, latent)`` from its prior, each paired
+    with the start state and known parameters of a training window ``rows (n,)`` drawn uniformly
+    (with replacement), and the noise-free predicted window ``mean (n, W, F)`` (z-scored
+    features); ``converged (n,)`` says which solves converged (the others' ``mean`` is not to be used)."""
+    sc = model.scenario
+    rows = torch.randint(len(data), (n,), generator=generator)
+    z = model.draw_prior_latents(generator, n, 1)[:, 0].to(model.feature_mean.dtype)
+    theta_h = model.decode(z)
+    before, known = _known(model, data, rows)
+    mean = torch.empty(n, sc.window, sc.feature_dim, dtype=torch.float32)
+    converged = torch.zeros(n, dtype=torch.bool)
+    for lo in range(0, n, solve_batch):
+        sl = slice(lo, lo + solve_batch)
+        pred, sol = model.predict(theta_h[sl], before[sl], known[sl])
+        m = model.normalize(pred.to(model.feature_mean.dtype))
+        mean[sl] = m
+        converged[sl] = sol.converged & torch.isfinite(m).flatten(1).all(-1)
+    return {"z": z, "mean": mean, "converged": converged, "rows": rows}
+
+
+@torch.no_grad()
+def wake_targets(model: StructuredVAE, data: WindowDataset, n: int, candidates: int, generator: torch.Generator,
+                 solve_batch: int = 4096) -> dict:
+    """Importance-sampled posteriors of ``n`` training windows ``rows (n,)`` (drawn without
+    replacement): ``candidates`` prior latents ``z (n, S, latent)`` each and their normalized
+    weights ``w (n, S)`` (the observation likelihood; 0 where the solve failed); ``ok (n,)``:
+    windows with a converged candidate; ``ess (n,)``: the weights' effective sample size."""
+    rows = torch.randperm(len(data), generator=generator)[: min(n, len(data))]
+    z = model.draw_prior_latents(generator, len(rows), candidates).to(model.feature_mean.dtype)
+    before, known = _known(model, data, rows)
+    ll = log_likelihood(model, model.decode(z).double(), torch.as_tensor(data.windows)[rows], before, known, solve_batch)
+    ok = torch.isfinite(ll).any(-1)
+    w = torch.softmax(torch.where(ok[:, None], ll, torch.zeros_like(ll)), -1).float()
+    w = torch.where(ok[:, None], w, torch.zeros_like(w))
+    return {"rows": rows, "z": z, "w": w, "ok": ok, "ess": 1.0 / (w**2).sum(-1).clamp(min=1e-30),
+            "converged": torch.isfinite(ll)}
+
+
+def posterior_log_density(model: StructuredVAE, windows: Tensor, z: Tensor) -> Tensor:
+    """``log q(z | y)`` of latents ``z (B, S, latent)`` under the encoder's posterior of windows
+    ``(B, W, F)`` (raw feature units): ``(B, S)``."""
+    log_w, mu, std = model.encode_mixture(windows)
+    return mixture_log_density(z.to(mu), log_w, mu, std)
+
+
+def _noisy_windows(model: StructuredVAE, mean: Tensor, generator: torch.Generator) -> Tensor:
+    """Windows in raw feature units: the z-scored ``mean`` plus the observation model's noise."""
+    noise = math.sqrt(model.config.likelihood_variance) * torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+    return (mean + noise) * model.feature_std + model.feature_mean
+
+
+def _sleep_loss(model, z, windows):
+    return -posterior_log_density(model, windows, z[:, None])[:, 0].mean()
+
+
+def _wake_loss(model, z, w, windows):
+    return -(w * posterior_log_density(model, windows, z)).sum(-1).mean()
+
+
+def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLConfig | None = None,
+                  generator: torch.Generator | None = None, progress: bool = False) -> dict:
+    """Fit ``model``'s encoder by the forward KL (module docstring), in place; returns the
+    record: the targets' solves and convergence, the wake weights' median effective sample
+    size, and per epoch the training and validation losses (``sleep_val``: mean ``-log q(z |
+    y)`` on held-out simulations with one noise draw; ``wake_val``: the wake loss on held-out
+    windows)."""
+    cfg = config or ForwardKLConfig()
+    g = generator or torch.Generator().manual_seed(0)
+    t0 = time.perf_counter()
+    record: dict = {"config": dataclasses.asdict(cfg)}
+    parts = {}
+    if cfg.objective in ("sleep", "both"):
+        sims = simulate(model, data, cfg.simulations, g, cfg.solve_batch)
+        ok = sims["converged"]
+        z, mean = sims["z"][ok], sims["mean"][ok]
+        n_val = max(1, round(cfg.val_share * len(z)))
+        if len(z) - n_val < 1:
+            raise ValueError(f"{int(ok.sum())} of {cfg.simulations} simulations converged: too few to train on")
+        parts["sleep"] = {"train": (z[n_val:], mean[n_val:]), "val": (z[:n_val], _noisy_windows(model, mean[:n_val], g))}
+        record["sleep"] = {"simulations": cfg.simulations, "converged": int(ok.sum())}
+    if cfg.objective in ("wake", "both"):
+        tg = wake_targets(model, data, cfg.wake_windows, cfg.candidates, g, cfg.solve_batch)
+        ok = tg["ok"]
+        y = torch.as_tensor(data.windows, dtype=torch.float32)[tg["rows"][ok]]
+        z, w = tg["z"][ok], tg["w"][ok]
+        n_val = max(1, round(cfg.val_share * len(z)))
+        if len(z) - n_val < 1:
+            raise ValueError(f"{int(ok.sum())} of {len(ok)} windows have a converged candidate: too few to train on")
+        parts["wake"] = {"train": (z[n_val:], w[n_val:], y[n_val:]), "val": (z[:n_val], w[:n_val], y[:n_val])}
+        record["wake"] = {"windows": len(ok), "candidates": cfg.candidates, "windows_used": int(ok.sum()),
+                          "converged_percent": float(100 * tg["converged"].double().mean()),
+                          "median_effective_sample_size": float(tg["ess"][ok].median())}
+    record["seconds_targets"] = time.perf_counter() - t0
+    opt = torch.optim.Adam(model.encoder.parameters(), lr=cfg.lr)
+    sizes = {k: len(p["train"][0]) for k, p in parts.items()}
+    n_batches = max(math.ceil(s / cfg.batch_size) for s in sizes.values())
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.epochs * n_batches, eta_min=cfg.lr_final)
+    history = []
+    for epoch in range(cfg.epochs):
+        # each objective's rows in n_batches batches (the smaller set's batches are smaller)
+        orders = {k: torch.randperm(s, generator=g).tensor_split(n_batches) for k, s in sizes.items()}
+        totals = dict.fromkeys(parts, 0.0)
+        for b in range(n_batches):
+            loss = 0.0
+            if "sleep" in parts:
+                idx = orders["sleep"][b]
+                zs, ms = parts["sleep"]["train"]
+                sl = _sleep_loss(model, zs[idx], _noisy_windows(model, ms[idx], g))
+                loss = loss + sl
+                totals["sleep"] += float(sl.detach()) * len(idx)
+            if "wake" in parts:
+                idx = orders["wake"][b]
+                zw, ww, yw = parts["wake"]["train"]
+                wl = _wake_loss(model, zw[idx], ww[idx], yw[idx])
+                loss = loss + wl
+                totals["wake"] += float(wl.detach()) * len(idx)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+        row = {"epoch": epoch + 1}
+        with torch.no_grad():
+            for k, p in parts.items():
+                row[f"{k}_train"] = totals[k] / sizes[k]
+                row[f"{k}_val"] = float(_sleep_loss(model, *p["val"]) if k == "sleep" else _wake_loss(model, *p["val"]))
+        history.append(row)
+        if progress:
+            print(json.dumps(row), flush=True)
+    record.update({"seconds": time.perf_counter() - t0, "history": history})
+    return record
+
+
+def with_posterior_components(model: StructuredVAE, k: int) -> StructuredVAE:
+    """A copy of ``model`` whose encoder has a fresh ``k``-component posterior head (everything
+    else, decoder, prior and feature statistics, the same); ``model`` itself if it has ``k``."""
+    if k == model.config.posterior_components:
+        return model
+    cfg = dataclasses.replace(model.config, posterior_components=k)
+    new = StructuredVAE(model.scenario, cfg, model.feature_mean, model.feature_std)
+    state = {name: t for name, t in model.state_dict().items() if not name.startswith("encoder.")}
+    missing, unexpected = new.load_state_dict(state, strict=False)
+    if unexpected or any(not name.startswith("encoder.") for name in missing):
+        raise RuntimeError(f"state mismatch: missing {missing}, unexpected {unexpected}")
+    return new
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    d = {f.name: f.default for f in dataclasses.fields(ForwardKLConfig)}
+    ap.add_argument("--model", required=True, help="model file whose decoder and prior are kept (e.g. an empirical prior)")
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--out", required=True, help="run folder (model.pt, record.json)")
+    ap.add_argument("--objective", choices=OBJECTIVES, default=d["objective"])
+    for name in ("simulations", "wake_windows", "candidates", "epochs", "batch_size", "solve_batch"):
+        ap.add_argument(f"--{name.replace('_', '-')}", type=int, default=d[name])
+    for name in ("lr", "lr_final", "val_share"):
+        ap.add_argument(f"--{name.replace('_', '-')}", type=float, default=d[name])
+    ap.add_argument("--posterior-components", type=int, default=0, help="components of q (0: the model's)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    raw = WindowDataset.load(args.dataset)
+    model = load_model(args.model)
+    model.scenario.check_config(raw.config, what=f"dataset {args.dataset}")
+    train_set, _ = raw.split()
+    torch.manual_seed(args.seed)
+    if args.posterior_components:
+        model = with_posterior_components(model, args.posterior_components)
+    cfg = ForwardKLConfig(**{k: getattr(args, k) for k in d})
+    record = train_encoder(model, train_set, cfg, torch.Generator().manual_seed(args.seed), progress=not args.quiet)
+    record.update({"init": args.model, "dataset": args.dataset, "seed": args.seed})
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_model(model, out / "model.pt", extra={"forward_kl": {k: v for k, v in record.items() if k != "history"}})
+    (out / "record.json").write_text(json.dumps(record, indent=1))
+    print(json.dumps({"model": str(out / "model.pt"), "seconds": record["seconds"], "last_epoch": record["history"][-1]}))
+
+
+if __name__ == "__main__":
+    main()
