@@ -110,7 +110,8 @@ def wake_targets(model: StructuredVAE, data: WindowDataset, n: int, candidates: 
     """Importance-sampled posteriors of ``n`` training windows ``rows (n,)`` (drawn without
     replacement): ``candidates`` prior latents ``z (n, S, latent)`` each and their normalized
     weights ``w (n, S)`` (the observation likelihood; 0 where the solve failed); ``ok (n,)``:
-    windows with a converged candidate; ``ess (n,)``: the weights' effective sample size."""
+    windows with a converged candidate; ``ess (n,)``: the weights' effective sample size (NaN
+    where no candidate converged)."""
     rows = torch.randperm(len(data), generator=generator)[: min(n, len(data))]
     z = model.draw_prior_latents(generator, len(rows), candidates).to(model.feature_mean.dtype)
     before, known = _known(model, data, rows)
@@ -118,8 +119,8 @@ def wake_targets(model: StructuredVAE, data: WindowDataset, n: int, candidates: 
     ok = torch.isfinite(ll).any(-1)
     w = torch.softmax(torch.where(ok[:, None], ll, torch.zeros_like(ll)), -1).float()
     w = torch.where(ok[:, None], w, torch.zeros_like(w))
-    return {"rows": rows, "z": z, "w": w, "ok": ok, "ess": 1.0 / (w**2).sum(-1).clamp(min=1e-30),
-            "converged": torch.isfinite(ll)}
+    ess = torch.where(ok, 1.0 / (w**2).sum(-1).clamp(min=1e-30), torch.full_like(w[:, 0], math.nan))
+    return {"rows": rows, "z": z, "w": w, "ok": ok, "ess": ess, "converged": torch.isfinite(ll)}
 
 
 def posterior_log_density(model: StructuredVAE, windows: Tensor, z: Tensor) -> Tensor:
@@ -127,6 +128,16 @@ def posterior_log_density(model: StructuredVAE, windows: Tensor, z: Tensor) -> T
     ``(B, W, F)`` (raw feature units): ``(B, S)``."""
     log_w, mu, std = model.encode_mixture(windows)
     return mixture_log_density(z.to(mu), log_w, mu, std)
+
+
+def _held_out_episodes(episode: Tensor, share: float, generator: torch.Generator) -> Tensor:
+    """Mask of the rows whose episode is held out: whole episodes in random order until about
+    ``share`` of the rows (windows of one episode overlap, so a split by row would not hold out)."""
+    eps, counts = torch.unique(episode, return_counts=True)
+    order = torch.randperm(len(eps), generator=generator)
+    cum = counts[order].cumsum(0)
+    n = int((cum < share * len(episode)).sum()) + 1
+    return torch.isin(episode, eps[order[:n]])
 
 
 def _noisy_windows(model: StructuredVAE, mean: Tensor, generator: torch.Generator) -> Tensor:
@@ -148,8 +159,8 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
     """Fit ``model``'s encoder by the forward KL (module docstring), in place; returns the
     record: the targets' solves and convergence, the wake weights' median effective sample
     size, and per epoch the training and validation losses (``sleep_val``: mean ``-log q(z |
-    y)`` on held-out simulations with one noise draw; ``wake_val``: the wake loss on held-out
-    windows)."""
+    y)`` on held-out simulations with one noise draw; ``wake_val``: the wake loss on the windows
+    of held-out episodes)."""
     cfg = config or ForwardKLConfig()
     g = generator or torch.Generator().manual_seed(0)
     t0 = time.perf_counter()
@@ -167,12 +178,14 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
     if cfg.objective in ("wake", "both"):
         tg = wake_targets(model, data, cfg.wake_windows, cfg.candidates, g, cfg.solve_batch)
         ok = tg["ok"]
-        y = torch.as_tensor(data.windows, dtype=torch.float32)[tg["rows"][ok]]
+        rows = tg["rows"][ok]
+        y = torch.as_tensor(data.windows, dtype=torch.float32)[rows]
         z, w = tg["z"][ok], tg["w"][ok]
-        n_val = max(1, round(cfg.val_share * len(z)))
-        if len(z) - n_val < 1:
-            raise ValueError(f"{int(ok.sum())} of {len(ok)} windows have a converged candidate: too few to train on")
-        parts["wake"] = {"train": (z[n_val:], w[n_val:], y[n_val:]), "val": (z[:n_val], w[:n_val], y[:n_val])}
+        val = _held_out_episodes(torch.as_tensor(data.episode)[rows], cfg.val_share, g)
+        if val.all() or not val.any():
+            raise ValueError(f"{int(ok.sum())} of {len(ok)} windows have a converged candidate, from "
+                             f"{len(torch.unique(torch.as_tensor(data.episode)[rows]))} episodes: too few to train on")
+        parts["wake"] = {"train": (z[~val], w[~val], y[~val]), "val": (z[val], w[val], y[val])}
         record["wake"] = {"windows": len(ok), "candidates": cfg.candidates, "windows_used": int(ok.sum()),
                           "converged_percent": float(100 * tg["converged"].double().mean()),
                           "median_effective_sample_size": float(tg["ess"][ok].median())}
@@ -183,18 +196,19 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.epochs * n_batches, eta_min=cfg.lr_final)
     history = []
     for epoch in range(cfg.epochs):
-        # each objective's rows in n_batches batches (the smaller set's batches are smaller)
+        # each objective's rows in n_batches batches (the smaller set's batches are smaller, or
+        # empty where it has fewer rows than batches)
         orders = {k: torch.randperm(s, generator=g).tensor_split(n_batches) for k, s in sizes.items()}
         totals = dict.fromkeys(parts, 0.0)
         for b in range(n_batches):
             loss = 0.0
-            if "sleep" in parts:
+            if "sleep" in parts and len(orders["sleep"][b]):
                 idx = orders["sleep"][b]
                 zs, ms = parts["sleep"]["train"]
                 sl = _sleep_loss(model, zs[idx], _noisy_windows(model, ms[idx], g))
                 loss = loss + sl
                 totals["sleep"] += float(sl.detach()) * len(idx)
-            if "wake" in parts:
+            if "wake" in parts and len(orders["wake"][b]):
                 idx = orders["wake"][b]
                 zw, ww, yw = parts["wake"]["train"]
                 wl = _wake_loss(model, zw[idx], ww[idx], yw[idx])
@@ -218,11 +232,12 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
 
 def with_posterior_components(model: StructuredVAE, k: int) -> StructuredVAE:
     """A copy of ``model`` whose encoder has a fresh ``k``-component posterior head (everything
-    else, decoder, prior and feature statistics, the same); ``model`` itself if it has ``k``."""
+    else, decoder, prior and feature statistics, the same, copied); ``model`` itself, its
+    encoder as trained, if it has ``k``."""
     if k == model.config.posterior_components:
         return model
     cfg = dataclasses.replace(model.config, posterior_components=k)
-    new = StructuredVAE(model.scenario, cfg, model.feature_mean, model.feature_std)
+    new = StructuredVAE(model.scenario, cfg, model.feature_mean.clone(), model.feature_std.clone())
     state = {name: t for name, t in model.state_dict().items() if not name.startswith("encoder.")}
     missing, unexpected = new.load_state_dict(state, strict=False)
     if unexpected or any(not name.startswith("encoder.") for name in missing):

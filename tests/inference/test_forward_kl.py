@@ -4,9 +4,11 @@ import math
 
 import pytest
 import torch
+from bayes_inverse.inference import forward_kl
 from bayes_inverse.inference.checkpoints import load_model, save_model
 from bayes_inverse.inference.forward_kl import (
     ForwardKLConfig,
+    _noisy_windows,
     main,
     posterior_log_density,
     simulate,
@@ -47,6 +49,34 @@ def test_simulations_are_the_models_predictions_whatever_the_batch(highway, high
     g = torch.Generator().manual_seed(3)
     torch.testing.assert_close(sims["rows"], torch.randint(len(highway_data), (40,), generator=g), rtol=0, atol=0)
     torch.testing.assert_close(sims["z"], model.draw_prior_latents(g, 40, 1)[:, 0].float(), rtol=0, atol=0)
+
+
+def test_the_sleep_noise_is_the_observation_models(highway, highway_data):
+    """In the encoder's z-scored units the simulated windows are the prediction plus N(0, variance)."""
+    model = eb_model(highway, highway_data)
+    mean = torch.randn(400, highway.window, highway.feature_dim)
+    noise = model.normalize(_noisy_windows(model, mean, torch.Generator().manual_seed(0))) - mean
+    assert abs(float(noise.mean())) < 0.01
+    assert abs(float(noise.std()) - math.sqrt(model.config.likelihood_variance)) < 0.01
+
+
+def test_wake_targets_give_failed_solves_no_weight_and_drop_windows_without_one(highway, highway_data, monkeypatch):
+    model = eb_model(highway, highway_data)
+    real = forward_kl.log_likelihood
+
+    def failing(*args, **kwargs):
+        ll = real(*args, **kwargs)
+        ll[0] = -math.inf  # no candidate of window 0 converged
+        ll[1, :3] = -math.inf  # three of window 1's did not
+        return ll
+
+    monkeypatch.setattr(forward_kl, "log_likelihood", failing)
+    tg = wake_targets(model, highway_data, 4, 10, torch.Generator().manual_seed(0))
+    assert tg["ok"].tolist() == [False, True, True, True]
+    assert (tg["w"][0] == 0).all() and (tg["w"][1, :3] == 0).all()
+    torch.testing.assert_close(tg["w"][1:].sum(-1), torch.ones(3))
+    assert math.isnan(float(tg["ess"][0])) and (tg["ess"][1:] >= 1).all()
+    assert tg["converged"][0].sum() == 0 and tg["converged"][1].sum() == 7
 
 
 def test_the_loss_density_is_the_encoders_mixture(highway, highway_data):
@@ -102,14 +132,14 @@ def test_sleep_phase_recovers_the_latents_and_keeps_the_generative_model(highway
 
 def test_the_wake_phase_fits_the_importance_sampled_posteriors(highway, highway_data):
     """On held-out windows, q trained by the wake phase matches the importance-sampled posterior
-    mean of those windows far better than the prior does, and ``both`` trains the two losses."""
+    mean of those windows far better than the prior does."""
     model = with_posterior_components(eb_model(highway, highway_data), 2)
     train, held_out = highway_data.split()
-    cfg = ForwardKLConfig(objective="both", simulations=1000, wake_windows=len(train), candidates=40, epochs=20,
-                          batch_size=32, lr=3e-3)
+    cfg = ForwardKLConfig(objective="wake", wake_windows=len(train), candidates=40, epochs=20, batch_size=32, lr=3e-3)
     record = train_encoder(model, train, cfg, torch.Generator().manual_seed(0))
     first, last = record["history"][0], record["history"][-1]
-    assert last["wake_val"] < first["wake_val"] - 0.3 and last["sleep_val"] < first["sleep_val"]
+    assert "sleep" not in record and "sleep_val" not in last
+    assert last["wake_val"] < first["wake_val"] - 0.3
     assert record["wake"]["windows_used"] == len(train) and 1 <= record["wake"]["median_effective_sample_size"] <= 40
     tg = wake_targets(model, held_out, len(held_out), 60, torch.Generator().manual_seed(9))
     is_mean = (tg["w"][..., None] * tg["z"]).sum(1)[:, 0]
@@ -145,4 +175,24 @@ def test_cli_writes_a_loadable_model(highway, highway_data, tmp_path, capsys):
     assert loaded.config.posterior_components == 2 and loaded.config.latent_prior == "mixture"
     torch.testing.assert_close(loaded.prior_means, model.prior_means)
     record = json.loads((tmp_path / "sleep" / "record.json").read_text())
-    assert record["sleep"]["converged"] <= 300 and record["wake"]["windows"] == 40 and len(record["history"]) == 2
+    assert record["sleep"]["simulations"] == 300 and record["wake"]["windows"] == 40 and len(record["history"]) == 2
+    assert all(math.isfinite(v) for row in record["history"] for v in row.values())
+
+
+def test_both_objectives_with_fewer_wake_windows_than_batches(highway, highway_data):
+    """``both`` trains the two losses; the smaller objective's empty batches are skipped (finite losses)."""
+    model = eb_model(highway, highway_data)
+    cfg = ForwardKLConfig(objective="both", simulations=600, wake_windows=60, candidates=4, epochs=3, batch_size=16,
+                          lr=3e-3)
+    record = train_encoder(model, highway_data, cfg, torch.Generator().manual_seed(0))
+    assert all(math.isfinite(v) for row in record["history"] for v in row.values())
+    first, last = record["history"][0], record["history"][-1]
+    assert last["sleep_val"] < first["sleep_val"] and last["wake_val"] < first["wake_val"]
+
+
+def test_held_out_episodes_are_whole():
+    episode = torch.tensor([0] * 5 + [1] * 3 + [2] * 6 + [3] * 4)
+    val = forward_kl._held_out_episodes(episode, 0.3, torch.Generator().manual_seed(0))
+    for e in range(4):
+        assert val[episode == e].all() or not val[episode == e].any()
+    assert 0 < int(val.sum()) < len(episode)
