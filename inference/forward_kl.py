@@ -35,6 +35,7 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -155,12 +156,12 @@ def _wake_loss(model, z, w, windows):
 
 
 def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLConfig | None = None,
-                  generator: torch.Generator | None = None, progress: bool = False) -> dict:
+                  generator: torch.Generator | None = None, on_epoch: Callable[[dict], None] | None = None) -> dict:
     """Fit ``model``'s encoder by the forward KL (module docstring), in place; returns the
     record: the targets' solves and convergence, the wake weights' median effective sample
     size, and per epoch the training and validation losses (``sleep_val``: mean ``-log q(z |
     y)`` on held-out simulations with one noise draw; ``wake_val``: the wake loss on the windows
-    of held-out episodes)."""
+    of held-out episodes). ``on_epoch``: called with each epoch's row of that history."""
     cfg = config or ForwardKLConfig()
     g = generator or torch.Generator().manual_seed(0)
     t0 = time.perf_counter()
@@ -224,8 +225,8 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
                 row[f"{k}_train"] = totals[k] / sizes[k]
                 row[f"{k}_val"] = float(_sleep_loss(model, *p["val"]) if k == "sleep" else _wake_loss(model, *p["val"]))
         history.append(row)
-        if progress:
-            print(json.dumps(row), flush=True)
+        if on_epoch is not None:
+            on_epoch(row)
     record.update({"seconds": time.perf_counter() - t0, "history": history})
     return record
 
@@ -271,7 +272,8 @@ def main(argv=None) -> None:
     if args.posterior_components:
         model = with_posterior_components(model, args.posterior_components)
     cfg = ForwardKLConfig(**{k: getattr(args, k) for k in d})
-    record = train_encoder(model, train_set, cfg, torch.Generator().manual_seed(args.seed), progress=not args.quiet)
+    record = train_encoder(model, train_set, cfg, torch.Generator().manual_seed(args.seed),
+                           on_epoch=None if args.quiet else lambda row: print(json.dumps(row), flush=True))
     record.update({"init": args.model, "dataset": args.dataset, "seed": args.seed})
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -184,7 +184,9 @@ def test_both_objectives_with_fewer_wake_windows_than_batches(highway, highway_d
     model = eb_model(highway, highway_data)
     cfg = ForwardKLConfig(objective="both", simulations=600, wake_windows=60, candidates=4, epochs=3, batch_size=16,
                           lr=3e-3)
-    record = train_encoder(model, highway_data, cfg, torch.Generator().manual_seed(0))
+    rows = []
+    record = train_encoder(model, highway_data, cfg, torch.Generator().manual_seed(0), on_epoch=rows.append)
+    assert rows == record["history"]
     assert all(math.isfinite(v) for row in record["history"] for v in row.values())
     first, last = record["history"][0], record["history"][-1]
     assert last["sleep_val"] < first["sleep_val"] and last["wake_val"] < first["wake_val"]
