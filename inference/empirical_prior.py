@@ -96,6 +96,46 @@ def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Ten
     return (log_w, mean, std), trace
 
 
+def mixture_of_samples(z: Tensor, k: int, iterations: int = 100, std_floor: float = 1e-3,
+                       generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """A ``k``-component diagonal Gaussian mixture fitted by EM (from k-means) to points ``z (n, h)``:
+    ``(log weights (k,), means (k, h), stds (k, h))``. Starts a fit from another model's prior
+    (its samples mapped into this model's latent space) when that prior is not such a mixture."""
+    z = torch.as_tensor(z, dtype=torch.float64)
+    if z.ndim != 2 or len(z) < 2 * k:
+        raise ValueError(f"z must have shape (n, h) with n >= 2 k = {2 * k}, got {tuple(z.shape)}")
+    cl = kmeans(z[None], k, generator=generator or torch.Generator().manual_seed(0))
+    spread = torch.stack([z[cl.labels[0] == j].std(0) if (cl.labels[0] == j).sum() > 1 else z.std(0) for j in range(k)])
+    w = cl.weights[0].clamp(min=1e-3)
+    init = (torch.log(w / w.sum()), cl.centers[0], spread.clamp(min=std_floor))
+    zeros = z.new_zeros(len(z), 1)
+    fit, _ = em_fit(z[:, None], zeros, zeros, init, iterations, std_floor)
+    return fit
+
+
+def mixture_init_from(source: StructuredVAE, model: StructuredVAE, k: int, samples: int = 20000,
+                      generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """A start for ``model``'s ``k``-component mixture prior from ``source``'s prior (same
+    scenario): ``source``'s own mixture if it is one of ``k`` components on the identity decoder
+    (continuing a fit), otherwise ``mixture_of_samples`` of ``samples`` of its prior mapped into
+    ``model``'s latent space (``latent_of``; samples on the box's faces moved inside by 1e-4 of
+    its width)."""
+    if source.scenario.name != model.scenario.name or source.scenario.hidden_dim != model.scenario.hidden_dim:
+        raise ValueError(f"source prior of scenario {source.scenario.name!r}, model of {model.scenario.name!r}")
+    c = source.config
+    if (c.decoder, c.latent_prior, c.prior_components) == ("identity", "mixture", k):
+        return source.prior_log_weights.double(), source.prior_means.double(), source.prior_stds.double()
+    from .belief import Belief
+
+    g = generator or torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        theta_h = Belief(source).prior_samples(samples, g).double()
+        low, span = model.box_low.double(), (model.box_high - model.box_low).double()
+        inside = low + span * (1e-4 + (1 - 2e-4) * ((theta_h - low) / span).clamp(0, 1))
+        z = model.latent_of(inside.to(model.box_low.dtype)).double()
+    return mixture_of_samples(z, k, generator=g)
+
+
 @dataclass(frozen=True)
 class EmpiricalPriorConfig:
     """Sizes of the fit (module docstring)."""
@@ -194,7 +234,9 @@ def main(argv=None) -> None:
         ap.add_argument(f"--{name}", type=float, default=d[name])
     ap.add_argument("--likelihood-variance", type=float, default=0.0, help="observation model variance (0: the VAE default)")
     ap.add_argument("--prediction-horizon", type=int, default=0, help="horizon of the decoder's game (0: the VAE default)")
-    ap.add_argument("--init-prior", default=None, help="a model file whose mixture prior starts the fit (continue a fit)")
+    ap.add_argument("--init-prior", default=None,
+                    help="a model file whose prior starts the fit: its mixture (continue a fit), or for any other prior "
+                         "(e.g. a trained VAE of the scenario) a mixture fitted to its prior samples")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)
@@ -220,10 +262,8 @@ def main(argv=None) -> None:
     if args.init_prior:
         from .checkpoints import load_model
 
-        src = load_model(args.init_prior, sc)
-        if src.config.latent_prior != "mixture" or src.config.prior_components != args.components:
-            raise SystemExit(f"--init-prior {args.init_prior}: needs a mixture prior of {args.components} components")
-        init = (src.prior_log_weights, src.prior_means, src.prior_stds)
+        init = mixture_init_from(load_model(args.init_prior, sc), model, args.components,
+                                 generator=torch.Generator().manual_seed(args.seed))
     record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed), init=init)
     record["init_prior"] = args.init_prior
     record["seconds"] = time.perf_counter() - t0

@@ -262,10 +262,17 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
         if refined is not None:
             rows["refined"] = (refined.samples[jj], refined.weights[jj])
         table_is = {}
+        true_mode = np.asarray(sc.mode_of(sub.theta[j]))
         for name, (smp, wt) in rows.items():
             cov = coverage(hdr_rank(smp, truth[j], weights=wt), np.ones(len(j), dtype=bool))
             mm = mode_mass(sc, smp, sub.theta[j], wt)
-            table_is[name] = {"energy_distance_to_reference": float(energy_distance(ref_s, ref_w, smp, wt).mean()),
+            ed_j = energy_distance(ref_s, ref_w, smp, wt)
+            table_is[name] = {"energy_distance_to_reference": float(ed_j.mean()),
+                              # where the distance is: windows by their true mode, and each hidden coordinate's marginal
+                              "energy_distance_by_true_mode": {m: _summ(ed_j, true_mode == k) for k, m in enumerate(sc.mode_names)},
+                              "energy_distance_per_coordinate": [
+                                  float(energy_distance(ref_s[..., c:c + 1], ref_w, smp[..., c:c + 1], wt).mean())
+                                  for c in range(smp.shape[-1])],
                               "energy_distance_to_reference_unbiased": float(energy_distance(ref_s, ref_w, smp, wt, unbiased=True).mean()),
                               "energy_distance_to_learned_prior_exact": float(energy_distance(lp_s, lp_w, smp, wt).mean()),
                               "posterior_mean_error": float((((wt[..., None] * smp).sum(1)) - truth[j]).norm(dim=-1).mean()),
@@ -343,6 +350,17 @@ def markdown(report: dict) -> str:
                 lines.append(f"| {name} | {r['energy_distance_to_reference']:.4f} | {r['energy_distance_to_reference_unbiased']:.4f} | "
                              f"{r['energy_distance_to_learned_prior_exact']:.4f} | "
                              f"{r['posterior_mean_error']:.4f} | {r['coverage_50']:.1f} | {r['coverage_90']:.1f} | {mass} |")
+            first = next(iter(table_is.values()))
+            if "energy_distance_by_true_mode" in first:
+                modes = list(first["energy_distance_by_true_mode"])
+                lines += ["", "Where the distance to the reference is: its mean over the windows of each true mode, and the "
+                          "energy distance of each hidden coordinate's marginal.", "",
+                          f"| posterior | ED, windows of true mode {' / '.join(modes)} | ED of coordinate "
+                          f"{' / '.join(str(c) for c in range(len(first['energy_distance_per_coordinate'])))} |", "|---|---:|---:|"]
+                fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
+                for name, r in table_is.items():
+                    lines.append(f"| {name} | {' / '.join(fmt(v) for v in r['energy_distance_by_true_mode'].values())} | "
+                                 f"{' / '.join(f'{v:.4f}' for v in r['energy_distance_per_coordinate'])} |")
     return "\n".join(lines) + "\n"
 
 

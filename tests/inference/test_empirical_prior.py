@@ -13,7 +13,9 @@ from bayes_inverse.inference.empirical_prior import (
     box_uniform_log_density,
     em_fit,
     fit_empirical_prior,
+    mixture_init_from,
     mixture_log_density,
+    mixture_of_samples,
 )
 from bayes_inverse.inference.refinement import RefinementConfig, refine_posterior
 from bayes_inverse.inference.train import feature_statistics
@@ -194,6 +196,34 @@ def test_fit_empirical_prior_sets_a_prior_from_windows(eb_vae, highway_data):
         fit_empirical_prior(StructuredVAE(eb_vae.scenario, VAEConfig(latent_dim=1)), train, cfg)
     with pytest.raises(ValueError, match="defensive"):
         EmpiricalPriorConfig(defensive=1.0)
+
+
+def test_a_fit_starts_from_another_models_prior(eb_vae, highway_vae):
+    """``mixture_of_samples`` recovers a mixture from its draws; ``mixture_init_from`` passes a
+    matching mixture through and otherwise fits one to the source prior's samples, in the
+    target's latent space (the source here: the highway VAE with an MLP decoder)."""
+    g = torch.Generator().manual_seed(0)
+    n = 20000
+    k = (torch.rand(n, generator=g) < 0.3).long()
+    mean, std = torch.tensor([[1.0, -1.0], [-1.0, 2.0]], dtype=torch.float64), torch.tensor([[0.3, 0.2], [0.5, 0.4]], dtype=torch.float64)
+    z = mean[k] + std[k] * torch.randn(n, 2, generator=g, dtype=torch.float64)
+    lw, m, s = mixture_of_samples(z, 2, generator=g)
+    order = m[:, 0].argsort(descending=True)
+    torch.testing.assert_close(lw.exp()[order], torch.tensor([0.7, 0.3], dtype=torch.float64), atol=0.02, rtol=0)
+    torch.testing.assert_close(m[order], mean, atol=0.03, rtol=0)
+    torch.testing.assert_close(s[order], std, atol=0.03, rtol=0)
+    with pytest.raises(ValueError, match="n >= 2 k"):
+        mixture_of_samples(z[:3], 2)
+
+    same = mixture_init_from(eb_vae, eb_vae, 2)
+    torch.testing.assert_close(same[1], eb_vae.prior_means.double())
+    lw, m, s = mixture_init_from(highway_vae, eb_vae, 2, generator=torch.Generator().manual_seed(1))
+    assert lw.shape == (2,) and m.shape == s.shape == (2, 1) and torch.isfinite(m).all() and (s > 0).all()
+    # the fitted mixture squashed onto the box has the source prior's mean speed
+    src = Belief(highway_vae).prior_samples(20000, torch.Generator().manual_seed(2)).double()
+    eb_vae.set_latent_prior(lw, m, s)
+    fitted = Belief(eb_vae).prior_samples(20000, torch.Generator().manual_seed(3)).double()
+    assert abs(float(src.mean() - fitted.mean())) < 0.05 * float(eb_vae.box_high - eb_vae.box_low)
 
 
 def test_the_encoder_trains_against_the_fixed_prior(eb_vae, highway_data, tmp_path):

@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
@@ -71,7 +72,13 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     assert table_is["exact under the learned prior"]["energy_distance_to_learned_prior_exact"] < 1e-6
     assert "blocked (v_ref < v_des)" in rep["table"] or "free (v_ref >= v_des)" in rep["table"]
     assert rep["importance_sampling"]["windows"] == 2
+    for r in table_is.values():  # the highway is 1-D: the one marginal is the whole posterior
+        assert r["energy_distance_per_coordinate"] == pytest.approx([r["energy_distance_to_reference"]], abs=1e-9)
+        by_mode = [v for v in r["energy_distance_by_true_mode"].values() if v is not None]
+        assert set(r["energy_distance_by_true_mode"]) == set(sc.mode_names) and by_mode
+        assert min(by_mode) - 1e-9 <= r["energy_distance_to_reference"] <= max(by_mode) + 1e-9
     md = markdown(rep)
+    assert "ED, windows of true mode slow / fast" in md
     assert "| all | 12 |" in md and "50 % HDR" in md and "true weight" in md and "Refined posterior" in md
     assert "| exact under the learned prior |" in md
     cov = rep["calibration"]["coverage"]["all"]
