@@ -42,7 +42,7 @@ from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import WindowDataset
 
 from .belief import kmeans
-from .checkpoints import save_model
+from .checkpoints import load_model, save_model
 from .refinement import log_likelihood
 from .vae import StructuredVAE, default_config
 
@@ -129,11 +129,60 @@ def mixture_init_from(source: StructuredVAE, model: StructuredVAE, k: int, sampl
 
     g = generator or torch.Generator().manual_seed(0)
     with torch.no_grad():
-        theta_h = Belief(source).prior_samples(samples, g).double()
-        low, span = model.box_low.double(), (model.box_high - model.box_low).double()
-        inside = low + span * (1e-4 + (1 - 2e-4) * ((theta_h - low) / span).clamp(0, 1))
-        z = model.latent_of(inside.to(model.box_low.dtype)).double()
+        z = latents_inside(model, Belief(source).prior_samples(samples, g).double())
     return mixture_of_samples(z, k, generator=g)
+
+
+def latents_inside(model: StructuredVAE, theta_h: Tensor) -> Tensor:
+    """``model.latent_of`` of hidden parameters ``(..., h)``, those on or beyond the box's faces
+    moved inside by 1e-4 of its width (float64)."""
+    low, span = model.box_low.double(), (model.box_high - model.box_low).double()
+    inside = low + span * (1e-4 + (1 - 2e-4) * ((theta_h.double() - low) / span).clamp(0, 1))
+    return model.latent_of(inside.to(model.box_low.dtype)).double()
+
+
+def encoder_proposal(source: StructuredVAE, model: StructuredVAE, windows: Tensor, samples: int, widen: float,
+                     generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    """Per window, a diagonal Gaussian in ``model``'s latent space moment-matched to ``samples``
+    draws of ``source``'s amortized posterior (any decoder), its standard deviations times
+    ``widen``: means and stds ``(N, h)``. A proposal close to each window's posterior where the
+    box's uniform one or the prior are far from it (many hidden parameters, sharp posteriors)."""
+    from .belief import Belief
+
+    with torch.no_grad():
+        z = latents_inside(model, Belief(source).posterior_samples(windows, samples, generator))
+    return z.mean(1), widen * z.std(1).clamp(min=1e-3)
+
+
+def draw_candidates(n: int, s: int, h: int, cfg: EmpiricalPriorConfig, generator: torch.Generator,
+                    fit: tuple[Tensor, Tensor, Tensor] | None = None,
+                    moments: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
+    """``s`` candidate latents ``(n, s, h)`` per window and their proposal log density ``(n, s)``
+    (module docstring, step 1): the box's uniform distribution, or with ``fit`` that mixture's
+    stds times ``widen`` with a ``defensive`` share of the uniform one; with ``moments`` (per-window
+    means and stds ``(n, h)``, ``encoder_proposal``) a ``proposal_share`` of them from those
+    Gaussians. The density is the whole mixture's, whatever part drew a candidate."""
+    g = generator
+    u = (2 * torch.rand(n, s, h, generator=g, dtype=torch.float64) - 1).clamp(-1 + U_EDGE, 1 - U_EDGE)
+    z = torch.atanh(u)
+    base = box_uniform_log_density
+    if fit is not None:  # the previous fit widened, with a defensive share of the box's uniform
+        lw, m, sd = fit[0], fit[1], cfg.widen * fit[2]
+        comp = torch.multinomial(lw.exp(), n * s, replacement=True, generator=g).view(n, s)
+        zq = m[comp] + sd[comp] * torch.randn(n, s, h, generator=g, dtype=torch.float64)
+        from_q = torch.rand(n, s, generator=g, dtype=torch.float64) >= cfg.defensive
+        z = torch.where(from_q[..., None], zq, z)
+
+        def base(x):
+            return torch.logaddexp(math.log1p(-cfg.defensive) + mixture_log_density(x, lw, m, sd),
+                                   math.log(cfg.defensive) + box_uniform_log_density(x))
+    if moments is None:
+        return z, base(z)
+    pm, ps = (t[:, None] for t in moments)
+    ze = pm + ps * torch.randn(n, s, h, generator=g, dtype=torch.float64)
+    z = torch.where((torch.rand(n, s, generator=g, dtype=torch.float64) < cfg.proposal_share)[..., None], ze, z)
+    log_e = (-0.5 * ((z - pm) / ps) ** 2 - torch.log(ps) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    return z, torch.logaddexp(math.log(cfg.proposal_share) + log_e, math.log1p(-cfg.proposal_share) + base(z))
 
 
 @dataclass(frozen=True)
@@ -146,6 +195,9 @@ class EmpiricalPriorConfig:
     widen: float = 2.0  #: later rounds' proposal: the fit's stds times this
     defensive: float = 0.1  #: later rounds' share of the box's uniform proposal
     iterations: int = 50  #: EM iterations per round
+    proposal_share: float = 0.7  #: with a proposal model: the share of candidates from its per-window proposal
+    proposal_widen: float = 1.5  #: with a proposal model: its posterior's stds times this
+    proposal_samples: int = 64  #: with a proposal model: its posterior draws per window (for the moments)
     std_floor: float = 1e-3
     batch: int = 4096  #: games per solver call
 
@@ -154,10 +206,13 @@ class EmpiricalPriorConfig:
             raise ValueError(f"windows, candidates, rounds, iterations and batch must be >= 1, got {self}")
         if not (self.widen > 0 and 0 < self.defensive < 1 and self.std_floor > 0):
             raise ValueError(f"widen and std_floor must be > 0 and defensive in (0, 1), got {self}")
+        if not (0 < self.proposal_share < 1 and self.proposal_widen > 0 and self.proposal_samples >= 2):
+            raise ValueError(f"proposal_share must be in (0, 1), proposal_widen > 0 and proposal_samples >= 2, got {self}")
 
 
 def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: EmpiricalPriorConfig | None = None,
-                        generator: torch.Generator | None = None, init: tuple[Tensor, Tensor, Tensor] | None = None) -> dict:
+                        generator: torch.Generator | None = None, init: tuple[Tensor, Tensor, Tensor] | None = None,
+                        proposal: StructuredVAE | None = None) -> dict:
     """Fit ``model``'s mixture prior to the windows of ``data`` (module docstring) and set it
     (``set_latent_prior``); returns the record of the fit: per round the windows, the solves'
     convergence, the median effective sample size of the candidates and the EM trace, and the
@@ -182,17 +237,10 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             rows = np.concatenate([rows, order[: cfg.windows - len(rows)]])
         sub = data.subset(np.sort(rows))
         N, S = len(rows), cfg.candidates
-        u = (2 * torch.rand(N, S, h, generator=g, dtype=torch.float64) - 1).clamp(-1 + U_EDGE, 1 - U_EDGE)
-        z = torch.atanh(u)
-        log_r = box_uniform_log_density(z)
-        if fit is not None:  # the previous fit widened, with a defensive share of the box's uniform
-            lw, m, s = fit[0], fit[1], cfg.widen * fit[2]
-            comp = torch.multinomial(lw.exp(), N * S, replacement=True, generator=g).view(N, S)
-            zq = m[comp] + s[comp] * torch.randn(N, S, h, generator=g, dtype=torch.float64)
-            from_q = torch.rand(N, S, generator=g, dtype=torch.float64) >= cfg.defensive
-            z = torch.where(from_q[..., None], zq, z)
-            log_r = torch.logaddexp(math.log1p(-cfg.defensive) + mixture_log_density(z, lw, m, s),
-                                    math.log(cfg.defensive) + box_uniform_log_density(z))
+        moments = None
+        if proposal is not None:
+            moments = encoder_proposal(proposal, model, torch.as_tensor(sub.windows), cfg.proposal_samples, cfg.proposal_widen, g)
+        z, log_r = draw_candidates(N, S, h, cfg, g, fit, moments)
         known = sc.known_parameters(torch.as_tensor(sub.theta, dtype=torch.float64))
         t0 = time.perf_counter()
         with torch.no_grad():
@@ -237,6 +285,10 @@ def main(argv=None) -> None:
     ap.add_argument("--init-prior", default=None,
                     help="a model file whose prior starts the fit: its mixture (continue a fit), or for any other prior "
                          "(e.g. a trained VAE of the scenario) a mixture fitted to its prior samples")
+    ap.add_argument("--proposal-model", default=None,
+                    help="a trained model of the scenario whose amortized posterior proposes most candidates (many hidden "
+                         "parameters: the 4-player scenario)")
+    ap.add_argument("--proposal-share", type=float, default=d["proposal_share"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)
@@ -256,16 +308,16 @@ def main(argv=None) -> None:
         vcfg = dataclasses.replace(vcfg, prediction_horizon=args.prediction_horizon)
     torch.manual_seed(args.seed)
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
-    cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive")})
+    cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
+                                                                 "proposal_share")})
     t0 = time.perf_counter()
     init = None
     if args.init_prior:
-        from .checkpoints import load_model
-
         init = mixture_init_from(load_model(args.init_prior, sc), model, args.components,
                                  generator=torch.Generator().manual_seed(args.seed))
-    record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed), init=init)
-    record["init_prior"] = args.init_prior
+    prop = load_model(args.proposal_model, sc) if args.proposal_model else None
+    record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed), init=init, proposal=prop)
+    record["init_prior"], record["proposal_model"] = args.init_prior, args.proposal_model
     record["seconds"] = time.perf_counter() - t0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

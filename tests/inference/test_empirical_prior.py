@@ -11,6 +11,7 @@ from bayes_inverse.inference.checkpoints import load_model, save_model
 from bayes_inverse.inference.empirical_prior import (
     EmpiricalPriorConfig,
     box_uniform_log_density,
+    draw_candidates,
     em_fit,
     fit_empirical_prior,
     mixture_init_from,
@@ -224,6 +225,47 @@ def test_a_fit_starts_from_another_models_prior(eb_vae, highway_vae):
     eb_vae.set_latent_prior(lw, m, s)
     fitted = Belief(eb_vae).prior_samples(20000, torch.Generator().manual_seed(3)).double()
     assert abs(float(src.mean() - fitted.mean())) < 0.05 * float(eb_vae.box_high - eb_vae.box_low)
+
+
+def test_candidate_densities_are_the_proposals_sampled():
+    """Whatever parts propose (the box's uniform, a fit with its defensive share, per-window
+    Gaussians), ``log_r`` is the density the candidates were drawn from: importance weights of
+    a known density against it average to 1, and its moments are recovered."""
+    cfg = EmpiricalPriorConfig(widen=1.5, defensive=0.2, proposal_share=0.6)
+    fit = (torch.log(torch.tensor([0.3, 0.7], dtype=torch.float64)), torch.tensor([[-1.0, 0.5], [1.0, 0.0]], dtype=torch.float64),
+           torch.tensor([[0.3, 0.4], [0.5, 0.2]], dtype=torch.float64))
+    moments = (torch.tensor([[0.5, -0.5], [-2.0, 1.0]], dtype=torch.float64), torch.tensor([[0.2, 0.3], [0.4, 0.1]], dtype=torch.float64))
+    target_mean = torch.tensor([0.3, -0.2], dtype=torch.float64)
+
+    def log_target(z):  # N(target_mean, 0.8^2 I)
+        return (-0.5 * ((z - target_mean) / 0.8) ** 2 - math.log(0.8) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    for f, mom in ((None, None), (fit, None), (None, moments), (fit, moments)):
+        z, log_r = draw_candidates(2, 200_000, 2, cfg, torch.Generator().manual_seed(0), f, mom)
+        assert z.shape == (2, 200_000, 2) and log_r.shape == (2, 200_000) and torch.isfinite(log_r).all()
+        w = torch.exp(log_target(z) - log_r)
+        torch.testing.assert_close(w.mean(1), torch.ones(2, dtype=torch.float64), atol=0.03, rtol=0)
+        est = (w[..., None] * z).sum(1) / w.sum(1, keepdim=True)
+        torch.testing.assert_close(est, target_mean.expand(2, 2), atol=0.03, rtol=0)
+    with pytest.raises(ValueError, match="proposal_share"):
+        EmpiricalPriorConfig(proposal_share=1.0)
+
+
+def test_a_proposal_model_concentrates_the_candidates(eb_vae, highway_data):
+    """With the shipped highway VAE proposing most candidates, the first round's effective
+    sample size is larger than from the box's uniform proposal, and the fit lands on the same
+    speeds."""
+    from bayes_inverse.inference import load_pretrained
+
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=24, candidates=24, rounds=1, iterations=20)
+    start = (eb_vae.prior_log_weights.clone(), eb_vae.prior_means.clone(), eb_vae.prior_stds.clone())
+    plain = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0))
+    eb_vae.set_latent_prior(*start)
+    guided = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0), proposal=load_pretrained("highway"))
+    assert guided["rounds"][0]["median_effective_sample_size"] > 2 * plain["rounds"][0]["median_effective_sample_size"]
+    speed = lambda rec: float((torch.tensor(rec["prior"]["weights"]) * eb_vae.decode(torch.tensor(rec["prior"]["means"]).float()).flatten()).sum())  # noqa: E731
+    assert abs(speed(guided) - speed(plain)) < 1.5
 
 
 def test_the_encoder_trains_against_the_fixed_prior(eb_vae, highway_data, tmp_path):
