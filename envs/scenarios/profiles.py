@@ -253,15 +253,17 @@ EMPIRICAL_BAYES = EvalProfile(
     "empirical-bayes",
     "the default evaluation, its VAE agents with the empirical-Bayes checkpoint (a mixture prior fitted to the "
     "windows' marginal likelihood, likelihood variance 0.1)",
-    scenarios=("highway",),
+    scenarios=("highway", "intersection"),
     model_checkpoint="{scenario}_eb",
 )
 """The ``empirical-bayes`` profile: the ``default`` evaluation, except that every agent that
-loads the shipped VAE loads ``highway_eb`` (``inference/empirical_prior.py``, then the encoder
-trained against that fixed prior; the README's commands). It is the only highway model that
-meets the posterior targets of the inference report (``BENCHMARKS.md``, "The posterior
-ceiling, and an empirical-Bayes prior"); the paper's agents keep ``highway`` unless this
-profile is asked for."""
+loads the shipped VAE loads ``<scenario>_eb`` (``inference/empirical_prior.py``, then the encoder
+trained against that fixed prior; the README's commands): ``highway_eb``, the only highway model
+that meets the posterior targets of the inference report (``BENCHMARKS.md``, "The posterior
+ceiling, and an empirical-Bayes prior"), and ``intersection_eb``, whose prior meets the left
+mode's targets and whose posteriors do not (the straight goal's y is not identified by the
+windows; ``BENCHMARKS.md``, "Sharper observation models and forward-KL encoders"). The paper's
+agents keep the plain checkpoints unless this profile is asked for."""
 
 PROFILES: dict[str, EvalProfile] = {p.name: p for p in (DEFAULT, ORIGINAL, BOUNDED_VAE, EMPIRICAL_BAYES)}
 

@@ -58,22 +58,23 @@ def test_bounded_vae_profile_loads_its_checkpoint_for_every_vae_agent():
         prof.scenario("highway")
 
 
-def test_empirical_bayes_profile_loads_the_highway_eb_checkpoint():
+@pytest.mark.parametrize("scenario", ["highway", "intersection"])
+def test_empirical_bayes_profile_loads_the_eb_checkpoint(scenario):
     from bayes_inverse.agents import make
     from bayes_inverse.inference import load_pretrained
 
     prof = get_profile("empirical-bayes")
-    sc = prof.scenario("highway")
-    assert prof.model_name(sc) == "highway_eb"
-    eb = load_pretrained("highway_eb")
-    assert eb.config.latent_prior == "mixture" and load_pretrained("highway").config.latent_prior == "normal"
+    sc = prof.scenario(scenario)
+    assert prof.model_name(sc) == f"{scenario}_eb"
+    eb = load_pretrained(f"{scenario}_eb")
+    assert eb.config.latent_prior == "mixture" and load_pretrained(scenario).config.latent_prior == "normal"
     for name in ("B-PinE", "St-BP"):
         model = make(name, sc, **prof.agent_kwargs()).belief.model
         assert model.config == eb.config
         for (k, a), b in zip(model.state_dict().items(), eb.state_dict().values()):
             torch.testing.assert_close(a, b, atol=0, rtol=0, msg=k)
     with pytest.raises(ValueError, match="applies to the scenarios"):
-        prof.scenario("intersection")
+        prof.scenario("merge")
 
 
 def test_default_profile_gives_the_records_of_a_run_without_one(cli, tmp_path, capsys):
