@@ -104,13 +104,20 @@ def mixture_of_samples(z: Tensor, k: int, iterations: int = 100, std_floor: floa
     z = torch.as_tensor(z, dtype=torch.float64)
     if z.ndim != 2 or len(z) < 2 * k:
         raise ValueError(f"z must have shape (n, h) with n >= 2 k = {2 * k}, got {tuple(z.shape)}")
-    cl = kmeans(z[None], k, generator=generator or torch.Generator().manual_seed(0))
-    spread = torch.stack([z[cl.labels[0] == j].std(0) if (cl.labels[0] == j).sum() > 1 else z.std(0) for j in range(k)])
-    w = cl.weights[0].clamp(min=1e-3)
-    init = (torch.log(w / w.sum()), cl.centers[0], spread.clamp(min=std_floor))
+    init = kmeans_start(z, k, std_floor, generator or torch.Generator().manual_seed(0))
     zeros = z.new_zeros(len(z), 1)
     fit, _ = em_fit(z[:, None], zeros, zeros, init, iterations, std_floor)
     return fit
+
+
+def kmeans_start(points: Tensor, k: int, std_floor: float, generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
+    """A mixture to start EM from: k-means of ``points (n, h)``, each cluster's share (at least
+    1e-3, renormalized), centre and spread (the points' spread for a cluster of one)."""
+    cl = kmeans(points[None], k, generator=generator)
+    labels = cl.labels[0]
+    spread = torch.stack([points[labels == j].std(0) if (labels == j).sum() > 1 else points.std(0) for j in range(k)])
+    w = cl.weights[0].clamp(min=1e-3)
+    return torch.log(w / w.sum()), cl.centers[0], spread.clamp(min=std_floor)
 
 
 def mixture_init_from(source: StructuredVAE, model: StructuredVAE, k: int, samples: int = 20000,
@@ -181,7 +188,7 @@ def draw_candidates(n: int, s: int, h: int, cfg: EmpiricalPriorConfig, generator
     pm, ps = (t[:, None] for t in moments)
     ze = pm + ps * torch.randn(n, s, h, generator=g, dtype=torch.float64)
     z = torch.where((torch.rand(n, s, generator=g, dtype=torch.float64) < cfg.proposal_share)[..., None], ze, z)
-    log_e = (-0.5 * ((z - pm) / ps) ** 2 - torch.log(ps) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    log_e = torch.distributions.Normal(pm, ps).log_prob(z).sum(-1)
     return z, torch.logaddexp(math.log(cfg.proposal_share) + log_e, math.log1p(-cfg.proposal_share) + base(z))
 
 
@@ -252,11 +259,8 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             w = torch.softmax(torch.where(torch.isfinite(ll), ll, torch.full_like(ll, -math.inf)), -1)
             ok = torch.isfinite(ll).any(-1)
             means = (w[..., None] * z).sum(1)[ok]
-            cl = kmeans(means[None], K, generator=torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=g))))
-            spread = torch.stack([means[cl.labels[0] == k].std(0) if (cl.labels[0] == k).sum() > 1 else means.std(0)
-                                  for k in range(K)])
-            fit = (torch.log(cl.weights[0].clamp(min=1e-3) / cl.weights[0].clamp(min=1e-3).sum()), cl.centers[0],
-                   spread.clamp(min=cfg.std_floor))
+            fit = kmeans_start(means, K, cfg.std_floor,
+                               torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=g))))
         fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
         lw_is = torch.where(torch.isfinite(ll), ll - log_r + mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
         ess = 1.0 / (torch.softmax(lw_is, -1) ** 2).sum(-1)
