@@ -205,6 +205,11 @@ class EmpiricalPriorConfig:
     proposal_share: float = 0.7  #: with a proposal model: the share of candidates from its per-window proposal
     proposal_widen: float = 1.5  #: with a proposal model: its posterior's stds times this
     proposal_samples: int = 64  #: with a proposal model: its posterior draws per window (for the moments)
+    #: fit on the windows starting at this step or later only. Every episode has the same window
+    #: starts, so the choice does not depend on the parameters: the chosen windows' marginal
+    #: likelihood is maximized by the same prior (the true one, for a right model). Late windows
+    #: say most about goals the human stops at (the intersection's straight goal)
+    min_start: int = 0
     std_floor: float = 1e-3
     batch: int = 4096  #: games per solver call
 
@@ -215,6 +220,8 @@ class EmpiricalPriorConfig:
             raise ValueError(f"widen and std_floor must be > 0 and defensive in (0, 1), got {self}")
         if not (0 < self.proposal_share < 1 and self.proposal_widen > 0 and self.proposal_samples >= 2):
             raise ValueError(f"proposal_share must be in (0, 1), proposal_widen > 0 and proposal_samples >= 2, got {self}")
+        if self.min_start < 0:
+            raise ValueError(f"min_start must be >= 0, got {self.min_start}")
 
 
 def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: EmpiricalPriorConfig | None = None,
@@ -232,6 +239,11 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
                          f"{mc.decoder!r} and {mc.latent_prior!r}")
     g = generator or torch.Generator().manual_seed(0)
     sc, K, h = model.scenario, mc.prior_components, mc.latent_dim
+    if cfg.min_start:
+        late = data.start >= cfg.min_start
+        if not late.any():
+            raise ValueError(f"no window starts at step {cfg.min_start} or later (latest: {int(data.start.max())})")
+        data = data.subset(late)
     order = torch.randperm(len(data), generator=g).numpy()
     fit, rounds = None, []
     if init is not None:
@@ -264,7 +276,8 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
         lw_is = torch.where(torch.isfinite(ll), ll - log_r + mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
         ess = 1.0 / (torch.softmax(lw_is, -1) ** 2).sum(-1)
-        rounds.append({"round": r, "windows": N, "candidates": S, "seconds_solves": seconds,
+        rounds.append({"round": r, "windows": N, "window_starts": [int(sub.start.min()), int(sub.start.max())],
+                       "candidates": S, "seconds_solves": seconds,
                        "converged_percent": float(100 * torch.isfinite(ll).double().mean()),
                        "median_effective_sample_size": float(ess[torch.isfinite(ess)].median()),
                        "mean_log_likelihood_per_window": trace[-1], "em_trace": trace[:: max(1, len(trace) // 10)],
@@ -293,6 +306,10 @@ def main(argv=None) -> None:
                     help="a trained model of the scenario whose amortized posterior proposes most candidates (many hidden "
                          "parameters: the 4-player scenario)")
     ap.add_argument("--proposal-share", type=float, default=d["proposal_share"])
+    ap.add_argument("--min-start", type=int, default=d["min_start"],
+                    help="fit on the training windows starting at this step or later only (every episode has the same "
+                         "window starts, so the choice does not depend on the parameters; late windows carry most of "
+                         "the information on goals the human stops at)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)
@@ -313,7 +330,7 @@ def main(argv=None) -> None:
     torch.manual_seed(args.seed)
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
-                                                                 "proposal_share")})
+                                                                 "proposal_share", "min_start")})
     t0 = time.perf_counter()
     init = None
     if args.init_prior:

@@ -199,6 +199,20 @@ def test_fit_empirical_prior_sets_a_prior_from_windows(eb_vae, highway_data):
         EmpiricalPriorConfig(defensive=1.0)
 
 
+def test_a_fit_on_late_windows_uses_those_only(eb_vae, highway_data):
+    train, _ = highway_data.split()
+    late = int(train.start.max()) - 3
+    cfg = EmpiricalPriorConfig(windows=12, candidates=8, rounds=2, iterations=5, min_start=late)
+    record = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0))
+    for r in record["rounds"]:
+        assert r["windows"] == 12 and r["window_starts"][0] >= late, r
+    assert record["config"]["min_start"] == late
+    with pytest.raises(ValueError, match="no window starts at step"):
+        fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, min_start=int(train.start.max()) + 1))
+    with pytest.raises(ValueError, match="min_start"):
+        EmpiricalPriorConfig(min_start=-1)
+
+
 def test_a_fit_starts_from_another_models_prior(eb_vae, highway_vae):
     """``mixture_of_samples`` recovers a mixture from its draws; ``mixture_init_from`` passes a
     matching mixture through and otherwise fits one to the source prior's samples, in the
