@@ -5,7 +5,7 @@ Per agent and trial, ``Δd`` is its minimum distance minus GT's in the same run;
 loss where ``Δd < -loss``. The two runs must hold the same trials (same seed and trial count);
 the exact McNemar test on the discordant trials says whether the loss rates differ. ::
 
-    python benchmarks/compare_runs.py runs/<a> runs/<b> --agents B-PinE St-BP [--loss 0.01] [--json out.json]
+    python -m bayes_inverse.evaluation.compare_runs runs/<a> runs/<b> --agents B-PinE St-BP [--loss 0.01] [--json out.json]
 """
 from __future__ import annotations
 
@@ -20,6 +20,9 @@ from bayes_inverse.evaluation.harness import load_records
 
 def paired(run: Path, agent: str) -> dict[int, tuple[float, float, int]]:
     """``trial -> (Δd, robot cost - GT's, true mode)`` of ``agent`` in ``run``."""
+    for name in ("GT", agent):
+        if not (run / name).is_dir():
+            raise ValueError(f"{run}: no folder of agent {name!r} (agents there: {sorted(p.name for p in run.glob('*') if p.is_dir())})")
     gt = {r["trial"]: r for r in load_records(run / "GT")}
     out = {}
     for r in load_records(run / agent):
