@@ -45,7 +45,8 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import em_fit, mixture_log_density
+from bayes_inverse.inference.empirical_prior import em_fit
+from bayes_inverse.inference.latent_prior import shared_mixture_log_density
 from bayes_inverse.inference.posterior_metrics import CALIBRATION_LEVELS, coverage, energy_distance, hdr_rank, mode_mass
 from bayes_inverse.inference.refinement import log_likelihood
 from bayes_inverse.inference.report import importance_posterior
@@ -148,7 +149,7 @@ def main(argv=None) -> None:
                                        "stds": fitted[2].tolist()},
                       "em_trace": trace[:: max(1, len(trace) // 10)]}
     # 4a. the reference's draws reweighted to the fitted prior
-    log_ratio = mixture_log_density(ref_s, *fitted) - mixture_log_density(ref_s, *truth_prior)
+    log_ratio = shared_mixture_log_density(ref_s, *fitted) - shared_mixture_log_density(ref_s, *truth_prior)
     w_a = torch.softmax(torch.log(ref_w.clamp(min=1e-300)) + log_ratio, -1)
     results["posteriors"]["fitted prior, the reference's draws reweighted"] = summarize(sc, ref_s, w_a, ref, truth, theta_j)
     # 4b. fresh draws of the fitted prior, weighted by the observation model

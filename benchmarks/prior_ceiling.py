@@ -55,7 +55,7 @@ import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.empirical_prior import em_fit as fit_prior
-from bayes_inverse.inference.empirical_prior import mixture_log_density
+from bayes_inverse.inference.latent_prior import shared_mixture_log_density
 from bayes_inverse.inference.refinement import log_likelihood
 
 Tensor = torch.Tensor
@@ -83,12 +83,12 @@ def widened_candidates(truth: tuple[Tensor, Tensor, Tensor], N: int, S: int, wid
     prop = (torch.full((K,), -math.log(K), dtype=torch.float64), truth[1], widen * truth[2])
     k_of = torch.arange(S) % K
     cand = prop[1][k_of] + prop[2][k_of] * torch.randn(N, S, h, generator=generator, dtype=torch.float64)
-    return cand, mixture_log_density(cand, *prop)
+    return cand, shared_mixture_log_density(cand, *prop)
 
 
 def marginal(cand: Tensor, log_r: Tensor, log_lik: Tensor, prior: tuple[Tensor, Tensor, Tensor]) -> Tensor:
     """Per-window IS estimate of ``log p_pi(y)`` ``(N,)``."""
-    log_pi = mixture_log_density(cand, *prior)
+    log_pi = shared_mixture_log_density(cand, *prior)
     return torch.logsumexp(log_pi - log_r + log_lik, -1) - math.log(cand.shape[1])
 
 

@@ -43,6 +43,7 @@ from bayes_inverse.envs.datasets import WindowDataset
 
 from .belief import kmeans
 from .checkpoints import load_model, save_model
+from .latent_prior import shared_mixture_log_density
 from .refinement import log_likelihood
 from .vae import StructuredVAE, default_config
 
@@ -55,11 +56,6 @@ def log_gauss(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
     """``log N(x; mean_k, diag std_k^2)`` for ``x (..., h)``, ``mean, std (K, h)``: ``(..., K)``."""
     d = (x[..., None, :] - mean) / std
     return (-0.5 * d**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-
-
-def mixture_log_density(x: Tensor, log_w: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-    """``log sum_k w_k N(x; mean_k, diag std_k^2)`` of a diagonal Gaussian mixture at ``x (..., h)``."""
-    return torch.logsumexp(log_w + log_gauss(x, mean, std), -1)
 
 
 def box_uniform_log_density(z: Tensor) -> Tensor:
@@ -181,7 +177,7 @@ def draw_candidates(n: int, s: int, h: int, cfg: EmpiricalPriorConfig, generator
         z = torch.where(from_q[..., None], zq, z)
 
         def base(x):
-            return torch.logaddexp(math.log1p(-cfg.defensive) + mixture_log_density(x, lw, m, sd),
+            return torch.logaddexp(math.log1p(-cfg.defensive) + shared_mixture_log_density(x, lw, m, sd),
                                    math.log(cfg.defensive) + box_uniform_log_density(x))
     if moments is None:
         return z, base(z)
@@ -274,7 +270,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             fit = kmeans_start(means, K, cfg.std_floor,
                                torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=g))))
         fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
-        lw_is = torch.where(torch.isfinite(ll), ll - log_r + mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
+        lw_is = torch.where(torch.isfinite(ll), ll - log_r + shared_mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
         ess = 1.0 / (torch.softmax(lw_is, -1) ** 2).sum(-1)
         rounds.append({"round": r, "windows": N, "window_starts": [int(sub.start.min()), int(sub.start.max())],
                        "candidates": S, "seconds_solves": seconds,

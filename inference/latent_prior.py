@@ -33,9 +33,7 @@ class LatentPrior:
         """``log p(z)`` of the latent prior at ``z (..., latent)``: ``(...)``."""
         if self.config.latent_prior == "normal":
             return (-0.5 * z**2 - 0.5 * math.log(2 * math.pi)).sum(-1)
-        flat = z.reshape(1, -1, z.shape[-1])  # one "window" holding every point, the prior's components
-        lw, mean, std = (t.to(z)[None] for t in (self.prior_log_weights, self.prior_means, self.prior_stds))
-        return mixture_log_density(flat, lw, mean, std).view(z.shape[:-1])
+        return shared_mixture_log_density(z, *(t.to(z) for t in (self.prior_log_weights, self.prior_means, self.prior_stds)))
 
     def prior_latents(self, eps: Tensor, u: Tensor | None = None) -> Tensor:
         """Latents of the prior from standard-normal draws ``eps (..., latent)`` and, for a mixture
@@ -84,3 +82,10 @@ def mixture_log_density(z: Tensor, log_w: Tensor, mu: Tensor, std: Tensor) -> Te
     d = (z[:, :, None] - mu[:, None]) / std[:, None]  # (B, S, K, L)
     comp = (-0.5 * d**2 - torch.log(std[:, None]) - 0.5 * math.log(2 * math.pi)).sum(-1)
     return torch.logsumexp(log_w[:, None] + comp, -1)
+
+
+def shared_mixture_log_density(x: Tensor, log_w: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """``log sum_k w_k N(x; mean_k, diag std_k^2)`` of one diagonal Gaussian mixture ``(log_w (K,),
+    mean, std (K, L))`` at points ``x (..., L)``: ``(...)``."""
+    flat = x.reshape(1, -1, x.shape[-1])  # one "window" holding every point
+    return mixture_log_density(flat, log_w[None], mean[None], std[None]).view(x.shape[:-1])

@@ -15,9 +15,9 @@ from bayes_inverse.inference.empirical_prior import (
     em_fit,
     fit_empirical_prior,
     mixture_init_from,
-    mixture_log_density,
     mixture_of_samples,
 )
+from bayes_inverse.inference.latent_prior import shared_mixture_log_density
 from bayes_inverse.inference.refinement import RefinementConfig, refine_posterior
 from bayes_inverse.inference.train import feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
@@ -173,7 +173,7 @@ def test_em_recovers_a_known_prior():
     # the box's uniform proposal of round 0 is a density on the latent line
     zz = torch.linspace(-12, 12, 20001, dtype=torch.float64)[:, None]
     assert abs(float(box_uniform_log_density(zz).exp().sum() * (zz[1] - zz[0])) - 1) < 1e-4
-    torch.testing.assert_close(mixture_log_density(zz[:3], lw, m[:, :1], s[:, :1]).exp(),
+    torch.testing.assert_close(shared_mixture_log_density(zz[:3], lw, m[:, :1], s[:, :1]).exp(),
                                (lw.exp() * torch.exp(-0.5 * ((zz[:3] - m[:, 0]) / s[:, 0]) ** 2) / (s[:, 0] * math.sqrt(2 * math.pi))).sum(-1))
 
 
