@@ -206,6 +206,14 @@ class EmpiricalPriorConfig:
     #: likelihood is maximized by the same prior (the true one, for a right model). Late windows
     #: say most about goals the human stops at (the intersection's straight goal)
     min_start: int = 0
+    #: fit to the windows with the observation model's own noise added (fresh draws each round,
+    #: Gaussian of variance ``likelihood_variance`` in z-scored feature units). The real windows
+    #: are nearly noiseless (``benchmarks/residual_at_truth.py``); against a noisy observation
+    #: model the marginal likelihood of noiseless windows is maximized by a prior that puts its
+    #: mass where the windows are least sensitive to the parameters, not by the true prior. With
+    #: the noise added, the windows are what the model says they are and the true prior is again
+    #: the maximizer (for a right prediction)
+    noisy_windows: bool = False
     std_floor: float = 1e-3
     batch: int = 4096  #: games per solver call
 
@@ -260,8 +268,11 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         t0 = time.perf_counter()
         with torch.no_grad():
             theta_h = model.decode(z.to(model.box_low.dtype)).double()
-        ll = log_likelihood(model, theta_h, torch.as_tensor(sub.windows), torch.as_tensor(sub.before, dtype=torch.float64),
-                            known, cfg.batch)
+        windows = torch.as_tensor(sub.windows, dtype=torch.float64)
+        if cfg.noisy_windows:
+            scale = math.sqrt(mc.likelihood_variance) * model.feature_std.double()
+            windows = windows + scale * torch.randn(windows.shape, generator=g, dtype=torch.float64)
+        ll = log_likelihood(model, theta_h, windows, torch.as_tensor(sub.before, dtype=torch.float64), known, cfg.batch)
         seconds = time.perf_counter() - t0
         if fit is None:  # start: k-means of the windows' posterior means under the uniform prior
             w = torch.softmax(torch.where(torch.isfinite(ll), ll, torch.full_like(ll, -math.inf)), -1)
@@ -306,6 +317,9 @@ def main(argv=None) -> None:
                     help="fit on the training windows starting at this step or later only (every episode has the same "
                          "window starts, so the choice does not depend on the parameters; late windows carry most of "
                          "the information on goals the human stops at)")
+    ap.add_argument("--noisy-windows", action="store_true",
+                    help="fit to the windows with the observation model's noise added (a consistent fit of the prior "
+                         "to nearly noiseless windows; EmpiricalPriorConfig.noisy_windows)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)
@@ -326,7 +340,8 @@ def main(argv=None) -> None:
     torch.manual_seed(args.seed)
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
-                                                                 "proposal_share", "min_start")})
+                                                                 "proposal_share", "min_start")},
+                               noisy_windows=args.noisy_windows)
     t0 = time.perf_counter()
     init = None
     if args.init_prior:

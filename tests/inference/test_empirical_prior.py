@@ -213,6 +213,32 @@ def test_a_fit_on_late_windows_uses_those_only(eb_vae, highway_data):
         EmpiricalPriorConfig(min_start=-1)
 
 
+def test_noisy_windows_carry_the_observation_models_noise(eb_vae, highway_data, monkeypatch):
+    """With ``noisy_windows`` the likelihood sees the same windows plus Gaussian noise of the
+    observation model's variance in z-scored feature units, drawn afresh each round."""
+    import bayes_inverse.inference.empirical_prior as ep
+
+    seen = []
+    real = ep.log_likelihood
+
+    def spy(model, theta_h, windows, *args):
+        seen.append(windows.clone())
+        return real(model, theta_h, windows, *args)
+
+    monkeypatch.setattr(ep, "log_likelihood", spy)
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=64, candidates=2, rounds=2, iterations=2)
+    fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0))
+    fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, noisy_windows=True), torch.Generator().manual_seed(0))
+    clean, noisy = seen[:2], seen[2:]
+    std = eb_vae.feature_std.double()
+    for c, n in zip(clean, noisy):  # the same rows (the RNG draws the noise after the windows and candidates)
+        e = (n - c) / std
+        assert c.shape == (64, *train.windows.shape[1:])
+        assert abs(float(e.mean())) < 0.05 and abs(float(e.var()) / eb_vae.config.likelihood_variance - 1) < 0.15
+    assert not torch.allclose(noisy[0] - clean[0], noisy[1] - clean[1])
+
+
 def test_a_fit_starts_from_another_models_prior(eb_vae, highway_vae):
     """``mixture_of_samples`` recovers a mixture from its draws; ``mixture_init_from`` passes a
     matching mixture through and otherwise fits one to the source prior's samples, in the
