@@ -77,6 +77,10 @@ class TrainConfig:
         init: a model file (``checkpoints.load_model``) whose weights and feature statistics
             start the run instead of a random initialization (fine-tuning, e.g. on another
             bound); its scenario and network sizes must be this run's ("": none).
+        init_encoder: a model file whose encoder starts this run's encoder, the rest from ``init``
+            (required with it): e.g. a trained encoder of the same latent space for a newly fitted
+            prior. Its encoder sizes, latent size, posterior components and feature statistics
+            must be this run's; ``init``'s encoder may then differ (another posterior head). ("": none).
         freeze_decoder: train the encoder only, the decoder (so the generative model) held
             fixed: with ``init``, the second stage of a two-stage fit whose first stage trained
             the decoder on a tighter bound (``importance_samples``), so that the amortized
@@ -109,11 +113,14 @@ class TrainConfig:
     prior_components: int = 0
     kl_warmup_epochs: float = 0.0
     init: str = ""
+    init_encoder: str = ""
     freeze_decoder: bool = False
 
     def __post_init__(self):
         if not self.kl_warmup_epochs >= 0:
             raise ValueError(f"kl_warmup_epochs must be >= 0, got {self.kl_warmup_epochs!r}")
+        if self.init_encoder and not self.init:
+            raise ValueError("init_encoder needs init (the model whose decoder and prior the run starts from)")
 
 
 def kl_scale(cfg: TrainConfig, step: int, steps_per_epoch: int) -> float:
@@ -173,16 +180,32 @@ def evaluate_loss(model: StructuredVAE, data: dict, eps: torch.Tensor, opts: Sol
     return {"loss": tot / m, "reconstruction": rec / m, "kl": kl / m, "unconverged": n - ok_n}
 
 
-def _initialize_from(model: StructuredVAE, path: str) -> None:
+ENCODER_FIELDS = ("latent_dim", "encoder_hidden", "posterior_components")
+
+
+def _initialize_from(model: StructuredVAE, path: str, encoder_path: str = "") -> None:
     """Copy the weights and feature statistics of the model file ``path`` into ``model``
-    (``TrainConfig.init``); refuses a model of another scenario or other network sizes."""
+    (``TrainConfig.init``), and with ``encoder_path`` the encoder of that file instead
+    (``TrainConfig.init_encoder``); refuses a model of another scenario or other network sizes."""
     src = load_model(path, model.scenario)
     mine, theirs = model.config, src.config
     for f in ("latent_dim", "encoder_hidden", "decoder_hidden", "posterior_components", "decoder", "flow_layers",
               "latent_prior", "prior_components"):
-        if getattr(mine, f) != getattr(theirs, f):
+        if getattr(mine, f) != getattr(theirs, f) and not (encoder_path and f == "posterior_components"):
             raise ValueError(f"init model {path} has {f}={getattr(theirs, f)!r}, this run {getattr(mine, f)!r}")
-    model.load_state_dict(src.state_dict())
+    state = src.state_dict()
+    if encoder_path:
+        enc = load_model(encoder_path, model.scenario)
+        for f in ENCODER_FIELDS:
+            if getattr(mine, f) != getattr(enc.config, f):
+                raise ValueError(f"init_encoder model {encoder_path} has {f}={getattr(enc.config, f)!r}, this run {getattr(mine, f)!r}")
+        for name in ("feature_mean", "feature_std"):
+            if not torch.allclose(getattr(enc, name), getattr(src, name)):
+                raise ValueError(f"init_encoder model {encoder_path} was trained with other feature statistics ({name}) "
+                                 f"than the init model {path}")
+        state = {n: t for n, t in state.items() if not n.startswith("encoder.")}
+        state |= {n: t for n, t in enc.state_dict().items() if n.startswith("encoder.")}
+    model.load_state_dict(state)
 
 
 def dataset_tensors(d: WindowDataset) -> dict:
@@ -231,7 +254,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
         vcfg = dataclasses.replace(vcfg, prior_components=cfg.prior_components)
     model = StructuredVAE(scenario, vcfg, mean, std)
     if cfg.init:
-        _initialize_from(model, cfg.init)
+        _initialize_from(model, cfg.init, cfg.init_encoder)
     if cfg.freeze_decoder:
         model.decoder.requires_grad_(False)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
@@ -373,6 +396,9 @@ def main(argv=None) -> None:
     ap.add_argument("--kl-warmup-epochs", type=non_negative_float, default=d["kl_warmup_epochs"],
                     help="KL annealing: the KL weight rises linearly from 0 over this many epochs (0, the default: none, the paper's)")
     ap.add_argument("--init", default=d["init"], help="start from this model file's weights (fine-tuning; default: random init)")
+    ap.add_argument("--init-encoder", default=d["init_encoder"],
+                    help="with --init: start the encoder from this model file's (same encoder sizes, latent, posterior "
+                         "components and feature statistics), e.g. a trained encoder for a newly fitted prior")
     ap.add_argument("--freeze-decoder", action="store_true", default=d["freeze_decoder"],
                     help="train the encoder only (e.g. after --init from a model trained with --importance-samples)")
     ap.add_argument("--no-warm-start", action="store_true", default=not d["warm_start"])
@@ -388,7 +414,7 @@ def main(argv=None) -> None:
                       importance_samples=args.importance_samples, encoder_bound=args.encoder_bound, decoder=args.decoder,
                       latent_prior=args.latent_prior, prior_components=args.prior_components,
                       kl_warmup_epochs=args.kl_warmup_epochs, init=args.init,
-                      freeze_decoder=args.freeze_decoder)
+                      init_encoder=args.init_encoder, freeze_decoder=args.freeze_decoder)
     if args.out is None:
         name = WindowDataset.load(args.dataset).config["scenario"]
         out = Path("runs") / f"{name}__vae__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"

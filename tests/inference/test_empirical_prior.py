@@ -326,3 +326,31 @@ def test_the_encoder_trains_against_the_fixed_prior(eb_vae, highway_data, tmp_pa
     assert math.isfinite(out["history"][-1]["val_loss"])
     with pytest.raises(ValueError, match="latent_prior"):
         train(TrainConfig(str(data), epochs=1, val_windows=8, init=str(init), decoder="identity"), tmp_path / "bad", progress=False)
+
+
+def test_the_encoder_can_start_from_another_models(eb_vae, highway_data, tmp_path):
+    """``init_encoder``: the prior and decoder from ``init``, the encoder (another posterior head)
+    from a second model of the same latent space; mismatched encoders or feature statistics
+    are refused."""
+    from bayes_inverse.inference.forward_kl import with_posterior_components
+    from bayes_inverse.inference.train import TrainConfig, _initialize_from
+
+    init = save_model(eb_vae, tmp_path / "eb.pt")
+    two = with_posterior_components(eb_vae, 2)
+    two.set_latent_prior(torch.log(torch.tensor([0.5, 0.5])), torch.tensor([[0.0], [1.0]]), torch.tensor([[1.0], [1.0]]))
+    enc = save_model(two, tmp_path / "enc.pt")
+    model = StructuredVAE(eb_vae.scenario, dataclasses.replace(eb_vae.config, posterior_components=2),
+                          eb_vae.feature_mean, eb_vae.feature_std)
+    _initialize_from(model, str(init), str(enc))
+    for a, b in zip(model.encoder.parameters(), two.encoder.parameters()):
+        torch.testing.assert_close(a, b)
+    torch.testing.assert_close(model.prior_means, eb_vae.prior_means)  # the prior is init's, not the encoder model's
+    torch.testing.assert_close(model.prior_stds, eb_vae.prior_stds)
+    with pytest.raises(ValueError, match=r"init_encoder model .* posterior_components=1"):
+        _initialize_from(model, str(init), str(init))
+    other = with_posterior_components(eb_vae, 2)
+    other.feature_std.mul_(2)
+    with pytest.raises(ValueError, match="other feature statistics"):
+        _initialize_from(model, str(init), str(save_model(other, tmp_path / "other.pt")))
+    with pytest.raises(ValueError, match="init_encoder needs init"):
+        TrainConfig(str(tmp_path / "d.npz"), init_encoder=str(enc))
