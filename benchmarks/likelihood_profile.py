@@ -39,6 +39,22 @@ def profile(model, data: WindowDataset, coordinate: int, grid: torch.Tensor) -> 
                           sc.known_parameters(theta))
 
 
+def load_mode_setup(model_path: str, dataset: str, mode: str, coordinate: int):
+    """``(model, training windows, index of mode)`` for a script that studies one hidden
+    ``coordinate`` on the windows of one ``mode``; exits with a clear message on a bad mode,
+    coordinate or a dataset of another scenario configuration."""
+    model = load_model(model_path)
+    sc = model.scenario
+    data = WindowDataset.load(dataset)
+    sc.check_config(data.config, what=f"dataset {dataset}")
+    if mode not in sc.mode_names:
+        raise SystemExit(f"--mode must be one of {list(sc.mode_names)}, got {mode!r}")
+    if not 0 <= coordinate < sc.hidden_dim:
+        raise SystemExit(f"--coordinate must be in [0, {sc.hidden_dim}), got {coordinate}")
+    train, _ = data.split()
+    return model, train, list(sc.mode_names).index(mode)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", required=True)
@@ -54,18 +70,10 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    model = load_model(args.model)
+    model, train, k = load_mode_setup(args.model, args.dataset, args.mode, args.coordinate)
     if args.likelihood_variance:
         model.config = dataclasses.replace(model.config, likelihood_variance=args.likelihood_variance)
     sc = model.scenario
-    data = WindowDataset.load(args.dataset)
-    sc.check_config(data.config, what=f"dataset {args.dataset}")
-    if args.mode not in sc.mode_names:
-        raise SystemExit(f"--mode must be one of {list(sc.mode_names)}, got {args.mode!r}")
-    if not 0 <= args.coordinate < sc.hidden_dim:
-        raise SystemExit(f"--coordinate must be in [0, {sc.hidden_dim}), got {args.coordinate}")
-    train, _ = data.split()
-    k = list(sc.mode_names).index(args.mode)
     grid = torch.linspace(args.grid[0], args.grid[1], int(args.grid[2]), dtype=torch.float64)
     rng = np.random.default_rng(args.seed)
     groups = []

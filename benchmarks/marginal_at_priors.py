@@ -27,8 +27,8 @@ import math
 import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
-from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.refinement import log_likelihood
+from likelihood_profile import load_mode_setup  # this folder is on sys.path when run as a script
 
 
 def log_marginals(model, data: WindowDataset, theta_h: torch.Tensor, windows: torch.Tensor) -> torch.Tensor:
@@ -54,16 +54,8 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    model = load_model(args.model)
+    model, train, k = load_mode_setup(args.model, args.dataset, args.mode, args.coordinate)
     sc = model.scenario
-    data = WindowDataset.load(args.dataset)
-    sc.check_config(data.config, what=f"dataset {args.dataset}")
-    if args.mode not in sc.mode_names:
-        raise SystemExit(f"--mode must be one of {list(sc.mode_names)}, got {args.mode!r}")
-    if not 0 <= args.coordinate < sc.hidden_dim:
-        raise SystemExit(f"--coordinate must be in [0, {sc.hidden_dim}), got {args.coordinate}")
-    train, _ = data.split()
-    k = list(sc.mode_names).index(args.mode)
     first = np.unique(train.episode, return_index=True)[1]
     hidden = np.asarray(sc.hidden(train.theta[first]))[train.modes[first] == k]
     mean, std = torch.as_tensor(hidden.mean(0)), torch.as_tensor(hidden.std(0))

@@ -203,7 +203,8 @@ class EmpiricalPriorConfig:
     proposal_samples: int = 64  #: with a proposal model: its posterior draws per window (for the moments)
     #: fit on the windows starting at this step or later only. Every episode has the same window
     #: starts, so the choice does not depend on the parameters: the chosen windows' marginal
-    #: likelihood is maximized by the same prior (the true one, for a right model). Late windows
+    #: likelihood is maximized by the same prior (the true one, if the observation model, its noise
+    #: included, is right about the windows: see ``noisy_windows``). Late windows
     #: say most about goals the human stops at (the intersection's straight goal)
     min_start: int = 0
     #: fit to the windows with the observation model's own noise added (fresh draws each round,
