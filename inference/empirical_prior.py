@@ -20,6 +20,13 @@ to the windows' marginal likelihood itself, with no encoder in the loop:
    weight, mean and variance; from the previous round's fit (round 0: k-means of the windows'
    posterior means under the uniform prior). No gradient goes through the solver.
 
+With ``episode_windows = P`` the unit of the fit is an episode instead of a window: the
+windows of one episode are one human's, with one parameter vector, so an episode's candidates
+are weighed by the product of ``P`` of its windows' likelihoods (evenly spread over the episode,
+its last window, where the human reaches its goal, included). Windows taken one by one lose
+that: each window gets parameters of its own, and what only late windows say (where a goal
+lies) is spread thin over the prior instead of pinned per human.
+
 The encoder is then trained on the ELBO with that prior fixed (``train --init <this file>
 --decoder identity --latent-prior mixture --freeze-decoder``).
 
@@ -192,7 +199,7 @@ def draw_candidates(n: int, s: int, h: int, cfg: EmpiricalPriorConfig, generator
 class EmpiricalPriorConfig:
     """Sizes of the fit (module docstring)."""
 
-    windows: int = 300  #: training windows per round
+    windows: int = 300  #: training windows per round (with ``episode_windows``: training episodes)
     candidates: int = 300  #: candidates per window and round (one solve each)
     rounds: int = 3
     widen: float = 2.0  #: later rounds' proposal: the fit's stds times this
@@ -215,6 +222,13 @@ class EmpiricalPriorConfig:
     #: the noise added, the windows are what the model says they are and the true prior is again
     #: the maximizer (for a right prediction)
     noisy_windows: bool = False
+    #: pool this many windows of each training episode (evenly spread over its window starts,
+    #: the first and the last included): the windows of an episode are one human's, with one
+    #: parameter vector, so each of its candidates is weighed by the product of those windows'
+    #: likelihoods, and ``windows`` counts episodes per round (``windows x candidates x
+    #: episode_windows`` solves). The marginal likelihood is then the episodes': what the prior
+    #: of the humans is fitted to. 0: every window on its own, with its own parameters
+    episode_windows: int = 0
     std_floor: float = 1e-3
     batch: int = 4096  #: games per solver call
 
@@ -227,6 +241,23 @@ class EmpiricalPriorConfig:
             raise ValueError(f"proposal_share must be in (0, 1), proposal_widen > 0 and proposal_samples >= 2, got {self}")
         if self.min_start < 0:
             raise ValueError(f"min_start must be >= 0, got {self.min_start}")
+        if self.episode_windows < 0:
+            raise ValueError(f"episode_windows must be >= 0, got {self.episode_windows}")
+
+
+def episode_window_rows(data: WindowDataset, per_episode: int) -> np.ndarray:
+    """Rows ``(E, per_episode)`` of ``data``: for each of its episodes (in the order of their
+    index) ``per_episode`` of its windows evenly spread over their starts, the first and the last
+    included (``EmpiricalPriorConfig.episode_windows``)."""
+    episodes = np.unique(data.episode)
+    out = np.empty((len(episodes), per_episode), dtype=np.int64)
+    for i, e in enumerate(episodes):
+        rows = np.flatnonzero(data.episode == e)
+        if len(rows) < per_episode:
+            raise ValueError(f"episode {int(e)} has {len(rows)} windows, fewer than episode_windows = {per_episode}")
+        rows = rows[np.argsort(data.start[rows], kind="stable")]
+        out[i] = rows[np.round(np.linspace(0, len(rows) - 1, per_episode)).astype(np.int64)]
+    return out
 
 
 def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: EmpiricalPriorConfig | None = None,
@@ -249,21 +280,28 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         if not late.any():
             raise ValueError(f"no window starts at step {cfg.min_start} or later (latest: {int(data.start.max())})")
         data = data.subset(late)
-    order = torch.randperm(len(data), generator=g).numpy()
+    P = cfg.episode_windows
+    groups = episode_window_rows(data, P) if P else np.arange(len(data))[:, None]  # (units, windows per unit)
+    order = torch.randperm(len(groups), generator=g).numpy()
     fit, rounds = None, []
     if init is not None:
         fit = tuple(torch.as_tensor(t, dtype=torch.float64) for t in init)
         if fit[0].shape != (K,) or fit[1].shape != (K, h) or fit[2].shape != (K, h):
             raise ValueError(f"init must be log weights ({K},), means and stds ({K}, {h}); got {[tuple(t.shape) for t in fit]}")
     for r in range(cfg.rounds):
-        rows = order[(r * cfg.windows) % len(data):][: cfg.windows]
-        if len(rows) < cfg.windows:  # wrap around a small dataset
-            rows = np.concatenate([rows, order[: cfg.windows - len(rows)]])
-        sub = data.subset(np.sort(rows))
-        N, S = len(rows), cfg.candidates
+        units = order[(r * cfg.windows) % len(groups):][: cfg.windows]
+        if len(units) < cfg.windows:  # wrap around a small dataset
+            units = np.concatenate([units, order[: cfg.windows - len(units)]])
+        units = np.sort(units)
+        sub = data.subset(groups[units].reshape(-1))  # unit n's windows: rows n P' .. n P' + P' - 1
+        N, S, Pw = len(units), cfg.candidates, groups.shape[1]
         moments = None
         if proposal is not None:
-            moments = encoder_proposal(proposal, model, torch.as_tensor(sub.windows), cfg.proposal_samples, cfg.proposal_widen, g)
+            pm, ps = encoder_proposal(proposal, model, torch.as_tensor(sub.windows), cfg.proposal_samples, cfg.proposal_widen, g)
+            # an episode's proposal: its most concentrated window's (the narrowest posterior)
+            best = ps.log().sum(-1).view(N, Pw).argmin(-1)
+            pick = torch.arange(N) * Pw + best
+            moments = (pm[pick], ps[pick])
         z, log_r = draw_candidates(N, S, h, cfg, g, fit, moments)
         known = sc.known_parameters(torch.as_tensor(sub.theta, dtype=torch.float64))
         t0 = time.perf_counter()
@@ -273,7 +311,9 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         if cfg.noisy_windows:
             scale = math.sqrt(mc.likelihood_variance) * model.feature_std.double()
             windows = windows + scale * torch.randn(windows.shape, generator=g, dtype=torch.float64)
-        ll = log_likelihood(model, theta_h, windows, torch.as_tensor(sub.before, dtype=torch.float64), known, cfg.batch)
+        theta_w = theta_h.repeat_interleave(Pw, 0)  # each unit's candidates for each of its windows
+        ll = log_likelihood(model, theta_w, windows, torch.as_tensor(sub.before, dtype=torch.float64), known, cfg.batch)
+        ll = ll.view(N, Pw, S).sum(1)  # one parameter vector per unit: its windows' likelihoods multiply
         seconds = time.perf_counter() - t0
         if fit is None:  # start: k-means of the windows' posterior means under the uniform prior
             w = torch.softmax(torch.where(torch.isfinite(ll), ll, torch.full_like(ll, -math.inf)), -1)
@@ -284,7 +324,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
         lw_is = torch.where(torch.isfinite(ll), ll - log_r + shared_mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
         ess = 1.0 / (torch.softmax(lw_is, -1) ** 2).sum(-1)
-        rounds.append({"round": r, "windows": N, "window_starts": [int(sub.start.min()), int(sub.start.max())],
+        rounds.append({"round": r, "windows": N * Pw, "episodes": N if P else None, "window_starts": [int(sub.start.min()), int(sub.start.max())],
                        "candidates": S, "seconds_solves": seconds,
                        "converged_percent": float(100 * torch.isfinite(ll).double().mean()),
                        "median_effective_sample_size": float(ess[torch.isfinite(ess)].median()),
@@ -321,6 +361,10 @@ def main(argv=None) -> None:
     ap.add_argument("--noisy-windows", action="store_true",
                     help="fit to the windows with the observation model's noise added (a consistent fit of the prior "
                          "to nearly noiseless windows; EmpiricalPriorConfig.noisy_windows)")
+    ap.add_argument("--episode-windows", type=int, default=d["episode_windows"],
+                    help="pool this many windows of each training episode (one human, one parameter vector; the "
+                         "candidates of an episode weighed by all of them); --windows then counts episodes per round. "
+                         "0: every window on its own")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)
@@ -341,7 +385,7 @@ def main(argv=None) -> None:
     torch.manual_seed(args.seed)
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
-                                                                 "proposal_share", "min_start")},
+                                                                 "proposal_share", "min_start", "episode_windows")},
                                noisy_windows=args.noisy_windows)
     t0 = time.perf_counter()
     init = None

@@ -40,6 +40,7 @@ whether the human is blocked by the robot (``v_ref < v_des``) or drives freely.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -136,6 +137,40 @@ def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rn
     return cand, torch.softmax(logw, -1)
 
 
+def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int, is_samples: int) -> dict:
+    """What the reference posterior of ``build_report`` depends on: the dataset's bytes, the
+    windows drawn (seed and counts) and the model's observation model (prediction horizon,
+    likelihood variance, feature normalization). Two models that agree on these have the same
+    reference, whatever their priors and encoders."""
+    c = model.config
+    return {"format": 1, "scenario": model.scenario.name, "dataset_sha256": hashlib.sha256(Path(dataset).read_bytes()).hexdigest(),
+            "seed": seed, "windows": windows, "is_windows": is_windows, "is_samples": is_samples,
+            "prediction_horizon": c.prediction_horizon, "likelihood_variance": c.likelihood_variance,
+            "feature_mean": model.feature_mean.tolist(), "feature_std": model.feature_std.tolist()}
+
+
+def cached_reference(cache: str | Path | None, key: dict, compute) -> tuple[torch.Tensor, torch.Tensor]:
+    """``compute()``'s reference samples and weights, kept in ``cache`` (a folder; ``None``: no
+    cache) as ``reference_<hash of key>.npz``: read back (numbers only, no pickles) when that file
+    exists, after checking its stored key is ``key``; written otherwise."""
+    if cache is None:
+        return compute()
+    text = json.dumps(key, sort_keys=True)
+    path = Path(cache) / f"reference_{hashlib.sha256(text.encode()).hexdigest()[:16]}.npz"
+    if path.exists():
+        with np.load(path, allow_pickle=False) as f:
+            if set(f.files) != {"key", "samples", "weights"} or json.loads(str(f["key"])) != key:
+                raise ValueError(f"{path}: not the reference of this report (a different key or fields {sorted(f.files)}); "
+                                 f"remove it or use another --reference-cache")
+            return torch.as_tensor(f["samples"]), torch.as_tensor(f["weights"])
+    samples, weights = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, key=np.array(text), samples=samples.numpy(), weights=weights.numpy())
+    tmp.replace(path)
+    return samples, weights
+
+
 def learned_prior_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, generator: torch.Generator,
                             batch: int = 4096):
     """Weighted samples ``(B, n, h)`` and weights ``(B, n)`` of the model's exact posterior under
@@ -150,10 +185,13 @@ def learned_prior_posterior(model, data: WindowDataset, idx: np.ndarray, n: int,
 
 
 def build_report(model_path: str, dataset: str, windows: int = 500, samples: int = 1000, mle_calls: int = 5,
-                 is_windows: int = 40, is_samples: int = 2000, seed: int = 0, refine: int = 0) -> dict:
+                 is_windows: int = 40, is_samples: int = 2000, seed: int = 0, refine: int = 0,
+                 reference_cache: str | Path | None = None) -> dict:
     """The report (module docstring) as a dict; ``refine > 0``: also the importance-sampling
     refinement of the posterior (``refinement.refine_posterior``) with that many proposals per
-    window, reported as the separate method "refined" beside the amortized posterior."""
+    window, reported as the separate method "refined" beside the amortized posterior.
+    ``reference_cache``: a folder where the reference posterior is kept and reused by reports of
+    models with the same observation model (``cached_reference``, ``reference_key``)."""
     data = WindowDataset.load(dataset)
     model = load_model(model_path)
     sc = model.scenario
@@ -224,7 +262,8 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
                                               for gname, mask in groups.items() if mask.any()}}
     if is_windows > 0:
         j = np.sort(rng.choice(len(idx), min(is_windows, len(idx)), replace=False))
-        ref_s, ref_w = importance_posterior(model, sub, j, is_samples, rng)
+        key = reference_key(model, dataset, seed, windows, is_windows, is_samples)
+        ref_s, ref_w = cached_reference(reference_cache, key, lambda: importance_posterior(model, sub, j, is_samples, rng))
         ref_mean = (ref_w[..., None] * ref_s).sum(1)
         ed = energy_distance(ref_s, ref_w, post[j][:, :500])
         ess = 1.0 / (ref_w**2).sum(-1)
@@ -376,9 +415,12 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--refine", type=int, default=0, help="proposals per window of the refined posterior (0: not reported)")
     ap.add_argument("--out", default=None, help="folder for report.json and report.md")
+    ap.add_argument("--reference-cache", default=None,
+                    help="folder keeping the importance-sampling reference, reused by reports of models with the same "
+                         "observation model and dataset (prediction horizon, likelihood variance, feature statistics)")
     args = ap.parse_args(argv)
     rep = build_report(args.model, args.dataset, args.windows, args.samples, args.mle_calls, args.is_windows, args.is_samples, args.seed,
-                       args.refine)
+                       args.refine, args.reference_cache)
     md = markdown(rep)
     if args.out:
         out = Path(args.out)

@@ -354,3 +354,54 @@ def test_the_encoder_can_start_from_another_models(eb_vae, highway_data, tmp_pat
         _initialize_from(model, str(init), str(save_model(other, tmp_path / "other.pt")))
     with pytest.raises(ValueError, match="init_encoder needs init"):
         TrainConfig(str(tmp_path / "d.npz"), init_encoder=str(enc))
+
+
+def test_episode_windows_pool_an_episodes_windows(eb_vae, highway_data, monkeypatch):
+    """With ``episode_windows = P`` a round takes ``windows`` episodes and ``P`` windows of each,
+    spread over the episode (first and last included); every window of an episode sees the same
+    candidates, and an episode's log-likelihood is the sum of its windows'."""
+    import bayes_inverse.inference.empirical_prior as ep
+
+    train, _ = highway_data.split()
+    rows = ep.episode_window_rows(train, 3)
+    assert rows.shape == (len(set(train.episode.tolist())), 3)
+    for r in rows:
+        assert len(set(train.episode[r].tolist())) == 1
+        starts = train.start[train.episode == train.episode[r[0]]]
+        assert train.start[r[0]] == starts.min() and train.start[r[-1]] == starts.max()
+        assert (train.start[r[1:]] > train.start[r[:-1]]).all()
+    with pytest.raises(ValueError, match="fewer than episode_windows"):
+        ep.episode_window_rows(train, 10_000)
+    with pytest.raises(ValueError, match="episode_windows"):
+        EmpiricalPriorConfig(episode_windows=-1)
+
+    seen = {}
+    real = ep.log_likelihood
+
+    def spy(model, theta_h, windows, before, known, batch):
+        out = real(model, theta_h, windows, before, known, batch)
+        seen.update(theta=theta_h, windows=windows, ll=out)
+        return out
+
+    captured = {}
+    real_em = ep.em_fit
+
+    def spy_em(cand, log_r, log_lik, *args):
+        captured.update(cand=cand, ll=log_lik)
+        return real_em(cand, log_r, log_lik, *args)
+
+    monkeypatch.setattr(ep, "log_likelihood", spy)
+    monkeypatch.setattr(ep, "em_fit", spy_em)
+    cfg = EmpiricalPriorConfig(windows=4, candidates=5, rounds=1, iterations=3, episode_windows=3)
+    record = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0), init=PRIOR)
+    assert record["rounds"][0]["windows"] == 12 and record["rounds"][0]["episodes"] == 4
+    theta, ll = seen["theta"].view(4, 3, 5, -1), seen["ll"].view(4, 3, 5)
+    torch.testing.assert_close(theta, theta[:, :1].expand_as(theta))  # one candidate set per episode
+    torch.testing.assert_close(captured["ll"], ll.sum(1))
+    assert captured["cand"].shape == (4, 5, 1)
+    # the windows of a unit are one episode's, three different ones
+    match = (torch.as_tensor(train.windows)[:, None].double() == seen["windows"][None]).flatten(2).all(-1)
+    src = match.double().argmax(0).numpy()
+    assert match.any(0).all()
+    eps = train.episode[src].reshape(4, 3)
+    assert (eps == eps[:, :1]).all() and len(set(eps[:, 0].tolist())) == 4

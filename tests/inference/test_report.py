@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -137,3 +138,38 @@ def test_reference_posterior_weighs_by_the_models_own_observation_model(tmp_path
         assert sol.converged.all()
         expected = torch.softmax(-(err**2).sum((-1, -2)) / (2 * model.config.likelihood_variance), 0)
         torch.testing.assert_close(w[r], expected, rtol=1e-6, atol=1e-12)
+
+
+def test_a_cached_reference_is_reused_by_models_with_the_same_observation_model(tmp_path, monkeypatch):
+    """``--reference-cache``: the second report reads the reference back instead of solving it
+    (the same numbers); a model with another observation model gets its own file; a file whose
+    stored key is not the report's is refused."""
+    import bayes_inverse.inference.report as report
+    from bayes_inverse.inference import load_model
+    from bayes_inverse.inference.checkpoints import save_model
+
+    sc = make_scenario("highway")
+    data, _ = generate_dataset(sc, episodes=3, train_episodes=2, seed=7, progress=False)
+    path = str(data.save(tmp_path / "h.npz"))
+    cache = tmp_path / "refs"
+    kw = dict(windows=6, samples=50, mle_calls=1, is_windows=2, is_samples=16, reference_cache=cache)
+    first = build_report(str(SHIPPED / "highway.pt"), path, **kw)
+    files = sorted(cache.glob("reference_*.npz"))
+    assert len(files) == 1
+
+    def no_solves(*args, **kwargs):
+        raise AssertionError("the cached reference should have been read")
+
+    real = report.importance_posterior
+    monkeypatch.setattr(report, "importance_posterior", no_solves)
+    again = build_report(str(SHIPPED / "highway.pt"), path, **kw)
+    assert again["importance_sampling"] == first["importance_sampling"]
+    monkeypatch.setattr(report, "importance_posterior", real)
+    sharper = load_model(SHIPPED / "highway.pt")
+    sharper.config = dataclasses.replace(sharper.config, likelihood_variance=0.1)
+    save_model(sharper, tmp_path / "sharper.pt")
+    build_report(str(tmp_path / "sharper.pt"), path, **kw)
+    assert len(list(cache.glob("reference_*.npz"))) == 2
+    np.savez(files[0], key=np.array('{"format": 0}'), samples=np.zeros((2, 16, 1)), weights=np.zeros((2, 16)))
+    with pytest.raises(ValueError, match="not the reference of this report"):
+        build_report(str(SHIPPED / "highway.pt"), path, **kw)
