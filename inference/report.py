@@ -149,10 +149,11 @@ def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int,
             "feature_mean": model.feature_mean.tolist(), "feature_std": model.feature_std.tolist()}
 
 
-def cached_reference(cache: str | Path | None, key: dict, compute) -> tuple[torch.Tensor, torch.Tensor]:
+def cached_reference(cache: str | Path | None, key: dict | None, compute) -> tuple[torch.Tensor, torch.Tensor]:
     """``compute()``'s reference samples and weights, kept in ``cache`` (a folder; ``None``: no
     cache) as ``reference_<hash of key>.npz``: read back (numbers only, no pickles) when that file
-    exists, after checking its stored key is ``key``; written otherwise."""
+    exists, after checking its stored key is ``key``; written otherwise. Without a cache no key
+    is needed (``reference_key`` reads the whole dataset to hash it)."""
     if cache is None:
         return compute()
     text = json.dumps(key, sort_keys=True)
@@ -262,7 +263,7 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
                                               for gname, mask in groups.items() if mask.any()}}
     if is_windows > 0:
         j = np.sort(rng.choice(len(idx), min(is_windows, len(idx)), replace=False))
-        key = reference_key(model, dataset, seed, windows, is_windows, is_samples)
+        key = None if reference_cache is None else reference_key(model, dataset, seed, windows, is_windows, is_samples)
         ref_s, ref_w = cached_reference(reference_cache, key, lambda: importance_posterior(model, sub, j, is_samples, rng))
         ref_mean = (ref_w[..., None] * ref_s).sum(1)
         ed = energy_distance(ref_s, ref_w, post[j][:, :500])
