@@ -260,14 +260,39 @@ def episode_window_rows(data: WindowDataset, per_episode: int) -> np.ndarray:
     return out
 
 
+def save_candidates(path: Path, z: Tensor, log_r: Tensor, log_lik: Tensor, rows: np.ndarray,
+                    start: tuple[Tensor, Tensor, Tensor]) -> None:
+    """Keep one round's candidates ``z (N, S, h)``, their proposal and observation log densities
+    ``(N, S)``, the dataset rows of each unit's windows ``(N, P)`` and EM's start (numbers only)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, z=z.numpy(), log_r=log_r.numpy(), log_lik=log_lik.numpy(), rows=np.asarray(rows),
+             start_log_weights=start[0].numpy(), start_means=start[1].numpy(), start_stds=start[2].numpy())
+
+
+def load_candidates(path: str | Path) -> dict[str, Tensor]:
+    """A round's candidates as ``save_candidates`` kept them (tensors, as saved)."""
+    with np.load(path, allow_pickle=False) as f:
+        need = {"z", "log_r", "log_lik", "rows", "start_log_weights", "start_means", "start_stds"}
+        if not need <= set(f.files):
+            raise ValueError(f"{path}: not a round's candidates (fields {sorted(f.files)}, expected {sorted(need)})")
+        out = {k: torch.as_tensor(f[k]) for k in need}
+    n, s, _ = out["z"].shape
+    if out["log_r"].shape != (n, s) or out["log_lik"].shape != (n, s) or len(out["rows"]) != n:
+        raise ValueError(f"{path}: inconsistent shapes {[(k, tuple(v.shape)) for k, v in out.items()]}")
+    return out
+
+
 def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: EmpiricalPriorConfig | None = None,
                         generator: torch.Generator | None = None, init: tuple[Tensor, Tensor, Tensor] | None = None,
-                        proposal: StructuredVAE | None = None) -> dict:
+                        proposal: StructuredVAE | None = None, candidates_out: str | Path | None = None) -> dict:
     """Fit ``model``'s mixture prior to the windows of ``data`` (module docstring) and set it
     (``set_latent_prior``); returns the record of the fit: per round the windows, the solves'
     convergence, the median effective sample size of the candidates and the EM trace, and the
     prior's components. ``init``: ``(log weights, means, stds)`` to start from (e.g. an earlier
-    fit, to continue it) instead of the box's uniform proposal and k-means."""
+    fit, to continue it) instead of the box's uniform proposal and k-means. ``candidates_out``: a
+    folder where each round's candidates are kept (``round<r>.npz``: ``z``, ``log_r``,
+    ``log_lik``, the rows of the units' windows in ``data`` and the fit EM started from), to
+    study EM on them without solving again (``load_candidates``)."""
     cfg = config or EmpiricalPriorConfig()
     mc = model.config
     if mc.decoder != "identity" or mc.latent_prior != "mixture":
@@ -321,6 +346,8 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             means = (w[..., None] * z).sum(1)[ok]
             fit = kmeans_start(means, K, cfg.std_floor,
                                torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=g))))
+        if candidates_out is not None:
+            save_candidates(Path(candidates_out) / f"round{r}.npz", z, log_r, ll, groups[units], fit)
         fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
         lw_is = torch.where(torch.isfinite(ll), ll - log_r + shared_mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
         ess = 1.0 / (torch.softmax(lw_is, -1) ** 2).sum(-1)
@@ -354,6 +381,10 @@ def main(argv=None) -> None:
                     help="a trained model of the scenario whose amortized posterior proposes most candidates (many hidden "
                          "parameters: the 4-player scenario)")
     ap.add_argument("--proposal-share", type=float, default=d["proposal_share"])
+    ap.add_argument("--proposal-widen", type=float, default=d["proposal_widen"],
+                    help="the proposal model's posterior stds times this")
+    ap.add_argument("--save-candidates", default=None,
+                    help="folder keeping each round's candidates and log-likelihoods (round<r>.npz), to study EM on them")
     ap.add_argument("--min-start", type=int, default=d["min_start"],
                     help="fit on the training windows starting at this step or later only (every episode has the same "
                          "window starts, so the choice does not depend on the parameters; late windows carry most of "
@@ -385,7 +416,7 @@ def main(argv=None) -> None:
     torch.manual_seed(args.seed)
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
-                                                                 "proposal_share", "min_start", "episode_windows")},
+                                                                 "proposal_share", "proposal_widen", "min_start", "episode_windows")},
                                noisy_windows=args.noisy_windows)
     t0 = time.perf_counter()
     init = None
@@ -393,7 +424,8 @@ def main(argv=None) -> None:
         init = mixture_init_from(load_model(args.init_prior, sc), model, args.components,
                                  generator=torch.Generator().manual_seed(args.seed))
     prop = load_model(args.proposal_model, sc) if args.proposal_model else None
-    record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed), init=init, proposal=prop)
+    record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed), init=init, proposal=prop,
+                                 candidates_out=args.save_candidates)
     record["init_prior"], record["proposal_model"] = args.init_prior, args.proposal_model
     record["seconds"] = time.perf_counter() - t0
     out = Path(args.out)

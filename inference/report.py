@@ -149,6 +149,11 @@ def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int,
             "feature_mean": model.feature_mean.tolist(), "feature_std": model.feature_std.tolist()}
 
 
+def reference_path(cache: str | Path, key: dict) -> Path:
+    """The file of the reference with ``key`` in the folder ``cache``."""
+    return Path(cache) / f"reference_{hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]}.npz"
+
+
 def cached_reference(cache: str | Path | None, key: dict | None, compute) -> tuple[torch.Tensor, torch.Tensor]:
     """``compute()``'s reference samples and weights, kept in ``cache`` (a folder; ``None``: no
     cache) as ``reference_<hash of key>.npz``: read back (numbers only, no pickles) when that file
@@ -157,7 +162,7 @@ def cached_reference(cache: str | Path | None, key: dict | None, compute) -> tup
     if cache is None:
         return compute()
     text = json.dumps(key, sort_keys=True)
-    path = Path(cache) / f"reference_{hashlib.sha256(text.encode()).hexdigest()[:16]}.npz"
+    path = reference_path(cache, key)
     if path.exists():
         with np.load(path, allow_pickle=False) as f:
             if set(f.files) != {"key", "samples", "weights"} or json.loads(str(f["key"])) != key:
@@ -185,6 +190,38 @@ def learned_prior_posterior(model, data: WindowDataset, idx: np.ndarray, n: int,
     return cand, torch.softmax(logw, -1)
 
 
+def report_windows(data: WindowDataset, windows: int, seed: int) -> tuple[np.random.Generator, WindowDataset]:
+    """The report's random stream and its ``windows`` held-out windows of ``data`` (its
+    validation split; all of it when the split is empty), drawn first from that stream."""
+    _, val = data.split()
+    if len(val) == 0:
+        val = data
+    rng = np.random.default_rng(seed)
+    return rng, val.subset(np.sort(rng.choice(len(val), min(windows, len(val)), replace=False)))
+
+
+def reference_windows(rng: np.random.Generator, n: int, is_windows: int) -> np.ndarray:
+    """Which of the report's ``n`` windows get the importance-sampling reference (the stream's next draw)."""
+    return np.sort(rng.choice(n, min(is_windows, n), replace=False))
+
+
+def fill_reference_cache(model_path: str, dataset: str, reference_cache: str | Path, windows: int = 500,
+                         is_windows: int = 40, is_samples: int = 2000, seed: int = 0) -> Path:
+    """Compute (or check) the reference posterior that ``build_report`` with the same arguments
+    would use, and keep it in ``reference_cache`` (``cached_reference``), without the rest of the
+    report: the same draws, so a later report reads it instead of solving. Returns its file."""
+    data = WindowDataset.load(dataset)
+    model = load_model(model_path)
+    model.scenario.check_config(data.config, what=f"dataset {dataset}")
+    if is_windows < 1:
+        raise ValueError(f"is_windows must be >= 1 for a reference, got {is_windows}")
+    rng, sub = report_windows(data, windows, seed)
+    j = reference_windows(rng, len(sub), is_windows)
+    key = reference_key(model, dataset, seed, windows, is_windows, is_samples)
+    cached_reference(reference_cache, key, lambda: importance_posterior(model, sub, j, is_samples, rng))
+    return reference_path(reference_cache, key)
+
+
 def build_report(model_path: str, dataset: str, windows: int = 500, samples: int = 1000, mle_calls: int = 5,
                  is_windows: int = 40, is_samples: int = 2000, seed: int = 0, refine: int = 0,
                  reference_cache: str | Path | None = None) -> dict:
@@ -197,12 +234,8 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     model = load_model(model_path)
     sc = model.scenario
     sc.check_config(data.config, what=f"dataset {dataset}")
-    _, val = data.split()
-    if len(val) == 0:
-        val = data
-    rng = np.random.default_rng(seed)
-    idx = np.sort(rng.choice(len(val), min(windows, len(val)), replace=False))
-    sub = val.subset(idx)
+    rng, sub = report_windows(data, windows, seed)
+    idx = np.arange(len(sub))
     g = torch.Generator().manual_seed(seed)
     belief = Belief(model, samples)
     w = torch.as_tensor(sub.windows, dtype=torch.float32)
@@ -262,7 +295,7 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
                                 "mode_mass": {gname: {m: float(r_mass[mask, k].mean()) for k, m in enumerate(sc.mode_names)}
                                               for gname, mask in groups.items() if mask.any()}}
     if is_windows > 0:
-        j = np.sort(rng.choice(len(idx), min(is_windows, len(idx)), replace=False))
+        j = reference_windows(rng, len(sub), is_windows)
         key = None if reference_cache is None else reference_key(model, dataset, seed, windows, is_windows, is_samples)
         ref_s, ref_w = cached_reference(reference_cache, key, lambda: importance_posterior(model, sub, j, is_samples, rng))
         ref_mean = (ref_w[..., None] * ref_s).sum(1)
@@ -419,7 +452,17 @@ def main(argv=None) -> None:
     ap.add_argument("--reference-cache", default=None,
                     help="folder keeping the importance-sampling reference, reused by reports of models with the same "
                          "observation model and dataset (prediction horizon, likelihood variance, feature statistics)")
+    ap.add_argument("--reference-only", action="store_true",
+                    help="only compute the reference posterior into --reference-cache (the draws a report with the same "
+                         "arguments uses), e.g. beside a training run")
     args = ap.parse_args(argv)
+    if args.reference_only:
+        if not args.reference_cache:
+            ap.error("--reference-only needs --reference-cache")
+        path = fill_reference_cache(args.model, args.dataset, args.reference_cache, args.windows, args.is_windows,
+                                    args.is_samples, args.seed)
+        print(json.dumps({"reference": str(path)}))
+        return
     rep = build_report(args.model, args.dataset, args.windows, args.samples, args.mle_calls, args.is_windows, args.is_samples, args.seed,
                        args.refine, args.reference_cache)
     md = markdown(rep)

@@ -4,6 +4,7 @@ import dataclasses
 import itertools
 import math
 
+import numpy as np
 import pytest
 import torch
 from bayes_inverse.inference.belief import Belief
@@ -405,3 +406,24 @@ def test_episode_windows_pool_an_episodes_windows(eb_vae, highway_data, monkeypa
     assert match.any(0).all()
     eps = train.episode[src].reshape(4, 3)
     assert (eps == eps[:, :1]).all() and len(set(eps[:, 0].tolist())) == 4
+
+
+def test_saved_candidates_give_the_rounds_fit_again(eb_vae, highway_data, tmp_path):
+    """``candidates_out``: each round's candidates, log densities, units and EM start are kept;
+    EM on them gives that round's fit again (no solve), and a file missing fields is refused."""
+    import bayes_inverse.inference.empirical_prior as ep
+
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=4, candidates=5, rounds=2, iterations=3, episode_windows=2)
+    record = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0), init=PRIOR, candidates_out=tmp_path)
+    for r in range(2):
+        c = ep.load_candidates(tmp_path / f"round{r}.npz")
+        assert c["z"].shape == (4, 5, 1) and c["rows"].shape == (4, 2)
+        assert all(len(set(train.episode[row].tolist())) == 1 for row in c["rows"].numpy())
+        start = (c["start_log_weights"], c["start_means"], c["start_stds"])
+        fit, _ = ep.em_fit(c["z"], c["log_r"], c["log_lik"], start, cfg.iterations, cfg.std_floor)
+        torch.testing.assert_close(fit[1], torch.as_tensor(record["rounds"][r]["means"], dtype=torch.float64))
+        torch.testing.assert_close(fit[2], torch.as_tensor(record["rounds"][r]["stds"], dtype=torch.float64))
+    np.savez(tmp_path / "bad.npz", z=np.zeros((1, 2, 1)))
+    with pytest.raises(ValueError, match="not a round's candidates"):
+        ep.load_candidates(tmp_path / "bad.npz")

@@ -173,3 +173,31 @@ def test_a_cached_reference_is_reused_by_models_with_the_same_observation_model(
     np.savez(files[0], key=np.array('{"format": 0}'), samples=np.zeros((2, 16, 1)), weights=np.zeros((2, 16)))
     with pytest.raises(ValueError, match="not the reference of this report"):
         build_report(str(SHIPPED / "highway.pt"), path, **kw)
+
+
+def test_reference_only_fills_the_cache_a_report_then_reads(tmp_path, monkeypatch):
+    """``report --reference-only``: the same draws as a full report's reference, kept in the cache,
+    so the report that follows solves no reference game and gives the numbers a report without a
+    cache gives."""
+    import bayes_inverse.inference.report as report
+
+    sc = make_scenario("highway")
+    data, _ = generate_dataset(sc, episodes=3, train_episodes=2, seed=7, progress=False)
+    path = str(data.save(tmp_path / "h.npz"))
+    model = str(SHIPPED / "highway.pt")
+    kw = dict(windows=6, is_windows=2, is_samples=16)
+    plain = build_report(model, path, samples=50, mle_calls=1, **kw)
+    with pytest.raises(SystemExit):
+        report.main(["--model", model, "--dataset", path, "--reference-only"])
+    report.main(["--model", model, "--dataset", path, "--reference-only", "--reference-cache", str(tmp_path / "refs"),
+                 "--windows", "6", "--is-windows", "2", "--is-samples", "16"])
+    assert len(list((tmp_path / "refs").glob("reference_*.npz"))) == 1
+
+    def no_solves(*args, **kwargs):
+        raise AssertionError("the cached reference should have been read")
+
+    monkeypatch.setattr(report, "importance_posterior", no_solves)
+    cached = build_report(model, path, samples=50, mle_calls=1, reference_cache=tmp_path / "refs", **kw)
+    assert cached["importance_sampling"] == plain["importance_sampling"]
+    with pytest.raises(ValueError, match="is_windows"):
+        report.fill_reference_cache(model, path, tmp_path / "refs", is_windows=0)
