@@ -282,6 +282,22 @@ def load_candidates(path: str | Path) -> dict[str, Tensor]:
     return out
 
 
+def refit_from_candidates(model: StructuredVAE, path: str | Path, iterations: int, std_floor: float = 1e-3) -> dict:
+    """Set ``model``'s mixture prior to EM's fit (``iterations`` from the round's own start) on a
+    round's kept candidates (``save_candidates``); no solve. Returns the record of the refit."""
+    c = load_candidates(path)
+    K, h = len(model.prior_log_weights), model.config.latent_dim
+    if c["z"].shape[-1] != h or c["start_means"].shape != (K, h):
+        raise ValueError(f"{path}: candidates of a {c['z'].shape[-1]}-D latent with {len(c['start_means'])} components, "
+                         f"the model has {h} and {K}")
+    start = (c["start_log_weights"], c["start_means"], c["start_stds"])
+    fit, trace = em_fit(c["z"], c["log_r"], c["log_lik"], start, iterations, std_floor)
+    model.set_latent_prior(*fit)
+    return {"from_candidates": str(path), "iterations": iterations, "episodes": int(c["z"].shape[0]),
+            "candidates": int(c["z"].shape[1]), "em_trace": trace[:: max(1, len(trace) // 10)],
+            "prior": {"weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()}}
+
+
 def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: EmpiricalPriorConfig | None = None,
                         generator: torch.Generator | None = None, init: tuple[Tensor, Tensor, Tensor] | None = None,
                         proposal: StructuredVAE | None = None, candidates_out: str | Path | None = None) -> dict:
@@ -396,6 +412,9 @@ def main(argv=None) -> None:
                     help="pool this many windows of each training episode (one human, one parameter vector; the "
                          "candidates of an episode weighed by all of them); --windows then counts episodes per round. "
                          "0: every window on its own")
+    ap.add_argument("--from-candidates", default=None,
+                    help="no solves: EM (--iterations, from the round's own start) on a round's kept candidates "
+                         "(--save-candidates), e.g. with fewer iterations than that round ran")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)
@@ -423,9 +442,12 @@ def main(argv=None) -> None:
     if args.init_prior:
         init = mixture_init_from(load_model(args.init_prior, sc), model, args.components,
                                  generator=torch.Generator().manual_seed(args.seed))
-    prop = load_model(args.proposal_model, sc) if args.proposal_model else None
-    record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed), init=init, proposal=prop,
-                                 candidates_out=args.save_candidates)
+    if args.from_candidates:
+        record = refit_from_candidates(model, args.from_candidates, args.iterations, cfg.std_floor)
+    else:
+        prop = load_model(args.proposal_model, sc) if args.proposal_model else None
+        record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed), init=init, proposal=prop,
+                                     candidates_out=args.save_candidates)
     record["init_prior"], record["proposal_model"] = args.init_prior, args.proposal_model
     record["seconds"] = time.perf_counter() - t0
     out = Path(args.out)

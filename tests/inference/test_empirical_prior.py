@@ -427,3 +427,23 @@ def test_saved_candidates_give_the_rounds_fit_again(eb_vae, highway_data, tmp_pa
     np.savez(tmp_path / "bad.npz", z=np.zeros((1, 2, 1)))
     with pytest.raises(ValueError, match="not a round's candidates"):
         ep.load_candidates(tmp_path / "bad.npz")
+
+
+def test_refit_from_candidates_sets_the_prior_of_fewer_iterations(eb_vae, highway_data, tmp_path):
+    """``--from-candidates``: EM on a kept round (no solve) with a chosen number of iterations
+    sets that fit as the model's prior; a model of another latent size is refused."""
+    import bayes_inverse.inference.empirical_prior as ep
+
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=4, candidates=5, rounds=1, iterations=4)
+    fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0), init=PRIOR, candidates_out=tmp_path)
+    c = ep.load_candidates(tmp_path / "round0.npz")
+    expected, _ = ep.em_fit(c["z"], c["log_r"], c["log_lik"], (c["start_log_weights"], c["start_means"], c["start_stds"]), 1, 1e-3)
+    record = ep.refit_from_candidates(eb_vae, tmp_path / "round0.npz", 1)
+    assert record["iterations"] == 1 and record["episodes"] == 4
+    torch.testing.assert_close(eb_vae.prior_stds.double(), expected[2], check_dtype=False)
+    torch.testing.assert_close(eb_vae.prior_means.double(), expected[1], check_dtype=False)
+    other = dataclasses.replace(eb_vae.config, prior_components=3)
+    wide = type(eb_vae)(eb_vae.scenario, other, eb_vae.feature_mean, eb_vae.feature_std)
+    with pytest.raises(ValueError, match="components"):
+        ep.refit_from_candidates(wide, tmp_path / "round0.npz", 1)
