@@ -282,19 +282,33 @@ def load_candidates(path: str | Path) -> dict[str, Tensor]:
     return out
 
 
-def refit_from_candidates(model: StructuredVAE, path: str | Path, iterations: int, std_floor: float = 1e-3) -> dict:
-    """Set ``model``'s mixture prior to EM's fit (``iterations`` from the round's own start) on a
-    round's kept candidates (``save_candidates``); no solve. Returns the record of the refit."""
-    c = load_candidates(path)
+def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floor: float = 1e-3) -> dict:
+    """Set ``model``'s mixture prior to EM's fit (``iterations`` from the rounds' start) on kept
+    rounds' candidates (``save_candidates``; one path or several, e.g. shards of one round run as
+    separate processes from the same start: their units pooled, a unit whose windows an earlier
+    file already holds dropped); no solve. Returns the record of the refit."""
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
     K, h = len(model.prior_log_weights), model.config.latent_dim
-    if c["z"].shape[-1] != h or c["start_means"].shape != (K, h):
-        raise ValueError(f"{path}: candidates of a {c['z'].shape[-1]}-D latent with {len(c['start_means'])} components, "
-                         f"the model has {h} and {K}")
-    start = (c["start_log_weights"], c["start_means"], c["start_stds"])
-    fit, trace = em_fit(c["z"], c["log_r"], c["log_lik"], start, iterations, std_floor)
+    parts, seen, dropped = [], set(), 0
+    for path in paths:
+        c = load_candidates(path)
+        if c["z"].shape[-1] != h or c["start_means"].shape != (K, h):
+            raise ValueError(f"{path}: candidates of a {c['z'].shape[-1]}-D latent with {len(c['start_means'])} components, "
+                             f"the model has {h} and {K}")
+        if parts and not all(torch.equal(c[k], parts[0][k]) for k in ("start_log_weights", "start_means", "start_stds")):
+            raise ValueError(f"{path}: EM started from another fit than {paths[0]}; rounds pool only from one start")
+        if parts and c["z"].shape[1:] != parts[0]["z"].shape[1:]:
+            raise ValueError(f"{path}: {tuple(c['z'].shape[1:])} candidates per unit, {paths[0]} has {tuple(parts[0]['z'].shape[1:])}")
+        new = torch.as_tensor([tuple(r) not in seen for r in c["rows"].tolist()], dtype=torch.bool)
+        seen.update(tuple(r) for r in c["rows"].tolist())
+        dropped += int((~new).sum())
+        parts.append({k: (v[new] if k in ("z", "log_r", "log_lik", "rows") else v) for k, v in c.items()})
+    z, log_r, ll = (torch.cat([c[k] for c in parts]) for k in ("z", "log_r", "log_lik"))
+    start = (parts[0]["start_log_weights"], parts[0]["start_means"], parts[0]["start_stds"])
+    fit, trace = em_fit(z, log_r, ll, start, iterations, std_floor)
     model.set_latent_prior(*fit)
-    return {"from_candidates": str(path), "iterations": iterations, "episodes": int(c["z"].shape[0]),
-            "candidates": int(c["z"].shape[1]), "em_trace": trace[:: max(1, len(trace) // 10)],
+    return {"from_candidates": [str(p) for p in paths], "iterations": iterations, "episodes": int(z.shape[0]),
+            "duplicate_units_dropped": dropped, "candidates": int(z.shape[1]), "em_trace": trace[:: max(1, len(trace) // 10)],
             "prior": {"weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()}}
 
 
@@ -412,9 +426,10 @@ def main(argv=None) -> None:
                     help="pool this many windows of each training episode (one human, one parameter vector; the "
                          "candidates of an episode weighed by all of them); --windows then counts episodes per round. "
                          "0: every window on its own")
-    ap.add_argument("--from-candidates", default=None,
-                    help="no solves: EM (--iterations, from the round's own start) on a round's kept candidates "
-                         "(--save-candidates), e.g. with fewer iterations than that round ran")
+    ap.add_argument("--from-candidates", nargs="+", default=None,
+                    help="no solves: EM (--iterations, from the rounds' start) on kept rounds' candidates "
+                         "(--save-candidates; several files: shards of a round run as separate processes from the same "
+                         "start, pooled, repeated units dropped)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)

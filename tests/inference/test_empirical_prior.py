@@ -447,3 +447,29 @@ def test_refit_from_candidates_sets_the_prior_of_fewer_iterations(eb_vae, highwa
     wide = type(eb_vae)(eb_vae.scenario, other, eb_vae.feature_mean, eb_vae.feature_std)
     with pytest.raises(ValueError, match="components"):
         ep.refit_from_candidates(wide, tmp_path / "round0.npz", 1)
+
+
+def test_refit_pools_shards_of_a_round_and_drops_repeated_units(eb_vae, highway_data, tmp_path):
+    """Two shards of one round (same start, separate runs): the refit pools their units, a unit
+    both hold counted once; shards from different starts are refused."""
+    import bayes_inverse.inference.empirical_prior as ep
+
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=4, candidates=5, rounds=1, iterations=2)
+    for seed in (0, 1):
+        fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(seed), init=PRIOR, candidates_out=tmp_path / f"s{seed}")
+    a, b = (ep.load_candidates(tmp_path / f"s{s}" / "round0.npz") for s in (0, 1))
+    rows_a = {tuple(r) for r in a["rows"].tolist()}
+    keep_b = torch.as_tensor([tuple(r) not in rows_a for r in b["rows"].tolist()])
+    record = ep.refit_from_candidates(eb_vae, [tmp_path / "s0" / "round0.npz", tmp_path / "s1" / "round0.npz"], 2)
+    assert record["episodes"] == 4 + int(keep_b.sum()) and record["duplicate_units_dropped"] == int((~keep_b).sum())
+    expected, _ = ep.em_fit(torch.cat([a["z"], b["z"][keep_b]]), torch.cat([a["log_r"], b["log_r"][keep_b]]),
+                            torch.cat([a["log_lik"], b["log_lik"][keep_b]]),
+                            (a["start_log_weights"], a["start_means"], a["start_stds"]), 2, 1e-3)
+    torch.testing.assert_close(eb_vae.prior_means.double(), expected[1], check_dtype=False)
+    again = ep.refit_from_candidates(eb_vae, [tmp_path / "s0" / "round0.npz"] * 2, 2)
+    assert again["episodes"] == 4 and again["duplicate_units_dropped"] == 4
+    other = (PRIOR[0], PRIOR[1] + 0.1, PRIOR[2])
+    fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(2), init=other, candidates_out=tmp_path / "s2")
+    with pytest.raises(ValueError, match="another fit"):
+        ep.refit_from_candidates(eb_vae, [tmp_path / "s0" / "round0.npz", tmp_path / "s2" / "round0.npz"], 2)
