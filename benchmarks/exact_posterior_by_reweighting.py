@@ -16,7 +16,10 @@ which solves fresh draws of ``pi``; the two agree up to Monte Carlo error, see t
     python benchmarks/exact_posterior_by_reweighting.py --dataset data/intersection.npz \\
         --reference runs/refcache/reference_<hash>.npz --windows 500 --is-windows 200 \\
         --models inference/checkpoints/intersection_eb_episodes.pt \\
-        [--candidates runs/eb_cands/round0.npz --iterations 1 5 50]
+        [--candidates runs/eb_cands/round0.npz --iterations 1 5 50] [--encoders]
+
+``--encoders`` adds each model's amortized posterior (``--samples`` draws per window) on the
+same windows: the report's "VAE" row of its importance-sampling table, also without a solve.
 """
 from __future__ import annotations
 
@@ -69,6 +72,25 @@ def posterior_quality(model, fit, ref_s, ref_w, truth, modes, mode_names) -> dic
     return out
 
 
+def encoder_quality(model, windows: torch.Tensor, ref_s, ref_w, truth, modes, mode_names, samples: int, seed: int) -> dict:
+    """The amortized posterior's figures against the reference (as ``posterior_quality``)."""
+    from bayes_inverse.inference.belief import Belief
+
+    post = Belief(model, samples).posterior_samples(windows.float(), generator=torch.Generator().manual_seed(seed)).double()
+    err = (post.mean(1) - truth).norm(dim=-1)
+    ranks = hdr_rank(post, truth)
+    ed = energy_distance(ref_s, ref_w, post[:, :500])
+    out = {"energy_distance_to_reference": float(ed.mean()), "mean_error": float(err.mean()),
+           "coverage_50": float(100 * (ranks < 0.5).double().mean()), "coverage_90": float(100 * (ranks < 0.9).double().mean())}
+    for k, name in enumerate(mode_names):
+        m = torch.as_tensor(modes == k)
+        if m.any():
+            out[name] = {"windows": int(m.sum()), "energy_distance_to_reference": float(ed[m].mean()), "mean_error": float(err[m].mean()),
+                         "coverage_50": float(100 * (ranks[m] < 0.5).double().mean()),
+                         "coverage_90": float(100 * (ranks[m] < 0.9).double().mean())}
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True)
@@ -79,6 +101,8 @@ def main(argv=None) -> None:
     ap.add_argument("--models", nargs="*", default=[], help="models (identity decoder, mixture prior) whose priors to rate")
     ap.add_argument("--candidates", default=None, help="a kept round (empirical_prior --save-candidates): rate EM's fits on it")
     ap.add_argument("--iterations", type=int, nargs="*", default=[1, 2, 5, 10, 20, 50])
+    ap.add_argument("--encoders", action="store_true", help="also rate each model's amortized posterior")
+    ap.add_argument("--samples", type=int, default=1000, help="amortized posterior draws per window (--encoders)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -101,6 +125,9 @@ def main(argv=None) -> None:
     for p, m in models.items():
         fit = (m.prior_log_weights.double(), m.prior_means.double(), m.prior_stds.double())
         out["priors"][p] = posterior_quality(m, fit, ref_s, ref_w, truth, modes, sc.mode_names)
+        if args.encoders:
+            out.setdefault("encoders", {})[p] = encoder_quality(m, torch.as_tensor(sub.windows[j]), ref_s, ref_w, truth, modes,
+                                                                sc.mode_names, args.samples, args.seed)
     if args.candidates:
         m = next(iter(models.values()))
         c = load_candidates(args.candidates)
