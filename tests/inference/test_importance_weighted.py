@@ -89,6 +89,13 @@ def _grads(net, loss):
     return torch.cat([g.flatten() for g in torch.autograd.grad(loss, list(net.parameters()), retain_graph=True)])
 
 
+def _assert_same_gradient(a, b, tol=3e-5):
+    """Two float32 gradients of one quantity computed along different graphs: equal up to
+    roundoff (2e-6 of the norm here), measured on the whole vector (one entry's relative error reaches 2e-4 on some
+    CPUs, e.g. AMD EPYC against Intel Xeon)."""
+    assert float((a - b).norm() / b.norm()) < tol, f"relative difference {float((a - b).norm() / b.norm()):.2e} >= {tol}"
+
+
 def test_elbo_encoder_gets_the_elbo_gradient_and_the_decoder_the_iw_one(iw_vae, highway, highway_data, batch):
     """``encoder_bound="elbo"``: the loss's value is the IW bound; its gradient is the IW bound's for
     the decoder's weights and the ELBO's (of the same samples) for the encoder's."""
@@ -102,10 +109,11 @@ def test_elbo_encoder_gets_the_elbo_gradient_and_the_decoder_the_iw_one(iw_vae, 
     assert terms.converged.all()
     torch.testing.assert_close(terms.loss, iw.loss)
     elbo = -_log_weights(iw_vae, w, before, theta, eps).mean()  # the ELBO of the same samples, per-sample solves
-    torch.testing.assert_close(_grads(mixed.decoder, terms.loss), _grads(iw_vae.decoder, iw.loss), rtol=1e-4, atol=1e-6)
+    _assert_same_gradient(_grads(mixed.decoder, terms.loss), _grads(iw_vae.decoder, iw.loss))
     g_enc = _grads(mixed.encoder, terms.loss)
-    torch.testing.assert_close(g_enc, _grads(iw_vae.encoder, elbo).to(g_enc), rtol=1e-4, atol=1e-6)
-    assert not torch.allclose(g_enc, _grads(iw_vae.encoder, iw.loss), rtol=1e-3, atol=1e-6)  # not the IW bound's
+    _assert_same_gradient(g_enc, _grads(iw_vae.encoder, elbo).to(g_enc))
+    other = _grads(iw_vae.encoder, iw.loss)
+    assert float((g_enc - other).norm() / other.norm()) > 1e-2  # not the IW bound's
     with torch.no_grad():  # evaluating the bound without gradients: the same value
         torch.testing.assert_close(mixed.elbo(w, before, theta, eps=eps).loss, iw.loss.detach())
     mixed.decoder.requires_grad_(False)  # a frozen decoder: the encoder still gets the ELBO's gradient
@@ -132,14 +140,15 @@ def test_dreg_encoder_gets_the_doubly_reparameterized_gradient(iw_vae, highway, 
     iw = iw_vae.elbo(w, before, theta, eps=eps)
     assert terms.converged.all()
     torch.testing.assert_close(terms.loss, iw.loss)
-    torch.testing.assert_close(_grads(dreg.decoder, terms.loss), _grads(iw_vae.decoder, iw.loss), rtol=1e-4, atol=1e-6)
+    _assert_same_gradient(_grads(dreg.decoder, terms.loss), _grads(iw_vae.decoder, iw.loss))
     # the estimator written out: log w_j with log q(z_j; sg(mu), sg(std)), z_j = mu + std eps_j reparameterized
     log_w = _log_weights(iw_vae, w, before, theta, eps, fixed_q=True)
     wbar = torch.softmax(log_w.detach(), -1)
     surrogate = -(wbar**2 * log_w).sum(-1).mean()
     g_enc = _grads(dreg.encoder, terms.loss)
-    torch.testing.assert_close(g_enc, _grads(iw_vae.encoder, surrogate).to(g_enc), rtol=1e-4, atol=1e-6)
-    assert not torch.allclose(g_enc, _grads(iw_vae.encoder, iw.loss), rtol=1e-3, atol=1e-6)  # not the plain estimator
+    _assert_same_gradient(g_enc, _grads(iw_vae.encoder, surrogate).to(g_enc))
+    other = _grads(iw_vae.encoder, iw.loss)
+    assert float((g_enc - other).norm() / other.norm()) > 1e-2  # not the plain estimator
     with torch.no_grad():
         torch.testing.assert_close(dreg.elbo(w, before, theta, eps=eps).loss, iw.loss.detach())
 
