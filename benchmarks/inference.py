@@ -72,19 +72,21 @@ def main() -> None:
     st = prediction_game(sc, model.config.prediction_horizon).structure  # the decoder's game
     nb = 3 if args.quick else args.train_batches
     batches = [torch.arange(i * 128, (i + 1) * 128) for i in range(nb)]
-    cache = WarmStartCache(nb * 128, st)
+    K = model.games_per_window()  # games per window (posterior components x importance samples), as train does
+    cache = WarmStartCache(nb * 128 * K, st)
     per = {}
     for phase in ("cold", "warm"):
         ts, its = [], []
         for idx in batches:
             t = time.perf_counter()
-            terms = model.elbo(T["windows"][idx], T["before"][idx], T["theta"][idx], warm_start=cache.get(idx) if phase == "warm" else None)
+            games = (idx[:, None] * K + torch.arange(K)).reshape(-1)  # the cache rows of the batch's games
+            terms = model.elbo(T["windows"][idx], T["before"][idx], T["theta"][idx], warm_start=cache.get(games) if phase == "warm" else None)
             opt.zero_grad()
             terms.loss.backward()
             opt.step()
             ts.append(time.perf_counter() - t)
             its.append(terms.solution.iterations.double().mean().item())
-            cache.put(idx, terms.solution)
+            cache.put(games, terms.solution)
         per[phase] = {"seconds_per_batch": statistics.median(ts), "mean_iterations": float(np.mean(its))}
     steps = math.ceil(len(train) / 128)
     out["training"] = {**per, "batches_per_epoch": steps, "epoch_seconds_cold": steps * per["cold"]["seconds_per_batch"],
