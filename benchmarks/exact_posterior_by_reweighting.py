@@ -52,6 +52,22 @@ def learned_log_density(model, fit, theta_h: torch.Tensor) -> torch.Tensor:
     return shared_mixture_log_density(z, *fit) - log_jac
 
 
+def figures(ed: torch.Tensor, err: torch.Tensor, ranks: torch.Tensor, modes: np.ndarray, mode_names) -> dict:
+    """Per-window energy distances, mean errors and HDR ranks ``(B,)`` summarized: their means
+    and the 50 % / 90 % coverage, overall and over the windows of each true mode."""
+    def summ(m):
+        return {"energy_distance_to_reference": float(ed[m].mean()), "mean_error": float(err[m].mean()),
+                "coverage_50": float(100 * (ranks[m] < 0.5).double().mean()),
+                "coverage_90": float(100 * (ranks[m] < 0.9).double().mean())}
+
+    out = summ(torch.ones(len(ed), dtype=torch.bool))
+    for k, name in enumerate(mode_names):
+        m = torch.as_tensor(modes == k)
+        if m.any():
+            out[name] = {"windows": int(m.sum()), **summ(m)}
+    return out
+
+
 def posterior_quality(model, fit, ref_s, ref_w, truth, modes, mode_names) -> dict:
     """The exact posterior under ``fit`` by reweighting the reference: its figures (module docstring)."""
     logw = torch.log(ref_w.clamp(min=1e-300)) + learned_log_density(model, fit, ref_s) - true_log_density(model.scenario, ref_s)
@@ -60,16 +76,7 @@ def posterior_quality(model, fit, ref_s, ref_w, truth, modes, mode_names) -> dic
     err = (mean - truth).norm(dim=-1)
     ranks = hdr_rank(ref_s, truth, weights=w)
     ed = energy_distance(ref_s, ref_w, ref_s, w)
-    out = {"reweighting_median_ess": float((1 / (w**2).sum(-1)).median()), "energy_distance_to_reference": float(ed.mean()),
-           "mean_error": float(err.mean()), "coverage_50": float(100 * (ranks < 0.5).double().mean()),
-           "coverage_90": float(100 * (ranks < 0.9).double().mean())}
-    for k, name in enumerate(mode_names):
-        m = torch.as_tensor(modes == k)
-        if m.any():
-            out[name] = {"windows": int(m.sum()), "energy_distance_to_reference": float(ed[m].mean()), "mean_error": float(err[m].mean()),
-                         "coverage_50": float(100 * (ranks[m] < 0.5).double().mean()),
-                         "coverage_90": float(100 * (ranks[m] < 0.9).double().mean())}
-    return out
+    return {"reweighting_median_ess": float((1 / (w**2).sum(-1)).median()), **figures(ed, err, ranks, modes, mode_names)}
 
 
 def encoder_quality(model, windows: torch.Tensor, ref_s, ref_w, truth, modes, mode_names, samples: int, seed: int) -> dict:
@@ -80,15 +87,7 @@ def encoder_quality(model, windows: torch.Tensor, ref_s, ref_w, truth, modes, mo
     err = (post.mean(1) - truth).norm(dim=-1)
     ranks = hdr_rank(post, truth)
     ed = energy_distance(ref_s, ref_w, post[:, :500])
-    out = {"energy_distance_to_reference": float(ed.mean()), "mean_error": float(err.mean()),
-           "coverage_50": float(100 * (ranks < 0.5).double().mean()), "coverage_90": float(100 * (ranks < 0.9).double().mean())}
-    for k, name in enumerate(mode_names):
-        m = torch.as_tensor(modes == k)
-        if m.any():
-            out[name] = {"windows": int(m.sum()), "energy_distance_to_reference": float(ed[m].mean()), "mean_error": float(err[m].mean()),
-                         "coverage_50": float(100 * (ranks[m] < 0.5).double().mean()),
-                         "coverage_90": float(100 * (ranks[m] < 0.9).double().mean())}
-    return out
+    return figures(ed, err, ranks, modes, mode_names)
 
 
 def main(argv=None) -> None:
