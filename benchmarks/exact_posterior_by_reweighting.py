@@ -118,8 +118,11 @@ def main(argv=None) -> None:
     sc = next(iter(models.values())).scenario
     truth = torch.as_tensor(sc.hidden(sub.theta[j]), dtype=torch.float64)
     modes = sub.modes[j]
+    # the reference itself (the exact posterior under the true prior): its error and coverage of the truth
+    ref_err = ((ref_w[..., None] * ref_s).sum(1) - truth).norm(dim=-1)
     true_fit_row = {"reweighting_median_ess": float((1 / (ref_w**2).sum(-1)).median()),
-                    "mean_error": float(((ref_w[..., None] * ref_s).sum(1) - truth).norm(dim=-1).mean())}
+                    **figures(torch.zeros(len(j), dtype=torch.float64), ref_err, hdr_rank(ref_s, truth, weights=ref_w), modes,
+                              sc.mode_names)}
     out = {"reference": args.reference, "windows": len(j), "reference_itself": true_fit_row, "priors": {}}
     for p, m in models.items():
         fit = (m.prior_log_weights.double(), m.prior_means.double(), m.prior_stds.double())

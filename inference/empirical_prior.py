@@ -52,7 +52,7 @@ from .belief import kmeans
 from .checkpoints import load_model, save_model
 from .latent_prior import shared_mixture_log_density
 from .refinement import log_likelihood
-from .vae import StructuredVAE, default_config
+from .vae import PREDICTIONS, StructuredVAE, default_config
 
 Tensor = torch.Tensor
 #: ``|u| < 1 - U_EDGE`` for the box's uniform latents ``atanh(u)``
@@ -261,21 +261,28 @@ def episode_window_rows(data: WindowDataset, per_episode: int) -> np.ndarray:
 
 
 def save_candidates(path: Path, z: Tensor, log_r: Tensor, log_lik: Tensor, rows: np.ndarray,
-                    start: tuple[Tensor, Tensor, Tensor]) -> None:
+                    start: tuple[Tensor, Tensor, Tensor], prediction: str = "open_loop") -> None:
     """Keep one round's candidates ``z (N, S, h)``, their proposal and observation log densities
-    ``(N, S)``, the dataset rows of each unit's windows ``(N, P)`` and EM's start (numbers only)."""
+    ``(N, S)``, the dataset rows of each unit's windows ``(N, P)``, EM's start and the
+    observation model's prediction the log-likelihoods are of (numbers and one string only)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, z=z.numpy(), log_r=log_r.numpy(), log_lik=log_lik.numpy(), rows=np.asarray(rows),
-             start_log_weights=start[0].numpy(), start_means=start[1].numpy(), start_stds=start[2].numpy())
+             start_log_weights=start[0].numpy(), start_means=start[1].numpy(), start_stds=start[2].numpy(),
+             prediction=np.array(prediction))
 
 
-def load_candidates(path: str | Path) -> dict[str, Tensor]:
-    """A round's candidates as ``save_candidates`` kept them (tensors, as saved)."""
+def load_candidates(path: str | Path) -> dict:
+    """A round's candidates as ``save_candidates`` kept them (tensors, as saved), and their
+    ``prediction`` (a string; ``"open_loop"`` for files kept before it was recorded)."""
     with np.load(path, allow_pickle=False) as f:
         need = {"z", "log_r", "log_lik", "rows", "start_log_weights", "start_means", "start_stds"}
         if not need <= set(f.files):
             raise ValueError(f"{path}: not a round's candidates (fields {sorted(f.files)}, expected {sorted(need)})")
         out = {k: torch.as_tensor(f[k]) for k in need}
+        prediction = str(f["prediction"]) if "prediction" in f.files else "open_loop"
+    if prediction not in PREDICTIONS:
+        raise ValueError(f"{path}: prediction {prediction!r} is not one of {PREDICTIONS}")
+    out["prediction"] = prediction
     n, s, _ = out["z"].shape
     if out["log_r"].shape != (n, s) or out["log_lik"].shape != (n, s) or len(out["rows"]) != n:
         raise ValueError(f"{path}: inconsistent shapes {[(k, tuple(v.shape)) for k, v in out.items()]}")
@@ -295,6 +302,9 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
         if c["z"].shape[-1] != h or c["start_means"].shape != (K, h):
             raise ValueError(f"{path}: candidates of a {c['z'].shape[-1]}-D latent with {len(c['start_means'])} components, "
                              f"the model has {h} and {K}")
+        if c["prediction"] != model.config.prediction:
+            raise ValueError(f"{path}: log-likelihoods of the {c['prediction']} prediction, the model's is "
+                             f"{model.config.prediction} (--prediction)")
         if parts and not all(torch.equal(c[k], parts[0][k]) for k in ("start_log_weights", "start_means", "start_stds")):
             raise ValueError(f"{path}: EM started from another fit than {paths[0]}; rounds pool only from one start")
         if parts and c["z"].shape[1:] != parts[0]["z"].shape[1:]:
@@ -377,7 +387,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             fit = kmeans_start(means, K, cfg.std_floor,
                                torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=g))))
         if candidates_out is not None:
-            save_candidates(Path(candidates_out) / f"round{r}.npz", z, log_r, ll, groups[units], fit)
+            save_candidates(Path(candidates_out) / f"round{r}.npz", z, log_r, ll, groups[units], fit, mc.prediction)
         fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
         lw_is = torch.where(torch.isfinite(ll), ll - log_r + shared_mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
         ess = 1.0 / (torch.softmax(lw_is, -1) ** 2).sum(-1)
@@ -404,6 +414,9 @@ def main(argv=None) -> None:
         ap.add_argument(f"--{name}", type=float, default=d[name])
     ap.add_argument("--likelihood-variance", type=float, default=0.0, help="observation model variance (0: the VAE default)")
     ap.add_argument("--prediction-horizon", type=int, default=0, help="horizon of the decoder's game (0: the VAE default)")
+    ap.add_argument("--prediction", choices=PREDICTIONS, default="open_loop",
+                    help="the observation model's prediction of a window (VAEConfig.prediction; closed_loop: the "
+                         "receding-horizon play the windows come from, W solves per candidate and window)")
     ap.add_argument("--init-prior", default=None,
                     help="a model file whose prior starts the fit: its mixture (continue a fit), or for any other prior "
                          "(e.g. a trained VAE of the scenario) a mixture fitted to its prior samples")
@@ -447,6 +460,7 @@ def main(argv=None) -> None:
         vcfg = dataclasses.replace(vcfg, likelihood_variance=args.likelihood_variance)
     if args.prediction_horizon:
         vcfg = dataclasses.replace(vcfg, prediction_horizon=args.prediction_horizon)
+    vcfg = dataclasses.replace(vcfg, prediction=args.prediction)
     torch.manual_seed(args.seed)
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",

@@ -145,8 +145,10 @@ def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int,
     c = model.config
     return {"format": 1, "scenario": model.scenario.name, "dataset_sha256": hashlib.sha256(Path(dataset).read_bytes()).hexdigest(),
             "seed": seed, "windows": windows, "is_windows": is_windows, "is_samples": is_samples,
-            "prediction_horizon": c.prediction_horizon, "likelihood_variance": c.likelihood_variance,
-            "feature_mean": model.feature_mean.tolist(), "feature_std": model.feature_std.tolist()}
+            "prediction_horizon": c.prediction_horizon if c.prediction == "open_loop" else 0, "likelihood_variance": c.likelihood_variance,
+            "feature_mean": model.feature_mean.tolist(), "feature_std": model.feature_std.tolist(),
+            # the open-loop prediction's keys are those of the references cached before it had a name
+            **({"prediction": c.prediction} if c.prediction != "open_loop" else {})}
 
 
 def reference_path(cache: str | Path, key: dict) -> Path:

@@ -76,7 +76,7 @@ from torch.nn import functional as F
 from .flow_decoder import CouplingFlow
 from .latent_prior import LatentPrior, mixture_log_density
 from .networks import mlp
-from .observation_model import predict_window
+from .observation_model import Rollout, predict_window, rollout_window
 
 Tensor = torch.Tensor
 
@@ -86,6 +86,8 @@ ENCODER_BOUNDS = ("iwae", "elbo", "dreg")
 DECODERS = ("mlp", "flow", "identity")
 #: the latent priors (``VAEConfig.latent_prior``)
 LATENT_PRIORS = ("normal", "mixture")
+#: the observation model's prediction of a window (``VAEConfig.prediction``)
+PREDICTIONS = ("open_loop", "closed_loop")
 
 
 @dataclass(frozen=True)
@@ -136,6 +138,13 @@ class VAEConfig:
     #: the hidden parameters is that mixture squashed onto the box.
     latent_prior: str = "normal"
     prior_components: int = 2
+    #: how the game layer predicts a window: ``"open_loop"`` (one equilibrium plan of horizon
+    #: ``prediction_horizon``, the paper's; differentiable) or ``"closed_loop"`` (the scenario's
+    #: own receding-horizon play, re-planned every step, which the windows come from:
+    #: ``observation_model.rollout_window``; ``W`` solves per window, forward only, so the ELBO
+    #: cannot train through it: its prior is fitted by ``empirical_prior`` and its encoder by
+    #: ``forward_kl``; ``prediction_horizon`` does not apply)
+    prediction: str = "open_loop"
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -205,6 +214,8 @@ class StructuredVAE(LatentPrior, nn.Module):
         if self.config.decoder in ("flow", "identity") and self.config.latent_dim != h:
             raise ValueError(f"a {self.config.decoder} decoder maps the latent one to one onto the {h} hidden parameters: "
                              f"latent_dim must be {h}, got {self.config.latent_dim}")
+        if self.config.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.config.prediction!r}")
         if self.config.latent_prior not in LATENT_PRIORS:
             raise ValueError(f"latent_prior must be one of {LATENT_PRIORS}, got {self.config.latent_prior!r}")
         P = self.config.prior_components
@@ -290,8 +301,12 @@ class StructuredVAE(LatentPrior, nn.Module):
 
     # -- the game layer ----------------------------------------------------------------------
     def predict(self, theta_hidden: Tensor, before: Tensor, theta_known: Tensor, warm_start: WarmStart | None = None,
-                solver_options: SolverOptions | None = None) -> tuple[Tensor, GameSolution]:
-        """The game layer: ``observation_model.predict_window`` for this model's scenario."""
+                solver_options: SolverOptions | None = None) -> tuple[Tensor, GameSolution | Rollout]:
+        """The game layer: ``observation_model.predict_window`` for this model's scenario, or with
+        ``prediction = "closed_loop"`` its ``rollout_window`` (``warm_start`` unused; forward only).
+        Either second result has ``converged (B,)``."""
+        if self.config.prediction == "closed_loop":
+            return rollout_window(self.scenario, theta_hidden, before, theta_known, solver_options)
         return predict_window(self.scenario, theta_hidden, before, theta_known, warm_start, solver_options,
                               self.config.prediction_horizon)
 
@@ -315,6 +330,9 @@ class StructuredVAE(LatentPrior, nn.Module):
         is ``(B, k, latent)``, ``theta_hidden`` ``(B, k, h)``, ``reconstruction`` the mean over the
         samples and ``kl`` the closed-form KL of ``q`` (a normal prior) or the samples' mean of
         ``log q - log p`` (a mixture prior)."""
+        if self.config.prediction != "open_loop":
+            raise ValueError(f"the ELBO differentiates through the game layer; this model's prediction is "
+                             f"{self.config.prediction!r} (forward only): fit its encoder with forward_kl")
         k = self.config.importance_samples if importance_samples is None else importance_samples
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"importance_samples must be an integer >= 1, got {k!r}")

@@ -447,6 +447,16 @@ def test_refit_from_candidates_sets_the_prior_of_fewer_iterations(eb_vae, highwa
     wide = type(eb_vae)(eb_vae.scenario, other, eb_vae.feature_mean, eb_vae.feature_std)
     with pytest.raises(ValueError, match="components"):
         ep.refit_from_candidates(wide, tmp_path / "round0.npz", 1)
+    # the log-likelihoods are the open loop's: a closed-loop model does not refit from them
+    assert c["prediction"] == "open_loop"
+    closed = type(eb_vae)(eb_vae.scenario, dataclasses.replace(eb_vae.config, prediction="closed_loop"),
+                          eb_vae.feature_mean, eb_vae.feature_std)
+    with pytest.raises(ValueError, match="open_loop prediction"):
+        ep.refit_from_candidates(closed, tmp_path / "round0.npz", 1)
+    # a file kept before the prediction was recorded is the open loop's
+    with np.load(tmp_path / "round0.npz") as f:
+        np.savez(tmp_path / "old.npz", **{k: f[k] for k in f.files if k != "prediction"})
+    assert ep.load_candidates(tmp_path / "old.npz")["prediction"] == "open_loop"
 
 
 def test_refit_pools_shards_of_a_round_and_drops_repeated_units(eb_vae, highway_data, tmp_path):

@@ -1,0 +1,88 @@
+"""Experiment (issue: inference quality): calibration where the observation model is right.
+
+Bayesian posteriors are calibrated on data drawn from the model: ``theta`` from the prior and
+the window from the observation model, ``y = T(theta; x_k) + noise``. The data's windows are
+nearly noiseless, so even an exact model's posterior (one whose prediction at the truth *is*
+the window, as the closed-loop prediction's is) has the truth at its likelihood's peak and
+covers it more often than nominal. This script rates each model's amortized posterior, on the
+report's held-out windows (``report --windows --seed``), twice: on the windows as they are,
+and on the same windows with the model's own noise added (``--noise-draws`` independent
+draws; Gaussian of variance ``likelihood_variance`` in the model's z-scored feature units),
+where a posterior that is the model's exact one is calibrated. Per set: the posterior mean's
+error and the coverage of the truth by the 50 % and 90 % highest-density regions, overall, per
+true mode and for early / later windows (as the report). No solve. ::
+
+    python benchmarks/calibration_noisy_windows.py --dataset data/intersection.npz \\
+        --models runs/eb_cl_sleep/model.pt inference/checkpoints/intersection_eb_episodes_noisy.pt
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+import torch
+from bayes_inverse.envs.datasets import WindowDataset
+from bayes_inverse.inference.belief import Belief
+from bayes_inverse.inference.checkpoints import load_model
+from bayes_inverse.inference.posterior_metrics import hdr_rank
+from bayes_inverse.inference.report import report_windows
+
+
+def rate(model, windows: torch.Tensor, truth: torch.Tensor, groups: dict, samples: int, seed: int) -> dict:
+    """Mean error and 50 % / 90 % coverage of the truth by ``model``'s posterior on ``windows``, per group."""
+    post = Belief(model, samples).posterior_samples(windows.float(), generator=torch.Generator().manual_seed(seed)).double()
+    err = (post.mean(1) - truth).norm(dim=-1)
+    ranks = hdr_rank(post, truth)
+    return {name: {"windows": int(m.sum()), "mean_error": float(err[m].mean()),
+                   "coverage_50": float(100 * (ranks[m] < 0.5).double().mean()),
+                   "coverage_90": float(100 * (ranks[m] < 0.9).double().mean())}
+            for name, m in groups.items() if m.any()}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--models", nargs="+", required=True)
+    ap.add_argument("--windows", type=int, default=500, help="the report's held-out windows")
+    ap.add_argument("--seed", type=int, default=0, help="the report's seed (the windows), and the noise's and samples'")
+    ap.add_argument("--samples", type=int, default=1000, help="posterior draws per window")
+    ap.add_argument("--noise-draws", type=int, default=2, help="independent noisy copies of the windows")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    if args.noise_draws < 1 or args.samples < 2:
+        ap.error(f"--noise-draws must be >= 1 and --samples >= 2, got {args.noise_draws} and {args.samples}")
+    torch.set_num_threads(1)
+    data = WindowDataset.load(args.dataset)
+    _, sub = report_windows(data, args.windows, args.seed)
+    out = {"dataset": args.dataset, "windows": len(sub), "noise_draws": args.noise_draws, "models": {}}
+    for path in args.models:
+        model = load_model(path)
+        sc = model.scenario
+        sc.check_config(data.config, what=f"dataset {args.dataset}")
+        truth = torch.as_tensor(np.asarray(sc.hidden(sub.theta)), dtype=torch.float64)
+        modes = np.asarray(sub.modes)
+        groups = {"all": torch.ones(len(sub), dtype=torch.bool),
+                  **{f"mode {name}": torch.as_tensor(modes == k) for k, name in enumerate(sc.mode_names)},
+                  f"early (window starts before step {sc.window})": torch.as_tensor(sub.start < sc.window),
+                  "later": torch.as_tensor(sub.start >= sc.window)}
+        windows = torch.as_tensor(sub.windows, dtype=torch.float64)
+        row = {"likelihood_variance": model.config.likelihood_variance, "prediction": model.config.prediction,
+               "noiseless": rate(model, windows, truth, groups, args.samples, args.seed)}
+        scale = math.sqrt(model.config.likelihood_variance) * model.feature_std.double()
+        g = torch.Generator().manual_seed(args.seed + 1)
+        noisy = [rate(model, windows + scale * torch.randn(windows.shape, generator=g, dtype=torch.float64), truth, groups,
+                      args.samples, args.seed + 1 + d) for d in range(args.noise_draws)]
+        row["noisy"] = {name: {k: (v if k == "windows" else float(np.mean([n[name][k] for n in noisy]))) for k, v in noisy[0][name].items()}
+                        for name in noisy[0]}
+        out["models"][path] = row
+    text = json.dumps(out, indent=1)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
