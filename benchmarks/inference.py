@@ -65,35 +65,39 @@ def main() -> None:
     out = {"scenario": sc.name, "weights": weights, "train_windows": len(train)}
 
     # training: timed minibatches, cold then warm
-    model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-    T = dataset_tensors(train)
-    T["theta"] = sc.known_parameters(T["theta"])
-    st = prediction_game(sc, model.config.prediction_horizon).structure  # the decoder's game
-    nb = 3 if args.quick else args.train_batches
-    batches = [torch.arange(i * 128, (i + 1) * 128) for i in range(nb)]
-    K = model.games_per_window()  # games per window (posterior components x importance samples), as train does
-    cache = WarmStartCache(nb * 128 * K, st)
-    per = {}
-    for phase in ("cold", "warm"):
-        ts, its = [], []
-        for idx in batches:
-            t = time.perf_counter()
-            games = (idx[:, None] * K + torch.arange(K)).reshape(-1)  # the cache rows of the batch's games
-            terms = model.elbo(T["windows"][idx], T["before"][idx], T["theta"][idx], warm_start=cache.get(games) if phase == "warm" else None)
-            opt.zero_grad()
-            terms.loss.backward()
-            opt.step()
-            ts.append(time.perf_counter() - t)
-            its.append(terms.solution.iterations.double().mean().item())
-            cache.put(games, terms.solution)
-        per[phase] = {"seconds_per_batch": statistics.median(ts), "mean_iterations": float(np.mean(its))}
-    steps = math.ceil(len(train) / 128)
-    out["training"] = {**per, "batches_per_epoch": steps, "epoch_seconds_cold": steps * per["cold"]["seconds_per_batch"],
-                       "epoch_seconds_warm": steps * per["warm"]["seconds_per_batch"]}
-    print(f"training: {per['cold']['seconds_per_batch'] * 1e3:.0f} ms/batch cold ({per['cold']['mean_iterations']:.1f} it), "
-          f"{per['warm']['seconds_per_batch'] * 1e3:.0f} ms/batch warm ({per['warm']['mean_iterations']:.1f} it); "
-          f"epoch ~{out['training']['epoch_seconds_warm']:.0f} s warm", flush=True)
+    if model.config.prediction == "open_loop":  # a closed-loop model has no ELBO to time (forward only)
+        model.train()
+        opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+        T = dataset_tensors(train)
+        T["theta"] = sc.known_parameters(T["theta"])
+        st = prediction_game(sc, model.config.prediction_horizon).structure  # the decoder's game
+        nb = 3 if args.quick else args.train_batches
+        batches = [torch.arange(i * 128, (i + 1) * 128) for i in range(nb)]
+        K = model.games_per_window()  # games per window (posterior components x importance samples), as train does
+        cache = WarmStartCache(nb * 128 * K, st)
+        per = {}
+        for phase in ("cold", "warm"):
+            ts, its = [], []
+            for idx in batches:
+                t = time.perf_counter()
+                games = (idx[:, None] * K + torch.arange(K)).reshape(-1)  # the cache rows of the batch's games
+                terms = model.elbo(T["windows"][idx], T["before"][idx], T["theta"][idx], warm_start=cache.get(games) if phase == "warm" else None)
+                opt.zero_grad()
+                terms.loss.backward()
+                opt.step()
+                ts.append(time.perf_counter() - t)
+                its.append(terms.solution.iterations.double().mean().item())
+                cache.put(games, terms.solution)
+            per[phase] = {"seconds_per_batch": statistics.median(ts), "mean_iterations": float(np.mean(its))}
+        steps = math.ceil(len(train) / 128)
+        out["training"] = {**per, "batches_per_epoch": steps, "epoch_seconds_cold": steps * per["cold"]["seconds_per_batch"],
+                           "epoch_seconds_warm": steps * per["warm"]["seconds_per_batch"]}
+        print(f"training: {per['cold']['seconds_per_batch'] * 1e3:.0f} ms/batch cold ({per['cold']['mean_iterations']:.1f} it), "
+              f"{per['warm']['seconds_per_batch'] * 1e3:.0f} ms/batch warm ({per['warm']['mean_iterations']:.1f} it); "
+              f"epoch ~{out['training']['epoch_seconds_warm']:.0f} s warm", flush=True)
+    else:
+        out["training"] = None
+        print("training: none (closed-loop prediction: no ELBO; its encoder is fitted by forward_kl)", flush=True)
 
     # posterior sampling
     model.eval()

@@ -12,7 +12,7 @@ floor under the coverage of the truth that no prior fit or encoder removes. Two 
   per true mode, the mean of their offsets from the truth and its standard error.
 - fresh solves: for ``--windows`` windows of each mode, the log-likelihood at the truth plus
   every offset of a ``--grid`` square (the hidden entries of the mode's two varying
-  coordinates), per ``--horizons`` prediction horizon. The mean over windows of the
+  coordinates, or along the only one), per ``--horizons`` prediction horizon. The mean over windows of the
   log-likelihood's gain over the truth's, its best grid offset (the population's best fit: the
   parameter the model's marginal likelihood moves the prior toward) and the fraction of windows
   whose best offset is not the origin; ``--closed-loop`` adds the closed-loop prediction
@@ -76,8 +76,9 @@ def grid_offsets(model, data: WindowDataset, coords: list[int], radius: float, p
     ``coords`` around each window's truth (one batched solve per window and offset)."""
     sc = model.scenario
     hidden = torch.as_tensor(np.asarray(sc.hidden(data.theta)), dtype=torch.float64)
-    axis = torch.linspace(-radius, radius, points, dtype=torch.float64)
-    offsets = torch.cartesian_prod(axis, axis)  # (G, 2), the origin included for odd points
+    half = points // 2
+    axis = radius * torch.arange(-half, half + 1, dtype=torch.float64) / half  # the origin exactly 0
+    offsets = torch.stack(torch.meshgrid(*[axis] * len(coords), indexing="ij"), -1).reshape(-1, len(coords))  # the origin included
     cand = hidden[:, None].repeat(1, len(offsets), 1)
     cand[..., coords] = cand[..., coords] + offsets
     theta = torch.as_tensor(data.theta, dtype=torch.float64)
@@ -93,7 +94,7 @@ def grid_offsets(model, data: WindowDataset, coords: list[int], radius: float, p
             "best_offset": offsets[best].tolist(), "best_mean_gain_nats": float(mean_gain[best]),
             "per_window_best_offset_median": per_window_best.median(0).values.tolist(),
             "windows_best_not_at_truth_percent": float(100 * (gain.argmax(-1) != origin).double().mean()),
-            "mean_gain_by_offset": {f"{a:+.3f},{b:+.3f}": float(g) for (a, b), g in zip(offsets.tolist(), mean_gain)}}
+            "mean_gain_by_offset": {",".join(f"{a:+.3f}" for a in o): float(g) for o, g in zip(offsets.tolist(), mean_gain)}}
 
 
 def main(argv=None) -> None:
@@ -103,7 +104,8 @@ def main(argv=None) -> None:
     ap.add_argument("--candidates", nargs="*", default=[], help="kept rounds (empirical_prior --save-candidates), pooled")
     ap.add_argument("--windows", type=int, default=0, help="training windows per mode for the grid (0: no grid)")
     ap.add_argument("--grid", type=float, nargs=2, default=[0.03, 7], metavar=("RADIUS", "POINTS"))
-    ap.add_argument("--coordinates", type=int, nargs=2, default=[0, 1], help="the two hidden entries offset on the grid")
+    ap.add_argument("--coordinates", type=int, nargs="+", default=None,
+                    help="the hidden entries offset on the grid (one or two; default: the first two, or the only one)")
     ap.add_argument("--horizons", type=int, nargs="*", default=[0], help="open-loop prediction horizons (0: the model's)")
     ap.add_argument("--closed-loop", action="store_true", help="also the closed-loop prediction (VAEConfig.prediction)")
     ap.add_argument("--seed", type=int, default=0)
@@ -116,6 +118,10 @@ def main(argv=None) -> None:
     model = load_model(args.model)
     data = WindowDataset.load(args.dataset)
     model.scenario.check_config(data.config, what=f"dataset {args.dataset}")
+    h = model.scenario.hidden_dim
+    coords = args.coordinates if args.coordinates is not None else list(range(min(2, h)))
+    if not 1 <= len(coords) <= 2 or len(set(coords)) != len(coords) or not all(0 <= c < h for c in coords):
+        ap.error(f"--coordinates needs one or two distinct hidden entries of 0..{h - 1}, got {coords}")
     out = {"model": args.model, "dataset": args.dataset}
     if args.candidates:
         out["candidates"] = candidate_offsets(model, data, args.candidates)
@@ -126,12 +132,12 @@ def main(argv=None) -> None:
         for k, name in enumerate(model.scenario.mode_names):
             rows = np.flatnonzero(train.modes == k)
             subs[name] = train.subset(np.sort(rng.choice(rows, min(args.windows, len(rows)), replace=False)))
-        out["grid"] = {"radius": args.grid[0], "points": points, "coordinates": args.coordinates, "by_horizon": {}}
+        out["grid"] = {"radius": args.grid[0], "points": points, "coordinates": coords, "by_horizon": {}}
         kinds = [("open_loop", h) for h in args.horizons] + [("closed_loop", 0)] * args.closed_loop
         for kind, h in kinds:
             cfg = dataclasses.replace(model.config, prediction=kind, prediction_horizon=h or model.config.prediction_horizon)
             m = StructuredVAE(model.scenario, cfg, model.feature_mean, model.feature_std)  # the game layer has no weights
-            res = {name: grid_offsets(m, sub, args.coordinates, args.grid[0], points) for name, sub in subs.items()}
+            res = {name: grid_offsets(m, sub, coords, args.grid[0], points) for name, sub in subs.items()}
             name = kind if kind == "closed_loop" else str(cfg.prediction_horizon or model.scenario.game.horizon)
             out["grid"]["by_horizon"][name] = res
     text = json.dumps(out, indent=1)
