@@ -10,7 +10,7 @@ and on the same windows with the model's own noise added (``--noise-draws`` inde
 draws; Gaussian of variance ``likelihood_variance`` in the model's z-scored feature units),
 where a posterior that is the model's exact one is calibrated. Per set: the posterior mean's
 error and the coverage of the truth by the 50 % and 90 % highest-density regions, overall, per
-true mode and for early / later windows (as the report). No solve. ::
+true mode and per informativeness group (the report's groups). No solve. ::
 
     python benchmarks/calibration_noisy_windows.py --dataset data/intersection.npz \\
         --models runs/eb_cl_sleep/model.pt inference/checkpoints/intersection_eb_episodes_noisy.pt
@@ -26,8 +26,8 @@ import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.posterior_metrics import hdr_rank
-from bayes_inverse.inference.report import report_windows
+from bayes_inverse.inference.posterior_metrics import coverage, hdr_rank
+from bayes_inverse.inference.report import informativeness, report_windows
 
 
 def rate(model, windows: torch.Tensor, truth: torch.Tensor, groups: dict, samples: int, seed: int) -> dict:
@@ -35,10 +35,13 @@ def rate(model, windows: torch.Tensor, truth: torch.Tensor, groups: dict, sample
     post = Belief(model, samples).posterior_samples(windows.float(), generator=torch.Generator().manual_seed(seed)).double()
     err = (post.mean(1) - truth).norm(dim=-1)
     ranks = hdr_rank(post, truth)
-    return {name: {"windows": int(m.sum()), "mean_error": float(err[m].mean()),
-                   "coverage_50": float(100 * (ranks[m] < 0.5).double().mean()),
-                   "coverage_90": float(100 * (ranks[m] < 0.9).double().mean())}
-            for name, m in groups.items() if m.any()}
+    out = {}
+    for name, m in groups.items():
+        if m.any():
+            c = coverage(ranks, m, levels=(0.5, 0.9))
+            out[name] = {"windows": int(m.sum()), "mean_error": float(err[torch.as_tensor(m)].mean()),
+                         "coverage_50": c["0.50"], "coverage_90": c["0.90"]}
+    return out
 
 
 def main(argv=None) -> None:
@@ -62,11 +65,8 @@ def main(argv=None) -> None:
         sc = model.scenario
         sc.check_config(data.config, what=f"dataset {args.dataset}")
         truth = torch.as_tensor(np.asarray(sc.hidden(sub.theta)), dtype=torch.float64)
-        modes = np.asarray(sub.modes)
-        groups = {"all": torch.ones(len(sub), dtype=torch.bool),
-                  **{f"mode {name}": torch.as_tensor(modes == k) for k, name in enumerate(sc.mode_names)},
-                  f"early (window starts before step {sc.window})": torch.as_tensor(sub.start < sc.window),
-                  "later": torch.as_tensor(sub.start >= sc.window)}
+        groups = {"all": np.ones(len(sub), dtype=bool),  # the report's groups
+                  **{f"mode {name}": sub.modes == k for k, name in enumerate(sc.mode_names)}, **informativeness(sc, sub)}
         windows = torch.as_tensor(sub.windows, dtype=torch.float64)
         row = {"likelihood_variance": model.config.likelihood_variance, "prediction": model.config.prediction,
                "noiseless": rate(model, windows, truth, groups, args.samples, args.seed)}

@@ -43,13 +43,17 @@ def true_log_density(scenario, theta_h: torch.Tensor) -> torch.Tensor:
     return shared_mixture_log_density(theta_h, log_w, mean, std)
 
 
-def learned_log_density(model, fit, theta_h: torch.Tensor) -> torch.Tensor:
-    """Log density at hidden parameters of ``fit``'s latent mixture pushed through ``model``'s identity
-    decoder (``theta = low + span (tanh z + 1) / 2``: the Jacobian ``span (1 - tanh^2 z) / 2`` per entry)."""
-    z = latents_inside(model, theta_h)
+def identity_log_jacobian(model, z: torch.Tensor) -> torch.Tensor:
+    """``log |d theta / d z|`` ``(...)`` of ``model``'s identity decoder at latents ``(..., h)``
+    (``theta = low + span (tanh z + 1) / 2``: ``span (1 - tanh^2 z) / 2`` per entry)."""
     span = (model.box_high - model.box_low).double()
-    log_jac = (torch.log(span / 2) + torch.log1p(-torch.tanh(z) ** 2)).sum(-1)
-    return shared_mixture_log_density(z, *fit) - log_jac
+    return (torch.log(span / 2) + torch.log1p(-torch.tanh(z) ** 2)).sum(-1)
+
+
+def learned_log_density(model, fit, theta_h: torch.Tensor) -> torch.Tensor:
+    """Log density at hidden parameters of ``fit``'s latent mixture pushed through ``model``'s identity decoder."""
+    z = latents_inside(model, theta_h)
+    return shared_mixture_log_density(z, *fit) - identity_log_jacobian(model, z)
 
 
 def figures(ed: torch.Tensor, err: torch.Tensor, ranks: torch.Tensor, modes: np.ndarray, mode_names) -> dict:

@@ -36,6 +36,7 @@ from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.empirical_prior import load_candidates
 from bayes_inverse.inference.refinement import log_likelihood
 from bayes_inverse.inference.vae import StructuredVAE
+from exact_posterior_by_reweighting import identity_log_jacobian
 
 
 def candidate_offsets(model, data: WindowDataset, files: list[str]) -> dict:
@@ -45,9 +46,9 @@ def candidate_offsets(model, data: WindowDataset, files: list[str]) -> dict:
     cs = [load_candidates(f) for f in files]
     z, log_r, ll = (torch.cat([c[k] for c in cs]) for k in ("z", "log_r", "log_lik"))
     rows = np.concatenate([np.asarray(c["rows"]) for c in cs])
-    low, span = model.box_low.double(), (model.box_high - model.box_low).double()
-    theta = low + span * (torch.tanh(z) + 1) / 2  # the identity decoder
-    log_jac = (torch.log(span / 2) + torch.log1p(-torch.tanh(z) ** 2)).sum(-1)  # uniform in theta, as a latent density
+    with torch.no_grad():
+        theta = model.decode(z.to(model.box_low.dtype)).double()
+    log_jac = identity_log_jacobian(model, z)  # a prior uniform in theta, as a latent density
     ok = torch.isfinite(ll) & torch.isfinite(log_r)
     w = torch.softmax(torch.where(ok, ll - log_r + log_jac, torch.full_like(ll, -math.inf)), -1)
     flat_mean = (w[..., None] * theta).sum(1)

@@ -16,12 +16,13 @@ feature error 0.17 with a 15-step plan (median 1.1e-3), 0.029 with a 20-step pla
 horizon (the stage costs and constraints are time-invariant, so it is the same game, longer).
 
 Closed-loop prediction (``rollout_window``): the receding-horizon play the windows come from,
-every player re-planning the scenario's own game each step from the state it reached, warm-
-started by the last plan shifted, a player whose solve failed braking (the simulation's
-fallback, ``BatchedSimulation`` with no external player). At the true parameters it reproduces
-the data's windows up to the solver's tolerance, where one open-loop plan does not: its
-best fit of a parameter is then off the truth (``benchmarks/likelihood_bias.py``). ``W`` solves
-of the scenario's horizon per window, forward only (no gradients through the re-plans).
+the episodes' own simulation (``BatchedSimulation`` with no external player) run for the
+window's steps: every player re-plans the scenario's game each step from the state it reached,
+warm-started by the last plan shifted, and brakes where its solve failed. At the true
+parameters it reproduces the data's windows up to the solver's tolerance, where one open-loop
+plan does not: its best fit of a parameter is then off the truth
+(``benchmarks/likelihood_bias.py``). ``W`` solves of the scenario's horizon per window, forward
+only (no gradients through the re-plans).
 """
 from __future__ import annotations
 
@@ -29,7 +30,8 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
-from bayes_inverse.solver import GameSolution, SolverOptions, TrajectoryGame, WarmStart, shift_warm_start, solve
+from bayes_inverse.envs.core import BatchedSimulation
+from bayes_inverse.solver import GameSolution, SolverOptions, TrajectoryGame, WarmStart, solve
 
 Tensor = torch.Tensor
 
@@ -100,33 +102,23 @@ class Rollout(NamedTuple):
 def rollout_window(scenario, theta_hidden: Tensor, before: Tensor, theta_known: Tensor,
                    solver_options: SolverOptions | None = None, features: Callable | None = None) -> tuple[Tensor, Rollout]:
     """Closed-loop predicted window features ``(B, W, F)`` (module docstring) and the rollout's
-    report: from ``before (B, n)``, ``W`` steps of every player applying the first control of
-    the scenario's game solved with parameters ``theta_known (B, p)`` with hidden entries
-    ``theta_hidden (B, h)``. Steps whose solve failed use the scenario's ``safe_controls`` (as
-    the episodes did), so the prediction is the episodes' process either way; ``converged``
-    says whether any did. Forward only: a ``theta_hidden`` that requires gradients, with
-    gradients enabled, is refused."""
+    report: from ``before (B, n)``, ``W`` steps of the episodes' own simulation
+    (``BatchedSimulation`` with no external player, as ``generate_episodes``), every player
+    applying the first control of the scenario's game solved with parameters ``theta_known (B,
+    p)`` with hidden entries ``theta_hidden (B, h)``. Steps whose solve failed brake (as the
+    episodes did), so the prediction is the episodes' process either way; ``converged`` says
+    whether any did. Forward only: a ``theta_hidden`` that requires gradients, with gradients
+    enabled, is refused."""
     if torch.is_grad_enabled() and any(t.requires_grad for t in (theta_hidden, before, theta_known)):
         raise ValueError("closed-loop prediction is forward only (no gradients through its re-plans); "
                          "call it under torch.no_grad(), or use the open-loop prediction for gradients")
-    game, W = scenario.game, scenario.window
-    opts = solver_options or SolverOptions()
+    W = scenario.window
     with torch.no_grad():
         theta = scenario.with_hidden(theta_known.to(torch.float64), theta_hidden.to(torch.float64))
-        x = before.to(torch.float64)
-        B = x.shape[0]
-        states = []
-        ok = torch.ones(B, dtype=torch.bool, device=x.device)
-        fallback_steps = torch.zeros(B, dtype=torch.long, device=x.device)
-        iterations = torch.zeros(B, dtype=torch.long, device=x.device)
-        warm = None
+        sim = BatchedSimulation(scenario, before.shape[0], external=(), solver_options=solver_options, device=before.device)
+        sim.reset(None, x0=before, theta=theta)
+        iterations = torch.zeros(before.shape[0], dtype=torch.long, device=before.device)
         for _ in range(W):
-            sol = solve(game, x, theta, warm_start=warm, options=opts)
-            u = torch.where(sol.converged[:, None], sol.controls[:, 0], scenario.safe_controls(x))
-            ok &= sol.converged
-            fallback_steps += (~sol.converged).long()
-            iterations += sol.iterations
-            warm = shift_warm_start(game, sol, steps=1)  # unconverged instances start cold
-            x = game.dynamics.step(x, u)
-            states.append(x)
-        return (features or scenario.observe)(torch.stack(states, 1)), Rollout(ok, fallback_steps, iterations)
+            iterations += sim.step({}).solver_iterations
+        report = Rollout(sim.fallbacks == 0, sim.fallbacks.clone(), iterations)
+        return (features or scenario.observe)(sim.states[:, 1 : W + 1]), report
