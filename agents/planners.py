@@ -176,7 +176,8 @@ class _Bayesian(GamePlanner):
         self._belief: tuple[Tensor, Tensor] | None = None  # this step's (centres, weights)
 
     def samples(self, p: dict) -> Tensor:
-        return self.belief.posterior_samples(p["window"], generator=self.generator, valid=p["valid"]).double()
+        return self.belief.posterior_samples(p["window"], generator=self.generator, valid=p["valid"],
+                                             before=p["before"], theta_known=self.known(p)).double()
 
     def clusters(self, p: dict):
         cl = kmeans(self.samples(p), self.num_clusters, generator=self.generator)

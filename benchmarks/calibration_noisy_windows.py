@@ -30,9 +30,12 @@ from bayes_inverse.inference.posterior_metrics import coverage, hdr_rank
 from bayes_inverse.inference.report import informativeness, report_windows
 
 
-def rate(model, windows: torch.Tensor, truth: torch.Tensor, groups: dict, samples: int, seed: int) -> dict:
-    """Mean error and 50 % / 90 % coverage of the truth by ``model``'s posterior on ``windows``, per group."""
-    post = Belief(model, samples).posterior_samples(windows.float(), generator=torch.Generator().manual_seed(seed)).double()
+def rate(model, windows: torch.Tensor, truth: torch.Tensor, groups: dict, samples: int, seed: int, before=None,
+         theta_known=None) -> dict:
+    """Mean error and 50 % / 90 % coverage of the truth by ``model``'s posterior on ``windows``
+    (start states ``before`` and known parameters ``theta_known``, for an encoder that takes them), per group."""
+    post = Belief(model, samples).posterior_samples(windows.float(), generator=torch.Generator().manual_seed(seed),
+                                                    before=before, theta_known=theta_known).double()
     err = (post.mean(1) - truth).norm(dim=-1)
     ranks = hdr_rank(post, truth)
     out = {}
@@ -68,12 +71,14 @@ def main(argv=None) -> None:
         groups = {"all": np.ones(len(sub), dtype=bool),  # the report's groups
                   **{f"mode {name}": sub.modes == k for k, name in enumerate(sc.mode_names)}, **informativeness(sc, sub)}
         windows = torch.as_tensor(sub.windows, dtype=torch.float64)
+        ctx = {"before": torch.as_tensor(sub.before), "theta_known": sc.known_parameters(torch.as_tensor(sub.theta))}
         row = {"likelihood_variance": model.config.likelihood_variance, "prediction": model.config.prediction,
-               "noiseless": rate(model, windows, truth, groups, args.samples, args.seed)}
+               "encoder_context": model.config.encoder_context,
+               "noiseless": rate(model, windows, truth, groups, args.samples, args.seed, **ctx)}
         scale = math.sqrt(model.config.likelihood_variance) * model.feature_std.double()
         g = torch.Generator().manual_seed(args.seed + 1)
         noisy = [rate(model, windows + scale * torch.randn(windows.shape, generator=g, dtype=torch.float64), truth, groups,
-                      args.samples, args.seed + 1 + d) for d in range(args.noise_draws)]
+                      args.samples, args.seed + 1 + d, **ctx) for d in range(args.noise_draws)]
         row["noisy"] = {name: {k: (v if k == "windows" else float(np.mean([n[name][k] for n in noisy]))) for k, v in noisy[0][name].items()}
                         for name in noisy[0]}
         out["models"][path] = row

@@ -83,11 +83,14 @@ def posterior_quality(model, fit, ref_s, ref_w, truth, modes, mode_names) -> dic
     return {"reweighting_median_ess": float((1 / (w**2).sum(-1)).median()), **figures(ed, err, ranks, modes, mode_names)}
 
 
-def encoder_quality(model, windows: torch.Tensor, ref_s, ref_w, truth, modes, mode_names, samples: int, seed: int) -> dict:
-    """The amortized posterior's figures against the reference (as ``posterior_quality``)."""
+def encoder_quality(model, windows: torch.Tensor, ref_s, ref_w, truth, modes, mode_names, samples: int, seed: int,
+                    before=None, theta_known=None) -> dict:
+    """The amortized posterior's figures against the reference (as ``posterior_quality``;
+    ``before``, ``theta_known``: the windows' start states and known parameters, for an encoder that takes them)."""
     from bayes_inverse.inference.belief import Belief
 
-    post = Belief(model, samples).posterior_samples(windows.float(), generator=torch.Generator().manual_seed(seed)).double()
+    post = Belief(model, samples).posterior_samples(windows.float(), generator=torch.Generator().manual_seed(seed),
+                                                    before=before, theta_known=theta_known).double()
     err = (post.mean(1) - truth).norm(dim=-1)
     ranks = hdr_rank(post, truth)
     ed = energy_distance(ref_s, ref_w, post[:, :500])
@@ -133,7 +136,8 @@ def main(argv=None) -> None:
         out["priors"][p] = posterior_quality(m, fit, ref_s, ref_w, truth, modes, sc.mode_names)
         if args.encoders:
             out.setdefault("encoders", {})[p] = encoder_quality(m, torch.as_tensor(sub.windows[j]), ref_s, ref_w, truth, modes,
-                                                                sc.mode_names, args.samples, args.seed)
+                                                                sc.mode_names, args.samples, args.seed, torch.as_tensor(sub.before[j]),
+                                                                sc.known_parameters(torch.as_tensor(sub.theta[j])))
     if args.candidates:
         m = next(iter(models.values()))
         c = load_candidates(args.candidates)

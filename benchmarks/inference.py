@@ -105,8 +105,11 @@ def main() -> None:
     g = torch.Generator().manual_seed(0)
     one = torch.as_tensor(train.windows[:1], dtype=torch.float32)
     many = torch.as_tensor(train.windows[:64], dtype=torch.float32)
-    t1 = median_time(lambda: belief.posterior_samples(one, generator=g), 50)
-    t64 = median_time(lambda: belief.posterior_samples(many, generator=g), 10)
+    ctx = lambda n: {"before": torch.as_tensor(train.before[:n]),  # noqa: E731 (for an encoder with encoder_context)
+                     "theta_known": model.scenario.known_parameters(torch.as_tensor(train.theta[:n]))}
+    c1, c64 = ctx(1), ctx(64)
+    t1 = median_time(lambda: belief.posterior_samples(one, generator=g, **c1), 50)
+    t64 = median_time(lambda: belief.posterior_samples(many, generator=g, **c64), 10)
     out["posterior_1000_samples_ms"] = {"one_window": 1e3 * t1, "per_window_at_64": 1e3 * t64 / 64}
     print(f"1000 posterior samples: {1e3 * t1:.2f} ms for one window, {1e3 * t64 / 64:.2f} ms per window at 64", flush=True)
 

@@ -252,7 +252,8 @@ def highway_study(model, data, path: Path, seed: int = 0) -> Path:
         _, first = np.unique(val.episode[cand], return_index=True)  # one window per episode
         idx = cand[np.sort(first)][:3]
         for k, j in enumerate(idx):
-            s = b.posterior_samples(torch.as_tensor(val.windows[j : j + 1]), generator=g)[0, :, 0].numpy()
+            s = b.posterior_samples(torch.as_tensor(val.windows[j : j + 1]), generator=g, before=torch.as_tensor(val.before[j : j + 1]),
+                                    theta_known=sc.known_parameters(torch.as_tensor(val.theta[j : j + 1])))[0, :, 0].numpy()
             color = f"C{k}"
             ax.hist(s, bins=bins, density=True, histtype="step", color=color, lw=1.5)
             ax.axvline(val.theta[j, 1], color=color, ls="--")
@@ -278,10 +279,11 @@ def belief_evolution(model, states: np.ndarray, theta: np.ndarray, path: Path, t
     rates = []
     for col, t in enumerate(times):
         window = torch.as_tensor(sc.observe(states[t - W + 1 : t + 1]))[None]
-        s = b.posterior_samples(window, generator=g)[0].numpy()
+        ctx = {"before": torch.as_tensor(states[t - W][None]), "theta_known": sc.known_parameters(torch.as_tensor(theta)[None])}
+        s = b.posterior_samples(window, generator=g, **ctx)[0].numpy()
         for _ in range(5):  # timed repeats after the first (warm-up) call
             t0 = time.perf_counter()
-            b.posterior_samples(window, generator=g)
+            b.posterior_samples(window, generator=g, **ctx)
             rates.append(1.0 / (time.perf_counter() - t0))
         ax = fig.add_subplot(1, len(times), col + 1)
         _roads(ax, sc)

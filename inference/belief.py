@@ -2,7 +2,8 @@
 
 - prior samples: ``theta_h = d(z)``, ``z ~ N(0, I)`` (or the model's mixture prior);
 - posterior samples for a batch of windows: ``z ~ q(z | y)`` then ``d(z)`` (1000 per window
-  by default); windows with fewer observed steps than the window needs (``valid < W``) get
+  by default; an encoder with ``encoder_context`` also takes each window's start state and
+  known parameters); windows with fewer observed steps than the window needs (``valid < W``) get
   prior samples instead;
 - ``kmeans``: batched k-means (k-means++ seeding, Lloyd iterations) over the samples of every
   window at once, cluster weights = shares of samples;
@@ -57,11 +58,14 @@ class Belief:
 
     @torch.no_grad()
     def posterior_samples(self, windows: Tensor, n: int | None = None, generator=None,
-                          valid: Tensor | None = None) -> Tensor:
+                          valid: Tensor | None = None, before: Tensor | None = None,
+                          theta_known: Tensor | None = None) -> Tensor:
         """``(B, n, h)`` posterior samples for windows ``(B, W, F)``; rows with ``valid < W``
-        (too few observations) get prior samples."""
+        (too few observations) get prior samples. ``before (B, n)`` and ``theta_known (B, p)``:
+        the windows' start states and known parameters, needed by an encoder with
+        ``encoder_context`` (``StructuredVAE.encode_mixture``)."""
         n = n or self.num_samples
-        z, eps = q_latents(self.model, windows, n, generator)
+        z, eps = q_latents(self.model, windows, n, generator, before, theta_known)
         B = z.shape[0]
         if valid is not None:
             short = torch.as_tensor(np.asarray(valid, dtype=np.float64)).reshape(-1) < self.scenario.window
@@ -80,11 +84,13 @@ class Belief:
 
 
 @torch.no_grad()
-def q_latents(model: StructuredVAE, windows: Tensor, n: int, generator=None) -> tuple[Tensor, Tensor]:
+def q_latents(model: StructuredVAE, windows: Tensor, n: int, generator=None, before: Tensor | None = None,
+              theta_known: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """``(B, n, L)`` latents drawn from the amortized posterior ``q(z | y)`` of windows
-    ``(B, W, F)`` (any number of components), and the standard-normal draws ``eps`` they were
-    made from (``generator``: ``torch.Generator``, ``EpisodeStreams`` or ``None``)."""
-    log_w, mu, std = model.encode_mixture(torch.as_tensor(windows, dtype=torch.float32))  # (B, K), (B, K, L)
+    ``(B, W, F)`` (any number of components; ``before`` and ``theta_known`` as for
+    ``StructuredVAE.encode_mixture``), and the standard-normal draws ``eps`` they were made from
+    (``generator``: ``torch.Generator``, ``EpisodeStreams`` or ``None``)."""
+    log_w, mu, std = model.encode_mixture(torch.as_tensor(windows, dtype=torch.float32), before, theta_known)  # (B, K), (B, K, L)
     B, K, L = mu.shape
     eps = streams.randn(generator, B, n, L)
     if K == 1:

@@ -152,15 +152,19 @@ def latents_inside(model: StructuredVAE, theta_h: Tensor) -> Tensor:
 
 
 def encoder_proposal(source: StructuredVAE, model: StructuredVAE, windows: Tensor, samples: int, widen: float,
-                     generator: torch.Generator) -> tuple[Tensor, Tensor]:
+                     generator: torch.Generator, before: Tensor | None = None,
+                     theta_known: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Per window, a diagonal Gaussian in ``model``'s latent space moment-matched to ``samples``
     draws of ``source``'s amortized posterior (any decoder), its standard deviations times
     ``widen``: means and stds ``(N, h)``. A proposal close to each window's posterior where the
-    box's uniform one or the prior are far from it (many hidden parameters, sharp posteriors)."""
+    box's uniform one or the prior are far from it (many hidden parameters, sharp posteriors).
+    ``before``, ``theta_known``: the windows' start states and known parameters, for a
+    ``source`` whose encoder takes them (``encoder_context``)."""
     from .belief import Belief
 
     with torch.no_grad():
-        z = latents_inside(model, Belief(source).posterior_samples(windows, samples, generator))
+        z = latents_inside(model, Belief(source).posterior_samples(windows, samples, generator, before=before,
+                                                                   theta_known=theta_known))
     return z.mean(1), widen * z.std(1).clamp(min=1e-3)
 
 
@@ -362,7 +366,8 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         N, S, Pw = len(units), cfg.candidates, groups.shape[1]
         moments = None
         if proposal is not None:
-            pm, ps = encoder_proposal(proposal, model, torch.as_tensor(sub.windows), cfg.proposal_samples, cfg.proposal_widen, g)
+            pm, ps = encoder_proposal(proposal, model, torch.as_tensor(sub.windows), cfg.proposal_samples, cfg.proposal_widen, g,
+                                      torch.as_tensor(sub.before), sc.known_parameters(torch.as_tensor(sub.theta)))
             # an episode's proposal: its most concentrated window's (the narrowest posterior)
             best = ps.log().sum(-1).view(N, Pw).argmin(-1)
             pick = torch.arange(N) * Pw + best

@@ -12,8 +12,12 @@ it, as in reweighted wake-sleep (Bornschein and Bengio, 2015):
   parameters of a training window drawn uniformly, ``y`` the predicted window plus the
   observation model's noise (Gaussian in z-scored feature units, variance
   ``likelihood_variance``); loss ``-log q(z | y)``. Its minimizer over all ``q`` is the
-  model's exact posterior (the encoder sees the window only; its first step carries the start
-  state). The windows it trains on are the model's, not the data's.
+  model's posterior given the window alone, averaged over the start states that could have
+  produced it. That is the exact posterior ``p(z | y, x_0, theta_known)`` only where the
+  window shows the start state; where the features leave part of it out (the highway's
+  positions, hence whether the human is blocked) the encoder needs the start state and the
+  known parameters as inputs (``--encoder-context``, ``VAEConfig.encoder_context``). The
+  windows it trains on are the model's, not the data's.
 - ``wake``: the average over the training windows themselves. Per window, ``candidates``
   draws ``z_j`` of the prior, weighted by the observation likelihood (self-normalized
   importance sampling of the exact posterior); loss ``-sum_j w_j log q(z_j | y)``.
@@ -26,7 +30,7 @@ every epoch for the sleep phase), so it runs in minutes for as many epochs as wa
 or the prior changes.
 
     python -m bayes_inverse.inference.forward_kl --model runs/eb/prior.pt --dataset data/highway.npz \\
-        --out runs/eb/wake --objective wake [--posterior-components 3]
+        --out runs/eb/wake --objective wake [--posterior-components 3] [--encoder-context]
 """
 from __future__ import annotations
 
@@ -124,10 +128,11 @@ def wake_targets(model: StructuredVAE, data: WindowDataset, n: int, candidates: 
     return {"rows": rows, "z": z, "w": w, "ok": ok, "ess": ess, "converged": torch.isfinite(ll)}
 
 
-def posterior_log_density(model: StructuredVAE, windows: Tensor, z: Tensor) -> Tensor:
+def posterior_log_density(model: StructuredVAE, windows: Tensor, z: Tensor, before: Tensor | None = None,
+                          theta_known: Tensor | None = None) -> Tensor:
     """``log q(z | y)`` of latents ``z (B, S, latent)`` under the encoder's posterior of windows
-    ``(B, W, F)`` (raw feature units): ``(B, S)``."""
-    log_w, mu, std = model.encode_mixture(windows)
+    ``(B, W, F)`` (raw feature units; ``before``, ``theta_known`` as for ``encode_mixture``): ``(B, S)``."""
+    log_w, mu, std = model.encode_mixture(windows, before, theta_known)
     return mixture_log_density(z.to(mu), log_w, mu, std)
 
 
@@ -147,12 +152,12 @@ def _noisy_windows(model: StructuredVAE, mean: Tensor, generator: torch.Generato
     return (mean + noise) * model.feature_std + model.feature_mean
 
 
-def _sleep_loss(model, z, windows):
-    return -posterior_log_density(model, windows, z[:, None])[:, 0].mean()
+def _sleep_loss(model, z, windows, before, known):
+    return -posterior_log_density(model, windows, z[:, None], before, known)[:, 0].mean()
 
 
-def _wake_loss(model, z, w, windows):
-    return -(w * posterior_log_density(model, windows, z)).sum(-1).mean()
+def _wake_loss(model, z, w, windows, before, known):
+    return -(w * posterior_log_density(model, windows, z, before, known)).sum(-1).mean()
 
 
 def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLConfig | None = None,
@@ -171,10 +176,12 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
         sims = simulate(model, data, cfg.simulations, g, cfg.solve_batch)
         ok = sims["converged"]
         z, mean = sims["z"][ok], sims["mean"][ok]
+        before, known = _known(model, data, sims["rows"][ok])
         n_val = max(1, round(cfg.val_share * len(z)))
         if len(z) - n_val < 1:
             raise ValueError(f"{int(ok.sum())} of {cfg.simulations} simulations converged: too few to train on")
-        parts["sleep"] = {"train": (z[n_val:], mean[n_val:]), "val": (z[:n_val], _noisy_windows(model, mean[:n_val], g))}
+        parts["sleep"] = {"train": (z[n_val:], mean[n_val:], before[n_val:], known[n_val:]),
+                          "val": (z[:n_val], _noisy_windows(model, mean[:n_val], g), before[:n_val], known[:n_val])}
         record["sleep"] = {"simulations": cfg.simulations, "converged": int(ok.sum())}
     if cfg.objective in ("wake", "both"):
         tg = wake_targets(model, data, cfg.wake_windows, cfg.candidates, g, cfg.solve_batch)
@@ -182,11 +189,13 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
         rows = tg["rows"][ok]
         y = torch.as_tensor(data.windows, dtype=torch.float32)[rows]
         z, w = tg["z"][ok], tg["w"][ok]
+        before, known = _known(model, data, rows)
         val = _held_out_episodes(torch.as_tensor(data.episode)[rows], cfg.val_share, g)
         if val.all() or not val.any():
             raise ValueError(f"{int(ok.sum())} of {len(ok)} windows have a converged candidate, from "
                              f"{len(torch.unique(torch.as_tensor(data.episode)[rows]))} episodes: too few to train on")
-        parts["wake"] = {"train": (z[~val], w[~val], y[~val]), "val": (z[val], w[val], y[val])}
+        parts["wake"] = {"train": (z[~val], w[~val], y[~val], before[~val], known[~val]),
+                         "val": (z[val], w[val], y[val], before[val], known[val])}
         record["wake"] = {"windows": len(ok), "candidates": cfg.candidates, "windows_used": int(ok.sum()),
                           "converged_percent": float(100 * tg["converged"].double().mean()),
                           "median_effective_sample_size": float(tg["ess"][ok].median())}
@@ -205,14 +214,14 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
             loss = 0.0
             if "sleep" in parts and len(orders["sleep"][b]):
                 idx = orders["sleep"][b]
-                zs, ms = parts["sleep"]["train"]
-                sl = _sleep_loss(model, zs[idx], _noisy_windows(model, ms[idx], g))
+                zs, ms, bs, ks = parts["sleep"]["train"]
+                sl = _sleep_loss(model, zs[idx], _noisy_windows(model, ms[idx], g), bs[idx], ks[idx])
                 loss = loss + sl
                 totals["sleep"] += float(sl.detach()) * len(idx)
             if "wake" in parts and len(orders["wake"][b]):
                 idx = orders["wake"][b]
-                zw, ww, yw = parts["wake"]["train"]
-                wl = _wake_loss(model, zw[idx], ww[idx], yw[idx])
+                zw, ww, yw, bw, kw = parts["wake"]["train"]
+                wl = _wake_loss(model, zw[idx], ww[idx], yw[idx], bw[idx], kw[idx])
                 loss = loss + wl
                 totals["wake"] += float(wl.detach()) * len(idx)
             opt.zero_grad(set_to_none=True)
@@ -231,19 +240,33 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
     return record
 
 
-def with_posterior_components(model: StructuredVAE, k: int) -> StructuredVAE:
-    """A copy of ``model`` whose encoder has a fresh ``k``-component posterior head (everything
-    else, decoder, prior and feature statistics, the same, copied); ``model`` itself, its
-    encoder as trained, if it has ``k``."""
-    if k == model.config.posterior_components:
+def with_encoder(model: StructuredVAE, components: int | None = None, context: bool | None = None,
+                 data: WindowDataset | None = None) -> StructuredVAE:
+    """A copy of ``model`` with a fresh encoder of ``components`` posterior components that sees
+    the windows' start states and known parameters or not (``context``; ``None``: as ``model``'s);
+    everything else (decoder, prior and feature statistics) the same, copied. ``model`` itself,
+    its encoder as trained, if both are its own. A new context encoder's normalization comes from
+    ``data``'s rows (required then)."""
+    k = model.config.posterior_components if components is None else components
+    c = model.config.encoder_context if context is None else context
+    if k == model.config.posterior_components and c == model.config.encoder_context:
         return model
-    cfg = dataclasses.replace(model.config, posterior_components=k)
+    cfg = dataclasses.replace(model.config, posterior_components=k, encoder_context=c)
     new = StructuredVAE(model.scenario, cfg, model.feature_mean.clone(), model.feature_std.clone())
-    state = {name: t for name, t in model.state_dict().items() if not name.startswith("encoder.")}
+    state = {name: t for name, t in model.state_dict().items() if not name.startswith(("encoder.", "context_"))}
     missing, unexpected = new.load_state_dict(state, strict=False)
-    if unexpected or any(not name.startswith("encoder.") for name in missing):
+    if unexpected or any(not name.startswith(("encoder.", "context_")) for name in missing):
         raise RuntimeError(f"state mismatch: missing {missing}, unexpected {unexpected}")
+    if c:
+        if data is None:
+            raise ValueError("a new context encoder needs data: its context's normalization comes from its rows")
+        new.set_context_statistics(*_known(new, data, torch.arange(len(data))))
     return new
+
+
+def with_posterior_components(model: StructuredVAE, k: int) -> StructuredVAE:
+    """``with_encoder(model, k)``: a fresh ``k``-component encoder of the same input."""
+    return with_encoder(model, k)
 
 
 def main(argv=None) -> None:
@@ -258,6 +281,8 @@ def main(argv=None) -> None:
     for name in ("lr", "lr_final", "val_share"):
         ap.add_argument(f"--{name.replace('_', '-')}", type=float, default=d[name])
     ap.add_argument("--posterior-components", type=int, default=0, help="components of q (0: the model's)")
+    ap.add_argument("--encoder-context", action="store_true",
+                    help="a fresh encoder that also sees each window's start state and known parameters (VAEConfig.encoder_context)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--quiet", action="store_true")
@@ -269,8 +294,8 @@ def main(argv=None) -> None:
     model.scenario.check_config(raw.config, what=f"dataset {args.dataset}")
     train_set, _ = raw.split()
     torch.manual_seed(args.seed)
-    if args.posterior_components:
-        model = with_posterior_components(model, args.posterior_components)
+    if args.posterior_components or args.encoder_context:
+        model = with_encoder(model, args.posterior_components or None, True if args.encoder_context else None, train_set)
     cfg = ForwardKLConfig(**{k: getattr(args, k) for k in d})
     record = train_encoder(model, train_set, cfg, torch.Generator().manual_seed(args.seed),
                            on_epoch=None if args.quiet else lambda row: print(json.dumps(row), flush=True))

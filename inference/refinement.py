@@ -123,7 +123,7 @@ def refine_posterior(model: StructuredVAE, windows: Tensor, before: Tensor, thet
     if before.shape[0] != B or theta_known.shape[0] != B:
         raise ValueError(f"windows, before and theta_known must have one row per window, got "
                          f"{B}, {before.shape[0]} and {theta_known.shape[0]}")
-    log_w, mu, std = model.encode_mixture(windows.to(torch.float32))
+    log_w, mu, std = model.encode_mixture(windows.to(torch.float32), before, theta_known)
     log_w, mu, std = log_w.double(), mu.double(), cfg.widen * std.double()
     _, K, L = mu.shape
     S = cfg.proposals

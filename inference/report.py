@@ -59,10 +59,10 @@ SATURATED = 2.5  #: |pre-tanh output| beyond which the report counts the decoder
 
 
 @torch.no_grad()
-def decoder_saturation(model, windows: torch.Tensor) -> torch.Tensor:
+def decoder_saturation(model, windows: torch.Tensor, before=None, theta_known=None) -> torch.Tensor:
     """Per window, the largest ``|a|`` of the decoder's pre-``tanh`` output at the posterior
-    mean (its heaviest component's): ``(B,)``."""
-    log_w, mu, _ = model.encode_mixture(windows)
+    mean (its heaviest component's): ``(B,)`` (``before``, ``theta_known``: as for ``encode_mixture``)."""
+    log_w, mu, _ = model.encode_mixture(windows, before, theta_known)
     top = mu[torch.arange(len(mu)), log_w.argmax(-1)]
     return model.decoder(top).abs().amax(-1).double()
 
@@ -242,16 +242,16 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     belief = Belief(model, samples)
     w = torch.as_tensor(sub.windows, dtype=torch.float32)
     truth = torch.as_tensor(sc.hidden(sub.theta))
-    post = belief.posterior_samples(w, generator=g).double()
+    before = torch.as_tensor(sub.before)
+    known = sc.known_parameters(torch.as_tensor(sub.theta))
+    post = belief.posterior_samples(w, generator=g, before=before, theta_known=known).double()
     mean_err = (post.mean(1) - truth).norm(dim=-1)
     cl = kmeans(post, 2, generator=g)
     map_err = (cl.heaviest() - truth).norm(dim=-1)
     nll = kde_nll(post, truth)
     ranks = hdr_rank(post, truth)
     mass = mode_mass(sc, post, sub.theta)
-    sat = decoder_saturation(model, w)
-    before = torch.as_tensor(sub.before)
-    known = sc.known_parameters(torch.as_tensor(sub.theta))
+    sat = decoder_saturation(model, w, before, known)
     mle = MLEstimator(sc)
     estimates = {}
     for name, init in (("R-MLE", mle.uniform_guess(len(idx), g)), ("BP-MLE", belief.prior_samples(1, g, batch=len(idx))[:, 0].double())):

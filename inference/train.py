@@ -180,7 +180,7 @@ def evaluate_loss(model: StructuredVAE, data: dict, eps: torch.Tensor, opts: Sol
     return {"loss": tot / m, "reconstruction": rec / m, "kl": kl / m, "unconverged": n - ok_n}
 
 
-ENCODER_FIELDS = ("latent_dim", "encoder_hidden", "posterior_components")
+ENCODER_FIELDS = ("latent_dim", "encoder_hidden", "posterior_components", "encoder_context")
 
 
 def _initialize_from(model: StructuredVAE, path: str, encoder_path: str = "") -> None:
@@ -189,9 +189,9 @@ def _initialize_from(model: StructuredVAE, path: str, encoder_path: str = "") ->
     (``TrainConfig.init_encoder``); refuses a model of another scenario or other network sizes."""
     src = load_model(path, model.scenario)
     mine, theirs = model.config, src.config
-    for f in ("latent_dim", "encoder_hidden", "decoder_hidden", "posterior_components", "decoder", "flow_layers",
-              "latent_prior", "prior_components"):
-        if getattr(mine, f) != getattr(theirs, f) and not (encoder_path and f == "posterior_components"):
+    for f in ("latent_dim", "encoder_hidden", "decoder_hidden", "posterior_components", "encoder_context", "decoder",
+              "flow_layers", "latent_prior", "prior_components"):
+        if getattr(mine, f) != getattr(theirs, f) and not (encoder_path and f in ("posterior_components", "encoder_context")):
             raise ValueError(f"init model {path} has {f}={getattr(theirs, f)!r}, this run {getattr(mine, f)!r}")
     state = src.state_dict()
     if encoder_path:
@@ -203,8 +203,9 @@ def _initialize_from(model: StructuredVAE, path: str, encoder_path: str = "") ->
             if not torch.allclose(getattr(enc, name), getattr(src, name)):
                 raise ValueError(f"init_encoder model {encoder_path} was trained with other feature statistics ({name}) "
                                  f"than the init model {path}")
-        state = {n: t for n, t in state.items() if not n.startswith("encoder.")}
-        state |= {n: t for n, t in enc.state_dict().items() if n.startswith("encoder.")}
+        enc_part = ("encoder.", "context_")  # the encoder's weights and its context's normalization
+        state = {n: t for n, t in state.items() if not n.startswith(enc_part)}
+        state |= {n: t for n, t in enc.state_dict().items() if n.startswith(enc_part)}
     model.load_state_dict(state)
 
 
@@ -253,6 +254,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = Non
     if cfg.prior_components:
         vcfg = dataclasses.replace(vcfg, prior_components=cfg.prior_components)
     model = StructuredVAE(scenario, vcfg, mean, std)
+    if vcfg.encoder_context:  # the context's normalization (an init model's replaces it below)
+        model.set_context_statistics(torch.as_tensor(train_set.before), scenario.known_parameters(torch.as_tensor(train_set.theta)))
     if cfg.init:
         _initialize_from(model, cfg.init, cfg.init_encoder)
     if cfg.freeze_decoder:

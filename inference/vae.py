@@ -145,6 +145,14 @@ class VAEConfig:
     #: cannot train through it: its prior is fitted by ``empirical_prior`` and its encoder by
     #: ``forward_kl``; ``prediction_horizon`` does not apply)
     prediction: str = "open_loop"
+    #: whether the encoder also sees the window's start state ``before`` and the known
+    #: parameters (False: the window only, the paper's). The likelihood conditions on both, so
+    #: the exact posterior is ``p(z | y, before, theta_known)``; where the observed features leave
+    #: part of the state out (the highway observes speeds, not positions, so a window alone
+    #: cannot say how close the human is behind the robot, i.e. whether it is blocked) the
+    #: window alone cannot give it. The context is normalized by ``context_mean`` and
+    #: ``context_std`` (``set_context_statistics``), and every encoder call needs it.
+    encoder_context: bool = False
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -223,7 +231,10 @@ class StructuredVAE(LatentPrior, nn.Module):
             raise ValueError(f"prior_components must be an integer >= 1, got {P!r}")
         if self.config.latent_prior == "mixture" and self.config.free_bits:
             raise ValueError("free_bits charges the closed-form KL to N(0, I) per dimension: it needs latent_prior 'normal'")
-        self.encoder = mlp([W * Fd, *self.config.encoder_hidden, K * 2 * self.config.latent_dim + (K if K > 1 else 0)])
+        if not isinstance(self.config.encoder_context, bool):
+            raise ValueError(f"encoder_context must be True or False, got {self.config.encoder_context!r}")
+        C = self.context_dim
+        self.encoder = mlp([W * Fd + C, *self.config.encoder_hidden, K * 2 * self.config.latent_dim + (K if K > 1 else 0)])
         if self.config.decoder == "flow":
             self.decoder = CouplingFlow(h, self.config.flow_layers, self.config.decoder_hidden)
         elif self.config.decoder == "identity":
@@ -236,6 +247,9 @@ class StructuredVAE(LatentPrior, nn.Module):
             raise ValueError(f"feature statistics must be ({Fd},) with positive std, got {tuple(mean.shape)} and {tuple(std.shape)}")
         self.register_buffer("feature_mean", mean)
         self.register_buffer("feature_std", std)
+        if C:
+            self.register_buffer("context_mean", torch.zeros(C))
+            self.register_buffer("context_std", torch.ones(C))
         self.register_buffer("box_low", torch.as_tensor(scenario.hidden_low, dtype=torch.float32))
         self.register_buffer("box_high", torch.as_tensor(scenario.hidden_high, dtype=torch.float32))
         self._register_latent_prior()
@@ -244,21 +258,63 @@ class StructuredVAE(LatentPrior, nn.Module):
     def normalize(self, features: Tensor) -> Tensor:
         return (features - self.feature_mean.to(features)) / self.feature_std.to(features)
 
-    def encode(self, windows: Tensor) -> tuple[Tensor, Tensor]:
+    @property
+    def known_indices(self) -> list[int]:
+        """The parameter entries the robot knows (all but the hidden ones): the encoder's context."""
+        hidden = set(self.scenario.hidden_indices)
+        return [i for i in range(self.scenario.game.param_dim) if i not in hidden]
+
+    @property
+    def context_dim(self) -> int:
+        """Entries of the encoder's context (``encoder_context``): the start state and the known
+        parameters; 0 for a window-only encoder."""
+        return self.scenario.state_dim + len(self.known_indices) if self.config.encoder_context else 0
+
+    def _context_raw(self, before: Tensor, theta_known: Tensor) -> Tensor:
+        n, p = self.scenario.state_dim, self.scenario.game.param_dim
+        before, theta_known = torch.as_tensor(before), torch.as_tensor(theta_known)
+        if before.ndim != 2 or before.shape[1] != n or theta_known.shape != (before.shape[0], p):
+            raise ValueError(f"the encoder's context needs before (B, {n}) and theta_known (B, {p}), got "
+                             f"{tuple(before.shape)} and {tuple(theta_known.shape)}")
+        return torch.cat([before, theta_known[:, self.known_indices]], -1).to(torch.float32)
+
+    def set_context_statistics(self, before: Tensor, theta_known: Tensor) -> None:
+        """Set the context's normalization from training rows (their mean and standard deviation;
+        constant entries get 1)."""
+        if not self.context_dim:
+            raise ValueError("this model's encoder sees the window only (encoder_context False): it has no context")
+        c = self._context_raw(before, theta_known).double()
+        std = c.std(0)
+        self.context_mean.copy_(c.mean(0))
+        self.context_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+
+    def encode(self, windows: Tensor, before: Tensor | None = None,
+               theta_known: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Mean and standard deviation ``(B, latent)`` of ``q(z | y)`` for windows ``(B, W, F)``
         (single-component posteriors; see ``encode_mixture``)."""
         if self.config.posterior_components != 1:
             raise ValueError(f"this model's posterior has {self.config.posterior_components} components: use encode_mixture")
-        _, mu, std = self.encode_mixture(windows)
+        _, mu, std = self.encode_mixture(windows, before, theta_known)
         return mu[:, 0], std[:, 0]
 
-    def encode_mixture(self, windows: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def encode_mixture(self, windows: Tensor, before: Tensor | None = None,
+                       theta_known: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """Log weights ``(B, K)`` and the components' means and standard deviations
-        ``(B, K, latent)`` of ``q(z | y)`` for windows ``(B, W, F)`` (``K = 1``: weight 1)."""
+        ``(B, K, latent)`` of ``q(z | y)`` for windows ``(B, W, F)`` (``K = 1``: weight 1).
+        ``before (B, n)`` and ``theta_known (B, p)``, the windows' start states and known
+        parameters, are required by an encoder with ``encoder_context`` and unused otherwise."""
         W, Fd = self.scenario.window, self.scenario.feature_dim
         if windows.shape[-2:] != (W, Fd):
             raise ValueError(f"windows must have shape (B, {W}, {Fd}), got {tuple(windows.shape)}")
         x = self.normalize(windows.to(self.feature_mean.dtype)).flatten(-2)
+        if self.context_dim:
+            if before is None or theta_known is None:
+                raise ValueError("this model's encoder conditions on each window's start state and known parameters "
+                                 "(encoder_context): pass before (B, n) and theta_known (B, p)")
+            c = self._context_raw(before, theta_known).to(x.device)
+            if c.shape[0] != x.shape[0]:
+                raise ValueError(f"before and theta_known must have one row per window ({x.shape[0]}), got {c.shape[0]}")
+            x = torch.cat([x, ((c - self.context_mean) / self.context_std).to(x.dtype)], -1)
         out = self.encoder(x)
         K, L = self.config.posterior_components, self.config.latent_dim
         if K == 1:
@@ -343,7 +399,7 @@ class StructuredVAE(LatentPrior, nn.Module):
                                                   solver_options, kl_scale)
         if self.config.posterior_components > 1:
             return self._mixture_elbo(windows, before, theta_known, eps, generator, warm_start, solver_options, kl_scale)
-        mu, std = self.encode(windows)
+        mu, std = self.encode(windows, before, theta_known)
         z = self.sample_latent(mu, std, eps, generator)
         a = self.decoder(z)
         theta_h = self.squash(a)
@@ -396,7 +452,7 @@ class StructuredVAE(LatentPrior, nn.Module):
 
     def _importance_weighted_elbo(self, windows, before, theta_known, k: int, eps, generator, warm_start, solver_options,
                                   kl_scale: float = 1.0) -> ELBOTerms:
-        mu, std = self.encode(windows)
+        mu, std = self.encode(windows, before, theta_known)
         B, L = mu.shape
         if eps is None:
             eps = torch.randn(B, k, L, generator=generator, dtype=mu.dtype, device=mu.device)
@@ -439,7 +495,7 @@ class StructuredVAE(LatentPrior, nn.Module):
 
     def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options,
                       kl_scale: float = 1.0) -> ELBOTerms:
-        log_w, mu, std = self.encode_mixture(windows)
+        log_w, mu, std = self.encode_mixture(windows, before, theta_known)
         B, K, L = mu.shape
         if eps is None:
             eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)

@@ -25,7 +25,7 @@ def strip(rs):
 
 
 def test_registry_and_json_round_trip():
-    assert sorted(PROFILES) == ["bounded-vae", "default", "empirical-bayes", "original"]
+    assert sorted(PROFILES) == ["bounded-vae", "closed-loop-eb", "default", "empirical-bayes", "original"]
     for p in PROFILES.values():
         assert EvalProfile.from_dict(json.loads(p.to_json())) == p
     assert get_profile("default").is_default and get_profile("default").agent_kwargs() == {}
@@ -58,15 +58,16 @@ def test_bounded_vae_profile_loads_its_checkpoint_for_every_vae_agent():
         prof.scenario("highway")
 
 
+@pytest.mark.parametrize("profile,suffix", [("empirical-bayes", "_eb"), ("closed-loop-eb", "_eb_closed_loop")])
 @pytest.mark.parametrize("scenario", ["highway", "intersection"])
-def test_empirical_bayes_profile_loads_the_eb_checkpoint(scenario):
+def test_empirical_bayes_profiles_load_their_checkpoint(scenario, profile, suffix):
     from bayes_inverse.agents import make
     from bayes_inverse.inference import load_pretrained
 
-    prof = get_profile("empirical-bayes")
+    prof = get_profile(profile)
     sc = prof.scenario(scenario)
-    assert prof.model_name(sc) == f"{scenario}_eb"
-    eb = load_pretrained(f"{scenario}_eb")
+    assert prof.model_name(sc) == f"{scenario}{suffix}"
+    eb = load_pretrained(f"{scenario}{suffix}")
     assert eb.config.latent_prior == "mixture" and load_pretrained(scenario).config.latent_prior == "normal"
     for name in ("B-PinE", "St-BP"):
         model = make(name, sc, **prof.agent_kwargs()).belief.model

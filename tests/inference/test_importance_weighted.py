@@ -167,7 +167,7 @@ def test_dreg_is_unbiased(iw_vae, highway, highway_data, batch):
         with torch.no_grad():
             mu0, std0 = model.encode(w)
         mu, std = mu0.clone().requires_grad_(), std0.clone().requires_grad_()
-        model.encode = lambda windows, mu=mu, std=std: (mu, std)
+        model.encode = lambda windows, *context, mu=mu, std=std: (mu, std)
         terms = model.elbo(w, before, theta, eps=eps)
         assert terms.converged.all()
         g_mu, g_std = torch.autograd.grad(terms.loss * R, [mu, std])
