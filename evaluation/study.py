@@ -191,12 +191,14 @@ def _mle_landscape(cfg, scenario, out, fig_dir, settings) -> list[str]:
 
 
 def _highway_study(cfg, scenario, out, fig_dir, settings) -> list[str]:
-    """The paper's highway inference study: the learned prior and posteriors against the truth."""
+    """The paper's highway inference study: the learned prior and posteriors against the truth
+    (of the model the profile's agents load)."""
     from bayes_inverse.envs.datasets import generate_dataset
     from bayes_inverse.inference import load_pretrained
 
+    profile = get_profile(cfg.profile)
     try:
-        hw = load_pretrained(cfg.scenario)
+        hw = load_pretrained(profile.model_name(scenario), profile.model_scenario(scenario))
     except FileNotFoundError:
         return []
     data, _ = generate_dataset(hw.scenario, episodes=60, train_episodes=30, seed=cfg.seed + 7, progress=False)

@@ -78,6 +78,21 @@ def test_empirical_bayes_profiles_load_their_checkpoint(scenario, profile, suffi
         prof.scenario("merge")
 
 
+@pytest.mark.parametrize("profile,checkpoint", [("default", "highway"), ("closed-loop-eb", "highway_eb_closed_loop")])
+def test_the_highway_figure_shows_the_model_the_profiles_agents_load(profile, checkpoint, tmp_path, monkeypatch):
+    from bayes_inverse.evaluation import figures
+    from bayes_inverse.inference import load_pretrained
+
+    seen = []
+    monkeypatch.setattr(figures, "highway_study", lambda model, data, path, seed=0: seen.append(model) or path)
+    monkeypatch.setattr("bayes_inverse.envs.datasets.generate_dataset", lambda *a, **k: (None, None))
+    cfg = study.EvalConfig("highway", ("St-BP",), trials=2, seed=1, chunk_size=2, profile=profile)
+    study._highway_study(cfg, get_profile(profile).scenario("highway"), tmp_path, tmp_path, None)
+    want = load_pretrained(checkpoint)
+    for (k, a), b in zip(seen[0].state_dict().items(), want.state_dict().values()):
+        torch.testing.assert_close(a, b, atol=0, rtol=0, msg=k)
+
+
 def test_default_profile_gives_the_records_of_a_run_without_one(cli, tmp_path, capsys):
     common = ["--scenario", "highway", "--agents", "St-BP", "--trials", "2", "--chunk-size", "2", "--seed", "3",
               "--no-figures", "--quiet"]
