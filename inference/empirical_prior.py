@@ -421,7 +421,8 @@ def main(argv=None) -> None:
     ap.add_argument("--prediction-horizon", type=int, default=0, help="horizon of the decoder's game (0: the VAE default)")
     ap.add_argument("--prediction", choices=PREDICTIONS, default="open_loop",
                     help="the observation model's prediction of a window (VAEConfig.prediction; closed_loop: the "
-                         "receding-horizon play the windows come from, W solves per candidate and window)")
+                         "receding-horizon play the windows come from, W solves per candidate and window; "
+                         "closed_loop_braking: the same, a rollout whose failed re-plans braked counting too)")
     ap.add_argument("--init-prior", default=None,
                     help="a model file whose prior starts the fit: its mixture (continue a fit), or for any other prior "
                          "(e.g. a trained VAE of the scenario) a mixture fitted to its prior samples")

@@ -87,7 +87,7 @@ DECODERS = ("mlp", "flow", "identity")
 #: the latent priors (``VAEConfig.latent_prior``)
 LATENT_PRIORS = ("normal", "mixture")
 #: the observation model's prediction of a window (``VAEConfig.prediction``)
-PREDICTIONS = ("open_loop", "closed_loop")
+PREDICTIONS = ("open_loop", "closed_loop", "closed_loop_braking")
 
 
 @dataclass(frozen=True)
@@ -143,7 +143,11 @@ class VAEConfig:
     #: own receding-horizon play, re-planned every step, which the windows come from:
     #: ``observation_model.rollout_window``; ``W`` solves per window, forward only, so the ELBO
     #: cannot train through it: its prior is fitted by ``empirical_prior`` and its encoder by
-    #: ``forward_kl``; ``prediction_horizon`` does not apply)
+    #: ``forward_kl``; ``prediction_horizon`` does not apply; a rollout in which a re-plan failed
+    #: is not a prediction: likelihood 0) or ``"closed_loop_braking"`` (the same rollouts, and one
+    #: whose failed re-plans braked, as the episodes' own steps did, is a prediction too: the
+    #: episodes' process exactly, at the price of counting a parameter whose games fail as one
+    #: that brakes)
     prediction: str = "open_loop"
     #: whether the encoder also sees the window's start state ``before`` and the known
     #: parameters (False: the window only, the paper's). The likelihood conditions on both, so
@@ -359,10 +363,15 @@ class StructuredVAE(LatentPrior, nn.Module):
     def predict(self, theta_hidden: Tensor, before: Tensor, theta_known: Tensor, warm_start: WarmStart | None = None,
                 solver_options: SolverOptions | None = None) -> tuple[Tensor, GameSolution | Rollout]:
         """The game layer: ``observation_model.predict_window`` for this model's scenario, or with
-        ``prediction = "closed_loop"`` its ``rollout_window`` (``warm_start`` unused; forward only).
-        Either second result has ``converged (B,)``."""
-        if self.config.prediction == "closed_loop":
-            return rollout_window(self.scenario, theta_hidden, before, theta_known, solver_options)
+        a closed-loop ``prediction`` its ``rollout_window`` (``warm_start`` unused; forward only).
+        Either second result has ``converged (B,)``: whether the window is a prediction (with
+        ``"closed_loop_braking"`` a rollout whose failed re-plans braked is one; its
+        ``fallback_steps`` still count them)."""
+        if self.config.prediction in ("closed_loop", "closed_loop_braking"):
+            y, report = rollout_window(self.scenario, theta_hidden, before, theta_known, solver_options)
+            if self.config.prediction == "closed_loop_braking":
+                report = report._replace(converged=torch.isfinite(y).flatten(1).all(-1))
+            return y, report
         return predict_window(self.scenario, theta_hidden, before, theta_known, warm_start, solver_options,
                               self.config.prediction_horizon)
 

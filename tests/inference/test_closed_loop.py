@@ -12,6 +12,7 @@ from bayes_inverse.inference.refinement import log_likelihood
 from bayes_inverse.inference.report import reference_key
 from bayes_inverse.inference.train import feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
+from bayes_inverse.solver import SolverOptions
 
 
 @pytest.fixture(scope="module")
@@ -89,8 +90,9 @@ def test_the_prediction_is_validated_and_kept_in_the_config(intersection, episod
     path = tmp_path / "d.npz"
     episodes.save(path)
     keys = [reference_key(StructuredVAE(intersection, dataclasses.replace(cfg, prediction=p), mean, std), str(path), 0, 10, 5, 5)
-            for p in ("open_loop", "closed_loop")]
+            for p in ("open_loop", "closed_loop", "closed_loop_braking")]
     assert "prediction" not in keys[0] and keys[1]["prediction"] == "closed_loop"
+    assert keys[2]["prediction"] == "closed_loop_braking"
 
 
 def test_closed_loop_likelihood_peaks_at_the_truth(intersection, episodes):
@@ -103,3 +105,29 @@ def test_closed_loop_likelihood_peaks_at_the_truth(intersection, episodes):
     fine = torch.isfinite(ll).all(-1)
     assert fine.sum() >= len(rows) - 1
     assert (ll[fine, 0] >= ll[fine, 1:].max(-1).values).all()
+
+
+def test_the_braking_closed_loop_counts_rollouts_whose_re_plans_failed(intersection, episodes):
+    """With ``closed_loop_braking`` a rollout whose re-plans failed (the players braked, as the
+    episodes' simulation does) is a prediction; with ``closed_loop`` it is not. The windows are
+    the same."""
+    sc, rows = intersection, _rows(episodes, 4)
+    hidden, before, known = _inputs(sc, episodes, rows)
+    mean, std = feature_statistics(episodes.windows)
+    opts = SolverOptions(max_iter=2, retry=False)  # every re-plan fails: the players brake
+    out = []
+    for p in ("closed_loop", "closed_loop_braking"):
+        model = StructuredVAE(sc, VAEConfig(latent_dim=2, prediction=p), mean, std)
+        with torch.no_grad():
+            out.append(model.predict(hidden, before, known, solver_options=opts))
+    (strict, r0), (braking, r1) = out
+    assert (r0.fallback_steps == sc.window).all() and not r0.converged.any()
+    assert r1.converged.all()
+    torch.testing.assert_close(strict, braking, rtol=0, atol=0)
+    torch.testing.assert_close(r0.fallback_steps, r1.fallback_steps, rtol=0, atol=0)
+    # with converging re-plans the two agree
+    with torch.no_grad():
+        a, ra = StructuredVAE(sc, VAEConfig(latent_dim=2, prediction="closed_loop"), mean, std).predict(hidden, before, known)
+        b, rb = StructuredVAE(sc, VAEConfig(latent_dim=2, prediction="closed_loop_braking"), mean, std).predict(hidden, before, known)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert rb.converged.all() and torch.equal(ra.converged, ra.fallback_steps == 0)
