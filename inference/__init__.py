@@ -1,6 +1,7 @@
 """Beliefs over hidden game parameters.
 
 - ``vae.StructuredVAE``: encoder, decoder and the game solver as the decoder's last layer;
+- ``vae_config.VAEConfig``: its configuration (sizes, losses, decoder, prior, prediction, encoder inputs);
 - ``train``: training from unlabeled windows (CLI: ``python -m bayes_inverse.inference.train``);
 - ``belief.Belief``: prior and posterior samples, k-means clusters, MAP;
 - ``mle.MLEstimator``: the MLE inverse-game baselines (R-MLE, BP-MLE);
