@@ -246,7 +246,7 @@ def with_encoder(model: StructuredVAE, components: int | None = None, context: b
     the windows' start states and known parameters or not (``context``; ``None``: as ``model``'s);
     everything else (decoder, prior and feature statistics) the same, copied. ``model`` itself,
     its encoder as trained, if both are its own. A new context encoder's normalization comes from
-    ``data``'s rows (required then)."""
+    ``data``'s rows, or is ``model``'s own where it has one and no ``data`` is given."""
     k = model.config.posterior_components if components is None else components
     c = model.config.encoder_context if context is None else context
     if k == model.config.posterior_components and c == model.config.encoder_context:
@@ -257,10 +257,13 @@ def with_encoder(model: StructuredVAE, components: int | None = None, context: b
     missing, unexpected = new.load_state_dict(state, strict=False)
     if unexpected or any(not name.startswith(("encoder.", "context_")) for name in missing):
         raise RuntimeError(f"state mismatch: missing {missing}, unexpected {unexpected}")
-    if c:
-        if data is None:
-            raise ValueError("a new context encoder needs data: its context's normalization comes from its rows")
+    if c and data is not None:
         new.set_context_statistics(*_known(new, data, torch.arange(len(data))))
+    elif c and model.config.encoder_context:
+        new.context_mean.copy_(model.context_mean)
+        new.context_std.copy_(model.context_std)
+    elif c:
+        raise ValueError("a new context encoder needs data: its context's normalization comes from its rows")
     return new
 
 

@@ -28,6 +28,43 @@ def test_every_agent_runs_on_every_scenario(scenario, agent):
             np.testing.assert_array_equal(est, a.samples_for(a.episode_seeds(2)).numpy())
 
 
+@pytest.mark.parametrize("agent", ["B-PinE", "B-MAP"])
+def test_belief_agents_give_a_context_encoder_its_windows_start_state(agent):
+    """With a model whose encoder takes each window's start state and known parameters
+    (``highway_eb_closed_loop``), the agents' beliefs are that encoder's posterior of the
+    observation's window, ``before`` and known parameters."""
+    import torch
+    from bayes_inverse.envs.observation import ObservationLayout
+    from bayes_inverse.inference import load_pretrained
+    from bayes_inverse.inference.belief import Belief
+
+    model = load_pretrained("highway_eb_closed_loop")
+    assert model.config.encoder_context
+    env = BayesInverseVectorEnv(num_envs=2, scenario="highway")
+    a = make(agent, env.scenario, model=model, seed=0)
+    obs, info = env.reset(seed=1)
+    a.reset(obs, info)
+    for _ in range(env.scenario.window + 2):
+        u = a.act(obs, info)
+        assert np.isfinite(u).all()
+        last = obs
+        obs, rew, term, trunc, info = env.step(u)
+    layout = ObservationLayout.of(env.scenario)
+    p = layout.split(torch.as_tensor(last))
+    known = layout.known_parameters(torch.as_tensor(last), env.scenario.game.param_dim)
+    with torch.no_grad():
+        want = model.encode_mixture(p["window"].float(), p["before"], known)
+        moved = p["before"].clone()
+        moved[:, 0] += 10.0  # another gap behind the robot: another posterior
+        other = model.encode_mixture(p["window"].float(), moved, known)
+    assert not torch.allclose(want[1], other[1])
+    samples = a.samples(a.parse(last))  # the agent's draws for that observation
+    mean = (want[0].exp()[..., None] * model.decode(want[1]).double()).sum(1)
+    assert (samples.mean(1) - mean).abs().max() < 0.5  # m/s: the same posterior (1000 draws)
+    with pytest.raises(ValueError, match="encoder_context"):
+        Belief(model, 10).posterior_samples(p["window"])
+
+
 def test_registry():
     assert set(AGENTS) <= set(available())
     with pytest.raises(ValueError, match="unknown agent"):

@@ -104,6 +104,11 @@ def test_save_and_load_keep_the_context(highway, highway_data, tmp_path):
 def test_a_new_context_encoder_needs_data(highway, highway_data):
     with pytest.raises(ValueError, match="needs data"):
         with_encoder(eb_model(highway, highway_data), context=True)
+    # another number of components keeps a context model's normalization
+    ctx = with_encoder(eb_model(highway, highway_data), context=True, data=highway_data)
+    three = with_encoder(ctx, 3)
+    assert three.config.encoder_context and three.config.posterior_components == 3
+    torch.testing.assert_close(three.context_mean, ctx.context_mean, rtol=0, atol=0)
     with pytest.raises(ValueError, match="no context"):
         eb_model(highway, highway_data).set_context_statistics(*context_of(highway, highway_data, slice(0, 3)))
 
