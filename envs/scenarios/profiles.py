@@ -258,9 +258,10 @@ EMPIRICAL_BAYES = EvalProfile(
 )
 """The ``empirical-bayes`` profile: the ``default`` evaluation, except that every agent that
 loads the shipped VAE loads ``<scenario>_eb`` (``inference/empirical_prior.py``, then the encoder
-trained against that fixed prior; the README's commands): ``highway_eb``, the only highway model
-that meets the posterior targets of the inference report (``BENCHMARKS.md``, "The posterior
-ceiling, and an empirical-Bayes prior"), and ``intersection_eb``, whose prior meets the left
+trained against that fixed prior; the README's commands): ``highway_eb``, the first highway model
+to meet the posterior targets against the open-loop reference (``BENCHMARKS.md``, "The posterior
+ceiling, and an empirical-Bayes prior"; the closed-loop models of ``closed-loop-eb`` fit the
+data better), and ``intersection_eb``, whose prior meets the left
 mode's targets and whose posteriors do not (the straight goal's y is not identified by the
 windows; ``BENCHMARKS.md``, "Sharper observation models and forward-KL encoders"). The paper's
 agents keep the plain checkpoints unless this profile is asked for."""
