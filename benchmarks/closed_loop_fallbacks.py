@@ -7,9 +7,12 @@ does ``rollout_window``. The ``closed_loop`` prediction counts such a rollout as
 reproduces the window means the strict prediction gives the truth likelihood 0 on that window.
 Per window of a dataset (``--windows``, spread evenly): the truth's rollout, its fallback steps,
 and the largest absolute error of its window against the data's, for rollouts with and without
-a fallback. ::
+a fallback. ``--burn-in m`` adds the same replay begun ``m`` steps before the window (from the
+``before`` of the same episode's window that starts ``m`` steps earlier; windows that start
+earlier than ``m`` are left out), so that the window's first re-plan is warm-started by the
+replay's own previous plan, as the episode's was. ::
 
-    python benchmarks/closed_loop_fallbacks.py --dataset data/intersection4.npz --windows 128
+    python benchmarks/closed_loop_fallbacks.py --dataset data/intersection4.npz --windows 128 [--burn-in 3]
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ import time
 
 import numpy as np
 import torch
+from bayes_inverse.envs import BatchedSimulation
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.envs.scenarios import make_scenario
 from bayes_inverse.inference.observation_model import rollout_window
@@ -52,15 +56,48 @@ def truth_rollouts(data: WindowDataset, windows: int, batch: int = 128) -> dict:
             "without_fallback": summary(~fb), "with_fallback": summary(fb)}
 
 
+def burn_in_rollouts(data: WindowDataset, windows: int, m: int, batch: int = 128) -> dict:
+    """The truth's replays of ``windows`` windows begun ``m`` steps early (module docstring): the
+    largest absolute error of each window against the data's, summarized as ``truth_rollouts``."""
+    sc = make_scenario(data.config["scenario"])
+    row_of = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(data.episode, data.start))}
+    rows = np.unique(np.round(np.linspace(0, len(data) - 1, windows)).astype(np.int64))
+    pairs = [(r, row_of.get((int(data.episode[r]), int(data.start[r]) - m))) for r in rows]
+    pairs = np.array([(r, q) for r, q in pairs if q is not None], dtype=np.int64).reshape(-1, 2)
+    W = sc.window
+    err, fallbacks = np.empty(len(pairs)), np.empty(len(pairs), dtype=np.int64)
+    t0 = time.perf_counter()
+    for lo in range(0, len(pairs), batch):
+        r, q = pairs[lo : lo + batch, 0], pairs[lo : lo + batch, 1]
+        with torch.no_grad():
+            sim = BatchedSimulation(sc, len(r), external=())
+            sim.reset(None, x0=torch.as_tensor(data.before[q]), theta=torch.as_tensor(data.theta[r]))
+            for _ in range(m + W):
+                sim.step({})
+            y = sc.observe(sim.states[:, m + 1 : m + W + 1])
+        err[lo : lo + len(r)] = np.abs(np.asarray(y) - data.windows[r]).reshape(len(r), -1).max(1)
+        fallbacks[lo : lo + len(r)] = sim.fallbacks.numpy()
+    fb = fallbacks > 0
+    summ = lambda mk: {"windows": int(mk.sum()), "max_error": float(err[mk].max()) if mk.any() else None,  # noqa: E731
+                       "share_within_1e-3": float((err[mk] < 1e-3).mean()) if mk.any() else None}
+    return {"burn_in": m, "windows": len(pairs), "seconds": time.perf_counter() - t0,
+            "with_fallback_percent": float(100 * fb.mean()) if len(fb) else 0.0,
+            "all": summ(np.ones(len(pairs), dtype=bool)), "without_fallback": summ(~fb), "with_fallback": summ(fb)}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--windows", type=int, default=128)
     ap.add_argument("--batch", type=int, default=128, help="rollouts per batched call")
+    ap.add_argument("--burn-in", type=int, default=0, help="also replay from this many steps before each window (0: not)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    out = {"dataset": args.dataset, **truth_rollouts(WindowDataset.load(args.dataset), args.windows, args.batch)}
+    data = WindowDataset.load(args.dataset)
+    out = {"dataset": args.dataset, **truth_rollouts(data, args.windows, args.batch)}
+    if args.burn_in > 0:
+        out["begun_early"] = burn_in_rollouts(data, args.windows, args.burn_in, args.batch)
     text = json.dumps(out, indent=1)
     if args.out:
         with open(args.out, "w") as f:
