@@ -34,3 +34,21 @@ def batch():
         return torch.as_tensor(data.windows[idx], dtype=torch.float32), torch.as_tensor(data.before[idx]), theta
 
     return make
+
+
+@pytest.fixture(scope="session")
+def eb_model(highway, highway_data):
+    """``eb_model(k=1)``: a fresh highway model of the empirical-Bayes kind (identity decoder,
+    the two-component mixture prior weights 0.4 / 0.6, means -0.8 / 0.9, stds 0.25 / 0.3 in the
+    latent, variance 0.1) with a ``k``-component encoder."""
+
+    def make(k=1):
+        torch.manual_seed(0)
+        cfg = VAEConfig(latent_dim=1, decoder="identity", latent_prior="mixture", prior_components=2,
+                        posterior_components=k, likelihood_variance=0.1)
+        model = StructuredVAE(highway, cfg, *feature_statistics(highway_data.windows))
+        model.set_latent_prior(torch.log(torch.tensor([0.4, 0.6])), torch.tensor([[-0.8], [0.9]]),
+                               torch.tensor([[0.25], [0.3]]))
+        return model
+
+    return make

@@ -13,27 +13,15 @@ from bayes_inverse.inference.forward_kl import (
     train_encoder,
     with_encoder,
 )
-from bayes_inverse.inference.train import feature_statistics
-from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
-
-PRIOR = (torch.log(torch.tensor([0.4, 0.6])), torch.tensor([[-0.8], [0.9]]), torch.tensor([[0.25], [0.3]]))
-
-
-def eb_model(highway, data, context=False):
-    torch.manual_seed(0)
-    cfg = VAEConfig(latent_dim=1, decoder="identity", latent_prior="mixture", prior_components=2, posterior_components=2,
-                    likelihood_variance=0.1, encoder_context=context)
-    model = StructuredVAE(highway, cfg, *feature_statistics(data.windows))
-    model.set_latent_prior(*PRIOR)
-    return model
+from bayes_inverse.inference.vae import StructuredVAE
 
 
 def context_of(highway, data, rows):
     return (torch.as_tensor(data.before[rows]), highway.known_parameters(torch.as_tensor(data.theta[rows])))
 
 
-def test_the_context_is_the_start_state_and_the_known_parameters_normalized(highway, highway_data):
-    model = with_encoder(eb_model(highway, highway_data), context=True, data=highway_data)
+def test_the_context_is_the_start_state_and_the_known_parameters_normalized(highway, highway_data, eb_model):
+    model = with_encoder(eb_model(2), context=True, data=highway_data)
     n = highway.state_dim
     assert model.known_indices == [0]  # the robot's reference speed; the human's desired speed is hidden
     assert model.context_dim == n + 1
@@ -46,8 +34,8 @@ def test_the_context_is_the_start_state_and_the_known_parameters_normalized(high
     assert model.encoder[0].in_features == highway.window * highway.feature_dim + n + 1
 
 
-def test_the_encoder_reads_the_context_and_refuses_to_go_without_it(highway, highway_data):
-    model = with_encoder(eb_model(highway, highway_data), context=True, data=highway_data)
+def test_the_encoder_reads_the_context_and_refuses_to_go_without_it(highway, highway_data, eb_model):
+    model = with_encoder(eb_model(2), context=True, data=highway_data)
     y = torch.as_tensor(highway_data.windows[:4], dtype=torch.float32)
     before, known = context_of(highway, highway_data, slice(0, 4))
     with pytest.raises(ValueError, match="encoder_context"):
@@ -65,15 +53,15 @@ def test_the_encoder_reads_the_context_and_refuses_to_go_without_it(highway, hig
         _, mu2, _ = model.encode_mixture(y, moved, known)
     assert not torch.allclose(mu, mu2)
     # a window-only encoder ignores a context it is given
-    plain = eb_model(highway, highway_data)
+    plain = eb_model(2)
     with torch.no_grad():
         a, b = plain.encode_mixture(y), plain.encode_mixture(y, moved, known)
     for s, t in zip(a, b):
         torch.testing.assert_close(s, t, rtol=0, atol=0)
 
 
-def test_a_window_alone_equals_its_row_in_a_batch(highway, highway_data):
-    model = with_encoder(eb_model(highway, highway_data), context=True, data=highway_data)
+def test_a_window_alone_equals_its_row_in_a_batch(highway, highway_data, eb_model):
+    model = with_encoder(eb_model(2), context=True, data=highway_data)
     y = torch.as_tensor(highway_data.windows[:9], dtype=torch.float32)
     before, known = context_of(highway, highway_data, slice(0, 9))
     with torch.no_grad():
@@ -83,8 +71,8 @@ def test_a_window_alone_equals_its_row_in_a_batch(highway, highway_data):
         torch.testing.assert_close(s[4:5], t, rtol=0, atol=1e-6)
 
 
-def test_save_and_load_keep_the_context(highway, highway_data, tmp_path):
-    model = with_encoder(eb_model(highway, highway_data), context=True, data=highway_data)
+def test_save_and_load_keep_the_context(highway, highway_data, tmp_path, eb_model):
+    model = with_encoder(eb_model(2), context=True, data=highway_data)
     save_model(model, tmp_path / "m.pt")
     loaded = load_model(tmp_path / "m.pt")
     assert loaded.config.encoder_context is True
@@ -101,31 +89,31 @@ def test_save_and_load_keep_the_context(highway, highway_data, tmp_path):
         StructuredVAE(highway, dataclasses.replace(model.config, encoder_context="yes"))
 
 
-def test_a_new_context_encoder_needs_data(highway, highway_data):
+def test_a_new_context_encoder_needs_data(highway, highway_data, eb_model):
     with pytest.raises(ValueError, match="needs data"):
-        with_encoder(eb_model(highway, highway_data), context=True)
+        with_encoder(eb_model(2), context=True)
     # another number of components keeps a context model's normalization
-    ctx = with_encoder(eb_model(highway, highway_data), context=True, data=highway_data)
+    ctx = with_encoder(eb_model(2), context=True, data=highway_data)
     three = with_encoder(ctx, 3)
     assert three.config.encoder_context and three.config.posterior_components == 3
     torch.testing.assert_close(three.context_mean, ctx.context_mean, rtol=0, atol=0)
     with pytest.raises(ValueError, match="no context"):
-        eb_model(highway, highway_data).set_context_statistics(*context_of(highway, highway_data, slice(0, 3)))
+        eb_model(2).set_context_statistics(*context_of(highway, highway_data, slice(0, 3)))
 
 
-def test_on_the_highway_the_start_state_makes_a_better_posterior(highway, highway_data):
+def test_on_the_highway_the_start_state_makes_a_better_posterior(highway, highway_data, eb_model):
     """The highway observes speeds, not positions: the gap behind the robot (whether the human is
     blocked) is in the start state only. Fitted by the sleep phase to the same model, the
     encoder that sees it has the lower held-out loss (the forward KL up to a constant)."""
     cfg = ForwardKLConfig(objective="sleep", simulations=4000, epochs=25, batch_size=256, lr=3e-3)
     # fresh draws of the model's joint, the same for both encoders
-    sims = simulate(eb_model(highway, highway_data), highway_data, 3000, torch.Generator().manual_seed(5))
+    sims = simulate(eb_model(2), highway_data, 3000, torch.Generator().manual_seed(5))
     assert sims["converged"].all()
-    y = _noisy_windows(eb_model(highway, highway_data), sims["mean"], torch.Generator().manual_seed(6))
+    y = _noisy_windows(eb_model(2), sims["mean"], torch.Generator().manual_seed(6))
     ctx = context_of(highway, highway_data, sims["rows"].numpy())
     loss = {}
     for context in (False, True):
-        model = with_encoder(eb_model(highway, highway_data), context=context, data=highway_data)
+        model = with_encoder(eb_model(2), context=context, data=highway_data)
         train_encoder(model, highway_data, cfg, torch.Generator().manual_seed(0))
         with torch.no_grad():
             loss[context] = -posterior_log_density(model, y, sims["z"][:, None], *ctx)[:, 0]

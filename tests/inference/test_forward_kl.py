@@ -17,23 +17,10 @@ from bayes_inverse.inference.forward_kl import (
     with_posterior_components,
 )
 from bayes_inverse.inference.refinement import log_likelihood
-from bayes_inverse.inference.train import feature_statistics
-from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
-
-PRIOR = (torch.log(torch.tensor([0.4, 0.6])), torch.tensor([[-0.8], [0.9]]), torch.tensor([[0.25], [0.3]]))
 
 
-def eb_model(highway, data, k=1):
-    torch.manual_seed(0)
-    cfg = VAEConfig(latent_dim=1, decoder="identity", latent_prior="mixture", prior_components=2, posterior_components=k,
-                    likelihood_variance=0.1)
-    model = StructuredVAE(highway, cfg, *feature_statistics(data.windows))
-    model.set_latent_prior(*PRIOR)
-    return model
-
-
-def test_simulations_are_the_models_predictions_whatever_the_batch(highway, highway_data):
-    model = eb_model(highway, highway_data)
+def test_simulations_are_the_models_predictions_whatever_the_batch(highway, highway_data, eb_model):
+    model = eb_model()
     sims = simulate(model, highway_data, 40, torch.Generator().manual_seed(3), solve_batch=40)
     again = simulate(model, highway_data, 40, torch.Generator().manual_seed(3), solve_batch=7)
     assert sims["converged"].all()
@@ -51,17 +38,17 @@ def test_simulations_are_the_models_predictions_whatever_the_batch(highway, high
     torch.testing.assert_close(sims["z"], model.draw_prior_latents(g, 40, 1)[:, 0].float(), rtol=0, atol=0)
 
 
-def test_the_sleep_noise_is_the_observation_models(highway, highway_data):
+def test_the_sleep_noise_is_the_observation_models(highway, highway_data, eb_model):
     """In the encoder's z-scored units the simulated windows are the prediction plus N(0, variance)."""
-    model = eb_model(highway, highway_data)
+    model = eb_model()
     mean = torch.randn(400, highway.window, highway.feature_dim)
     noise = model.normalize(_noisy_windows(model, mean, torch.Generator().manual_seed(0))) - mean
     assert abs(float(noise.mean())) < 0.01
     assert abs(float(noise.std()) - math.sqrt(model.config.likelihood_variance)) < 0.01
 
 
-def test_wake_targets_give_failed_solves_no_weight_and_drop_windows_without_one(highway, highway_data, monkeypatch):
-    model = eb_model(highway, highway_data)
+def test_wake_targets_give_failed_solves_no_weight_and_drop_windows_without_one(highway, highway_data, monkeypatch, eb_model):
+    model = eb_model()
     real = forward_kl.log_likelihood
 
     def failing(*args, **kwargs):
@@ -79,8 +66,8 @@ def test_wake_targets_give_failed_solves_no_weight_and_drop_windows_without_one(
     assert tg["converged"][0].sum() == 0 and tg["converged"][1].sum() == 7
 
 
-def test_the_loss_density_is_the_encoders_mixture(highway, highway_data):
-    model = eb_model(highway, highway_data, k=2)
+def test_the_loss_density_is_the_encoders_mixture(highway, highway_data, eb_model):
+    model = eb_model(2)
     y = torch.as_tensor(highway_data.windows[:6], dtype=torch.float32)
     z = torch.randn(6, 3, 1)
     log_w, mu, std = model.encode_mixture(y)
@@ -89,8 +76,8 @@ def test_the_loss_density_is_the_encoders_mixture(highway, highway_data):
     torch.testing.assert_close(posterior_log_density(model, y, z), torch.log(dens))
 
 
-def test_wake_targets_are_the_likelihood_weighted_prior_draws(highway, highway_data):
-    model = eb_model(highway, highway_data)
+def test_wake_targets_are_the_likelihood_weighted_prior_draws(highway, highway_data, eb_model):
+    model = eb_model()
     tg = wake_targets(model, highway_data, 5, 30, torch.Generator().manual_seed(2), solve_batch=17)
     assert tg["ok"].all() and tg["z"].shape == (5, 30, 1) and len(set(tg["rows"].tolist())) == 5
     g = torch.Generator().manual_seed(2)
@@ -105,8 +92,8 @@ def test_wake_targets_are_the_likelihood_weighted_prior_draws(highway, highway_d
     assert ((tg["ess"] >= 1) & (tg["ess"] <= 30)).all()
 
 
-def test_sleep_phase_recovers_the_latents_and_keeps_the_generative_model(highway, highway_data):
-    model = with_posterior_components(eb_model(highway, highway_data), 2)
+def test_sleep_phase_recovers_the_latents_and_keeps_the_generative_model(highway, highway_data, eb_model):
+    model = with_posterior_components(eb_model(), 2)
     assert model.config.posterior_components == 2
     kept = {k: v.clone() for k, v in model.state_dict().items() if not k.startswith("encoder.")}
     enc0 = [p.detach().clone() for p in model.encoder.parameters()]
@@ -125,15 +112,15 @@ def test_sleep_phase_recovers_the_latents_and_keeps_the_generative_model(highway
     with torch.no_grad():
         log_w, mu, _ = model.encode_mixture(y)
     post_mean = (log_w.exp()[..., None] * mu).sum(1)[:, 0]
-    prior_mean = float((PRIOR[0].exp() * PRIOR[1][:, 0]).sum())
+    prior_mean = float((model.prior_log_weights.exp() * model.prior_means[:, 0]).sum())
     z = sims["z"][:, 0]
     assert float((post_mean - z).abs().mean()) < 0.4 * float((prior_mean - z).abs().mean())
 
 
-def test_the_wake_phase_fits_the_importance_sampled_posteriors(highway, highway_data):
+def test_the_wake_phase_fits_the_importance_sampled_posteriors(highway, highway_data, eb_model):
     """On held-out windows, q trained by the wake phase matches the importance-sampled posterior
     mean of those windows far better than the prior does."""
-    model = with_posterior_components(eb_model(highway, highway_data), 2)
+    model = with_posterior_components(eb_model(), 2)
     train, held_out = highway_data.split()
     cfg = ForwardKLConfig(objective="wake", wake_windows=len(train), candidates=40, epochs=20, batch_size=32, lr=3e-3)
     record = train_encoder(model, train, cfg, torch.Generator().manual_seed(0))
@@ -147,24 +134,24 @@ def test_the_wake_phase_fits_the_importance_sampled_posteriors(highway, highway_
     with torch.no_grad():
         log_w, mu, _ = model.encode_mixture(y)
     q_mean = (log_w.exp()[..., None] * mu).sum(1)[:, 0]
-    prior_mean = float((PRIOR[0].exp() * PRIOR[1][:, 0]).sum())
+    prior_mean = float((model.prior_log_weights.exp() * model.prior_means[:, 0]).sum())
     assert float((q_mean - is_mean).abs().mean()) < 0.4 * float((prior_mean - is_mean).abs().mean())
 
 
-def test_bad_settings_are_refused(highway, highway_data):
+def test_bad_settings_are_refused(highway, highway_data, eb_model):
     for bad in ({"simulations": 0}, {"candidates": 0}, {"epochs": 0}, {"lr": 0.0}, {"lr_final": 1.0, "lr": 0.1},
                 {"val_share": 1.0}, {"objective": "dream"}):
         with pytest.raises(ValueError):
             ForwardKLConfig(**bad)
-    model = eb_model(highway, highway_data)
+    model = eb_model()
     with pytest.raises(ValueError, match="too few"):
         train_encoder(model, highway_data, ForwardKLConfig(objective="sleep", simulations=1, epochs=1))
     with pytest.raises(ValueError, match="too few"):
         train_encoder(model, highway_data, ForwardKLConfig(objective="wake", wake_windows=1, candidates=2, epochs=1))
 
 
-def test_cli_writes_a_loadable_model(highway, highway_data, tmp_path, capsys):
-    model = eb_model(highway, highway_data)
+def test_cli_writes_a_loadable_model(highway, highway_data, tmp_path, capsys, eb_model):
+    model = eb_model()
     save_model(model, tmp_path / "prior.pt")
     data = highway_data.save(tmp_path / "hw.npz")
     main(["--model", str(tmp_path / "prior.pt"), "--dataset", str(data), "--out", str(tmp_path / "sleep"),
@@ -179,9 +166,9 @@ def test_cli_writes_a_loadable_model(highway, highway_data, tmp_path, capsys):
     assert all(math.isfinite(v) for row in record["history"] for v in row.values())
 
 
-def test_both_objectives_with_fewer_wake_windows_than_batches(highway, highway_data):
+def test_both_objectives_with_fewer_wake_windows_than_batches(highway, highway_data, eb_model):
     """``both`` trains the two losses; the smaller objective's empty batches are skipped (finite losses)."""
-    model = eb_model(highway, highway_data)
+    model = eb_model()
     cfg = ForwardKLConfig(objective="both", simulations=600, wake_windows=60, candidates=4, epochs=3, batch_size=16,
                           lr=3e-3)
     rows = []
