@@ -18,7 +18,6 @@ true mode and per informativeness group (the report's groups). No solve. ::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 
 import numpy as np
@@ -28,6 +27,7 @@ from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.posterior_metrics import coverage, hdr_rank
 from bayes_inverse.inference.report import informativeness, report_windows
+from result_output import emit
 
 
 def rate(model, windows: torch.Tensor, truth: torch.Tensor, groups: dict, samples: int, seed: int, before=None,
@@ -82,11 +82,7 @@ def main(argv=None) -> None:
         row["noisy"] = {name: {k: (v if k == "windows" else float(np.mean([n[name][k] for n in noisy]))) for k, v in noisy[0][name].items()}
                         for name in noisy[0]}
         out["models"][path] = row
-    text = json.dumps(out, indent=1)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
-    print(text)
+    emit(out, args.out)
 
 
 if __name__ == "__main__":

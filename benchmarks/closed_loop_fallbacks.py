@@ -17,7 +17,6 @@ replay's own previous plan, as the episode's was. ::
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
@@ -25,44 +24,21 @@ import torch
 from bayes_inverse.envs import BatchedSimulation
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.envs.scenarios import make_scenario
-from bayes_inverse.inference.observation_model import rollout_window
+from result_output import emit
 
 
-def truth_rollouts(data: WindowDataset, windows: int, batch: int = 128) -> dict:
-    """The truth's closed-loop rollouts of ``windows`` windows of ``data`` (evenly spread rows)."""
+def truth_rollouts(data: WindowDataset, windows: int, burn_in: int = 0, batch: int = 128) -> dict:
+    """The truth's closed-loop replays of ``windows`` windows of ``data`` (evenly spread rows):
+    ``burn_in + W`` steps of the episodes' own simulation (``BatchedSimulation`` with no external
+    player; with ``burn_in = 0`` that is ``rollout_window``) from the ``before`` of the same
+    episode's window ``burn_in`` steps earlier (windows without one are left out), its last ``W``
+    steps observed. Per replay, the largest absolute error of its window against the data's,
+    summarized over the replays with and without a failed re-plan."""
     sc = make_scenario(data.config["scenario"])
     sc.check_config(data.config, what="dataset")
-    rows = np.unique(np.round(np.linspace(0, len(data) - 1, windows)).astype(np.int64))
-    err, fallbacks = np.empty(len(rows)), np.empty(len(rows), dtype=np.int64)
-    t0 = time.perf_counter()
-    for lo in range(0, len(rows), batch):
-        r = rows[lo : lo + batch]
-        theta = torch.as_tensor(data.theta[r])
-        y, rep = rollout_window(sc, torch.as_tensor(np.asarray(sc.hidden(data.theta[r]))), torch.as_tensor(data.before[r]),
-                                sc.known_parameters(theta))
-        err[lo : lo + len(r)] = np.abs(y.numpy() - data.windows[r]).reshape(len(r), -1).max(1)
-        fallbacks[lo : lo + len(r)] = rep.fallback_steps.numpy()
-    seconds = time.perf_counter() - t0
-    fb = fallbacks > 0
-
-    def summary(m):
-        e = err[m]
-        return {"windows": int(m.sum()), "median_max_error": float(np.median(e)) if len(e) else None,
-                "max_error": float(e.max()) if len(e) else None,
-                "share_within_1e-3": float((e < 1e-3).mean()) if len(e) else None}
-
-    return {"scenario": sc.name, "windows": len(rows), "seconds": seconds, "rollouts_per_second": len(rows) / seconds,
-            "with_fallback_percent": float(100 * fb.mean()), "fallback_steps_mean_where_any": float(fallbacks[fb].mean()) if fb.any() else 0.0,
-            "without_fallback": summary(~fb), "with_fallback": summary(fb)}
-
-
-def burn_in_rollouts(data: WindowDataset, windows: int, m: int, batch: int = 128) -> dict:
-    """The truth's replays of ``windows`` windows begun ``m`` steps early (module docstring): the
-    largest absolute error of each window against the data's, summarized as ``truth_rollouts``."""
-    sc = make_scenario(data.config["scenario"])
     row_of = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(data.episode, data.start))}
     rows = np.unique(np.round(np.linspace(0, len(data) - 1, windows)).astype(np.int64))
-    pairs = [(r, row_of.get((int(data.episode[r]), int(data.start[r]) - m))) for r in rows]
+    pairs = [(r, row_of.get((int(data.episode[r]), int(data.start[r]) - burn_in))) for r in rows]
     pairs = np.array([(r, q) for r, q in pairs if q is not None], dtype=np.int64).reshape(-1, 2)
     W = sc.window
     err, fallbacks = np.empty(len(pairs)), np.empty(len(pairs), dtype=np.int64)
@@ -72,17 +48,24 @@ def burn_in_rollouts(data: WindowDataset, windows: int, m: int, batch: int = 128
         with torch.no_grad():
             sim = BatchedSimulation(sc, len(r), external=())
             sim.reset(None, x0=torch.as_tensor(data.before[q]), theta=torch.as_tensor(data.theta[r]))
-            for _ in range(m + W):
+            for _ in range(burn_in + W):
                 sim.step({})
-            y = sc.observe(sim.states[:, m + 1 : m + W + 1])
+            y = sc.observe(sim.states[:, burn_in + 1 : burn_in + W + 1])
         err[lo : lo + len(r)] = np.abs(np.asarray(y) - data.windows[r]).reshape(len(r), -1).max(1)
         fallbacks[lo : lo + len(r)] = sim.fallbacks.numpy()
+    seconds = time.perf_counter() - t0
     fb = fallbacks > 0
-    summ = lambda mk: {"windows": int(mk.sum()), "max_error": float(err[mk].max()) if mk.any() else None,  # noqa: E731
-                       "share_within_1e-3": float((err[mk] < 1e-3).mean()) if mk.any() else None}
-    return {"burn_in": m, "windows": len(pairs), "seconds": time.perf_counter() - t0,
-            "with_fallback_percent": float(100 * fb.mean()) if len(fb) else 0.0,
-            "all": summ(np.ones(len(pairs), dtype=bool)), "without_fallback": summ(~fb), "with_fallback": summ(fb)}
+
+    def summary(m):
+        e = err[m]
+        return {"windows": int(m.sum()), "median_max_error": float(np.median(e)) if len(e) else None,
+                "max_error": float(e.max()) if len(e) else None,
+                "share_within_1e-3": float((e < 1e-3).mean()) if len(e) else None}
+
+    return {"scenario": sc.name, "burn_in": burn_in, "windows": len(pairs), "seconds": seconds,
+            "rollouts_per_second": len(pairs) / seconds, "with_fallback_percent": float(100 * fb.mean()) if len(fb) else 0.0,
+            "fallback_steps_mean_where_any": float(fallbacks[fb].mean()) if fb.any() else 0.0,
+            "without_fallback": summary(~fb), "with_fallback": summary(fb)}
 
 
 def main(argv=None) -> None:
@@ -95,14 +78,10 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     data = WindowDataset.load(args.dataset)
-    out = {"dataset": args.dataset, **truth_rollouts(data, args.windows, args.batch)}
+    out = {"dataset": args.dataset, **truth_rollouts(data, args.windows, batch=args.batch)}
     if args.burn_in > 0:
-        out["begun_early"] = burn_in_rollouts(data, args.windows, args.burn_in, args.batch)
-    text = json.dumps(out, indent=1)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
-    print(text)
+        out["begun_early"] = truth_rollouts(data, args.windows, args.burn_in, args.batch)
+    emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -19,12 +19,12 @@ import time
 
 import numpy as np
 import torch
-from bayes_inverse.cli import positive_int
 from bayes_inverse.inference.observation_model import prediction_game
 from bayes_inverse.solver import SolverOptions, assembly, solve
 from bayes_inverse.solver.newton import newton_matrix
 from timing import median_time
 
+from bayes_inverse.cli import positive_int
 from solver import SCENARIO, instance_pool
 
 

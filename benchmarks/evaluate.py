@@ -20,8 +20,9 @@ import time
 from pathlib import Path
 
 from bayes_inverse.agents import PAPER_AGENTS
-from bayes_inverse.cli import non_negative_int, positive_int
 from bayes_inverse.evaluation.study import EvalConfig, run_study
+
+from bayes_inverse.cli import non_negative_int, positive_int
 
 
 def main() -> None:

@@ -24,7 +24,6 @@ same windows: the report's "VAE" row of its importance-sampling table, also with
 from __future__ import annotations
 
 import argparse
-import json
 import math
 
 import numpy as np
@@ -35,6 +34,7 @@ from bayes_inverse.inference.empirical_prior import em_fit, latents_inside, load
 from bayes_inverse.inference.latent_prior import shared_mixture_log_density
 from bayes_inverse.inference.posterior_metrics import energy_distance, hdr_rank
 from bayes_inverse.inference.report import reference_windows, report_windows
+from result_output import emit
 
 
 def true_log_density(scenario, theta_h: torch.Tensor) -> torch.Tensor:
@@ -145,11 +145,7 @@ def main(argv=None) -> None:
         for it in [0, *args.iterations]:
             fit = start if it == 0 else em_fit(c["z"], c["log_r"], c["log_lik"], start, it, 1e-3)[0]
             out["priors"][f"{args.candidates} EM {it}"] = posterior_quality(m, fit, ref_s, ref_w, truth, modes, sc.mode_names)
-    text = json.dumps(out, indent=1)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
-    print(text)
+    emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 
 import numpy as np
@@ -37,6 +36,7 @@ from bayes_inverse.inference.empirical_prior import load_candidates
 from bayes_inverse.inference.refinement import log_likelihood
 from bayes_inverse.inference.vae import StructuredVAE
 from exact_posterior_by_reweighting import identity_log_jacobian
+from result_output import emit
 
 
 def candidate_offsets(model, data: WindowDataset, files: list[str]) -> dict:
@@ -141,11 +141,7 @@ def main(argv=None) -> None:
             res = {name: grid_offsets(m, sub, coords, args.grid[0], points) for name, sub in subs.items()}
             name = kind if kind == "closed_loop" else str(cfg.prediction_horizon or model.scenario.game.horizon)
             out["grid"]["by_horizon"][name] = res
-    text = json.dumps(out, indent=1)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
-    print(text)
+    emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,6 @@ and measures, per number of EM iterations from the round's start:
 from __future__ import annotations
 
 import argparse
-import json
 import math
 
 import numpy as np
@@ -32,6 +31,7 @@ import torch
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.empirical_prior import em_fit, latents_inside, load_candidates, mixture_of_samples
 from bayes_inverse.inference.latent_prior import shared_mixture_log_density
+from result_output import emit
 
 
 def estimate(c: dict, fit) -> float:
@@ -141,11 +141,7 @@ def main(argv=None) -> None:
         {"component": k, "mode": mode_of_component(model, conv, k), "scale": f, "estimate": estimate(c, scaled(conv, k, f)),
          "held_out_estimate": float(np.mean([estimate(take(c, folds[1 - i]), scaled(fold_fits[i], k, f)) for i in (0, 1)]))}
         for k in range(len(conv[0])) for f in args.scales]
-    text = json.dumps(out, indent=1)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
-    print(text)
+    emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -12,13 +12,13 @@ with KL near zero is unused). No game is solved; seconds.
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.vae import gaussian_kl
+from result_output import emit
 
 
 def _modes(scenario, hidden: np.ndarray, labels: np.ndarray) -> dict:
@@ -56,11 +56,7 @@ def main(argv=None) -> None:
     _, held_out = WindowDataset.load(args.dataset).split()
     windows = torch.as_tensor(held_out.windows[: args.windows], dtype=torch.float32)
     result = {path: prior_shape(load_model(path), windows) for path in args.models}
-    text = json.dumps(result, indent=1)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
-    print(text)
+    emit(result, args.out)
 
 
 if __name__ == "__main__":

@@ -28,11 +28,12 @@ import platform
 
 import numpy as np
 import torch
-from bayes_inverse.cli import positive_int
 from bayes_inverse.envs import BatchedSimulation
 from bayes_inverse.envs.scenarios import IntersectionScenario, make_scenario
 from bayes_inverse.solver import SolverOptions, Status, multi_hypothesis_game, shift_warm_start, solve
 from timing import median_time
+
+from bayes_inverse.cli import positive_int
 
 SCENARIO = IntersectionScenario()
 
