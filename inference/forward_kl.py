@@ -290,6 +290,8 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.posterior_components < 0:
+        ap.error(f"--posterior-components must be >= 0 (0: the model's), got {args.posterior_components}")
     if args.threads:
         torch.set_num_threads(args.threads)
     raw = WindowDataset.load(args.dataset)
@@ -297,8 +299,9 @@ def main(argv=None) -> None:
     model.scenario.check_config(raw.config, what=f"dataset {args.dataset}")
     train_set, _ = raw.split()
     torch.manual_seed(args.seed)
-    if args.posterior_components or args.encoder_context:
-        model = with_encoder(model, args.posterior_components or None, True if args.encoder_context else None, train_set)
+    # 0 components: the model's; without --encoder-context: the model's input (with_encoder returns model unchanged)
+    model = with_encoder(model, args.posterior_components if args.posterior_components > 0 else None,
+                         True if args.encoder_context else None, train_set)
     cfg = ForwardKLConfig(**{k: getattr(args, k) for k in d})
     record = train_encoder(model, train_set, cfg, torch.Generator().manual_seed(args.seed),
                            on_epoch=None if args.quiet else lambda row: print(json.dumps(row), flush=True))
