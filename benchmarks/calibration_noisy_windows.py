@@ -18,7 +18,6 @@ true mode and per informativeness group (the report's groups). No solve. ::
 from __future__ import annotations
 
 import argparse
-import math
 
 import numpy as np
 import torch
@@ -75,9 +74,8 @@ def main(argv=None) -> None:
         row = {"likelihood_variance": model.config.likelihood_variance, "prediction": model.config.prediction,
                "encoder_context": model.config.encoder_context,
                "noiseless": rate(model, windows, truth, groups, args.samples, args.seed, **ctx)}
-        scale = math.sqrt(model.config.likelihood_variance) * model.feature_std.double()
         g = torch.Generator().manual_seed(args.seed + 1)
-        noisy = [rate(model, windows + scale * torch.randn(windows.shape, generator=g, dtype=torch.float64), truth, groups,
+        noisy = [rate(model, windows + model.observation_noise(windows.shape, g) * model.feature_std.double(), truth, groups,
                       args.samples, args.seed + 1 + d, **ctx) for d in range(args.noise_draws)]
         row["noisy"] = {name: {k: (v if k == "windows" else float(np.mean([n[name][k] for n in noisy]))) for k, v in noisy[0][name].items()}
                         for name in noisy[0]}

@@ -51,25 +51,25 @@ from bayes_inverse.envs.datasets import WindowDataset
 from .belief import kmeans
 from .checkpoints import load_model, save_model
 from .latent_prior import shared_mixture_log_density
+from .prior_candidates import load_candidates, refit_from_candidates, save_candidates  # noqa: F401 (re-exported)
+from .prior_proposals import (  # noqa: F401 (re-exported)
+    U_EDGE,
+    adapted_moments,
+    box_uniform_log_density,
+    draw_candidates,
+    mixture_log_density_of_stages,
+    stage_sizes,
+)
 from .refinement import log_likelihood
 from .vae import PREDICTIONS, StructuredVAE, default_config
 
 Tensor = torch.Tensor
-#: ``|u| < 1 - U_EDGE`` for the box's uniform latents ``atanh(u)``
-U_EDGE = 1e-6
 
 
 def log_gauss(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
     """``log N(x; mean_k, diag std_k^2)`` for ``x (..., h)``, ``mean, std (K, h)``: ``(..., K)``."""
     d = (x[..., None, :] - mean) / std
     return (-0.5 * d**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-
-
-def box_uniform_log_density(z: Tensor) -> Tensor:
-    """Log density of ``z = atanh(u)``, ``u`` uniform on ``(-1, 1)^h``: ``sum log((1 - tanh^2 z) / 2)``,
-    as ``2 log sech z - log 2`` with ``log sech z = log 2 - |z| - log1p(exp(-2 |z|))`` (finite far out)."""
-    a = z.abs()
-    return (2 * (math.log(2) - a - torch.log1p(torch.exp(-2 * a))) - math.log(2)).sum(-1)
 
 
 def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Tensor, Tensor], iterations: int,
@@ -168,37 +168,6 @@ def encoder_proposal(source: StructuredVAE, model: StructuredVAE, windows: Tenso
     return z.mean(1), widen * z.std(1).clamp(min=1e-3)
 
 
-def draw_candidates(n: int, s: int, h: int, cfg: EmpiricalPriorConfig, generator: torch.Generator,
-                    fit: tuple[Tensor, Tensor, Tensor] | None = None,
-                    moments: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
-    """``s`` candidate latents ``(n, s, h)`` per window and their proposal log density ``(n, s)``
-    (module docstring, step 1): the box's uniform distribution, or with ``fit`` that mixture's
-    stds times ``widen`` with a ``defensive`` share of the uniform one; with ``moments`` (per-window
-    means and stds ``(n, h)``, ``encoder_proposal``) a ``proposal_share`` of them from those
-    Gaussians. The density is the whole mixture's, whatever part drew a candidate."""
-    g = generator
-    u = (2 * torch.rand(n, s, h, generator=g, dtype=torch.float64) - 1).clamp(-1 + U_EDGE, 1 - U_EDGE)
-    z = torch.atanh(u)
-    base = box_uniform_log_density
-    if fit is not None:  # the previous fit widened, with a defensive share of the box's uniform
-        lw, m, sd = fit[0], fit[1], cfg.widen * fit[2]
-        comp = torch.multinomial(lw.exp(), n * s, replacement=True, generator=g).view(n, s)
-        zq = m[comp] + sd[comp] * torch.randn(n, s, h, generator=g, dtype=torch.float64)
-        from_q = torch.rand(n, s, generator=g, dtype=torch.float64) >= cfg.defensive
-        z = torch.where(from_q[..., None], zq, z)
-
-        def base(x):
-            return torch.logaddexp(math.log1p(-cfg.defensive) + shared_mixture_log_density(x, lw, m, sd),
-                                   math.log(cfg.defensive) + box_uniform_log_density(x))
-    if moments is None:
-        return z, base(z)
-    pm, ps = (t[:, None] for t in moments)
-    ze = pm + ps * torch.randn(n, s, h, generator=g, dtype=torch.float64)
-    z = torch.where((torch.rand(n, s, generator=g, dtype=torch.float64) < cfg.proposal_share)[..., None], ze, z)
-    log_e = torch.distributions.Normal(pm, ps).log_prob(z).sum(-1)
-    return z, torch.logaddexp(math.log(cfg.proposal_share) + log_e, math.log1p(-cfg.proposal_share) + base(z))
-
-
 @dataclass(frozen=True)
 class EmpiricalPriorConfig:
     """Sizes of the fit (module docstring)."""
@@ -224,7 +193,9 @@ class EmpiricalPriorConfig:
     #: model the marginal likelihood of noiseless windows is maximized by a prior that puts its
     #: mass where the windows are least sensitive to the parameters, not by the true prior. With
     #: the noise added, the windows are what the model says they are and the true prior is again
-    #: the maximizer (for a right prediction)
+    #: the maximizer (for a right prediction). The noise added is the Gaussian's only, also for a
+    #: robust model (``VAEConfig.outlier_share``), whose broad component stands for windows the
+    #: data already hold (another equilibrium than the prediction's)
     noisy_windows: bool = False
     #: pool this many windows of each training episode (evenly spread over its window starts,
     #: the first and the last included): the windows of an episode are one human's, with one
@@ -235,6 +206,15 @@ class EmpiricalPriorConfig:
     episode_windows: int = 0
     std_floor: float = 1e-3
     batch: int = 4096  #: games per solver call
+    #: ``(i, n)``: fit the ``i``-th of ``n`` disjoint parts of the units (the units in the seed's
+    #: order, every ``n``-th from the ``i``-th), so that ``n`` processes with the same seed share a
+    #: dataset's units out without overlap (their candidate files pooled by
+    #: ``refit_from_candidates``); each part draws its candidates from a stream of its own
+    shard: tuple[int, int] = (0, 1)
+    #: draw each round's candidates in this many stages, each unit's later stages from a
+    #: Gaussian adapted to its candidates so far (``prior_proposals``; 1: one stage)
+    adapt_stages: int = 1
+    adapt_shrink: float = 0.5  #: an adapted Gaussian's stds are at least this times the unit's previous ones
 
     def __post_init__(self):
         if min(self.windows, self.candidates, self.rounds, self.iterations, self.batch) < 1:
@@ -247,6 +227,12 @@ class EmpiricalPriorConfig:
             raise ValueError(f"min_start must be >= 0, got {self.min_start}")
         if self.episode_windows < 0:
             raise ValueError(f"episode_windows must be >= 0, got {self.episode_windows}")
+        if not (isinstance(self.adapt_stages, int) and 1 <= self.adapt_stages <= self.candidates and 0 < self.adapt_shrink <= 1):
+            raise ValueError(f"adapt_stages must be an integer in [1, candidates] and adapt_shrink in (0, 1], got "
+                             f"{self.adapt_stages!r}, {self.adapt_shrink!r}")
+        i, n = self.shard
+        if not (isinstance(i, int) and isinstance(n, int) and 0 <= i < n):
+            raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {self.shard}")
 
 
 def episode_window_rows(data: WindowDataset, per_episode: int) -> np.ndarray:
@@ -262,68 +248,6 @@ def episode_window_rows(data: WindowDataset, per_episode: int) -> np.ndarray:
         rows = rows[np.argsort(data.start[rows], kind="stable")]
         out[i] = rows[np.round(np.linspace(0, len(rows) - 1, per_episode)).astype(np.int64)]
     return out
-
-
-def save_candidates(path: Path, z: Tensor, log_r: Tensor, log_lik: Tensor, rows: np.ndarray,
-                    start: tuple[Tensor, Tensor, Tensor], prediction: str = "open_loop") -> None:
-    """Keep one round's candidates ``z (N, S, h)``, their proposal and observation log densities
-    ``(N, S)``, the dataset rows of each unit's windows ``(N, P)``, EM's start and the
-    observation model's prediction the log-likelihoods are of (numbers and one string only)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, z=z.numpy(), log_r=log_r.numpy(), log_lik=log_lik.numpy(), rows=np.asarray(rows),
-             start_log_weights=start[0].numpy(), start_means=start[1].numpy(), start_stds=start[2].numpy(),
-             prediction=np.array(prediction))
-
-
-def load_candidates(path: str | Path) -> dict:
-    """A round's candidates as ``save_candidates`` kept them (tensors, as saved), and their
-    ``prediction`` (a string; ``"open_loop"`` for files kept before it was recorded)."""
-    with np.load(path, allow_pickle=False) as f:
-        need = {"z", "log_r", "log_lik", "rows", "start_log_weights", "start_means", "start_stds"}
-        if not need <= set(f.files):
-            raise ValueError(f"{path}: not a round's candidates (fields {sorted(f.files)}, expected {sorted(need)})")
-        out = {k: torch.as_tensor(f[k]) for k in need}
-        prediction = str(f["prediction"]) if "prediction" in f.files else "open_loop"
-    if prediction not in PREDICTIONS:
-        raise ValueError(f"{path}: prediction {prediction!r} is not one of {PREDICTIONS}")
-    out["prediction"] = prediction
-    n, s, _ = out["z"].shape
-    if out["log_r"].shape != (n, s) or out["log_lik"].shape != (n, s) or len(out["rows"]) != n:
-        raise ValueError(f"{path}: inconsistent shapes {[(k, tuple(v.shape)) for k, v in out.items()]}")
-    return out
-
-
-def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floor: float = 1e-3) -> dict:
-    """Set ``model``'s mixture prior to EM's fit (``iterations`` from the rounds' start) on kept
-    rounds' candidates (``save_candidates``; one path or several, e.g. shards of one round run as
-    separate processes from the same start: their units pooled, a unit whose windows an earlier
-    file already holds dropped); no solve. Returns the record of the refit."""
-    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
-    K, h = len(model.prior_log_weights), model.config.latent_dim
-    parts, seen, dropped = [], set(), 0
-    for path in paths:
-        c = load_candidates(path)
-        if c["z"].shape[-1] != h or c["start_means"].shape != (K, h):
-            raise ValueError(f"{path}: candidates of a {c['z'].shape[-1]}-D latent with {len(c['start_means'])} components, "
-                             f"the model has {h} and {K}")
-        if c["prediction"] != model.config.prediction:
-            raise ValueError(f"{path}: log-likelihoods of the {c['prediction']} prediction, the model's is "
-                             f"{model.config.prediction} (--prediction)")
-        if parts and not all(torch.equal(c[k], parts[0][k]) for k in ("start_log_weights", "start_means", "start_stds")):
-            raise ValueError(f"{path}: EM started from another fit than {paths[0]}; rounds pool only from one start")
-        if parts and c["z"].shape[1:] != parts[0]["z"].shape[1:]:
-            raise ValueError(f"{path}: {tuple(c['z'].shape[1:])} candidates per unit, {paths[0]} has {tuple(parts[0]['z'].shape[1:])}")
-        new = torch.as_tensor([tuple(r) not in seen for r in c["rows"].tolist()], dtype=torch.bool)
-        seen.update(tuple(r) for r in c["rows"].tolist())
-        dropped += int((~new).sum())
-        parts.append({k: (v[new] if k in ("z", "log_r", "log_lik", "rows") else v) for k, v in c.items()})
-    z, log_r, ll = (torch.cat([c[k] for c in parts]) for k in ("z", "log_r", "log_lik"))
-    start = (parts[0]["start_log_weights"], parts[0]["start_means"], parts[0]["start_stds"])
-    fit, trace = em_fit(z, log_r, ll, start, iterations, std_floor)
-    model.set_latent_prior(*fit)
-    return {"from_candidates": [str(p) for p in paths], "iterations": iterations, "episodes": int(z.shape[0]),
-            "duplicate_units_dropped": dropped, "candidates": int(z.shape[1]), "em_trace": trace[:: max(1, len(trace) // 10)],
-            "prior": {"weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()}}
 
 
 def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: EmpiricalPriorConfig | None = None,
@@ -352,13 +276,19 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
     P = cfg.episode_windows
     groups = episode_window_rows(data, P) if P else np.arange(len(data))[:, None]  # (units, windows per unit)
     order = torch.randperm(len(groups), generator=g).numpy()
+    i, n = cfg.shard
+    if n > 1:  # this part's units, and a candidate stream of its own
+        order = order[i::n]
+        if len(order) == 0:
+            raise ValueError(f"shard {cfg.shard}: no unit of {len(groups)} in this part")
+        g = torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=g)) + i)
     fit, rounds = None, []
     if init is not None:
         fit = tuple(torch.as_tensor(t, dtype=torch.float64) for t in init)
         if fit[0].shape != (K,) or fit[1].shape != (K, h) or fit[2].shape != (K, h):
             raise ValueError(f"init must be log weights ({K},), means and stds ({K}, {h}); got {[tuple(t.shape) for t in fit]}")
     for r in range(cfg.rounds):
-        units = order[(r * cfg.windows) % len(groups):][: cfg.windows]
+        units = order[(r * cfg.windows) % len(order):][: cfg.windows]
         if len(units) < cfg.windows:  # wrap around a small dataset
             units = np.concatenate([units, order[: cfg.windows - len(units)]])
         units = np.sort(units)
@@ -372,18 +302,30 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             best = ps.log().sum(-1).view(N, Pw).argmin(-1)
             pick = torch.arange(N) * Pw + best
             moments = (pm[pick], ps[pick])
-        z, log_r = draw_candidates(N, S, h, cfg, g, fit, moments)
+        sizes = stage_sizes(S, cfg.adapt_stages)
+        z, log_r = draw_candidates(N, sizes[0], h, cfg, g, fit, moments)
         known = sc.known_parameters(torch.as_tensor(sub.theta, dtype=torch.float64))
+        before = torch.as_tensor(sub.before, dtype=torch.float64)
         t0 = time.perf_counter()
-        with torch.no_grad():
-            theta_h = model.decode(z.to(model.box_low.dtype)).double()
         windows = torch.as_tensor(sub.windows, dtype=torch.float64)
         if cfg.noisy_windows:
             scale = math.sqrt(mc.likelihood_variance) * model.feature_std.double()
             windows = windows + scale * torch.randn(windows.shape, generator=g, dtype=torch.float64)
-        theta_w = theta_h.repeat_interleave(Pw, 0)  # each unit's candidates for each of its windows
-        ll = log_likelihood(model, theta_w, windows, torch.as_tensor(sub.before, dtype=torch.float64), known, cfg.batch)
-        ll = ll.view(N, Pw, S).sum(1)  # one parameter vector per unit: its windows' likelihoods multiply
+
+        def unit_log_likelihood(z):  # one parameter vector per unit: its windows' likelihoods multiply
+            with torch.no_grad():
+                theta_h = model.decode(z.to(model.box_low.dtype)).double()
+            theta_w = theta_h.repeat_interleave(Pw, 0)  # each unit's candidates for each of its windows
+            return log_likelihood(model, theta_w, windows, before, known, cfg.batch).view(N, Pw, -1).sum(1)
+
+        ll = unit_log_likelihood(z)
+        stage_moments = [moments]
+        for t in range(1, len(sizes)):  # adaptive stages (prior_proposals)
+            previous = stage_moments[-1][1] if stage_moments[-1] is not None else z.std(1).clamp(min=cfg.std_floor)
+            stage_moments.append(adapted_moments(z, log_r, ll, fit, previous, cfg))
+            z_t, _ = draw_candidates(N, sizes[t], h, cfg, g, fit, stage_moments[-1])
+            z, ll = torch.cat([z, z_t], 1), torch.cat([ll, unit_log_likelihood(z_t)], 1)
+            log_r = mixture_log_density_of_stages(z, cfg, fit, stage_moments, sizes[: t + 1])
         seconds = time.perf_counter() - t0
         if fit is None:  # start: k-means of the windows' posterior means under the uniform prior
             w = torch.softmax(torch.where(torch.isfinite(ll), ll, torch.full_like(ll, -math.inf)), -1)
@@ -397,7 +339,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         lw_is = torch.where(torch.isfinite(ll), ll - log_r + shared_mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
         ess = 1.0 / (torch.softmax(lw_is, -1) ** 2).sum(-1)
         rounds.append({"round": r, "windows": N * Pw, "episodes": N if P else None, "window_starts": [int(sub.start.min()), int(sub.start.max())],
-                       "candidates": S, "seconds_solves": seconds,
+                       "candidates": S, "stages": sizes, "seconds_solves": seconds,
                        "converged_percent": float(100 * torch.isfinite(ll).double().mean()),
                        "median_effective_sample_size": float(ess[torch.isfinite(ess)].median()),
                        "mean_log_likelihood_per_window": trace[-1], "em_trace": trace[:: max(1, len(trace) // 10)],
@@ -423,6 +365,10 @@ def main(argv=None) -> None:
                     help="the observation model's prediction of a window (VAEConfig.prediction; closed_loop: the "
                          "receding-horizon play the windows come from, W solves per candidate and window; "
                          "closed_loop_braking: the same, a rollout whose failed re-plans braked counting too)")
+    ap.add_argument("--outlier-share", type=float, default=0.0,
+                    help="robust observation model: the share of windows explained by a broad component about the "
+                         "prediction (VAEConfig.outlier_share; 0: the Gaussian alone)")
+    ap.add_argument("--outlier-variance", type=float, default=1.0, help="the broad component's variance, normalized units")
     ap.add_argument("--init-prior", default=None,
                     help="a model file whose prior starts the fit: its mixture (continue a fit), or for any other prior "
                          "(e.g. a trained VAE of the scenario) a mixture fitted to its prior samples")
@@ -447,8 +393,14 @@ def main(argv=None) -> None:
                          "0: every window on its own")
     ap.add_argument("--from-candidates", nargs="+", default=None,
                     help="no solves: EM (--iterations, from the rounds' start) on kept rounds' candidates "
-                         "(--save-candidates; several files: shards of a round run as separate processes from the same "
-                         "start, pooled, repeated units dropped)")
+                         "(--save-candidates; several files: shards of a round run as separate processes, pooled, "
+                         "repeated units dropped, EM started from the first file's start)")
+    ap.add_argument("--adapt-stages", type=int, default=d["adapt_stages"],
+                    help="draw each round's candidates in this many stages, each unit's later ones from a Gaussian "
+                         "adapted to its candidates so far (sharp posteriors in many dimensions: the 4-player scenario)")
+    ap.add_argument("--shard", type=int, nargs=2, default=(0, 1), metavar=("I", "N"),
+                    help="fit the I-th of N disjoint parts of the units (same --seed in every part; pool the parts' "
+                         "--save-candidates with --from-candidates)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)
@@ -466,12 +418,14 @@ def main(argv=None) -> None:
         vcfg = dataclasses.replace(vcfg, likelihood_variance=args.likelihood_variance)
     if args.prediction_horizon:
         vcfg = dataclasses.replace(vcfg, prediction_horizon=args.prediction_horizon)
-    vcfg = dataclasses.replace(vcfg, prediction=args.prediction)
+    vcfg = dataclasses.replace(vcfg, prediction=args.prediction, outlier_share=args.outlier_share,
+                               outlier_variance=args.outlier_variance)
     torch.manual_seed(args.seed)
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
-                                                                 "proposal_share", "proposal_widen", "min_start", "episode_windows")},
-                               noisy_windows=args.noisy_windows)
+                                                                 "proposal_share", "proposal_widen", "min_start", "episode_windows",
+                                                                 "adapt_stages")},
+                               noisy_windows=args.noisy_windows, shard=tuple(args.shard))
     t0 = time.perf_counter()
     init = None
     if args.init_prior:

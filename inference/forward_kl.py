@@ -148,7 +148,7 @@ def _held_out_episodes(episode: Tensor, share: float, generator: torch.Generator
 
 def _noisy_windows(model: StructuredVAE, mean: Tensor, generator: torch.Generator) -> Tensor:
     """Windows in raw feature units: the z-scored ``mean`` plus the observation model's noise."""
-    noise = math.sqrt(model.config.likelihood_variance) * torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+    noise = model.observation_noise(mean.shape, generator, mean.dtype)
     return (mean + noise) * model.feature_std + model.feature_mean
 
 

@@ -164,6 +164,6 @@ def log_likelihood(model: StructuredVAE, theta_h: Tensor, windows: Tensor, befor
         r = rows[lo : lo + batch]
         pred, sol = model.predict(flat[lo : lo + batch], before[r], theta_known[r], solver_options=solver_options)
         err = model.normalize(pred) - model.normalize(windows[r].to(pred.dtype))
-        ll = -(err**2).sum((-1, -2)) / (2 * model.config.likelihood_variance)
+        ll = -model.negative_log_likelihood(err)
         out[lo : lo + batch] = torch.where(sol.converged & torch.isfinite(ll), ll, torch.full_like(ll, -math.inf))
     return out.view(B, S)

@@ -148,7 +148,8 @@ def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int,
             "prediction_horizon": c.prediction_horizon if c.prediction == "open_loop" else 0, "likelihood_variance": c.likelihood_variance,
             "feature_mean": model.feature_mean.tolist(), "feature_std": model.feature_std.tolist(),
             # the open-loop prediction's keys are those of the references cached before it had a name
-            **({"prediction": c.prediction} if c.prediction != "open_loop" else {})}
+            **({"prediction": c.prediction} if c.prediction != "open_loop" else {}),
+            **({"outlier_share": c.outlier_share, "outlier_variance": c.outlier_variance} if c.outlier_share else {})}
 
 
 def reference_path(cache: str | Path, key: dict) -> Path:

@@ -141,6 +141,11 @@ class StructuredVAE(LatentPrior, nn.Module):
             raise ValueError(f"prior_components must be an integer >= 1, got {P!r}")
         if self.config.latent_prior == "mixture" and self.config.free_bits:
             raise ValueError("free_bits charges the closed-form KL to N(0, I) per dimension: it needs latent_prior 'normal'")
+        if not 0 <= self.config.outlier_share < 1:
+            raise ValueError(f"outlier_share must be in [0, 1), got {self.config.outlier_share!r}")
+        if self.config.outlier_share and not self.config.outlier_variance > self.config.likelihood_variance:
+            raise ValueError(f"outlier_variance must exceed likelihood_variance ({self.config.likelihood_variance}), "
+                             f"got {self.config.outlier_variance!r}")
         if not isinstance(self.config.encoder_context, bool):
             raise ValueError(f"encoder_context must be True or False, got {self.config.encoder_context!r}")
         C = self.context_dim
@@ -167,6 +172,34 @@ class StructuredVAE(LatentPrior, nn.Module):
     # -- the two networks ------------------------------------------------------------------
     def normalize(self, features: Tensor) -> Tensor:
         return (features - self.feature_mean.to(features)) / self.feature_std.to(features)
+
+    def negative_log_likelihood(self, err: Tensor) -> Tensor:
+        """``-log p(y | theta)`` up to the constant of the Gaussian, ``(...)``, from the residuals
+        ``err = normalize(y) - normalize(f(theta))`` ``(..., W, F)``: ``||err||^2 / (2 s^2)``, or
+        with ``outlier_share = eps > 0`` the mixture's (``VAEConfig.outlier_share``), whose broad
+        component carries ``D / 2 log(s_o^2 / s^2)`` more (``D = W F``) relative to that constant."""
+        c = self.config
+        sq = (err**2).sum((-1, -2))
+        if not c.outlier_share:
+            return sq / (2 * c.likelihood_variance)
+        D = err.shape[-1] * err.shape[-2]
+        narrow = math.log1p(-c.outlier_share) - sq / (2 * c.likelihood_variance)
+        broad = (math.log(c.outlier_share) - sq / (2 * c.outlier_variance)
+                 - 0.5 * D * math.log(c.outlier_variance / c.likelihood_variance))
+        return -torch.logaddexp(narrow, broad)
+
+    def observation_noise(self, shape: tuple[int, ...], generator: torch.Generator | None = None,
+                          dtype: torch.dtype = torch.float64) -> Tensor:
+        """Draws of the observation model's noise in normalized units for windows ``shape =
+        (..., W, F)``: Gaussian of variance ``likelihood_variance``, or with ``outlier_share`` that
+        share of windows (drawn per window) of variance ``outlier_variance``."""
+        c = self.config
+        noise = torch.randn(shape, generator=generator, dtype=dtype)
+        if not c.outlier_share:
+            return math.sqrt(c.likelihood_variance) * noise
+        broad = torch.rand(shape[:-2], generator=generator, dtype=dtype) < c.outlier_share
+        scale = torch.where(broad, math.sqrt(c.outlier_variance), math.sqrt(c.likelihood_variance))
+        return scale[..., None, None] * noise
 
     @property
     def known_indices(self) -> list[int]:
@@ -320,7 +353,7 @@ class StructuredVAE(LatentPrior, nn.Module):
         theta_h = self.squash(a)
         pred, sol = self.predict(theta_h, before, theta_known, warm_start, solver_options)
         err = self.normalize(pred) - self.normalize(windows.to(pred.dtype))
-        recon = (err**2).sum((-1, -2)) / (2 * self.config.likelihood_variance)
+        recon = self.negative_log_likelihood(err)
         if self.config.latent_prior == "normal":
             kl_dims = gaussian_kl(mu, std)  # (B, latent)
             kl = kl_dims.sum(-1)
@@ -362,7 +395,7 @@ class StructuredVAE(LatentPrior, nn.Module):
         rep = lambda t: t.repeat_interleave(R, 0)  # noqa: E731
         pred, sol = self.predict(theta_h.reshape(B * R, -1), rep(before), rep(theta_known), warm_start, solver_options)
         err = self.normalize(pred) - self.normalize(rep(windows).to(pred.dtype))
-        recon = (err**2).sum((-1, -2)).view(B, R) / (2 * self.config.likelihood_variance)
+        recon = self.negative_log_likelihood(err).view(B, R)
         return a, theta_h, recon, sol
 
     def _importance_weighted_elbo(self, windows, before, theta_known, k: int, eps, generator, warm_start, solver_options,

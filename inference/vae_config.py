@@ -86,6 +86,17 @@ class VAEConfig:
     #: window alone cannot give it. The context is normalized by ``context_mean`` and
     #: ``context_std`` (``set_context_statistics``), and every encoder call needs it.
     encoder_context: bool = False
+    #: a robust observation model (0: none, the paper's Gaussian): a share ``epsilon`` of windows
+    #: is explained by a broad component of variance ``outlier_variance`` about the same
+    #: prediction, ``p(y | theta) = (1 - eps) N(y; f(theta), s^2 I) + eps N(y; f(theta), s_o^2 I)``
+    #: (``StructuredVAE.negative_log_likelihood``). Where a window can come from another
+    #: equilibrium of the same game than the one the prediction reaches (the 4-player closed loop
+    #: replayed at the true parameters reproduces 94 % of its windows:
+    #: ``benchmarks/closed_loop_fallbacks.py``), the Gaussian alone gives the true parameters a
+    #: likelihood near 0 on such a window, and an episode's pooled windows pull the fit to
+    #: whatever parameters come closest to it; the broad component bounds what one window can say
+    outlier_share: float = 0.0
+    outlier_variance: float = 1.0  #: s_o^2 of the broad component, normalized units (> likelihood_variance)
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}

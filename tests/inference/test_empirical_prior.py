@@ -461,7 +461,7 @@ def test_refit_from_candidates_sets_the_prior_of_fewer_iterations(eb_vae, highwa
 
 def test_refit_pools_shards_of_a_round_and_drops_repeated_units(eb_vae, highway_data, tmp_path):
     """Two shards of one round (same start, separate runs): the refit pools their units, a unit
-    both hold counted once; shards from different starts are refused."""
+    both hold counted once; shards from different starts pool from the first one's."""
     import bayes_inverse.inference.empirical_prior as ep
 
     train, _ = highway_data.split()
@@ -479,7 +479,106 @@ def test_refit_pools_shards_of_a_round_and_drops_repeated_units(eb_vae, highway_
     torch.testing.assert_close(eb_vae.prior_means.double(), expected[1], check_dtype=False)
     again = ep.refit_from_candidates(eb_vae, [tmp_path / "s0" / "round0.npz"] * 2, 2)
     assert again["episodes"] == 4 and again["duplicate_units_dropped"] == 4
+    # a shard proposed from (and started at) another fit pools too: EM starts from the first file's
     other = (PRIOR[0], PRIOR[1] + 0.1, PRIOR[2])
     fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(2), init=other, candidates_out=tmp_path / "s2")
-    with pytest.raises(ValueError, match="another fit"):
-        ep.refit_from_candidates(eb_vae, [tmp_path / "s0" / "round0.npz", tmp_path / "s2" / "round0.npz"], 2)
+    c = ep.load_candidates(tmp_path / "s2" / "round0.npz")
+    keep_c = torch.as_tensor([tuple(r) not in rows_a for r in c["rows"].tolist()])
+    mixed = ep.refit_from_candidates(eb_vae, [tmp_path / "s0" / "round0.npz", tmp_path / "s2" / "round0.npz"], 2)
+    assert mixed["files_with_another_start"] == 1 and record["files_with_another_start"] == 0
+    expected, _ = ep.em_fit(torch.cat([a["z"], c["z"][keep_c]]), torch.cat([a["log_r"], c["log_r"][keep_c]]),
+                            torch.cat([a["log_lik"], c["log_lik"][keep_c]]),
+                            (a["start_log_weights"], a["start_means"], a["start_stds"]), 2, 1e-3)
+    torch.testing.assert_close(eb_vae.prior_means.double(), expected[1], check_dtype=False)
+
+
+def test_shards_split_the_units_without_overlap(eb_vae, highway_data, tmp_path):
+    """``shard = (i, n)``: with one seed, the parts take disjoint units that together are the
+    units a single process would take in as many rounds, and draw different candidates."""
+    import bayes_inverse.inference.empirical_prior as ep
+
+    train, _ = highway_data.split()
+    n_units = len(train)
+    cfg = EmpiricalPriorConfig(windows=3, candidates=4, rounds=1, iterations=1)
+    rows = []
+    for i in range(2):
+        part = dataclasses.replace(cfg, shard=(i, 2))
+        fit_empirical_prior(eb_vae, train, part, torch.Generator().manual_seed(7), init=PRIOR, candidates_out=tmp_path / f"p{i}")
+        rows.append(ep.load_candidates(tmp_path / f"p{i}" / "round0.npz"))
+    a, b = ({int(r) for r in c["rows"][:, 0]} for c in rows)
+    assert len(a) == len(b) == 3 and not a & b
+    fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, windows=n_units), torch.Generator().manual_seed(7), init=PRIOR,
+                        candidates_out=tmp_path / "one")
+    whole = ep.load_candidates(tmp_path / "one" / "round0.npz")
+    order = torch.randperm(n_units, generator=torch.Generator().manual_seed(7)).numpy()
+    assert a == set(order[0::2][:3].tolist()) and b == set(order[1::2][:3].tolist())
+    assert {int(r) for r in whole["rows"][:, 0]} == set(range(n_units))
+    assert not torch.equal(rows[0]["z"], rows[1]["z"])
+    for bad in ((2, 2), (-1, 2), (0, 0)):
+        with pytest.raises(ValueError, match="shard"):
+            EmpiricalPriorConfig(shard=bad)
+
+
+def test_the_stages_mixture_is_the_density_their_candidates_were_drawn_from():
+    """Candidates drawn in stages of different sizes and per-unit Gaussians, weighed against
+    ``mixture_log_density_of_stages``: importance weights of a known density average to 1 and
+    its mean is recovered; one stage's mixture is that stage's proposal density."""
+    from bayes_inverse.inference.prior_proposals import mixture_log_density_of_stages, proposal_log_density, stage_sizes
+
+    cfg = EmpiricalPriorConfig(widen=1.5, defensive=0.2, proposal_share=0.6)
+    fit = (torch.log(torch.tensor([0.3, 0.7], dtype=torch.float64)), torch.tensor([[-1.0, 0.5], [1.0, 0.0]], dtype=torch.float64),
+           torch.tensor([[0.3, 0.4], [0.5, 0.2]], dtype=torch.float64))
+    stages = [None, (torch.tensor([[0.5, -0.5], [-2.0, 1.0]], dtype=torch.float64), torch.tensor([[0.2, 0.3], [0.4, 0.1]], dtype=torch.float64)),
+              (torch.tensor([[0.2, -0.1], [0.4, 0.3]], dtype=torch.float64), torch.tensor([[0.1, 0.1], [0.2, 0.3]], dtype=torch.float64))]
+    sizes = stage_sizes(300_000, 3)
+    assert sizes == [100_000] * 3 and stage_sizes(7, 3) == [3, 2, 2]
+    g = torch.Generator().manual_seed(0)
+    z = torch.cat([draw_candidates(2, s, 2, cfg, g, fit, m)[0] for s, m in zip([150_000, 100_000, 50_000], stages)], 1)
+    log_r = mixture_log_density_of_stages(z, cfg, fit, stages, [150_000, 100_000, 50_000])
+    target_mean = torch.tensor([0.3, -0.2], dtype=torch.float64)
+    log_target = (-0.5 * ((z - target_mean) / 0.8) ** 2 - math.log(0.8) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    w = torch.exp(log_target - log_r)
+    torch.testing.assert_close(w.mean(1), torch.ones(2, dtype=torch.float64), atol=0.03, rtol=0)
+    torch.testing.assert_close((w[..., None] * z).sum(1) / w.sum(1, keepdim=True), target_mean.expand(2, 2), atol=0.03, rtol=0)
+    torch.testing.assert_close(mixture_log_density_of_stages(z[:, :10], cfg, fit, stages[1:2], [10]),
+                               proposal_log_density(z[:, :10], cfg, fit, stages[1]))
+    with pytest.raises(ValueError, match="stages"):
+        stage_sizes(3, 4)
+    for bad in (dict(adapt_stages=0), dict(adapt_stages=2.0), dict(candidates=2, adapt_stages=3), dict(adapt_shrink=0.0)):
+        with pytest.raises(ValueError, match="adapt_stages"):
+            EmpiricalPriorConfig(**bad)
+
+
+def test_adapted_moments_follow_the_weights_and_shrink_step_by_step():
+    """A unit whose weights sit on one candidate gets that candidate as its mean and
+    ``adapt_shrink`` times its previous stds; a unit of equal weights the candidates' mean and
+    ``proposal_widen`` times their std; a unit with no finite likelihood keeps its stds."""
+    from bayes_inverse.inference.prior_proposals import adapted_moments
+
+    cfg = EmpiricalPriorConfig(proposal_widen=1.5, adapt_shrink=0.5)
+    z = torch.tensor([[[0.0], [1.0], [2.0]]] * 3, dtype=torch.float64)
+    log_r = torch.zeros(3, 3, dtype=torch.float64)
+    fit = (torch.zeros(1, dtype=torch.float64), torch.zeros(1, 1, dtype=torch.float64), torch.full((1, 1), 100.0, dtype=torch.float64))
+    ll = torch.tensor([[-1e4, 0.0, -1e4], [0.0, 0.0, 0.0], [-math.inf] * 3], dtype=torch.float64)
+    previous = torch.tensor([[0.4], [0.1], [0.3]], dtype=torch.float64)
+    mean, std = adapted_moments(z, log_r, ll, fit, previous, cfg)
+    torch.testing.assert_close(mean[:, 0], torch.tensor([1.0, 1.0, 1.0], dtype=torch.float64), atol=1e-3, rtol=0)
+    torch.testing.assert_close(std[:, 0], torch.tensor([0.2, 1.5 * math.sqrt(2 / 3), 0.3], dtype=torch.float64), atol=1e-3, rtol=0)
+
+
+def test_adaptive_stages_raise_the_effective_sample_size(eb_vae, highway_data):
+    """From the box's uniform proposal on highway windows (sharp posteriors of the desired
+    speed), the same number of candidates in three adapted stages gives a larger median
+    effective sample size than in one, and a fit that lands on the same speeds; one stage is
+    the plain round (its record says one stage of all candidates)."""
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=16, candidates=24, rounds=1, iterations=20)
+    start = (eb_vae.prior_log_weights.clone(), eb_vae.prior_means.clone(), eb_vae.prior_stds.clone())
+    plain = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0))
+    eb_vae.set_latent_prior(*start)
+    staged = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, adapt_stages=3), torch.Generator().manual_seed(0))
+    assert plain["rounds"][0]["stages"] == [24] and staged["rounds"][0]["stages"] == [8, 8, 8]
+    ess = lambda rec: rec["rounds"][0]["median_effective_sample_size"]  # noqa: E731
+    assert ess(staged) > 1.3 * ess(plain), (ess(plain), ess(staged))
+    speed = lambda rec: float((torch.tensor(rec["prior"]["weights"]) * eb_vae.decode(torch.tensor(rec["prior"]["means"]).float()).flatten()).sum())  # noqa: E731
+    assert abs(speed(staged) - speed(plain)) < 1.5

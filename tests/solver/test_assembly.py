@@ -91,7 +91,14 @@ def test_diagonal_blocks_without_state_rows_or_without_any_rows():
     # player 0's terms read its controls (and body 1's position), player 1's only body 0's
     # position: the diagonal block of body 0 has control rows and the dynamics curvature, that
     # of body 1 the curvature alone (no term of its player touches the body)
-    from bayes_inverse.solver import ControlEffort, KinematicBicycle, ParameterLayout, PlayerSpec, TrajectoryGame, goal_tracking
+    from bayes_inverse.solver import (
+        ControlEffort,
+        KinematicBicycle,
+        ParameterLayout,
+        PlayerSpec,
+        TrajectoryGame,
+        goal_tracking,
+    )
 
     game = TrajectoryGame.from_players(6, [
         PlayerSpec("a", KinematicBicycle(control_lower=(-1.0, -0.5), control_upper=(1.0, 0.5)),

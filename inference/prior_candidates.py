@@ -1,0 +1,85 @@
+"""A round's candidates of the empirical-Bayes fit, kept on disk, and EM on them without solving.
+
+``empirical_prior.fit_empirical_prior`` (``candidates_out``) keeps each round's candidate
+latents, their proposal and observation log densities, the dataset rows of each unit's windows
+and the fit EM started from (``save_candidates``; numbers and one string, loaded without
+pickle). ``refit_from_candidates`` runs EM again on one or several such files, e.g. shards of a
+round run as separate processes, pooled.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .vae import PREDICTIONS, StructuredVAE
+
+Tensor = torch.Tensor
+
+
+def save_candidates(path: Path, z: Tensor, log_r: Tensor, log_lik: Tensor, rows: np.ndarray,
+                    start: tuple[Tensor, Tensor, Tensor], prediction: str = "open_loop") -> None:
+    """Keep one round's candidates ``z (N, S, h)``, their proposal and observation log densities
+    ``(N, S)``, the dataset rows of each unit's windows ``(N, P)``, EM's start and the
+    observation model's prediction the log-likelihoods are of (numbers and one string only)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, z=z.numpy(), log_r=log_r.numpy(), log_lik=log_lik.numpy(), rows=np.asarray(rows),
+             start_log_weights=start[0].numpy(), start_means=start[1].numpy(), start_stds=start[2].numpy(),
+             prediction=np.array(prediction))
+
+
+def load_candidates(path: str | Path) -> dict:
+    """A round's candidates as ``save_candidates`` kept them (tensors, as saved), and their
+    ``prediction`` (a string; ``"open_loop"`` for files kept before it was recorded)."""
+    with np.load(path, allow_pickle=False) as f:
+        need = {"z", "log_r", "log_lik", "rows", "start_log_weights", "start_means", "start_stds"}
+        if not need <= set(f.files):
+            raise ValueError(f"{path}: not a round's candidates (fields {sorted(f.files)}, expected {sorted(need)})")
+        out = {k: torch.as_tensor(f[k]) for k in need}
+        prediction = str(f["prediction"]) if "prediction" in f.files else "open_loop"
+    if prediction not in PREDICTIONS:
+        raise ValueError(f"{path}: prediction {prediction!r} is not one of {PREDICTIONS}")
+    out["prediction"] = prediction
+    n, s, _ = out["z"].shape
+    if out["log_r"].shape != (n, s) or out["log_lik"].shape != (n, s) or len(out["rows"]) != n:
+        raise ValueError(f"{path}: inconsistent shapes {[(k, tuple(v.shape)) for k, v in out.items()]}")
+    return out
+
+
+def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floor: float = 1e-3) -> dict:
+    """Set ``model``'s mixture prior to EM's fit (``iterations`` from the first file's start) on
+    kept rounds' candidates (``save_candidates``; one path or several, e.g. shards of a round run
+    as separate processes: their units pooled, a unit whose windows an earlier file already holds
+    dropped); no solve. Each unit's importance-sampling estimate uses its own candidates'
+    proposal density ``log_r`` only, so shards proposed from different fits (or whose EM started
+    from different fits) pool as they are; the start is where EM begins. Returns the record of
+    the refit."""
+    from .empirical_prior import em_fit
+
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    K, h = len(model.prior_log_weights), model.config.latent_dim
+    parts, seen, dropped = [], set(), 0
+    for path in paths:
+        c = load_candidates(path)
+        if c["z"].shape[-1] != h or c["start_means"].shape != (K, h):
+            raise ValueError(f"{path}: candidates of a {c['z'].shape[-1]}-D latent with {len(c['start_means'])} components, "
+                             f"the model has {h} and {K}")
+        if c["prediction"] != model.config.prediction:
+            raise ValueError(f"{path}: log-likelihoods of the {c['prediction']} prediction, the model's is "
+                             f"{model.config.prediction} (--prediction)")
+        if parts and c["z"].shape[1:] != parts[0]["z"].shape[1:]:
+            raise ValueError(f"{path}: {tuple(c['z'].shape[1:])} candidates per unit, {paths[0]} has {tuple(parts[0]['z'].shape[1:])}")
+        new = torch.as_tensor([tuple(r) not in seen for r in c["rows"].tolist()], dtype=torch.bool)
+        seen.update(tuple(r) for r in c["rows"].tolist())
+        dropped += int((~new).sum())
+        parts.append({k: (v[new] if k in ("z", "log_r", "log_lik", "rows") else v) for k, v in c.items()})
+    z, log_r, ll = (torch.cat([c[k] for c in parts]) for k in ("z", "log_r", "log_lik"))
+    start = (parts[0]["start_log_weights"], parts[0]["start_means"], parts[0]["start_stds"])
+    fit, trace = em_fit(z, log_r, ll, start, iterations, std_floor)
+    model.set_latent_prior(*fit)
+    starts = sum(not all(torch.equal(c[k], parts[0][k]) for k in ("start_log_weights", "start_means", "start_stds"))
+                 for c in parts[1:])
+    return {"from_candidates": [str(p) for p in paths], "iterations": iterations, "files_with_another_start": starts,
+            "episodes": int(z.shape[0]), "duplicate_units_dropped": dropped, "candidates": int(z.shape[1]), "em_trace": trace[:: max(1, len(trace) // 10)],
+            "prior": {"weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()}}

@@ -1,0 +1,118 @@
+"""Where the empirical-Bayes fit's candidates come from: its proposals and their densities.
+
+A round of ``empirical_prior.fit_empirical_prior`` draws candidate latents per unit (a window,
+or an episode's windows) from a proposal ``r`` and weighs each by ``pi(z) p(y | z) / r(z)``:
+
+- the base proposal: the box's uniform distribution (``z = atanh(u)``), or the previous fit with
+  its standard deviations times ``widen`` and a ``defensive`` share of the uniform one;
+- with per-unit moments (a Gaussian per unit: a trained model's amortized posterior,
+  ``empirical_prior.encoder_proposal``, or an adapted stage, below) a ``proposal_share`` of the
+  candidates from those Gaussians.
+
+Adaptive stages (``EmpiricalPriorConfig.adapt_stages = T > 1``): the candidates of a round are
+drawn in ``T`` stages. After each stage every unit's candidates so far, weighed under the
+round's start prior (``adapted_moments``), give that unit a Gaussian for the next stage: their
+weighted mean, and their weighted standard deviation times ``proposal_widen``, but no less
+than ``adapt_shrink`` times the unit's previous Gaussian's (so that a stage whose weights sit
+on one candidate narrows the proposal step by step instead of collapsing it). Where posteriors
+are far sharper than any fixed proposal (the 4-player scenario: six hidden parameters, median
+effective sample size 2-3 of 200), the later stages' candidates land where each unit's
+posterior is. Every candidate's density is then the stages' mixture weighted by their sizes
+(``mixture_log_density_of_stages``; the deterministic-mixture, or balance-heuristic, weights of
+multiple importance sampling, as in adaptive multiple importance sampling, Cornuet et al.,
+2012), so all stages' candidates count in EM.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .latent_prior import shared_mixture_log_density
+
+Tensor = torch.Tensor
+#: ``|u| < 1 - U_EDGE`` for the box's uniform latents ``atanh(u)``
+U_EDGE = 1e-6
+
+
+def box_uniform_log_density(z: Tensor) -> Tensor:
+    """Log density of ``z = atanh(u)``, ``u`` uniform on ``(-1, 1)^h``: ``sum log((1 - tanh^2 z) / 2)``,
+    as ``2 log sech z - log 2`` with ``log sech z = log 2 - |z| - log1p(exp(-2 |z|))`` (finite far out)."""
+    a = z.abs()
+    return (2 * (math.log(2) - a - torch.log1p(torch.exp(-2 * a))) - math.log(2)).sum(-1)
+
+
+def proposal_log_density(z: Tensor, cfg, fit: tuple[Tensor, Tensor, Tensor] | None = None,
+                         moments: tuple[Tensor, Tensor] | None = None) -> Tensor:
+    """The log density ``(n, s)`` at candidates ``z (n, s, h)`` of the proposal ``draw_candidates``
+    draws from with the same ``cfg`` (``EmpiricalPriorConfig``), ``fit`` and ``moments``."""
+    base = box_uniform_log_density(z)
+    if fit is not None:
+        lw, m, sd = fit[0], fit[1], cfg.widen * fit[2]
+        base = torch.logaddexp(math.log1p(-cfg.defensive) + shared_mixture_log_density(z, lw, m, sd),
+                               math.log(cfg.defensive) + base)
+    if moments is None:
+        return base
+    pm, ps = (t[:, None] for t in moments)
+    log_e = torch.distributions.Normal(pm, ps).log_prob(z).sum(-1)
+    return torch.logaddexp(math.log(cfg.proposal_share) + log_e, math.log1p(-cfg.proposal_share) + base)
+
+
+def draw_candidates(n: int, s: int, h: int, cfg, generator: torch.Generator,
+                    fit: tuple[Tensor, Tensor, Tensor] | None = None,
+                    moments: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
+    """``s`` candidate latents ``(n, s, h)`` per unit and their proposal log density ``(n, s)``
+    (``proposal_log_density``): the box's uniform distribution, or with ``fit`` that mixture's
+    stds times ``widen`` with a ``defensive`` share of the uniform one; with ``moments`` (per-unit
+    means and stds ``(n, h)``) a ``proposal_share`` of them from those Gaussians. The density is
+    the whole mixture's, whatever part drew a candidate."""
+    g = generator
+    u = (2 * torch.rand(n, s, h, generator=g, dtype=torch.float64) - 1).clamp(-1 + U_EDGE, 1 - U_EDGE)
+    z = torch.atanh(u)
+    if fit is not None:  # the previous fit widened, with a defensive share of the box's uniform
+        lw, m, sd = fit[0], fit[1], cfg.widen * fit[2]
+        comp = torch.multinomial(lw.exp(), n * s, replacement=True, generator=g).view(n, s)
+        zq = m[comp] + sd[comp] * torch.randn(n, s, h, generator=g, dtype=torch.float64)
+        from_q = torch.rand(n, s, generator=g, dtype=torch.float64) >= cfg.defensive
+        z = torch.where(from_q[..., None], zq, z)
+    if moments is not None:
+        pm, ps = (t[:, None] for t in moments)
+        ze = pm + ps * torch.randn(n, s, h, generator=g, dtype=torch.float64)
+        z = torch.where((torch.rand(n, s, generator=g, dtype=torch.float64) < cfg.proposal_share)[..., None], ze, z)
+    return z, proposal_log_density(z, cfg, fit, moments)
+
+
+def stage_sizes(candidates: int, stages: int) -> list[int]:
+    """The candidates per stage: ``candidates`` split into ``stages`` near-equal parts, larger first."""
+    if not 1 <= stages <= candidates:
+        raise ValueError(f"stages must be in [1, candidates = {candidates}], got {stages}")
+    q, r = divmod(candidates, stages)
+    return [q + (t < r) for t in range(stages)]
+
+
+def mixture_log_density_of_stages(z: Tensor, cfg, fit, stage_moments: list, sizes: list[int]) -> Tensor:
+    """``log sum_t (S_t / S) r_t(z)`` ``(n, s)`` at candidates ``z (n, s, h)``: the density of the
+    stages' proposals (``fit`` and per-stage ``moments``, ``None`` for a stage without) mixed in
+    proportion to their sizes ``S_t`` (module docstring)."""
+    total = sum(sizes)
+    parts = [math.log(s_t / total) + proposal_log_density(z, cfg, fit, m) for s_t, m in zip(sizes, stage_moments)]
+    return torch.logsumexp(torch.stack(parts), 0)
+
+
+def adapted_moments(z: Tensor, log_r: Tensor, log_lik: Tensor, fit, previous_std: Tensor, cfg) -> tuple[Tensor, Tensor]:
+    """Each unit's Gaussian for the next stage (module docstring) from its candidates ``z (n, s,
+    h)`` so far, their proposal and observation log densities ``(n, s)`` and the unit's previous
+    Gaussian's stds ``(n, h)``: the candidates weighed by ``pi(z) p(y | z) / r(z)``, ``pi`` the
+    ``fit`` mixture (the box's uniform distribution where ``fit`` is None); their weighted mean,
+    and their weighted std times ``proposal_widen`` but at least ``adapt_shrink`` times
+    ``previous_std``. A unit with no finite weight keeps the mean of its candidates and its
+    previous stds."""
+    log_pi = box_uniform_log_density(z) if fit is None else shared_mixture_log_density(z, *fit)
+    lw = torch.where(torch.isfinite(log_lik) & torch.isfinite(log_r), log_pi + log_lik - log_r,
+                     torch.full_like(log_lik, -math.inf))
+    ok = torch.isfinite(lw).any(-1, keepdim=True)
+    w = torch.where(ok, torch.softmax(torch.where(ok, lw, torch.zeros_like(lw)), -1), torch.full_like(lw, 1 / lw.shape[-1]))
+    mean = (w[..., None] * z).sum(1)
+    std = ((w[..., None] * (z - mean[:, None]) ** 2).sum(1)).sqrt()
+    std = torch.maximum(cfg.proposal_widen * std, cfg.adapt_shrink * previous_std)
+    return mean, torch.where(ok, std, previous_std)
