@@ -143,6 +143,21 @@ def mixture_init_from(source: StructuredVAE, model: StructuredVAE, k: int, sampl
     return mixture_of_samples(z, k, generator=g)
 
 
+def init_from_record(path: str | Path, k: int, h: int) -> tuple[Tensor, Tensor, Tensor]:
+    """A start for a ``k``-component mixture prior on an ``h``-D latent from a fit's record (the
+    ``.fit.json`` beside a fitted model, or any JSON object with a ``"prior"`` of ``weights``,
+    ``means`` and ``stds``): its mixture (log weights, means, stds; float64)."""
+    try:
+        prior = json.loads(Path(path).read_text())["prior"]
+        fit = (torch.as_tensor(prior["weights"], dtype=torch.float64).log(), torch.as_tensor(prior["means"], dtype=torch.float64),
+               torch.as_tensor(prior["stds"], dtype=torch.float64))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a fit record with a prior of weights, means and stds ({e!r})") from None
+    if fit[0].shape != (k,) or fit[1].shape != (k, h) or fit[2].shape != (k, h):
+        raise ValueError(f"{path}: a prior of shapes {[tuple(t.shape) for t in fit]}, expected ({k},), ({k}, {h}), ({k}, {h})")
+    return fit
+
+
 def latents_inside(model: StructuredVAE, theta_h: Tensor) -> Tensor:
     """``model.latent_of`` of hidden parameters ``(..., h)``, those on or beyond the box's faces
     moved inside by 1e-4 of its width (float64)."""
@@ -371,7 +386,8 @@ def main(argv=None) -> None:
     ap.add_argument("--outlier-variance", type=float, default=1.0, help="the broad component's variance, normalized units")
     ap.add_argument("--init-prior", default=None,
                     help="a model file whose prior starts the fit: its mixture (continue a fit), or for any other prior "
-                         "(e.g. a trained VAE of the scenario) a mixture fitted to its prior samples")
+                         "(e.g. a trained VAE of the scenario) a mixture fitted to its prior samples; or a fit's "
+                         "record (.json, e.g. a committed results/ file): its prior")
     ap.add_argument("--proposal-model", default=None,
                     help="a trained model of the scenario whose amortized posterior proposes most candidates (many hidden "
                          "parameters: the 4-player scenario)")
@@ -429,8 +445,11 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     init = None
     if args.init_prior:
-        init = mixture_init_from(load_model(args.init_prior, sc), model, args.components,
-                                 generator=torch.Generator().manual_seed(args.seed))
+        if args.init_prior.endswith(".json"):
+            init = init_from_record(args.init_prior, args.components, model.config.latent_dim)
+        else:
+            init = mixture_init_from(load_model(args.init_prior, sc), model, args.components,
+                                     generator=torch.Generator().manual_seed(args.seed))
     if args.from_candidates:
         record = refit_from_candidates(model, args.from_candidates, args.iterations, cfg.std_floor)
     else:

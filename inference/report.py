@@ -53,6 +53,7 @@ from .belief import Belief, kmeans
 from .checkpoints import load_model
 from .mle import MLEstimator
 from .posterior_metrics import CALIBRATION_LEVELS, coverage, energy_distance, hdr_rank, kde_nll, mode_mass
+from .prior_summaries import humans_of, per_human_summary, prior_summary
 from .refinement import RefinementConfig, log_likelihood, refine_posterior
 
 SATURATED = 2.5  #: |pre-tanh output| beyond which the report counts the decoder as saturated (tanh' < 0.027)
@@ -65,24 +66,6 @@ def decoder_saturation(model, windows: torch.Tensor, before=None, theta_known=No
     log_w, mu, _ = model.encode_mixture(windows, before, theta_known)
     top = mu[torch.arange(len(mu)), log_w.argmax(-1)]
     return model.decoder(top).abs().amax(-1).double()
-
-
-def prior_summary(belief: Belief, scenario, n: int = 20000, seed: int = 0) -> dict:
-    """The learned prior against the true one: per mode, its weight and the mean of the hidden
-    parameters (learned-prior samples labelled with ``scenario.mode_of``)."""
-    rng = np.random.default_rng(seed)
-    g = torch.Generator().manual_seed(seed)
-    learned = belief.prior_samples(n, g).double().numpy()
-    theta, true_modes = scenario.sample_parameters(rng, n)
-    true_hidden = np.asarray(scenario.hidden(theta))
-    modes = scenario.mode_of(scenario.with_hidden(torch.as_tensor(theta, dtype=torch.float64), torch.as_tensor(learned)).numpy())
-    out = {}
-    for k, name in enumerate(scenario.mode_names):
-        lm, tm = modes == k, true_modes == k
-        out[name] = {"weight": float(lm.mean()), "true_weight": float(tm.mean()),
-                     "mean": learned[lm].mean(0).tolist() if lm.any() else None,
-                     "true_mean": true_hidden[tm].mean(0).tolist() if tm.any() else None}
-    return out
 
 
 def reliability_figure(report: dict, path: Path) -> Path:
@@ -283,6 +266,7 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
               "calibration": {"levels": [float(a) for a in CALIBRATION_LEVELS],
                               "coverage": {gname: coverage(ranks, mask) for gname, mask in groups.items()}},
               "prior": prior_summary(belief, sc, seed=seed),
+              **({"prior_per_human": per_human_summary(belief, sc, seed=seed)} if humans_of(sc) > 1 else {}),
               "saturation": {"level": SATURATED, **{gname: {"windows": int(mask.sum()),
                                                              "saturated_percent": float(100 * (sat[mask] > SATURATED).double().mean()),
                                                              "median_max_abs": float(sat[mask].median())}
@@ -393,6 +377,16 @@ def markdown(report: dict) -> str:
         fmt = lambda v: "-" if v is None else "(" + ", ".join(f"{x:.3f}" for x in v) + ")"  # noqa: E731
         for m, r in report["prior"].items():
             lines.append(f"| {m} | {r['weight']:.3f} | {r['true_weight']:.3f} | {fmt(r['mean'])} | {fmt(r['true_mean'])} |")
+    if report.get("prior_per_human"):
+        lines += ["", "Each human's prior (its own modes, its own hidden parameters; the same samples): weight, mean, "
+                  "largest error of the mean.", "", "| human | mode | weight | true weight | mean | true mean | largest error |",
+                  "|---|---|---:|---:|---|---|---:|"]
+        for row in report["prior_per_human"]:
+            for m, r in row.items():
+                if m != "human":
+                    err = "-" if r["max_abs_mean_error"] is None else f"{r['max_abs_mean_error']:.3f}"
+                    lines.append(f"| {row['human']} | {m} | {r['weight']:.3f} | {r['true_weight']:.3f} | {fmt(r['mean'])} | "
+                                 f"{fmt(r['true_mean'])} | {err} |")
     if report.get("saturation"):
         sat = dict(report["saturation"])
         level = sat.pop("level")

@@ -582,3 +582,22 @@ def test_adaptive_stages_raise_the_effective_sample_size(eb_vae, highway_data):
     assert ess(staged) > 1.3 * ess(plain), (ess(plain), ess(staged))
     speed = lambda rec: float((torch.tensor(rec["prior"]["weights"]) * eb_vae.decode(torch.tensor(rec["prior"]["means"]).float()).flatten()).sum())  # noqa: E731
     assert abs(speed(staged) - speed(plain)) < 1.5
+
+
+def test_a_fit_record_starts_a_fit(tmp_path):
+    """``init_from_record``: a fit's JSON record gives its mixture back; records of another
+    shape, or without a prior, are refused with what was expected."""
+    import json
+
+    from bayes_inverse.inference.empirical_prior import init_from_record
+
+    path = tmp_path / "fit.fit.json"
+    path.write_text(json.dumps({"prior": {"weights": [0.3, 0.7], "means": [[-0.8], [0.9]], "stds": [[0.2], [0.3]]}}))
+    fit = init_from_record(path, 2, 1)
+    for got, want in zip(fit, PRIOR):
+        torch.testing.assert_close(got, want.double())
+    with pytest.raises(ValueError, match=r"expected \(3,\)"):
+        init_from_record(path, 3, 1)
+    path.write_text(json.dumps({"rounds": []}))
+    with pytest.raises(ValueError, match="not a fit record"):
+        init_from_record(path, 2, 1)
