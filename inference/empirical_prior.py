@@ -36,6 +36,7 @@ The encoder is then trained on the ELBO with that prior fixed (``train --init <t
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -59,6 +60,7 @@ from .prior_proposals import (  # noqa: F401 (re-exported)
     draw_candidates,
     mixture_log_density_of_stages,
     stage_sizes,
+    staged_candidates,
 )
 from .refinement import log_likelihood
 from .vae import PREDICTIONS, StructuredVAE, default_config
@@ -230,6 +232,12 @@ class EmpiricalPriorConfig:
     #: Gaussian adapted to its candidates so far (``prior_proposals``; 1: one stage)
     adapt_stages: int = 1
     adapt_shrink: float = 0.5  #: an adapted Gaussian's stds are at least this times the unit's previous ones
+    #: score this many pilot candidates per unit (in ``pilot_stages`` adapted stages) by the
+    #: ``pilot_prediction`` of the same observation model, and start each unit's stages from the
+    #: Gaussian adapted to them (``prior_proposals``; 0: no pilot)
+    pilot_candidates: int = 0
+    pilot_stages: int = 1
+    pilot_prediction: str = "open_loop"
 
     def __post_init__(self):
         if min(self.windows, self.candidates, self.rounds, self.iterations, self.batch) < 1:
@@ -245,6 +253,11 @@ class EmpiricalPriorConfig:
         if not (isinstance(self.adapt_stages, int) and 1 <= self.adapt_stages <= self.candidates and 0 < self.adapt_shrink <= 1):
             raise ValueError(f"adapt_stages must be an integer in [1, candidates] and adapt_shrink in (0, 1], got "
                              f"{self.adapt_stages!r}, {self.adapt_shrink!r}")
+        if not (isinstance(self.pilot_candidates, int) and self.pilot_candidates >= 0 and isinstance(self.pilot_stages, int)
+                and 1 <= self.pilot_stages <= max(1, self.pilot_candidates) and self.pilot_prediction in PREDICTIONS):
+            raise ValueError(f"pilot_candidates must be an integer >= 0, pilot_stages in [1, pilot_candidates] and "
+                             f"pilot_prediction one of {PREDICTIONS}, got {self.pilot_candidates!r}, {self.pilot_stages!r}, "
+                             f"{self.pilot_prediction!r}")
         i, n = self.shard
         if not (isinstance(i, int) and isinstance(n, int) and 0 <= i < n):
             raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {self.shard}")
@@ -317,30 +330,40 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             best = ps.log().sum(-1).view(N, Pw).argmin(-1)
             pick = torch.arange(N) * Pw + best
             moments = (pm[pick], ps[pick])
-        sizes = stage_sizes(S, cfg.adapt_stages)
-        z, log_r = draw_candidates(N, sizes[0], h, cfg, g, fit, moments)
         known = sc.known_parameters(torch.as_tensor(sub.theta, dtype=torch.float64))
         before = torch.as_tensor(sub.before, dtype=torch.float64)
-        t0 = time.perf_counter()
         windows = torch.as_tensor(sub.windows, dtype=torch.float64)
-        if cfg.noisy_windows:
+
+        def add_noise(windows):
             scale = math.sqrt(mc.likelihood_variance) * model.feature_std.double()
-            windows = windows + scale * torch.randn(windows.shape, generator=g, dtype=torch.float64)
+            return windows + scale * torch.randn(windows.shape, generator=g, dtype=torch.float64)
 
-        def unit_log_likelihood(z):  # one parameter vector per unit: its windows' likelihoods multiply
+        def unit_log_likelihood(z, by=model):  # one parameter vector per unit: its windows' likelihoods multiply
             with torch.no_grad():
-                theta_h = model.decode(z.to(model.box_low.dtype)).double()
+                theta_h = by.decode(z.to(by.box_low.dtype)).double()
             theta_w = theta_h.repeat_interleave(Pw, 0)  # each unit's candidates for each of its windows
-            return log_likelihood(model, theta_w, windows, before, known, cfg.batch).view(N, Pw, -1).sum(1)
+            return log_likelihood(by, theta_w, windows, before, known, cfg.batch).view(N, Pw, -1).sum(1)
 
-        ll = unit_log_likelihood(z)
-        stage_moments = [moments]
-        for t in range(1, len(sizes)):  # adaptive stages (prior_proposals)
-            previous = stage_moments[-1][1] if stage_moments[-1] is not None else z.std(1).clamp(min=cfg.std_floor)
-            stage_moments.append(adapted_moments(z, log_r, ll, fit, previous, cfg))
-            z_t, _ = draw_candidates(N, sizes[t], h, cfg, g, fit, stage_moments[-1])
-            z, ll = torch.cat([z, z_t], 1), torch.cat([ll, unit_log_likelihood(z_t)], 1)
-            log_r = mixture_log_density_of_stages(z, cfg, fit, stage_moments, sizes[: t + 1])
+        t0 = time.perf_counter()
+        pilot = None
+        if cfg.pilot_candidates:  # each unit's first Gaussian from a cheaper prediction's candidates (prior_proposals)
+            if cfg.noisy_windows:
+                windows = add_noise(windows)
+            cheap = copy.copy(model)
+            cheap.config = dataclasses.replace(mc, prediction=cfg.pilot_prediction)
+            zp, log_rp, llp, _ = staged_candidates(N, stage_sizes(cfg.pilot_candidates, cfg.pilot_stages), h, cfg, g, fit, moments,
+                                                   lambda z: unit_log_likelihood(z, cheap))
+            previous = moments[1] if moments is not None else zp.std(1).clamp(min=cfg.std_floor)
+            moments = adapted_moments(zp, log_rp, llp, fit, previous, cfg)
+            pilot = {"candidates": cfg.pilot_candidates, "stages": cfg.pilot_stages, "prediction": cfg.pilot_prediction,
+                     "best_log_likelihood_per_window": float(llp.amax(-1).median() / Pw),
+                     "seconds": time.perf_counter() - t0}
+        sizes = stage_sizes(S, cfg.adapt_stages)
+        first = None
+        if cfg.noisy_windows and pilot is None:  # the noise after the first stage's draws: the plain rounds' order
+            first = draw_candidates(N, sizes[0], h, cfg, g, fit, moments)
+            windows = add_noise(windows)
+        z, log_r, ll, _ = staged_candidates(N, sizes, h, cfg, g, fit, moments, unit_log_likelihood, first)
         seconds = time.perf_counter() - t0
         if fit is None:  # start: k-means of the windows' posterior means under the uniform prior
             w = torch.softmax(torch.where(torch.isfinite(ll), ll, torch.full_like(ll, -math.inf)), -1)
@@ -350,13 +373,18 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
                                torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=g))))
         if candidates_out is not None:
             save_candidates(Path(candidates_out) / f"round{r}.npz", z, log_r, ll, groups[units], fit, mc.prediction)
+        def effective_sample_size(fit):  # per unit, of the candidates weighed under the prior ``fit``
+            lw = torch.where(torch.isfinite(ll), ll - log_r + shared_mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
+            ess = 1.0 / (torch.softmax(lw, -1) ** 2).sum(-1)
+            return float(ess[torch.isfinite(ess)].median())
+
+        ess_start = effective_sample_size(fit)
         fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
-        lw_is = torch.where(torch.isfinite(ll), ll - log_r + shared_mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
-        ess = 1.0 / (torch.softmax(lw_is, -1) ** 2).sum(-1)
         rounds.append({"round": r, "windows": N * Pw, "episodes": N if P else None, "window_starts": [int(sub.start.min()), int(sub.start.max())],
-                       "candidates": S, "stages": sizes, "seconds_solves": seconds,
+                       "candidates": S, "stages": sizes, "pilot": pilot, "seconds_solves": seconds,
                        "converged_percent": float(100 * torch.isfinite(ll).double().mean()),
-                       "median_effective_sample_size": float(ess[torch.isfinite(ess)].median()),
+                       "median_effective_sample_size": effective_sample_size(fit),
+                       "median_effective_sample_size_at_start": ess_start,
                        "mean_log_likelihood_per_window": trace[-1], "em_trace": trace[:: max(1, len(trace) // 10)],
                        "weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()})
     model.set_latent_prior(*fit)
@@ -414,6 +442,13 @@ def main(argv=None) -> None:
     ap.add_argument("--adapt-stages", type=int, default=d["adapt_stages"],
                     help="draw each round's candidates in this many stages, each unit's later ones from a Gaussian "
                          "adapted to its candidates so far (sharp posteriors in many dimensions: the 4-player scenario)")
+    ap.add_argument("--adapt-shrink", type=float, default=d["adapt_shrink"],
+                    help="an adapted stage's stds are at least this times the unit's previous ones")
+    ap.add_argument("--pilot-candidates", type=int, default=d["pilot_candidates"],
+                    help="per unit, score this many pilot candidates by --pilot-prediction (cheaper) and start the "
+                         "round's stages from the Gaussian adapted to them (0: no pilot)")
+    ap.add_argument("--pilot-stages", type=int, default=d["pilot_stages"], help="the pilot's adapted stages")
+    ap.add_argument("--pilot-prediction", choices=PREDICTIONS, default=d["pilot_prediction"])
     ap.add_argument("--shard", type=int, nargs=2, default=(0, 1), metavar=("I", "N"),
                     help="fit the I-th of N disjoint parts of the units (same --seed in every part; pool the parts' "
                          "--save-candidates with --from-candidates)")
@@ -440,7 +475,8 @@ def main(argv=None) -> None:
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
                                                                  "proposal_share", "proposal_widen", "min_start", "episode_windows",
-                                                                 "adapt_stages")},
+                                                                 "adapt_stages", "adapt_shrink", "pilot_candidates",
+                                                                 "pilot_stages", "pilot_prediction")},
                                noisy_windows=args.noisy_windows, shard=tuple(args.shard))
     t0 = time.perf_counter()
     init = None

@@ -20,11 +20,19 @@ effective sample size 2-3 of 200), the later stages' candidates land where each 
 posterior is. Every candidate's density is then the stages' mixture weighted by their sizes
 (``mixture_log_density_of_stages``; the deterministic-mixture, or balance-heuristic, weights of
 multiple importance sampling, as in adaptive multiple importance sampling, Cornuet et al.,
-2012), so all stages' candidates count in EM.
+2012), so all stages' candidates count in EM (``staged_candidates``).
+
+A pilot (``EmpiricalPriorConfig.pilot_candidates > 0``): before a round's stages, each unit's
+first Gaussian is adapted (as above) from pilot candidates scored by a cheaper prediction of
+the same observation model (``pilot_prediction``, the open-loop equilibrium: one solve per
+window where a closed-loop rollout costs one per step). The pilot's candidates only place the
+proposal; they are independent of the round's candidates and do not enter EM, so the round's
+importance weights stay exact whatever the pilot's prediction gets wrong.
 """
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -116,3 +124,24 @@ def adapted_moments(z: Tensor, log_r: Tensor, log_lik: Tensor, fit, previous_std
     std = ((w[..., None] * (z - mean[:, None]) ** 2).sum(1)).sqrt()
     std = torch.maximum(cfg.proposal_widen * std, cfg.adapt_shrink * previous_std)
     return mean, torch.where(ok, std, previous_std)
+
+
+def staged_candidates(n: int, sizes: list[int], h: int, cfg, generator: torch.Generator, fit, moments,
+                      unit_log_likelihood: Callable[[Tensor], Tensor], first: tuple[Tensor, Tensor] | None = None
+                      ) -> tuple[Tensor, Tensor, Tensor, list]:
+    """Candidates ``(n, sum(sizes), h)`` drawn in stages of ``sizes`` (module docstring), the
+    first from ``fit`` and ``moments`` (``draw_candidates``), each later one from the Gaussians
+    ``adapted_moments`` gives on all candidates so far; with their stages-mixture log density
+    and their observation log-likelihoods ``(n, S)`` (``unit_log_likelihood(z (n, s, h))``), and
+    the stages' moments (the first is ``moments``). ``first``: the first stage's candidates and
+    density, already drawn so (``draw_candidates`` with the same arguments)."""
+    z, log_r = first if first is not None else draw_candidates(n, sizes[0], h, cfg, generator, fit, moments)
+    ll = unit_log_likelihood(z)
+    stage_moments = [moments]
+    for t in range(1, len(sizes)):
+        previous = stage_moments[-1][1] if stage_moments[-1] is not None else z.std(1).clamp(min=cfg.std_floor)
+        stage_moments.append(adapted_moments(z, log_r, ll, fit, previous, cfg))
+        z_t, _ = draw_candidates(n, sizes[t], h, cfg, generator, fit, stage_moments[-1])
+        z, ll = torch.cat([z, z_t], 1), torch.cat([ll, unit_log_likelihood(z_t)], 1)
+        log_r = mixture_log_density_of_stages(z, cfg, fit, stage_moments, sizes[: t + 1])
+    return z, log_r, ll, stage_moments

@@ -601,3 +601,27 @@ def test_a_fit_record_starts_a_fit(tmp_path):
     path.write_text(json.dumps({"rounds": []}))
     with pytest.raises(ValueError, match="not a fit record"):
         init_from_record(path, 2, 1)
+
+
+def test_a_pilot_places_the_proposal_and_stays_out_of_em(eb_vae, highway_data, tmp_path):
+    """Pilot candidates (here scored by the model's own prediction) place each unit's first
+    Gaussian: the round's effective sample size rises above the plain round's with as many
+    candidates, the kept candidates are the round's alone, and the record says what the pilot
+    was; bad pilot settings are refused."""
+    import bayes_inverse.inference.empirical_prior as ep
+
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=16, candidates=8, rounds=1, iterations=20)
+    start = (eb_vae.prior_log_weights.clone(), eb_vae.prior_means.clone(), eb_vae.prior_stds.clone())
+    plain = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0))
+    eb_vae.set_latent_prior(*start)
+    piloted = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, pilot_candidates=24, pilot_stages=3),
+                                  torch.Generator().manual_seed(0), candidates_out=tmp_path)
+    ess = lambda rec: rec["rounds"][0]["median_effective_sample_size"]  # noqa: E731
+    assert ess(piloted) > 1.5 * ess(plain), (ess(plain), ess(piloted))
+    assert plain["rounds"][0]["pilot"] is None
+    assert piloted["rounds"][0]["pilot"]["candidates"] == 24 and piloted["rounds"][0]["pilot"]["prediction"] == "open_loop"
+    assert ep.load_candidates(tmp_path / "round0.npz")["z"].shape == (16, 8, 1)
+    for bad in (dict(pilot_candidates=-1), dict(pilot_candidates=2, pilot_stages=3), dict(pilot_prediction="nope")):
+        with pytest.raises(ValueError, match="pilot"):
+            EmpiricalPriorConfig(**bad)
