@@ -1,11 +1,13 @@
 """Experiment (issue: inference quality): do adaptive stages and a pilot raise the effective
-sample size of an empirical-Bayes round, at the same number of scored candidates?
+sample size of an empirical-Bayes round?
 
 On highway windows (the test suite's small dataset: 12 episodes, seed 0; the identity decoder
 with a two-component mixture prior, variance 0.1) one round of ``fit_empirical_prior`` from
 the box's uniform proposal, per seed, in four settings: plain; the candidates in
 ``--stages`` adapted stages; a pilot of as many candidates scored by the open-loop prediction
-(here the model's own, so the pilot is as good as a stage) before a plain round; both. Reports
+(here the model's own, so the pilot is as good as a stage) before a plain round; both; and,
+as the pilot's controls (it scores twice the candidates), plain and staged rounds of twice the
+candidates. Reports
 per setting the median over units of the effective sample size under the round's start prior
 and under its fit, the median over seeds, and the ratio to the plain round in the same seed. ::
 
@@ -39,7 +41,10 @@ def main() -> None:
     data, _ = generate_dataset(sc, episodes=12, train_episodes=10, seed=0, progress=False)
     train, _ = data.split()
     base = EmpiricalPriorConfig(windows=args.windows, candidates=args.candidates, rounds=1, iterations=20)
+    double = dataclasses.replace(base, candidates=2 * args.candidates)  # a pilot scores as many again
     settings = {"plain": base, "stages": dataclasses.replace(base, adapt_stages=args.stages),
+                "plain, twice the candidates": double,
+                "stages, twice the candidates": dataclasses.replace(double, adapt_stages=2 * args.stages),
                 "pilot": dataclasses.replace(base, pilot_candidates=args.candidates, pilot_stages=args.stages),
                 "pilot and stages": dataclasses.replace(base, adapt_stages=args.stages, pilot_candidates=args.candidates,
                                                         pilot_stages=args.stages)}

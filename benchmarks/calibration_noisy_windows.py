@@ -7,7 +7,8 @@ the window, as the closed-loop prediction's is) has the truth at its likelihood'
 covers it more often than nominal. This script rates each model's amortized posterior, on the
 report's held-out windows (``report --windows --seed``), twice: on the windows as they are,
 and on the same windows with the model's own noise added (``--noise-draws`` independent
-draws; Gaussian of variance ``likelihood_variance`` in the model's z-scored feature units),
+draws; Gaussian of variance ``likelihood_variance`` in the model's z-scored feature units,
+or for a robust model its mixture, ``StructuredVAE.observation_noise``),
 where a posterior that is the model's exact one is calibrated. Per set: the posterior mean's
 error and the coverage of the truth by the 50 % and 90 % highest-density regions, overall, per
 true mode and per informativeness group (the report's groups). No solve. ::

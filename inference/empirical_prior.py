@@ -36,7 +36,6 @@ The encoder is then trained on the ELBO with that prior fixed (``train --init <t
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import json
 import math
@@ -59,6 +58,7 @@ from .prior_proposals import (  # noqa: F401 (re-exported)
     box_uniform_log_density,
     draw_candidates,
     mixture_log_density_of_stages,
+    previous_stds,
     stage_sizes,
     staged_candidates,
 )
@@ -157,7 +157,12 @@ def init_from_record(path: str | Path, k: int, h: int) -> tuple[Tensor, Tensor, 
         raise ValueError(f"{path}: not a fit record with a prior of weights, means and stds ({e!r})") from None
     if fit[0].shape != (k,) or fit[1].shape != (k, h) or fit[2].shape != (k, h):
         raise ValueError(f"{path}: a prior of shapes {[tuple(t.shape) for t in fit]}, expected ({k},), ({k}, {h}), ({k}, {h})")
-    return fit
+    w = fit[0].exp()
+    if not (torch.isfinite(fit[1]).all() and torch.isfinite(fit[2]).all() and (fit[2] > 0).all()
+            and torch.isfinite(fit[0]).all() and abs(float(w.sum()) - 1) < 1e-6):
+        raise ValueError(f"{path}: a prior needs positive weights summing to 1 (sum {float(w.sum())}), finite means and "
+                         f"positive finite stds")
+    return fit[0] - torch.logsumexp(fit[0], 0), fit[1], fit[2]
 
 
 def latents_inside(model: StructuredVAE, theta_h: Tensor) -> Tensor:
@@ -196,7 +201,7 @@ class EmpiricalPriorConfig:
     defensive: float = 0.1  #: later rounds' share of the box's uniform proposal
     iterations: int = 50  #: EM iterations per round
     proposal_share: float = 0.7  #: with a proposal model: the share of candidates from its per-window proposal
-    proposal_widen: float = 1.5  #: with a proposal model: its posterior's stds times this
+    proposal_widen: float = 1.5  #: with a proposal model: its posterior's stds times this; an adapted stage's too
     proposal_samples: int = 64  #: with a proposal model: its posterior draws per window (for the moments)
     #: fit on the windows starting at this step or later only. Every episode has the same window
     #: starts, so the choice does not depend on the parameters: the chosen windows' marginal
@@ -232,6 +237,9 @@ class EmpiricalPriorConfig:
     #: Gaussian adapted to its candidates so far (``prior_proposals``; 1: one stage)
     adapt_stages: int = 1
     adapt_shrink: float = 0.5  #: an adapted Gaussian's stds are at least this times the unit's previous ones
+    #: the density staged candidates are weighed by: ``"mixture"``, the stages' (lower variance,
+    #: consistent), or ``"own"``, each candidate's own stage's (unbiased; ``prior_proposals``)
+    stage_density: str = "mixture"
     #: score this many pilot candidates per unit (in ``pilot_stages`` adapted stages) by the
     #: ``pilot_prediction`` of the same observation model, and start each unit's stages from the
     #: Gaussian adapted to them (``prior_proposals``; 0: no pilot)
@@ -258,6 +266,8 @@ class EmpiricalPriorConfig:
             raise ValueError(f"pilot_candidates must be an integer >= 0, pilot_stages in [1, pilot_candidates] and "
                              f"pilot_prediction one of {PREDICTIONS}, got {self.pilot_candidates!r}, {self.pilot_stages!r}, "
                              f"{self.pilot_prediction!r}")
+        if self.stage_density not in ("mixture", "own"):
+            raise ValueError(f"stage_density must be 'mixture' or 'own', got {self.stage_density!r}")
         i, n = self.shard
         if not (isinstance(i, int) and isinstance(n, int) and 0 <= i < n):
             raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {self.shard}")
@@ -338,23 +348,21 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             scale = math.sqrt(mc.likelihood_variance) * model.feature_std.double()
             return windows + scale * torch.randn(windows.shape, generator=g, dtype=torch.float64)
 
-        def unit_log_likelihood(z, by=model):  # one parameter vector per unit: its windows' likelihoods multiply
+        def unit_log_likelihood(z, prediction=None):  # one parameter vector per unit: its windows' likelihoods multiply
             with torch.no_grad():
-                theta_h = by.decode(z.to(by.box_low.dtype)).double()
+                theta_h = model.decode(z.to(model.box_low.dtype)).double()
             theta_w = theta_h.repeat_interleave(Pw, 0)  # each unit's candidates for each of its windows
-            return log_likelihood(by, theta_w, windows, before, known, cfg.batch).view(N, Pw, -1).sum(1)
+            ll = log_likelihood(model, theta_w, windows, before, known, cfg.batch, prediction=prediction)
+            return ll.view(N, Pw, -1).sum(1)
 
         t0 = time.perf_counter()
         pilot = None
         if cfg.pilot_candidates:  # each unit's first Gaussian from a cheaper prediction's candidates (prior_proposals)
             if cfg.noisy_windows:
                 windows = add_noise(windows)
-            cheap = copy.copy(model)
-            cheap.config = dataclasses.replace(mc, prediction=cfg.pilot_prediction)
-            zp, log_rp, llp, _ = staged_candidates(N, stage_sizes(cfg.pilot_candidates, cfg.pilot_stages), h, cfg, g, fit, moments,
-                                                   lambda z: unit_log_likelihood(z, cheap))
-            previous = moments[1] if moments is not None else zp.std(1).clamp(min=cfg.std_floor)
-            moments = adapted_moments(zp, log_rp, llp, fit, previous, cfg)
+            zp, log_rp, llp, pilot_moments = staged_candidates(N, stage_sizes(cfg.pilot_candidates, cfg.pilot_stages), h, cfg, g,
+                                                               fit, moments, lambda z: unit_log_likelihood(z, cfg.pilot_prediction))
+            moments = adapted_moments(zp, log_rp, llp, fit, previous_stds(zp, pilot_moments[-1], cfg.std_floor), cfg)
             pilot = {"candidates": cfg.pilot_candidates, "stages": cfg.pilot_stages, "prediction": cfg.pilot_prediction,
                      "best_log_likelihood_per_window": float(llp.amax(-1).median() / Pw),
                      "seconds": time.perf_counter() - t0}
@@ -444,6 +452,9 @@ def main(argv=None) -> None:
                          "adapted to its candidates so far (sharp posteriors in many dimensions: the 4-player scenario)")
     ap.add_argument("--adapt-shrink", type=float, default=d["adapt_shrink"],
                     help="an adapted stage's stds are at least this times the unit's previous ones")
+    ap.add_argument("--stage-density", choices=("mixture", "own"), default=d["stage_density"],
+                    help="weigh staged candidates by the stages' mixture (lower variance, consistent) or each by its "
+                         "own stage's proposal (unbiased)")
     ap.add_argument("--pilot-candidates", type=int, default=d["pilot_candidates"],
                     help="per unit, score this many pilot candidates by --pilot-prediction (cheaper) and start the "
                          "round's stages from the Gaussian adapted to them (0: no pilot)")
@@ -475,7 +486,7 @@ def main(argv=None) -> None:
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
                                                                  "proposal_share", "proposal_widen", "min_start", "episode_windows",
-                                                                 "adapt_stages", "adapt_shrink", "pilot_candidates",
+                                                                 "adapt_stages", "adapt_shrink", "stage_density", "pilot_candidates",
                                                                  "pilot_stages", "pilot_prediction")},
                                noisy_windows=args.noisy_windows, shard=tuple(args.shard))
     t0 = time.perf_counter()
@@ -487,6 +498,9 @@ def main(argv=None) -> None:
             init = mixture_init_from(load_model(args.init_prior, sc), model, args.components,
                                      generator=torch.Generator().manual_seed(args.seed))
     if args.from_candidates:
+        if args.init_prior or tuple(args.shard) != (0, 1):
+            raise SystemExit("--from-candidates refits from the candidate files' own start on all their units: "
+                             "--init-prior and --shard do not apply")
         record = refit_from_candidates(model, args.from_candidates, args.iterations, cfg.std_floor)
     else:
         prop = load_model(args.proposal_model, sc) if args.proposal_model else None

@@ -20,7 +20,13 @@ effective sample size 2-3 of 200), the later stages' candidates land where each 
 posterior is. Every candidate's density is then the stages' mixture weighted by their sizes
 (``mixture_log_density_of_stages``; the deterministic-mixture, or balance-heuristic, weights of
 multiple importance sampling, as in adaptive multiple importance sampling, Cornuet et al.,
-2012), so all stages' candidates count in EM (``staged_candidates``).
+2012), so all stages' candidates count in EM (``staged_candidates``). That weighting has the
+lowest variance, but because a later stage's Gaussian depends on the earlier candidates, the
+estimates it gives are consistent, not unbiased: at a few candidates per stage they run a few
+per cent low (a 1-D check, ``test_staged_candidates_estimate_the_marginal_likelihood``: the
+per-unit marginal likelihood 0.97x the truth at 3 stages of 8; own densities 0.998x). ``stage_density = "own"`` weighs each candidate by its own stage's
+proposal alone instead (fixed given the earlier stages, so each stage's estimate, and their
+size-weighted sum, is unbiased), at a higher variance where the stages differ.
 
 A pilot (``EmpiricalPriorConfig.pilot_candidates > 0``): before a round's stages, each unit's
 first Gaussian is adapted (as above) from pilot candidates scored by a cheaper prediction of
@@ -126,22 +132,36 @@ def adapted_moments(z: Tensor, log_r: Tensor, log_lik: Tensor, fit, previous_std
     return mean, torch.where(ok, std, previous_std)
 
 
+def previous_stds(z: Tensor, moments: tuple[Tensor, Tensor] | None, floor: float = 1e-3) -> Tensor:
+    """The stds ``(n, h)`` an adapted Gaussian is floored by (``adapt_shrink`` times these): the
+    last stage's Gaussian's, or where that stage had none (the base proposal) the spread of the
+    candidates ``z (n, s, h)`` so far (1 for a single candidate)."""
+    if moments is not None:
+        return moments[1]
+    if z.shape[1] < 2:
+        return torch.ones(z.shape[0], z.shape[2], dtype=z.dtype)
+    return z.std(1).clamp(min=floor)
+
+
 def staged_candidates(n: int, sizes: list[int], h: int, cfg, generator: torch.Generator, fit, moments,
                       unit_log_likelihood: Callable[[Tensor], Tensor], first: tuple[Tensor, Tensor] | None = None
                       ) -> tuple[Tensor, Tensor, Tensor, list]:
     """Candidates ``(n, sum(sizes), h)`` drawn in stages of ``sizes`` (module docstring), the
     first from ``fit`` and ``moments`` (``draw_candidates``), each later one from the Gaussians
-    ``adapted_moments`` gives on all candidates so far; with their stages-mixture log density
-    and their observation log-likelihoods ``(n, S)`` (``unit_log_likelihood(z (n, s, h))``), and
+    ``adapted_moments`` gives on all candidates so far; with their proposal log density (the
+    stages' mixture, or with ``cfg.stage_density == "own"`` each one's own stage's) and their
+    observation log-likelihoods ``(n, S)`` (``unit_log_likelihood(z (n, s, h))``), and
     the stages' moments (the first is ``moments``). ``first``: the first stage's candidates and
     density, already drawn so (``draw_candidates`` with the same arguments)."""
     z, log_r = first if first is not None else draw_candidates(n, sizes[0], h, cfg, generator, fit, moments)
     ll = unit_log_likelihood(z)
     stage_moments = [moments]
     for t in range(1, len(sizes)):
-        previous = stage_moments[-1][1] if stage_moments[-1] is not None else z.std(1).clamp(min=cfg.std_floor)
-        stage_moments.append(adapted_moments(z, log_r, ll, fit, previous, cfg))
-        z_t, _ = draw_candidates(n, sizes[t], h, cfg, generator, fit, stage_moments[-1])
+        stage_moments.append(adapted_moments(z, log_r, ll, fit, previous_stds(z, stage_moments[-1], cfg.std_floor), cfg))
+        z_t, log_r_t = draw_candidates(n, sizes[t], h, cfg, generator, fit, stage_moments[-1])
         z, ll = torch.cat([z, z_t], 1), torch.cat([ll, unit_log_likelihood(z_t)], 1)
-        log_r = mixture_log_density_of_stages(z, cfg, fit, stage_moments, sizes[: t + 1])
+        if cfg.stage_density == "own":
+            log_r = torch.cat([log_r, log_r_t], 1)
+        else:
+            log_r = mixture_log_density_of_stages(z, cfg, fit, stage_moments, sizes[: t + 1])
     return z, log_r, ll, stage_moments

@@ -52,6 +52,8 @@ def per_human_summary(belief: Belief, scenario, n: int = 20000, seed: int = 0) -
     learned, modes, true_hidden, true_modes = _draws(belief, scenario, n, seed)
     names = [m.split("/") for m in scenario.mode_names]
     humans = humans_of(scenario)
+    if learned.shape[1] % humans:
+        raise ValueError(f"{learned.shape[1]} hidden parameters do not split into {humans} humans' equal slices")
     h = learned.shape[1] // humans
     out = []
     for k in range(humans):

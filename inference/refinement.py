@@ -151,18 +151,19 @@ def refine_posterior(model: StructuredVAE, windows: Tensor, before: Tensor, thet
 
 @torch.no_grad()
 def log_likelihood(model: StructuredVAE, theta_h: Tensor, windows: Tensor, before: Tensor, theta_known: Tensor,
-                   batch: int = 4096, solver_options: SolverOptions | None = None) -> Tensor:
+                   batch: int = 4096, solver_options: SolverOptions | None = None, prediction: str | None = None) -> Tensor:
     """The model's observation log-likelihood ``log p(y | theta)`` up to its constant, ``(B, S)``,
     of ``S`` candidates ``theta_h (B, S, h)`` per window ``(B, W, F)``: one game solve each
-    (``model.predict``: the model's prediction horizon), in calls of ``batch`` games;
-    ``-inf`` where the solve failed."""
+    (``model.predict``: the model's prediction horizon; ``prediction``: another prediction than
+    the model's), in calls of ``batch`` games; ``-inf`` where the solve failed."""
     B, S, h = theta_h.shape
     flat = theta_h.reshape(B * S, h)
     rows = torch.arange(B).repeat_interleave(S)
     out = torch.empty(B * S, dtype=torch.float64)
     for lo in range(0, B * S, batch):
         r = rows[lo : lo + batch]
-        pred, sol = model.predict(flat[lo : lo + batch], before[r], theta_known[r], solver_options=solver_options)
+        pred, sol = model.predict(flat[lo : lo + batch], before[r], theta_known[r], solver_options=solver_options,
+                                  prediction=prediction)
         err = model.normalize(pred) - model.normalize(windows[r].to(pred.dtype))
         ll = -model.negative_log_likelihood(err)
         out[lo : lo + batch] = torch.where(sol.converged & torch.isfinite(ll), ll, torch.full_like(ll, -math.inf))

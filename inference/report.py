@@ -370,11 +370,11 @@ def markdown(report: dict) -> str:
             if cov is not None:
                 mass = " / ".join(f"{v:.3f}" for v in rf["mode_mass"][g].values())
                 lines.append(f"| {g} | {cov['0.50']:.1f} | {cov['0.90']:.1f} | {mass} |")
+    fmt = lambda v: "-" if v is None else "(" + ", ".join(f"{x:.3f}" for x in v) + ")"  # noqa: E731
     if report.get("prior"):
         lines += ["", "Learned prior against the true prior (samples labelled by the scenario's `mode_of`): weight, and "
                   "mean of the hidden parameters per mode.", "", "| mode | weight | true weight | mean | true mean |",
                   "|---|---:|---:|---|---|"]
-        fmt = lambda v: "-" if v is None else "(" + ", ".join(f"{x:.3f}" for x in v) + ")"  # noqa: E731
         for m, r in report["prior"].items():
             lines.append(f"| {m} | {r['weight']:.3f} | {r['true_weight']:.3f} | {fmt(r['mean'])} | {fmt(r['true_mean'])} |")
     if report.get("prior_per_human"):

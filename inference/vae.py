@@ -300,15 +300,19 @@ class StructuredVAE(LatentPrior, nn.Module):
 
     # -- the game layer ----------------------------------------------------------------------
     def predict(self, theta_hidden: Tensor, before: Tensor, theta_known: Tensor, warm_start: WarmStart | None = None,
-                solver_options: SolverOptions | None = None) -> tuple[Tensor, GameSolution | Rollout]:
+                solver_options: SolverOptions | None = None, prediction: str | None = None) -> tuple[Tensor, GameSolution | Rollout]:
         """The game layer: ``observation_model.predict_window`` for this model's scenario, or with
         a closed-loop ``prediction`` its ``rollout_window`` (``warm_start`` unused; forward only).
         Either second result has ``converged (B,)``: whether the window is a prediction (with
         ``"closed_loop_braking"`` a rollout whose failed re-plans braked is one; its
-        ``fallback_steps`` still count them)."""
-        if self.config.prediction in ("closed_loop", "closed_loop_braking"):
+        ``fallback_steps`` still count them). ``prediction``: another of ``PREDICTIONS`` than the
+        configuration's, for this call (e.g. a cheaper one)."""
+        prediction = self.config.prediction if prediction is None else prediction
+        if prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
+        if prediction in ("closed_loop", "closed_loop_braking"):
             y, report = rollout_window(self.scenario, theta_hidden, before, theta_known, solver_options)
-            if self.config.prediction == "closed_loop_braking":
+            if prediction == "closed_loop_braking":
                 report = report._replace(converged=torch.isfinite(y).flatten(1).all(-1))
             return y, report
         return predict_window(self.scenario, theta_hidden, before, theta_known, warm_start, solver_options,

@@ -222,9 +222,9 @@ def test_noisy_windows_carry_the_observation_models_noise(eb_vae, highway_data, 
     seen = []
     real = ep.log_likelihood
 
-    def spy(model, theta_h, windows, *args):
+    def spy(model, theta_h, windows, *args, **kwargs):
         seen.append(windows.clone())
-        return real(model, theta_h, windows, *args)
+        return real(model, theta_h, windows, *args, **kwargs)
 
     monkeypatch.setattr(ep, "log_likelihood", spy)
     train, _ = highway_data.split()
@@ -379,8 +379,8 @@ def test_episode_windows_pool_an_episodes_windows(eb_vae, highway_data, monkeypa
     seen = {}
     real = ep.log_likelihood
 
-    def spy(model, theta_h, windows, before, known, batch):
-        out = real(model, theta_h, windows, before, known, batch)
+    def spy(model, theta_h, windows, before, known, batch, prediction=None):
+        out = real(model, theta_h, windows, before, known, batch, prediction=prediction)
         seen.update(theta=theta_h, windows=windows, ll=out)
         return out
 
@@ -603,25 +603,73 @@ def test_a_fit_record_starts_a_fit(tmp_path):
         init_from_record(path, 2, 1)
 
 
-def test_a_pilot_places_the_proposal_and_stays_out_of_em(eb_vae, highway_data, tmp_path):
-    """Pilot candidates (here scored by the model's own prediction) place each unit's first
-    Gaussian: the round's effective sample size rises above the plain round's with as many
-    candidates, the kept candidates are the round's alone, and the record says what the pilot
-    was; bad pilot settings are refused."""
+def test_a_pilot_places_the_proposal_and_stays_out_of_em(eb_vae, highway_data, tmp_path, monkeypatch):
+    """Pilot candidates place each unit's first Gaussian: they are scored by the pilot's
+    prediction (recorded here; scored by the model's own, cheap, so that the pilot is as good as
+    a stage), the round's by the model's, whose configuration stays as it was; the round's
+    effective sample size rises above the plain round's with as many candidates, the kept
+    candidates are the round's alone, and the record says what the pilot was; bad pilot
+    settings are refused."""
     import bayes_inverse.inference.empirical_prior as ep
 
+    seen = []
+    real = ep.log_likelihood
+
+    def recording(model, theta_w, windows, before, known, batch, prediction=None):
+        seen.append((prediction, theta_w.shape[1]))
+        return real(model, theta_w, windows, before, known, batch)
+
+    monkeypatch.setattr(ep, "log_likelihood", recording)
     train, _ = highway_data.split()
     cfg = EmpiricalPriorConfig(windows=16, candidates=8, rounds=1, iterations=20)
     start = (eb_vae.prior_log_weights.clone(), eb_vae.prior_means.clone(), eb_vae.prior_stds.clone())
     plain = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0))
+    assert seen == [(None, 8)]
     eb_vae.set_latent_prior(*start)
-    piloted = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, pilot_candidates=24, pilot_stages=3),
+    seen.clear()
+    piloted = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, pilot_candidates=24, pilot_stages=3,
+                                                                     pilot_prediction="closed_loop"),
                                   torch.Generator().manual_seed(0), candidates_out=tmp_path)
+    assert seen == [("closed_loop", 8)] * 3 + [(None, 8)] and eb_vae.config.prediction == "open_loop"
     ess = lambda rec: rec["rounds"][0]["median_effective_sample_size"]  # noqa: E731
     assert ess(piloted) > 1.5 * ess(plain), (ess(plain), ess(piloted))
     assert plain["rounds"][0]["pilot"] is None
-    assert piloted["rounds"][0]["pilot"]["candidates"] == 24 and piloted["rounds"][0]["pilot"]["prediction"] == "open_loop"
+    assert piloted["rounds"][0]["pilot"]["candidates"] == 24 and piloted["rounds"][0]["pilot"]["prediction"] == "closed_loop"
     assert ep.load_candidates(tmp_path / "round0.npz")["z"].shape == (16, 8, 1)
     for bad in (dict(pilot_candidates=-1), dict(pilot_candidates=2, pilot_stages=3), dict(pilot_prediction="nope")):
         with pytest.raises(ValueError, match="pilot"):
             EmpiricalPriorConfig(**bad)
+
+
+@pytest.mark.parametrize("density", ["mixture", "own"])
+def test_staged_candidates_estimate_the_marginal_likelihood(density):
+    """``staged_candidates`` with a known sharp likelihood (1-D, N(z; c, 0.05) per unit, the
+    box's uniform prior): its densities are the stages' mixture of the moments it returns (or
+    each stage's own), and the per-unit marginal likelihood estimate averages to the truth
+    (the mixture's within its small bias, the own densities' without one); a first stage of one
+    candidate adapts too."""
+    from bayes_inverse.inference.prior_proposals import (
+        box_uniform_log_density,
+        mixture_log_density_of_stages,
+        staged_candidates,
+    )
+
+    n, sizes = 40_000, [8, 8, 8]
+    cfg = EmpiricalPriorConfig(candidates=24, adapt_stages=3, stage_density=density)
+    c = torch.rand(n, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 1.6 - 0.8
+
+    def likelihood_of(c):
+        return lambda z: -0.5 * ((z[..., 0] - c[:, None]) / 0.05) ** 2 - math.log(0.05 * math.sqrt(2 * math.pi))
+
+    z, log_r, ll, moments = staged_candidates(n, sizes, 1, cfg, torch.Generator().manual_seed(1), None, None, likelihood_of(c))
+    assert z.shape == (n, 24, 1) and ll.shape == log_r.shape == (n, 24) and len(moments) == 3 and moments[0] is None
+    if density == "mixture":
+        torch.testing.assert_close(log_r, mixture_log_density_of_stages(z, cfg, None, moments, sizes))
+    est = torch.exp(box_uniform_log_density(z) + ll - log_r).mean(1)
+    t = torch.linspace(-8, 8, 801, dtype=torch.float64)
+    prior_at = torch.exp(box_uniform_log_density((c[:, None] + 0.05 * t)[..., None]))
+    truth = torch.trapezoid(prior_at * torch.exp(-0.5 * t**2) / math.sqrt(2 * math.pi), t, dim=-1)  # int pi(z) N(z; c, 0.05) dz
+    ratio = float(est.mean() / truth.mean())
+    assert abs(ratio - 1) < (0.05 if density == "mixture" else 0.02), ratio
+    z1, log_r1, _, m1 = staged_candidates(5, [1, 3], 1, cfg, torch.Generator().manual_seed(2), None, None, likelihood_of(c[:5]))
+    assert torch.isfinite(log_r1).all() and torch.isfinite(m1[1][1]).all()
