@@ -601,6 +601,25 @@ def test_a_fit_record_starts_a_fit(tmp_path):
     path.write_text(json.dumps({"rounds": []}))
     with pytest.raises(ValueError, match="not a fit record"):
         init_from_record(path, 2, 1)
+    for bad in ({"weights": [0.3, 0.6], "means": [[0.0], [1.0]], "stds": [[0.2], [0.3]]},
+                {"weights": [0.3, 0.7], "means": [[0.0], [1.0]], "stds": [[0.2], [0.0]]}):
+        path.write_text(json.dumps({"prior": bad}))
+        with pytest.raises(ValueError, match="positive weights summing to 1"):
+            init_from_record(path, 2, 1)
+
+
+def test_predict_takes_another_prediction_for_one_call(eb_vae, highway_data, batch):
+    """``predict(prediction=...)``: the closed-loop rollout for this call (the model stays
+    open-loop), and an unknown prediction is refused with the known ones."""
+    from bayes_inverse.inference.observation_model import rollout_window
+
+    w, before, known = batch(highway_data, np.arange(3))
+    theta = eb_vae.decode(torch.zeros(3, 1))
+    y, _ = eb_vae.predict(theta, before, known, prediction="closed_loop")
+    torch.testing.assert_close(y, rollout_window(eb_vae.scenario, theta, before, known)[0])
+    assert eb_vae.config.prediction == "open_loop"
+    with pytest.raises(ValueError, match="prediction must be one of"):
+        eb_vae.predict(theta, before, known, prediction="nope")
 
 
 def test_a_pilot_places_the_proposal_and_stays_out_of_em(eb_vae, highway_data, tmp_path, monkeypatch):
