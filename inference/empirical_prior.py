@@ -447,6 +447,9 @@ def main(argv=None) -> None:
                     help="no solves: EM (--iterations, from the rounds' start) on kept rounds' candidates "
                          "(--save-candidates; several files: shards of a round run as separate processes, pooled, "
                          "repeated units dropped, EM started from the first file's start)")
+    ap.add_argument("--merge-repeated", action="store_true",
+                    help="with --from-candidates: a unit several files hold (e.g. two rounds over the same episodes) "
+                         "keeps all their candidates (each under its own proposal) instead of the first file's")
     ap.add_argument("--adapt-stages", type=int, default=d["adapt_stages"],
                     help="draw each round's candidates in this many stages, each unit's later ones from a Gaussian "
                          "adapted to its candidates so far (sharp posteriors in many dimensions: the 4-player scenario)")
@@ -501,7 +504,7 @@ def main(argv=None) -> None:
         if args.init_prior or tuple(args.shard) != (0, 1):
             raise SystemExit("--from-candidates refits from the candidate files' own start on all their units: "
                              "--init-prior and --shard do not apply")
-        record = refit_from_candidates(model, args.from_candidates, args.iterations, cfg.std_floor)
+        record = refit_from_candidates(model, args.from_candidates, args.iterations, cfg.std_floor, args.merge_repeated)
     else:
         prop = load_model(args.proposal_model, sc) if args.proposal_model else None
         record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed), init=init, proposal=prop,

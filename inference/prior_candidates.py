@@ -8,6 +8,7 @@ round run as separate processes, pooled.
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -47,19 +48,24 @@ def load_candidates(path: str | Path) -> dict:
     return out
 
 
-def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floor: float = 1e-3) -> dict:
+def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floor: float = 1e-3,
+                          merge_repeated: bool = False) -> dict:
     """Set ``model``'s mixture prior to EM's fit (``iterations`` from the first file's start) on
     kept rounds' candidates (``save_candidates``; one path or several, e.g. shards of a round run
-    as separate processes: their units pooled, a unit whose windows an earlier file already holds
-    dropped); no solve. Each unit's importance-sampling estimate uses its own candidates'
-    proposal density ``log_r`` only, so shards proposed from different fits (or whose EM started
+    as separate processes: their units pooled); no solve. A unit whose windows an earlier file
+    already holds is dropped, or with ``merge_repeated`` (e.g. two rounds over the same
+    episodes) its candidates join that unit's: the unit's estimate is then the candidate-count
+    weighted mean of the files' estimates, each under its own proposal (units with fewer
+    candidates are padded with weight-0 ones). Each candidate's importance weight uses its own
+    proposal density ``log_r`` only, so files proposed from different fits (or whose EM started
     from different fits) pool as they are; the start is where EM begins. Returns the record of
     the refit."""
     from .empirical_prior import em_fit
 
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
     K, h = len(model.prior_log_weights), model.config.latent_dim
-    parts, seen, dropped = [], set(), 0
+    units: dict[tuple, list] = {}  # unit (its windows' rows) -> [(z, log_r, log_lik) per file holding it]
+    files, dropped, merged = [], 0, 0
     for path in paths:
         c = load_candidates(path)
         if c["z"].shape[-1] != h or c["start_means"].shape != (K, h):
@@ -68,18 +74,33 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
         if c["prediction"] != model.config.prediction:
             raise ValueError(f"{path}: log-likelihoods of the {c['prediction']} prediction, the model's is "
                              f"{model.config.prediction} (--prediction)")
-        if parts and c["z"].shape[1:] != parts[0]["z"].shape[1:]:
-            raise ValueError(f"{path}: {tuple(c['z'].shape[1:])} candidates per unit, {paths[0]} has {tuple(parts[0]['z'].shape[1:])}")
-        new = torch.as_tensor([tuple(r) not in seen for r in c["rows"].tolist()], dtype=torch.bool)
-        seen.update(tuple(r) for r in c["rows"].tolist())
-        dropped += int((~new).sum())
-        parts.append({k: (v[new] if k in ("z", "log_r", "log_lik", "rows") else v) for k, v in c.items()})
-    z, log_r, ll = (torch.cat([c[k] for c in parts]) for k in ("z", "log_r", "log_lik"))
-    start = (parts[0]["start_log_weights"], parts[0]["start_means"], parts[0]["start_stds"])
+        if files and not merge_repeated and c["z"].shape[1:] != files[0]["z"].shape[1:]:
+            raise ValueError(f"{path}: {tuple(c['z'].shape[1:])} candidates per unit, {paths[0]} has "
+                             f"{tuple(files[0]['z'].shape[1:])} (--merge-repeated pools units of any count)")
+        for n, row in enumerate(c["rows"].tolist()):
+            key = tuple(row)
+            if key in units and not merge_repeated:
+                dropped += 1
+                continue
+            merged += key in units
+            units.setdefault(key, []).append((c["z"][n], c["log_r"][n], c["log_lik"][n]))
+        files.append(c)
+    S = max(sum(len(p[0]) for p in parts) for parts in units.values())
+
+    def padded(parts, i, fill):
+        x = torch.cat([p[i] for p in parts])
+        pad = S - len(x)
+        return torch.cat([x, torch.full((pad, *x.shape[1:]), fill, dtype=x.dtype)]) if pad else x
+
+    z = torch.stack([padded(p, 0, 0.0) for p in units.values()])
+    log_r = torch.stack([padded(p, 1, 0.0) for p in units.values()])
+    ll = torch.stack([padded(p, 2, -math.inf) for p in units.values()])
+    start = (files[0]["start_log_weights"], files[0]["start_means"], files[0]["start_stds"])
     fit, trace = em_fit(z, log_r, ll, start, iterations, std_floor)
     model.set_latent_prior(*fit)
-    starts = sum(not all(torch.equal(c[k], parts[0][k]) for k in ("start_log_weights", "start_means", "start_stds"))
-                 for c in parts[1:])
+    starts = sum(not all(torch.equal(c[k], files[0][k]) for k in ("start_log_weights", "start_means", "start_stds"))
+                 for c in files[1:])
     return {"from_candidates": [str(p) for p in paths], "iterations": iterations, "files_with_another_start": starts,
-            "episodes": int(z.shape[0]), "duplicate_units_dropped": dropped, "candidates": int(z.shape[1]), "em_trace": trace[:: max(1, len(trace) // 10)],
+            "episodes": int(z.shape[0]), "duplicate_units_dropped": dropped, "repeated_units_merged": merged,
+            "candidates": int(z.shape[1]), "em_trace": trace[:: max(1, len(trace) // 10)],
             "prior": {"weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()}}

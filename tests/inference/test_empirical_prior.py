@@ -692,3 +692,35 @@ def test_staged_candidates_estimate_the_marginal_likelihood(density):
     assert abs(ratio - 1) < (0.05 if density == "mixture" else 0.02), ratio
     z1, log_r1, _, m1 = staged_candidates(5, [1, 3], 1, cfg, torch.Generator().manual_seed(2), None, None, likelihood_of(c[:5]))
     assert torch.isfinite(log_r1).all() and torch.isfinite(m1[1][1]).all()
+
+
+def test_merging_repeated_units_pools_their_candidates(eb_vae, highway_data, tmp_path):
+    """``merge_repeated``: a unit two files hold keeps both files' candidates (each under its own
+    proposal density), a unit one file holds is padded with weight-0 candidates; the fit is EM's
+    on exactly those candidates."""
+    import math
+
+    import bayes_inverse.inference.empirical_prior as ep
+
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=len(train), candidates=4, rounds=1, iterations=1)
+    fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(1), init=PRIOR, candidates_out=tmp_path / "a")
+    fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, windows=3, candidates=2), torch.Generator().manual_seed(2),
+                        init=PRIOR, candidates_out=tmp_path / "b")
+    a, b = (ep.load_candidates(tmp_path / x / "round0.npz") for x in "ab")
+    record = ep.refit_from_candidates(eb_vae, [tmp_path / "a" / "round0.npz", tmp_path / "b" / "round0.npz"], 3, merge_repeated=True)
+    assert record["episodes"] == len(train) and record["repeated_units_merged"] == 3 and record["candidates"] == 6
+    where = {tuple(r): n for n, r in enumerate(b["rows"].tolist())}
+    z, log_r, ll = [], [], []
+    for n, r in enumerate(a["rows"].tolist()):
+        m = where.get(tuple(r))
+        extra = (b["z"][m], b["log_r"][m], b["log_lik"][m]) if m is not None else \
+            (torch.zeros(2, 1, dtype=torch.float64), torch.zeros(2, dtype=torch.float64), torch.full((2,), -math.inf, dtype=torch.float64))
+        z.append(torch.cat([a["z"][n], extra[0]]))
+        log_r.append(torch.cat([a["log_r"][n], extra[1]]))
+        ll.append(torch.cat([a["log_lik"][n], extra[2]]))
+    expected, _ = ep.em_fit(torch.stack(z), torch.stack(log_r), torch.stack(ll),
+                            (a["start_log_weights"], a["start_means"], a["start_stds"]), 3, 1e-3)
+    torch.testing.assert_close(eb_vae.prior_means.double(), expected[1], check_dtype=False)
+    with pytest.raises(ValueError, match="merge-repeated"):
+        ep.refit_from_candidates(eb_vae, [tmp_path / "a" / "round0.npz", tmp_path / "b" / "round0.npz"], 3)
