@@ -21,7 +21,8 @@ For a random subset of the validation windows of a dataset:
   reliability curve (coverage against ``a``; a calibrated posterior lies on the diagonal),
   drawn to ``calibration.png``;
 - the learned prior against the scenario's true prior: the weight of each mode (samples
-  labelled by ``Scenario.mode_of``) and the mean of the hidden parameters within each mode;
+  labelled by ``Scenario.mode_of``) and the mean of the hidden parameters within each mode, and
+  for a scenario of several humans the same per human and own mode (``prior_summaries``);
 - the decoder's saturation: the share of windows whose posterior mean (its heaviest
   component's) the decoder maps to a pre-``tanh`` output beyond ``SATURATED`` in some entry,
   where ``tanh`` passes less than 3 % of a gradient back (``VAEConfig.preactivation_bound``);
