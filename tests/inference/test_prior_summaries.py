@@ -46,3 +46,15 @@ def test_a_human_s_wrong_share_shows_in_its_row_only(four):
     assert abs(rows[0]["left"]["weight"] - 0.3) < 0.02 and abs(rows[0]["left"]["true_weight"] - 0.5) < 0.02
     assert all(abs(r["left"]["weight"] - 0.5) < 0.02 for r in rows[1:])
     assert abs(largest_errors(rows)["weight_error"] - 0.2) < 0.03
+
+
+def test_the_report_shows_each_humans_prior(four):
+    """A report with a per-human summary lists every human's modes in its markdown."""
+    from bayes_inverse.inference.report import markdown
+
+    rows = per_human_summary(_TruePrior(four, left0=0.3), four, n=2000, seed=0)
+    text = markdown({"model": "m.pt", "dataset": "d.npz", "scenario": "intersection4", "windows": 0, "samples": 0,
+                     "mle_gradient_steps": 0, "table": {}, "calibration": {"levels": [], "coverage": {}},
+                     "prior_per_human": rows})
+    lines = [line for line in text.splitlines() if line.startswith("| 0 | left") or line.startswith("| 2 | straight")]
+    assert len(lines) == 2 and f"{rows[0]['left']['weight']:.3f}" in lines[0]
