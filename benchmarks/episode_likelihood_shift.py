@@ -23,7 +23,7 @@ import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.empirical_prior import episode_window_rows
-from bayes_inverse.inference.prior_summaries import humans_of
+from bayes_inverse.inference.prior_summaries import human_dim, own_modes
 from bayes_inverse.inference.refinement import log_likelihood
 from result_output import emit
 
@@ -47,9 +47,8 @@ def main() -> None:
     sc = model.scenario
     train, _ = WindowDataset.load(args.dataset, sc).split()
     groups = episode_window_rows(train, args.episode_windows)
-    humans = humans_of(sc)
-    h = sc.hidden_dim // humans
-    own = np.array([[m.split("/")[k] for k in range(humans)] for m in sc.mode_names])  # (modes, humans)
+    own, h = own_modes(sc), human_dim(sc)  # (modes, humans) names; each human's coordinates
+    humans = own.shape[1]
     shifts = torch.tensor(args.shifts, dtype=torch.float64)
     rows_out = []
     for k, c in zip(args.pairs[::2], args.pairs[1::2]):

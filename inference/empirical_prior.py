@@ -101,6 +101,15 @@ def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Ten
     return (log_w, mean, std), trace
 
 
+def median_effective_sample_size(z: Tensor, log_r: Tensor, log_lik: Tensor, fit: tuple[Tensor, Tensor, Tensor]) -> float:
+    """The median over units of the effective sample size of their candidates ``z (N, S, h)``
+    weighed by ``pi(z) p(y | z) / r(z)`` under the mixture prior ``fit`` (failed solves: weight 0)."""
+    lw = torch.where(torch.isfinite(log_lik), log_lik - log_r + shared_mixture_log_density(z, *fit),
+                     torch.full_like(log_lik, -math.inf))
+    ess = 1.0 / (torch.softmax(lw, -1) ** 2).sum(-1)
+    return float(ess[torch.isfinite(ess)].median())
+
+
 def mixture_of_samples(z: Tensor, k: int, iterations: int = 100, std_floor: float = 1e-3,
                        generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """A ``k``-component diagonal Gaussian mixture fitted by EM (from k-means) to points ``z (n, h)``:
@@ -381,17 +390,12 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
                                torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=g))))
         if candidates_out is not None:
             save_candidates(Path(candidates_out) / f"round{r}.npz", z, log_r, ll, groups[units], fit, mc.prediction)
-        def effective_sample_size(fit):  # per unit, of the candidates weighed under the prior ``fit``
-            lw = torch.where(torch.isfinite(ll), ll - log_r + shared_mixture_log_density(z, *fit), torch.full_like(ll, -math.inf))
-            ess = 1.0 / (torch.softmax(lw, -1) ** 2).sum(-1)
-            return float(ess[torch.isfinite(ess)].median())
-
-        ess_start = effective_sample_size(fit)
+        ess_start = median_effective_sample_size(z, log_r, ll, fit)
         fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
         rounds.append({"round": r, "windows": N * Pw, "episodes": N if P else None, "window_starts": [int(sub.start.min()), int(sub.start.max())],
                        "candidates": S, "stages": sizes, "pilot": pilot, "seconds_solves": seconds,
                        "converged_percent": float(100 * torch.isfinite(ll).double().mean()),
-                       "median_effective_sample_size": effective_sample_size(fit),
+                       "median_effective_sample_size": median_effective_sample_size(z, log_r, ll, fit),
                        "median_effective_sample_size_at_start": ess_start,
                        "mean_log_likelihood_per_window": trace[-1], "em_trace": trace[:: max(1, len(trace) // 10)],
                        "weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()})
@@ -493,19 +497,18 @@ def main(argv=None) -> None:
                                                                  "pilot_stages", "pilot_prediction")},
                                noisy_windows=args.noisy_windows, shard=tuple(args.shard))
     t0 = time.perf_counter()
-    init = None
-    if args.init_prior:
-        if args.init_prior.endswith(".json"):
-            init = init_from_record(args.init_prior, args.components, model.config.latent_dim)
-        else:
-            init = mixture_init_from(load_model(args.init_prior, sc), model, args.components,
-                                     generator=torch.Generator().manual_seed(args.seed))
     if args.from_candidates:
-        if args.init_prior or tuple(args.shard) != (0, 1):
+        if args.init_prior is not None or tuple(args.shard) != (0, 1):
             raise SystemExit("--from-candidates refits from the candidate files' own start on all their units: "
                              "--init-prior and --shard do not apply")
         record = refit_from_candidates(model, args.from_candidates, args.iterations, cfg.std_floor, args.merge_repeated)
     else:
+        init = None
+        if args.init_prior is not None and args.init_prior.endswith(".json"):
+            init = init_from_record(args.init_prior, args.components, model.config.latent_dim)
+        elif args.init_prior is not None:
+            init = mixture_init_from(load_model(args.init_prior, sc), model, args.components,
+                                     generator=torch.Generator().manual_seed(args.seed))
         prop = load_model(args.proposal_model, sc) if args.proposal_model else None
         record = fit_empirical_prior(model, train_set, cfg, torch.Generator().manual_seed(args.seed), init=init, proposal=prop,
                                      candidates_out=args.save_candidates)

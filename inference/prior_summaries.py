@@ -38,26 +38,37 @@ def prior_summary(belief: Belief, scenario, n: int = 20000, seed: int = 0) -> di
     return out
 
 
-def humans_of(scenario) -> int:
-    """The number of humans whose own modes the joint mode names list (1: a plain name)."""
-    parts = {len(m.split("/")) for m in scenario.mode_names}
-    if len(parts) != 1:
+def own_modes(scenario) -> np.ndarray:
+    """Each human's own mode of each joint mode: ``(modes, humans)`` names, from the joint mode
+    names ``"a/b/c"`` (one column for plain names)."""
+    parts = [m.split("/") for m in scenario.mode_names]
+    if len({len(p) for p in parts}) != 1:
         raise ValueError(f"joint mode names of unequal parts: {scenario.mode_names}")
-    return parts.pop()
+    return np.array(parts)
+
+
+def humans_of(scenario) -> int:
+    """The number of humans whose own modes the joint mode names list (1: plain names)."""
+    return own_modes(scenario).shape[1]
+
+
+def human_dim(scenario) -> int:
+    """The hidden parameters of each human: its equal, contiguous slice of the hidden vector."""
+    humans = humans_of(scenario)
+    if scenario.hidden_dim % humans:
+        raise ValueError(f"{scenario.hidden_dim} hidden parameters do not split into {humans} humans' equal slices")
+    return scenario.hidden_dim // humans
 
 
 def per_human_summary(belief: Belief, scenario, n: int = 20000, seed: int = 0) -> list[dict]:
     """Per human: ``{"human": k, mode: {weight, true_weight, mean, true_mean, max_abs_mean_error}}``
     for each of its own modes (module docstring; the same draws as ``prior_summary``)."""
     learned, modes, true_hidden, true_modes = _draws(belief, scenario, n, seed)
-    names = [m.split("/") for m in scenario.mode_names]
-    humans = humans_of(scenario)
-    if learned.shape[1] % humans:
-        raise ValueError(f"{learned.shape[1]} hidden parameters do not split into {humans} humans' equal slices")
-    h = learned.shape[1] // humans
+    names, h = own_modes(scenario), human_dim(scenario)
+    humans = names.shape[1]
     out = []
     for k in range(humans):
-        own = np.array([parts[k] for parts in names])
+        own = names[:, k]
         lm, tm = own[modes], own[true_modes]
         row: dict = {"human": k}
         for mode in dict.fromkeys(own):
