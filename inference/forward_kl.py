@@ -25,7 +25,9 @@ it, as in reweighted wake-sleep (Bornschein and Bengio, 2015):
 Both cost one batched game solve per simulation or candidate, made once before training
 (``simulate``, ``wake_targets``); the training is then the encoder's MLP only (fresh noise
 every epoch for the sleep phase), so it runs in minutes for as many epochs as wanted.
-``objective = "both"`` adds the two losses. Solves that did not converge are dropped
+The sleep phase's simulations can be made in shards, one process each under its own seed, and
+pooled (``--save-simulations F --simulate-only``, then ``--from-simulations F1 F2 ...``;
+``inference/sleep_simulations.py``). ``objective = "both"`` adds the two losses. Solves that did not converge are dropped
 (simulations) or weighted 0 (candidates), and counted in the record. Nothing of the decoder
 or the prior changes.
 
@@ -48,6 +50,7 @@ from bayes_inverse.envs.datasets import WindowDataset
 from .checkpoints import load_model, save_model
 from .latent_prior import mixture_log_density
 from .refinement import log_likelihood
+from .sleep_simulations import load_simulations, save_simulations
 from .vae import StructuredVAE
 
 Tensor = torch.Tensor
@@ -161,28 +164,32 @@ def _wake_loss(model, z, w, windows, before, known):
 
 
 def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLConfig | None = None,
-                  generator: torch.Generator | None = None, on_epoch: Callable[[dict], None] | None = None) -> dict:
+                  generator: torch.Generator | None = None, on_epoch: Callable[[dict], None] | None = None,
+                  simulations: dict | None = None) -> dict:
     """Fit ``model``'s encoder by the forward KL (module docstring), in place; returns the
     record: the targets' solves and convergence, the wake weights' median effective sample
     size, and per epoch the training and validation losses (``sleep_val``: mean ``-log q(z |
     y)`` on held-out simulations with one noise draw; ``wake_val``: the wake loss on the windows
-    of held-out episodes). ``on_epoch``: called with each epoch's row of that history."""
+    of held-out episodes). ``on_epoch``: called with each epoch's row of that history.
+    ``simulations``: the sleep phase's simulations as ``simulate`` returns them, made before
+    (e.g. in shards, ``sleep_simulations.load_simulations``) instead of ``config.simulations``
+    new ones."""
     cfg = config or ForwardKLConfig()
     g = generator or torch.Generator().manual_seed(0)
     t0 = time.perf_counter()
     record: dict = {"config": dataclasses.asdict(cfg)}
     parts = {}
     if cfg.objective in ("sleep", "both"):
-        sims = simulate(model, data, cfg.simulations, g, cfg.solve_batch)
+        sims = simulations if simulations is not None else simulate(model, data, cfg.simulations, g, cfg.solve_batch)
         ok = sims["converged"]
         z, mean = sims["z"][ok], sims["mean"][ok]
         before, known = _known(model, data, sims["rows"][ok])
         n_val = max(1, round(cfg.val_share * len(z)))
         if len(z) - n_val < 1:
-            raise ValueError(f"{int(ok.sum())} of {cfg.simulations} simulations converged: too few to train on")
+            raise ValueError(f"{int(ok.sum())} of {len(ok)} simulations converged: too few to train on")
         parts["sleep"] = {"train": (z[n_val:], mean[n_val:], before[n_val:], known[n_val:]),
                           "val": (z[:n_val], _noisy_windows(model, mean[:n_val], g), before[:n_val], known[:n_val])}
-        record["sleep"] = {"simulations": cfg.simulations, "converged": int(ok.sum())}
+        record["sleep"] = {"simulations": len(ok), "converged": int(ok.sum()), "made_before": simulations is not None}
     if cfg.objective in ("wake", "both"):
         tg = wake_targets(model, data, cfg.wake_windows, cfg.candidates, g, cfg.solve_batch)
         ok = tg["ok"]
@@ -288,10 +295,21 @@ def main(argv=None) -> None:
                     help="a fresh encoder that also sees each window's start state and known parameters (VAEConfig.encoder_context)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--save-simulations", metavar="FILE", help="keep the sleep phase's simulations (.npz)")
+    ap.add_argument("--simulate-only", action="store_true",
+                    help="only make and keep the simulations (--save-simulations), e.g. one shard per process")
+    ap.add_argument("--from-simulations", nargs="+", metavar="FILE",
+                    help="train on kept simulations (pooled; each shard made under its own --seed) instead of new ones")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.posterior_components < 0:
         ap.error(f"--posterior-components must be >= 0 (0: the model's), got {args.posterior_components}")
+    if args.simulate_only and not args.save_simulations:
+        ap.error("--simulate-only needs --save-simulations")
+    if args.from_simulations and (args.save_simulations or args.simulate_only):
+        ap.error("--from-simulations trains on kept simulations; it takes neither --save-simulations nor --simulate-only")
+    if (args.from_simulations or args.save_simulations) and args.objective == "wake":
+        ap.error("simulations are the sleep phase's: --objective sleep or both")
     if args.threads:
         torch.set_num_threads(args.threads)
     raw = WindowDataset.load(args.dataset)
@@ -303,9 +321,23 @@ def main(argv=None) -> None:
     model = with_encoder(model, args.posterior_components if args.posterior_components > 0 else None,
                          True if args.encoder_context else None, train_set)
     cfg = ForwardKLConfig(**{k: getattr(args, k) for k in d})
-    record = train_encoder(model, train_set, cfg, torch.Generator().manual_seed(args.seed),
+    g = torch.Generator().manual_seed(args.seed)
+    sims = None
+    if args.from_simulations:
+        sims = load_simulations(args.from_simulations, model, train_set)
+    elif args.save_simulations:
+        t0 = time.perf_counter()
+        sims = simulate(model, train_set, cfg.simulations, g, cfg.solve_batch)
+        path = save_simulations(args.save_simulations, sims, model, train_set)
+        if args.simulate_only:
+            print(json.dumps({"simulations": str(path), "made": cfg.simulations, "converged": int(sims["converged"].sum()),
+                              "seconds": time.perf_counter() - t0}))
+            return
+    record = train_encoder(model, train_set, cfg, g, simulations=sims,
                            on_epoch=None if args.quiet else lambda row: print(json.dumps(row), flush=True))
     record.update({"init": args.model, "dataset": args.dataset, "seed": args.seed})
+    if args.from_simulations:
+        record["sleep"]["from_simulations"] = list(args.from_simulations)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     save_model(model, out / "model.pt", extra={"forward_kl": {k: v for k, v in record.items() if k != "history"}})

@@ -1,0 +1,91 @@
+"""The sleep phase's simulations kept on disk and pooled from shards (``inference/sleep_simulations.py``)."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from bayes_inverse.inference.checkpoints import load_model, save_model
+from bayes_inverse.inference.forward_kl import ForwardKLConfig, main, simulate, train_encoder
+from bayes_inverse.inference.sleep_simulations import load_simulations, model_fingerprint, save_simulations
+
+
+def test_kept_simulations_load_as_made_and_pool_in_order(highway_data, eb_model, tmp_path):
+    model = eb_model()
+    a = simulate(model, highway_data, 30, torch.Generator().manual_seed(1))
+    b = simulate(model, highway_data, 20, torch.Generator().manual_seed(2))
+    save_simulations(tmp_path / "a.npz", a, model, highway_data)
+    save_simulations(tmp_path / "b.npz", b, model, highway_data)
+    one = load_simulations(tmp_path / "a.npz", model, highway_data)
+    for k in a:
+        torch.testing.assert_close(one[k], a[k], rtol=0, atol=0)
+    both = load_simulations([tmp_path / "a.npz", tmp_path / "b.npz"], model, highway_data)
+    for k in a:
+        torch.testing.assert_close(both[k], torch.cat([a[k], b[k]]), rtol=0, atol=0)
+
+
+def test_training_on_kept_simulations_is_training_on_fresh_ones(highway_data, eb_model, tmp_path):
+    cfg = ForwardKLConfig(objective="sleep", simulations=200, epochs=2, batch_size=64)
+    fresh = eb_model()
+    rec_fresh = train_encoder(fresh, highway_data, cfg, torch.Generator().manual_seed(5))
+    kept = eb_model()
+    g = torch.Generator().manual_seed(5)
+    sims = simulate(kept, highway_data, 200, g)
+    save_simulations(tmp_path / "s.npz", sims, kept, highway_data)
+    rec_kept = train_encoder(kept, highway_data, cfg, g, simulations=load_simulations(tmp_path / "s.npz", kept, highway_data))
+    assert rec_kept["history"] == rec_fresh["history"] and rec_kept["sleep"]["made_before"]
+    for (name, p), q in zip(fresh.encoder.named_parameters(), kept.encoder.parameters()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0, msg=name)
+
+
+def test_files_of_another_model_split_or_seed_are_refused(highway_data, eb_model, tmp_path):
+    model = eb_model()
+    sims = simulate(model, highway_data, 10, torch.Generator().manual_seed(1))
+    save_simulations(tmp_path / "a.npz", sims, model, highway_data)
+    save_simulations(tmp_path / "again.npz", sims, model, highway_data)
+    with pytest.raises(ValueError, match="same simulations"):
+        load_simulations([tmp_path / "a.npz", tmp_path / "again.npz"], model, highway_data)
+    other = eb_model()
+    with torch.no_grad():
+        other.prior_means.add_(0.01)
+    assert model_fingerprint(other) != model_fingerprint(model)
+    with pytest.raises(ValueError, match="another generative model"):
+        load_simulations(tmp_path / "a.npz", other, highway_data)
+    # a fresh encoder is the same generative model
+    enc = eb_model()
+    torch.nn.init.zeros_(next(enc.encoder.parameters()))
+    assert model_fingerprint(enc) == model_fingerprint(model)
+    train, _ = highway_data.split()
+    with pytest.raises(ValueError, match="another training split"):
+        load_simulations(tmp_path / "a.npz", model, train)
+    np.savez(tmp_path / "bad.npz", z=np.zeros(3))
+    with pytest.raises(ValueError, match="not a file of sleep simulations"):
+        load_simulations(tmp_path / "bad.npz", model, highway_data)
+    with np.load(tmp_path / "a.npz") as f:
+        fields = dict(f)
+    fields["mean"] = fields["mean"][:, :-1]
+    np.savez(tmp_path / "short.npz", **fields)
+    with pytest.raises(ValueError, match="shapes"):
+        load_simulations(tmp_path / "short.npz", model, highway_data)
+
+
+def test_cli_shards_then_pools(highway_data, eb_model, tmp_path, capsys):
+    model = eb_model()
+    save_model(model, tmp_path / "prior.pt")
+    data = str(highway_data.save(tmp_path / "hw.npz"))
+    base = ["--model", str(tmp_path / "prior.pt"), "--dataset", data, "--objective", "sleep", "--quiet"]
+    for seed in (1, 2):
+        main([*base, "--out", str(tmp_path / "unused"), "--simulations", "120", "--seed", str(seed),
+              "--save-simulations", str(tmp_path / f"s{seed}.npz"), "--simulate-only"])
+        made = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert made["made"] == 120 and made["converged"] <= 120
+    assert not (tmp_path / "unused").exists()
+    main([*base, "--out", str(tmp_path / "sleep"), "--epochs", "2",
+          "--from-simulations", str(tmp_path / "s1.npz"), str(tmp_path / "s2.npz")])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    record = json.loads((tmp_path / "sleep" / "record.json").read_text())
+    assert record["sleep"]["simulations"] == 240 and len(record["sleep"]["from_simulations"]) == 2
+    torch.testing.assert_close(load_model(out["model"]).prior_means, model.prior_means)
+    with pytest.raises(SystemExit):
+        main([*base, "--out", str(tmp_path / "x"), "--simulate-only"])
+    with pytest.raises(SystemExit):
+        main([*base, "--out", str(tmp_path / "x"), "--objective", "wake", "--from-simulations", str(tmp_path / "s1.npz")])
