@@ -122,7 +122,7 @@ def approach(run: Path, agents=None, loss: float = 0.01) -> dict:
                 k = np.nonzero(gm & pm)[0]
                 if not len(k):
                     continue
-                row = {"trials": int(len(k)), "delta_d_median": float(np.median(dd[k])),
+                row = {"trials": len(k), "delta_d_median": float(np.median(dd[k])),
                        "step": [float(np.median(g_step[gi][k])), float(np.median(step[k]))]}
                 gs, xs = gt["states"][gi][k], ar["states"][ai][k]
                 for name, i in robot.items():

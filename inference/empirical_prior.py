@@ -27,6 +27,10 @@ its last window, where the human reaches its goal, included). Windows taken one 
 that: each window gets parameters of its own, and what only late windows say (where a goal
 lies) is spread thin over the prior instead of pinned per human.
 
+The parts live beside this module: EM (``prior_em``), its starts (``prior_starts``), the
+candidates' proposals (``prior_proposals``), kept candidates and refits without solving
+(``prior_candidates``) and summaries of a fitted prior (``prior_summaries``).
+
 The encoder is then trained on the ELBO with that prior fixed (``train --init <this file>
 --decoder identity --latent-prior mixture --freeze-decoder``).
 
@@ -48,155 +52,26 @@ import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import WindowDataset
 
-from .belief import kmeans
 from .checkpoints import load_model, save_model
-from .latent_prior import shared_mixture_log_density
 from .prior_candidates import load_candidates, refit_from_candidates, save_candidates  # noqa: F401 (re-exported)
+from .prior_em import em_fit, log_gauss, median_effective_sample_size  # noqa: F401 (re-exported)
 from .prior_proposals import (  # noqa: F401 (re-exported)
     U_EDGE,
     adapted_moments,
     box_uniform_log_density,
     draw_candidates,
+    encoder_proposal,
+    latents_inside,
     mixture_log_density_of_stages,
     previous_stds,
     stage_sizes,
     staged_candidates,
 )
+from .prior_starts import init_from_record, kmeans_start, mixture_init_from, mixture_of_samples  # noqa: F401 (re-exported)
 from .refinement import log_likelihood
 from .vae import PREDICTIONS, StructuredVAE, default_config
 
 Tensor = torch.Tensor
-
-
-def log_gauss(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-    """``log N(x; mean_k, diag std_k^2)`` for ``x (..., h)``, ``mean, std (K, h)``: ``(..., K)``."""
-    d = (x[..., None, :] - mean) / std
-    return (-0.5 * d**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-
-
-def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Tensor, Tensor], iterations: int,
-           std_floor: float) -> tuple[tuple[Tensor, Tensor, Tensor], list[float]]:
-    """EM for a diagonal Gaussian mixture prior on the importance-sampling estimate of the
-    marginal likelihood (module docstring, step 2); candidates ``cand (N, S, h)`` with proposal
-    and observation log densities ``log_r, log_lik (N, S)`` (``-inf``: a failed solve, weight 0),
-    ``init = (log weights (K,), means (K, h), stds (K, h))``. Returns the fit and the mean
-    log-likelihood per window before each iteration and after the last."""
-    log_w, mean, std = (t.clone() for t in init)
-    ok = torch.isfinite(log_lik) & torch.isfinite(log_r)
-    lik = torch.where(ok, log_lik - log_r, torch.full_like(log_lik, -math.inf))
-    keep = torch.isfinite(lik).any(-1)  # windows with no converged candidate carry no information
-    cand, lik = cand[keep], lik[keep]
-    trace = []
-    for _ in range(iterations):
-        joint = log_w + log_gauss(cand, mean, std) + lik[..., None]  # (N, S, K)
-        trace.append(float((torch.logsumexp(joint.flatten(1), -1) - math.log(cand.shape[1])).mean()))
-        g = torch.softmax(joint.flatten(1), -1).view_as(joint)  # responsibilities over (j, k), per window
-        nk = g.sum((0, 1)).clamp(min=1e-12)  # (K,)
-        log_w = torch.log(nk / nk.sum())
-        mean = torch.einsum("nsk,nsh->kh", g, cand) / nk[:, None]
-        var = torch.einsum("nsk,nskh->kh", g, (cand[:, :, None] - mean) ** 2) / nk[:, None]
-        std = var.sqrt().clamp(min=std_floor)
-    final = log_w + log_gauss(cand, mean, std) + lik[..., None]
-    trace.append(float((torch.logsumexp(final.flatten(1), -1) - math.log(cand.shape[1])).mean()))
-    return (log_w, mean, std), trace
-
-
-def median_effective_sample_size(z: Tensor, log_r: Tensor, log_lik: Tensor, fit: tuple[Tensor, Tensor, Tensor]) -> float:
-    """The median over units of the effective sample size of their candidates ``z (N, S, h)``
-    weighed by ``pi(z) p(y | z) / r(z)`` under the mixture prior ``fit`` (failed solves: weight 0)."""
-    lw = torch.where(torch.isfinite(log_lik), log_lik - log_r + shared_mixture_log_density(z, *fit),
-                     torch.full_like(log_lik, -math.inf))
-    ess = 1.0 / (torch.softmax(lw, -1) ** 2).sum(-1)
-    return float(ess[torch.isfinite(ess)].median())
-
-
-def mixture_of_samples(z: Tensor, k: int, iterations: int = 100, std_floor: float = 1e-3,
-                       generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """A ``k``-component diagonal Gaussian mixture fitted by EM (from k-means) to points ``z (n, h)``:
-    ``(log weights (k,), means (k, h), stds (k, h))``. Starts a fit from another model's prior
-    (its samples mapped into this model's latent space) when that prior is not such a mixture."""
-    z = torch.as_tensor(z, dtype=torch.float64)
-    if z.ndim != 2 or len(z) < 2 * k:
-        raise ValueError(f"z must have shape (n, h) with n >= 2 k = {2 * k}, got {tuple(z.shape)}")
-    init = kmeans_start(z, k, std_floor, generator or torch.Generator().manual_seed(0))
-    zeros = z.new_zeros(len(z), 1)
-    fit, _ = em_fit(z[:, None], zeros, zeros, init, iterations, std_floor)
-    return fit
-
-
-def kmeans_start(points: Tensor, k: int, std_floor: float, generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
-    """A mixture to start EM from: k-means of ``points (n, h)``, each cluster's share (at least
-    1e-3, renormalized), centre and spread (the points' spread for a cluster of one)."""
-    cl = kmeans(points[None], k, generator=generator)
-    labels = cl.labels[0]
-    spread = torch.stack([points[labels == j].std(0) if (labels == j).sum() > 1 else points.std(0) for j in range(k)])
-    w = cl.weights[0].clamp(min=1e-3)
-    return torch.log(w / w.sum()), cl.centers[0], spread.clamp(min=std_floor)
-
-
-def mixture_init_from(source: StructuredVAE, model: StructuredVAE, k: int, samples: int = 20000,
-                      generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """A start for ``model``'s ``k``-component mixture prior from ``source``'s prior (same
-    scenario): ``source``'s own mixture if it is one of ``k`` components on the identity decoder
-    (continuing a fit), otherwise ``mixture_of_samples`` of ``samples`` of its prior mapped into
-    ``model``'s latent space (``latent_of``; samples on the box's faces moved inside by 1e-4 of
-    its width)."""
-    if source.scenario.name != model.scenario.name or source.scenario.hidden_dim != model.scenario.hidden_dim:
-        raise ValueError(f"source prior of scenario {source.scenario.name!r}, model of {model.scenario.name!r}")
-    c = source.config
-    if (c.decoder, c.latent_prior, c.prior_components) == ("identity", "mixture", k):
-        return source.prior_log_weights.double(), source.prior_means.double(), source.prior_stds.double()
-    from .belief import Belief
-
-    g = generator or torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        z = latents_inside(model, Belief(source).prior_samples(samples, g).double())
-    return mixture_of_samples(z, k, generator=g)
-
-
-def init_from_record(path: str | Path, k: int, h: int) -> tuple[Tensor, Tensor, Tensor]:
-    """A start for a ``k``-component mixture prior on an ``h``-D latent from a fit's record (the
-    ``.fit.json`` beside a fitted model, or any JSON object with a ``"prior"`` of ``weights``,
-    ``means`` and ``stds``): its mixture (log weights, means, stds; float64)."""
-    try:
-        prior = json.loads(Path(path).read_text())["prior"]
-        fit = (torch.as_tensor(prior["weights"], dtype=torch.float64).log(), torch.as_tensor(prior["means"], dtype=torch.float64),
-               torch.as_tensor(prior["stds"], dtype=torch.float64))
-    except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"{path}: not a fit record with a prior of weights, means and stds ({e!r})") from None
-    if fit[0].shape != (k,) or fit[1].shape != (k, h) or fit[2].shape != (k, h):
-        raise ValueError(f"{path}: a prior of shapes {[tuple(t.shape) for t in fit]}, expected ({k},), ({k}, {h}), ({k}, {h})")
-    w = fit[0].exp()
-    if not (torch.isfinite(fit[1]).all() and torch.isfinite(fit[2]).all() and (fit[2] > 0).all()
-            and torch.isfinite(fit[0]).all() and abs(float(w.sum()) - 1) < 1e-6):
-        raise ValueError(f"{path}: a prior needs positive weights summing to 1 (sum {float(w.sum())}), finite means and "
-                         f"positive finite stds")
-    return fit[0] - torch.logsumexp(fit[0], 0), fit[1], fit[2]
-
-
-def latents_inside(model: StructuredVAE, theta_h: Tensor) -> Tensor:
-    """``model.latent_of`` of hidden parameters ``(..., h)``, those on or beyond the box's faces
-    moved inside by 1e-4 of its width (float64)."""
-    low, span = model.box_low.double(), (model.box_high - model.box_low).double()
-    inside = low + span * (1e-4 + (1 - 2e-4) * ((theta_h.double() - low) / span).clamp(0, 1))
-    return model.latent_of(inside.to(model.box_low.dtype)).double()
-
-
-def encoder_proposal(source: StructuredVAE, model: StructuredVAE, windows: Tensor, samples: int, widen: float,
-                     generator: torch.Generator, before: Tensor | None = None,
-                     theta_known: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """Per window, a diagonal Gaussian in ``model``'s latent space moment-matched to ``samples``
-    draws of ``source``'s amortized posterior (any decoder), its standard deviations times
-    ``widen``: means and stds ``(N, h)``. A proposal close to each window's posterior where the
-    box's uniform one or the prior are far from it (many hidden parameters, sharp posteriors).
-    ``before``, ``theta_known``: the windows' start states and known parameters, for a
-    ``source`` whose encoder takes them (``encoder_context``)."""
-    from .belief import Belief
-
-    with torch.no_grad():
-        z = latents_inside(model, Belief(source).posterior_samples(windows, samples, generator, before=before,
-                                                                   theta_known=theta_known))
-    return z.mean(1), widen * z.std(1).clamp(min=1e-3)
 
 
 @dataclass(frozen=True)

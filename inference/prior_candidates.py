@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .prior_em import em_fit
 from .vae import PREDICTIONS, StructuredVAE
 
 Tensor = torch.Tensor
@@ -60,8 +61,6 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
     proposal density ``log_r`` only, so files proposed from different fits (or whose EM started
     from different fits) pool as they are; the start is where EM begins. Returns the record of
     the refit."""
-    from .empirical_prior import em_fit
-
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
     K, h = len(model.prior_log_weights), model.config.latent_dim
     units: dict[tuple, list] = {}  # unit (its windows' rows) -> [(z, log_r, log_lik) per file holding it]

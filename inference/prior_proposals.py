@@ -43,6 +43,7 @@ from collections.abc import Callable
 import torch
 
 from .latent_prior import shared_mixture_log_density
+from .vae import StructuredVAE
 
 Tensor = torch.Tensor
 #: ``|u| < 1 - U_EDGE`` for the box's uniform latents ``atanh(u)``
@@ -165,3 +166,28 @@ def staged_candidates(n: int, sizes: list[int], h: int, cfg, generator: torch.Ge
         else:
             log_r = mixture_log_density_of_stages(z, cfg, fit, stage_moments, sizes[: t + 1])
     return z, log_r, ll, stage_moments
+
+
+def latents_inside(model: StructuredVAE, theta_h: Tensor) -> Tensor:
+    """``model.latent_of`` of hidden parameters ``(..., h)``, those on or beyond the box's faces
+    moved inside by 1e-4 of its width (float64)."""
+    low, span = model.box_low.double(), (model.box_high - model.box_low).double()
+    inside = low + span * (1e-4 + (1 - 2e-4) * ((theta_h.double() - low) / span).clamp(0, 1))
+    return model.latent_of(inside.to(model.box_low.dtype)).double()
+
+
+def encoder_proposal(source: StructuredVAE, model: StructuredVAE, windows: Tensor, samples: int, widen: float,
+                     generator: torch.Generator, before: Tensor | None = None,
+                     theta_known: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Per window, a diagonal Gaussian in ``model``'s latent space moment-matched to ``samples``
+    draws of ``source``'s amortized posterior (any decoder), its standard deviations times
+    ``widen``: means and stds ``(N, h)``. A proposal close to each window's posterior where the
+    box's uniform one or the prior are far from it (many hidden parameters, sharp posteriors).
+    ``before``, ``theta_known``: the windows' start states and known parameters, for a
+    ``source`` whose encoder takes them (``encoder_context``)."""
+    from .belief import Belief
+
+    with torch.no_grad():
+        z = latents_inside(model, Belief(source).posterior_samples(windows, samples, generator, before=before,
+                                                                   theta_known=theta_known))
+    return z.mean(1), widen * z.std(1).clamp(min=1e-3)

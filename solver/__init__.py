@@ -7,6 +7,7 @@ interior-point solver), ``implicit`` (gradients by the implicit function theorem
 ``multi_hypothesis`` (the contingency game used to plan against a belief).
 """
 from .autodiff import AutoConstraint, AutoCost, AutoDynamics, DerivativeCheck, check_derivatives
+from .compiled import compiled_solves
 from .constraints import ConstraintTerm, Linear, SmoothMax, box, half_plane
 from .costs import (
     CollisionHinge,
@@ -20,7 +21,6 @@ from .costs import (
 )
 from .dynamics import DoubleIntegrator, Dynamics, KinematicBicycle, LinearDynamics, ProductDynamics
 from .game import Body, Player, PlayerSpec, SharedControls, TrajectoryGame
-from .compiled import compiled_solves
 from .interior_point import constraint_values, player_costs, shift_warm_start, solve, stage_costs
 from .parameters import ParameterBlock, ParameterLayout
 from .result import Attempt, GameSolution, SolverOptions, Status, WarmStart

@@ -39,7 +39,6 @@ from . import assembly
 from .game import GameStructure
 from .newton import newton_matrix
 
-
 #: the Newton matrix of batches up to this size is compiled, larger ones run eagerly
 NEWTON_MAX_BATCH = 4
 #: compiled variants dynamo keeps per kernel function (see the module docstring)

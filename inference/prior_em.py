@@ -1,0 +1,61 @@
+"""EM for the empirical-Bayes fit's mixture prior on fixed, importance-weighted candidates.
+
+``empirical_prior`` (its module docstring, step 2) draws candidate latents per unit (a window or
+an episode), scores each by the observation likelihood, and fits the diagonal Gaussian mixture
+prior that maximizes the importance-sampling estimate of the units' marginal likelihood. With
+the candidates fixed, that is EM: ``em_fit``. ``median_effective_sample_size`` says how many
+candidates a unit's estimate rests on under a given prior.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .latent_prior import shared_mixture_log_density
+
+Tensor = torch.Tensor
+
+
+def log_gauss(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """``log N(x; mean_k, diag std_k^2)`` for ``x (..., h)``, ``mean, std (K, h)``: ``(..., K)``."""
+    d = (x[..., None, :] - mean) / std
+    return (-0.5 * d**2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Tensor, Tensor], iterations: int,
+           std_floor: float) -> tuple[tuple[Tensor, Tensor, Tensor], list[float]]:
+    """EM for a diagonal Gaussian mixture prior on the importance-sampling estimate of the
+    marginal likelihood (module docstring, step 2); candidates ``cand (N, S, h)`` with proposal
+    and observation log densities ``log_r, log_lik (N, S)`` (``-inf``: a failed solve, weight 0),
+    ``init = (log weights (K,), means (K, h), stds (K, h))``. Returns the fit and the mean
+    log-likelihood per window before each iteration and after the last."""
+    log_w, mean, std = (t.clone() for t in init)
+    ok = torch.isfinite(log_lik) & torch.isfinite(log_r)
+    lik = torch.where(ok, log_lik - log_r, torch.full_like(log_lik, -math.inf))
+    keep = torch.isfinite(lik).any(-1)  # windows with no converged candidate carry no information
+    cand, lik = cand[keep], lik[keep]
+    trace = []
+    for _ in range(iterations):
+        joint = log_w + log_gauss(cand, mean, std) + lik[..., None]  # (N, S, K)
+        trace.append(float((torch.logsumexp(joint.flatten(1), -1) - math.log(cand.shape[1])).mean()))
+        g = torch.softmax(joint.flatten(1), -1).view_as(joint)  # responsibilities over (j, k), per window
+        nk = g.sum((0, 1)).clamp(min=1e-12)  # (K,)
+        log_w = torch.log(nk / nk.sum())
+        mean = torch.einsum("nsk,nsh->kh", g, cand) / nk[:, None]
+        var = torch.einsum("nsk,nskh->kh", g, (cand[:, :, None] - mean) ** 2) / nk[:, None]
+        std = var.sqrt().clamp(min=std_floor)
+    final = log_w + log_gauss(cand, mean, std) + lik[..., None]
+    trace.append(float((torch.logsumexp(final.flatten(1), -1) - math.log(cand.shape[1])).mean()))
+    return (log_w, mean, std), trace
+
+
+def median_effective_sample_size(z: Tensor, log_r: Tensor, log_lik: Tensor, fit: tuple[Tensor, Tensor, Tensor]) -> float:
+    """The median over units of the effective sample size of their candidates ``z (N, S, h)``
+    weighed by ``pi(z) p(y | z) / r(z)`` under the mixture prior ``fit`` (failed solves: weight 0)."""
+    lw = torch.where(torch.isfinite(log_lik), log_lik - log_r + shared_mixture_log_density(z, *fit),
+                     torch.full_like(log_lik, -math.inf))
+    ess = 1.0 / (torch.softmax(lw, -1) ** 2).sum(-1)
+    return float(ess[torch.isfinite(ess)].median())
+
+
