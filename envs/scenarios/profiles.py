@@ -270,7 +270,7 @@ CLOSED_LOOP_EB = EvalProfile(
     "closed-loop-eb",
     "the default evaluation, its VAE agents with the closed-loop empirical-Bayes checkpoint (the windows predicted "
     "by the scenario's own receding-horizon play, a mixture prior fitted to them, a forward-KL encoder)",
-    scenarios=("highway", "intersection"),
+    scenarios=("highway", "intersection", "intersection4"),
     model_checkpoint="{scenario}_eb_closed_loop",
 )
 """The ``closed-loop-eb`` profile: the ``default`` evaluation, except that every agent that
@@ -278,9 +278,11 @@ loads the shipped VAE loads ``<scenario>_eb_closed_loop``: its observation model
 scenario's re-planning over the window (``VAEConfig.prediction = "closed_loop"``), its prior is
 fitted by ``empirical_prior --prediction closed_loop`` and its encoder by the sleep phase of
 ``forward_kl`` (the highway's also sees each window's start state, ``VAEConfig.encoder_context``).
-Both meet the prior targets of the inference report; ``BENCHMARKS.md``, "The open-loop
-prediction's bias, and a closed-loop observation model". The agents' run time is that of any
-VAE: the closed loop is only in training."""
+The 2-player ones meet the prior targets of the inference report; ``BENCHMARKS.md``, "The
+open-loop prediction's bias, and a closed-loop observation model". The 4-player one
+(``intersection4_eb_closed_loop``, a robust likelihood, 8 posterior components) meets its
+weight target and half of its centre targets; ``BENCHMARKS.md``, "The 4-player prior from the
+closed loop". The agents' run time is that of any VAE: the closed loop is only in training."""
 
 PROFILES: dict[str, EvalProfile] = {p.name: p for p in (DEFAULT, ORIGINAL, BOUNDED_VAE, EMPIRICAL_BAYES, CLOSED_LOOP_EB)}
 

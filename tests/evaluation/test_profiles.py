@@ -58,8 +58,9 @@ def test_bounded_vae_profile_loads_its_checkpoint_for_every_vae_agent():
         prof.scenario("highway")
 
 
-@pytest.mark.parametrize("profile,suffix", [("empirical-bayes", "_eb"), ("closed-loop-eb", "_eb_closed_loop")])
-@pytest.mark.parametrize("scenario", ["highway", "intersection"])
+@pytest.mark.parametrize("profile,suffix,scenario", [
+    *((p, s, sc) for p, s in (("empirical-bayes", "_eb"), ("closed-loop-eb", "_eb_closed_loop")) for sc in ("highway", "intersection")),
+    ("closed-loop-eb", "_eb_closed_loop", "intersection4")])
 def test_empirical_bayes_profiles_load_their_checkpoint(scenario, profile, suffix):
     from bayes_inverse.agents import make
     from bayes_inverse.inference import load_pretrained
