@@ -8,7 +8,9 @@ error from the model's: coverage near nominal here and off on the data's windows
 (``calibration_noisy_windows.py``) says the generative model, not the encoder, is what is off.
 The draws are kept simulations (``forward_kl --save-simulations``), the first ``--draws`` of
 their pooled order: the rows ``forward_kl`` held out for its validation loss when they are at
-most ``val_share`` of the pool (``--from-simulations`` in the same order). No solve. ::
+most ``val_share`` of the pool (checked) and the files are given in the training's
+``--from-simulations`` order (not checked). The encoders here were chosen by the loss on those
+same held-out rows, so the figures are slightly optimistic for the chosen one. No solve. ::
 
     python benchmarks/sleep_calibration.py --dataset data/intersection4.npz \\
         --simulations runs/eb4_sleep/sims_s1.npz runs/eb4_sleep/sims_s2.npz \\
@@ -37,6 +39,8 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=600)
     ap.add_argument("--samples", type=int, default=1000, help="posterior draws per window")
     ap.add_argument("--seed", type=int, default=7, help="the noise's and the samples' seed")
+    ap.add_argument("--val-share", type=float, default=0.1,
+                    help="the training's --val-share: the draws must be within the rows it held out")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -46,7 +50,11 @@ def main() -> None:
     for path in args.models:
         model = load_model(path)
         sims = load_simulations(args.simulations, model, train)
-        ok = torch.nonzero(sims["converged"])[:, 0][: args.draws]
+        ok = torch.nonzero(sims["converged"])[:, 0]
+        held_out = max(1, round(args.val_share * len(ok)))  # forward_kl.train_encoder's validation rows
+        if args.draws > held_out:
+            ap.error(f"--draws {args.draws} is more than the {held_out} simulations the training held out")
+        ok = ok[: args.draws]
         z, mean, rows = sims["z"][ok], sims["mean"][ok], sims["rows"][ok]
         g = torch.Generator().manual_seed(args.seed)
         y = _noisy_windows(model, mean, g)

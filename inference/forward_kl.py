@@ -50,7 +50,7 @@ from bayes_inverse.envs.datasets import WindowDataset
 from .checkpoints import load_model, save_model
 from .latent_prior import mixture_log_density
 from .refinement import log_likelihood
-from .sleep_simulations import load_simulations, save_simulations
+from .sleep_simulations import ENCODER_PREFIXES, load_simulations, save_simulations
 from .vae import StructuredVAE
 
 Tensor = torch.Tensor
@@ -190,6 +190,7 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
         parts["sleep"] = {"train": (z[n_val:], mean[n_val:], before[n_val:], known[n_val:]),
                           "val": (z[:n_val], _noisy_windows(model, mean[:n_val], g), before[:n_val], known[:n_val])}
         record["sleep"] = {"simulations": len(ok), "converged": int(ok.sum()), "made_before": simulations is not None}
+        record["config"]["simulations"] = len(ok)
     if cfg.objective in ("wake", "both"):
         tg = wake_targets(model, data, cfg.wake_windows, cfg.candidates, g, cfg.solve_batch)
         ok = tg["ok"]
@@ -260,9 +261,9 @@ def with_encoder(model: StructuredVAE, components: int | None = None, context: b
         return model
     cfg = dataclasses.replace(model.config, posterior_components=k, encoder_context=c)
     new = StructuredVAE(model.scenario, cfg, model.feature_mean.clone(), model.feature_std.clone())
-    state = {name: t for name, t in model.state_dict().items() if not name.startswith(("encoder.", "context_"))}
+    state = {name: t for name, t in model.state_dict().items() if not name.startswith(ENCODER_PREFIXES)}
     missing, unexpected = new.load_state_dict(state, strict=False)
-    if unexpected or any(not name.startswith(("encoder.", "context_")) for name in missing):
+    if unexpected or any(not name.startswith(ENCODER_PREFIXES) for name in missing):
         raise RuntimeError(f"state mismatch: missing {missing}, unexpected {unexpected}")
     if c and data is not None:
         new.set_context_statistics(*_known(new, data, torch.arange(len(data))))
@@ -284,8 +285,9 @@ def main(argv=None) -> None:
     d = {f.name: f.default for f in dataclasses.fields(ForwardKLConfig)}
     ap.add_argument("--model", required=True, help="model file whose decoder and prior are kept (e.g. an empirical prior)")
     ap.add_argument("--dataset", required=True)
-    ap.add_argument("--out", required=True, help="run folder (model.pt, record.json)")
-    ap.add_argument("--objective", choices=OBJECTIVES, default=d["objective"])
+    ap.add_argument("--out", help="run folder (model.pt, record.json); not with --simulate-only")
+    ap.add_argument("--objective", choices=OBJECTIVES, default=None,
+                    help=f"default: sleep with --save-simulations or --from-simulations, else {d['objective']}")
     for name in ("simulations", "wake_windows", "candidates", "epochs", "batch_size", "solve_batch"):
         ap.add_argument(f"--{name.replace('_', '-')}", type=int, default=d[name])
     for name in ("lr", "lr_final", "val_share"):
@@ -310,6 +312,10 @@ def main(argv=None) -> None:
         ap.error("--from-simulations trains on kept simulations; it takes neither --save-simulations nor --simulate-only")
     if (args.from_simulations or args.save_simulations) and args.objective == "wake":
         ap.error("simulations are the sleep phase's: --objective sleep or both")
+    if args.objective is None:
+        args.objective = "sleep" if (args.from_simulations or args.save_simulations) else d["objective"]
+    if not args.simulate_only and not args.out:
+        ap.error("--out is required (the run folder), except with --simulate-only")
     if args.threads:
         torch.set_num_threads(args.threads)
     raw = WindowDataset.load(args.dataset)
@@ -325,10 +331,13 @@ def main(argv=None) -> None:
     sims = None
     if args.from_simulations:
         sims = load_simulations(args.from_simulations, model, train_set)
+        if args.seed in sims["seeds"]:
+            ap.error(f"--seed {args.seed} is a shard's (--from-simulations seeds {sims['seeds']}): the training's noise "
+                     f"would repeat that shard's draws; give the training a seed of its own")
     elif args.save_simulations:
         t0 = time.perf_counter()
         sims = simulate(model, train_set, cfg.simulations, g, cfg.solve_batch)
-        path = save_simulations(args.save_simulations, sims, model, train_set)
+        path = save_simulations(args.save_simulations, sims, model, train_set, seed=args.seed)
         if args.simulate_only:
             print(json.dumps({"simulations": str(path), "made": cfg.simulations, "converged": int(sims["converged"].sum()),
                               "seconds": time.perf_counter() - t0}))

@@ -6,7 +6,7 @@ or an episode's windows) from a proposal ``r`` and weighs each by ``pi(z) p(y | 
 - the base proposal: the box's uniform distribution (``z = atanh(u)``), or the previous fit with
   its standard deviations times ``widen`` and a ``defensive`` share of the uniform one;
 - with per-unit moments (a Gaussian per unit: a trained model's amortized posterior,
-  ``empirical_prior.encoder_proposal``, or an adapted stage, below) a ``proposal_share`` of the
+  ``encoder_proposal``, below, or an adapted stage, below) a ``proposal_share`` of the
   candidates from those Gaussians.
 
 Adaptive stages (``EmpiricalPriorConfig.adapt_stages = T > 1``): the candidates of a round are

@@ -6,19 +6,25 @@ prediction a window is a whole receding-horizon replay (15 solves). On the 4-pla
 core, each its own seed) and pooled for one training run:
 
     forward_kl --model M --dataset D --simulations 10000 --seed 1 --save-simulations runs/s1.npz --simulate-only
-    forward_kl --model M --dataset D --seed 2 ... --save-simulations runs/s2.npz --simulate-only
-    forward_kl --model M --dataset D --from-simulations runs/s1.npz runs/s2.npz --out runs/sleep
+    forward_kl --model M --dataset D --simulations 10000 --seed 2 --save-simulations runs/s2.npz --simulate-only
+    forward_kl --model M --dataset D --from-simulations runs/s1.npz runs/s2.npz --seed 0 --out runs/sleep
+
+(``--save-simulations`` and ``--from-simulations`` make the sleep phase the default objective.)
 
 A file holds numbers and two strings only (loaded without pickle): the latents, the noise-free
-predicted windows, which solves converged, the training rows whose start states they used, and
-two fingerprints, one of the generative model (everything but the encoder) and one of the
-training split. Pooling refuses files of another model or split, since their windows would not
-be draws of this model's joint, and files that hold the same simulations twice.
+predicted windows, which solves converged, the training rows whose start states they used, the
+seed they were drawn under, and two fingerprints, one of the generative model (everything but
+the encoder) and one of the training split. Pooling refuses files of another model or split,
+since their windows would not be draws of this model's joint, and files of one seed (their
+rows would repeat) or holding the same simulations twice. The training's own seed must differ
+from every shard's, or its noise would repeat a shard's draws (``forward_kl`` refuses it).
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +36,7 @@ from .vae import StructuredVAE
 Tensor = torch.Tensor
 
 FIELDS = ("z", "mean", "converged", "rows")
-ENCODER_PREFIXES = ("encoder.", "context_")  #: state entries that are the encoder's, not the generative model's
+ENCODER_PREFIXES = ("encoder.", "context_")  #: state entries that are the encoder's, not the generative model's (forward_kl.with_encoder)
 
 
 def model_fingerprint(model: StructuredVAE) -> str:
@@ -60,52 +66,81 @@ def data_fingerprint(data: WindowDataset) -> str:
     return h.hexdigest()
 
 
-def save_simulations(path: str | Path, sims: dict, model: StructuredVAE, data: WindowDataset) -> Path:
+def save_simulations(path: str | Path, sims: dict, model: StructuredVAE, data: WindowDataset,
+                     seed: int | None = None) -> Path:
     """Keep ``forward_kl.simulate``'s output ``sims`` of ``model`` on ``data`` (its rows index
-    ``data``) at ``path`` (``.npz``); returns the path written."""
+    ``data``) at ``path`` (``.npz``), with the ``seed`` of the generator they were drawn from
+    (``None``: not known); returns the path written. The file appears whole or not at all."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("wb") as f:
+    tmp = path.with_name(path.name + ".partial")
+    with tmp.open("wb") as f:
         np.savez(f, **{k: sims[k].numpy() for k in FIELDS}, model=np.array(model_fingerprint(model)),
-                 data=np.array(data_fingerprint(data)))
+                 data=np.array(data_fingerprint(data)), seed=np.array(-1 if seed is None else int(seed)))
+    os.replace(tmp, path)
     return path
+
+
+def _read(path) -> dict:
+    try:
+        f = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path}: not a file of sleep simulations ({e!r})") from None
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: not a file of sleep simulations (an array, not an .npz of fields)")
+    with f:
+        need = set(FIELDS) | {"model", "data"}
+        if not need <= set(f.files):
+            raise ValueError(f"{path}: not a file of sleep simulations (fields {sorted(f.files)}, expected {sorted(need)})")
+        out = {k: f[k] for k in (*need, "seed") if k in f.files}
+    return out
 
 
 def load_simulations(paths, model: StructuredVAE, data: WindowDataset) -> dict:
     """The simulations of one file or several (``save_simulations``), pooled in the given order,
-    as ``forward_kl.simulate`` returns them. Raises ``ValueError`` for a file that is not such
-    a file, whose shapes disagree, that was made with another generative model or training
-    split, or whose latents another file already holds (two shards under one seed)."""
+    as ``forward_kl.simulate`` returns them, and ``seeds``: each file's seed (``None`` where not
+    recorded). Raises ``ValueError`` for a file that is not such a file, whose shapes or types
+    disagree, that was made with another generative model or training split, that repeats
+    another file's seed, or whose latents another file already holds."""
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
     if not paths:
         raise ValueError("no simulation files given")
     want_model, want_data = model_fingerprint(model), data_fingerprint(data)
     sc = model.scenario
-    parts, seen = [], {}
+    parts, seen, seeds = [], {}, {}
     for path in paths:
-        with np.load(path, allow_pickle=False) as f:
-            need = set(FIELDS) | {"model", "data"}
-            if not need <= set(f.files):
-                raise ValueError(f"{path}: not a file of sleep simulations (fields {sorted(f.files)}, "
-                                 f"expected {sorted(need)})")
-            if str(f["model"]) != want_model:
-                raise ValueError(f"{path}: simulated with another generative model (decoder, prior, features or "
-                                 f"prediction) than --model's")
-            if str(f["data"]) != want_data:
-                raise ValueError(f"{path}: its rows are of another training split than --dataset's")
-            part = {k: torch.as_tensor(f[k]) for k in FIELDS}
+        f = _read(path)
+        if str(f["model"]) != want_model:
+            raise ValueError(f"{path}: simulated with another generative model (decoder, prior, features or "
+                             f"prediction) than --model's")
+        if str(f["data"]) != want_data:
+            raise ValueError(f"{path}: its rows are of another training split than --dataset's")
+        part = {k: torch.as_tensor(f[k]) for k in FIELDS}
         n = len(part["z"])
         shapes = {"z": (n, model.config.latent_dim), "mean": (n, sc.window, sc.feature_dim), "converged": (n,),
                   "rows": (n,)}
         bad = {k: tuple(part[k].shape) for k in FIELDS if tuple(part[k].shape) != shapes[k]}
         if bad:
             raise ValueError(f"{path}: shapes {bad}, expected {shapes}")
-        rows_ok = n == 0 or (int(part["rows"].min()) >= 0 and int(part["rows"].max()) < len(data))
-        if part["converged"].dtype != torch.bool or not rows_ok:
-            raise ValueError(f"{path}: converged must be booleans and rows indices of the {len(data)} training rows")
+        rows, conv = part["rows"], part["converged"]
+        if conv.dtype != torch.bool or rows.is_floating_point() or rows.dtype == torch.bool:
+            raise ValueError(f"{path}: converged must be booleans and rows integers, got {conv.dtype} and {rows.dtype}")
+        if n and not (int(rows.min()) >= 0 and int(rows.max()) < len(data)):
+            raise ValueError(f"{path}: rows must index the {len(data)} training rows, got {int(rows.min())}..{int(rows.max())}")
+        if not (torch.isfinite(part["z"]).all() and torch.isfinite(part["mean"][conv]).all()):
+            raise ValueError(f"{path}: non-finite latents, or non-finite windows of converged solves")
+        seed = int(f["seed"]) if "seed" in f and int(f["seed"]) >= 0 else None
+        if seed is not None and seed in seeds:
+            raise ValueError(f"{path} was simulated under seed {seed}, as {seeds[seed]} was: give each shard its own --seed")
         key = hashlib.sha256(part["z"].numpy().tobytes()).hexdigest()
         if key in seen:
             raise ValueError(f"{path} holds the same simulations as {seen[key]}: give each shard its own --seed")
         seen[key] = path
+        if seed is not None:
+            seeds[seed] = path
+        part["rows"] = rows.long()
         parts.append(part)
-    return {k: torch.cat([p[k] for p in parts]) for k in FIELDS}
+        parts[-1]["seed"] = seed
+    out = {k: torch.cat([p[k] for p in parts]) for k in FIELDS}
+    out["seeds"] = [p["seed"] for p in parts]
+    return out

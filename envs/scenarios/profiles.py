@@ -275,8 +275,8 @@ CLOSED_LOOP_EB = EvalProfile(
 )
 """The ``closed-loop-eb`` profile: the ``default`` evaluation, except that every agent that
 loads the shipped VAE loads ``<scenario>_eb_closed_loop``: its observation model replays the
-scenario's re-planning over the window (``VAEConfig.prediction = "closed_loop"``), its prior is
-fitted by ``empirical_prior --prediction closed_loop`` and its encoder by the sleep phase of
+scenario's re-planning over the window (``VAEConfig.prediction = "closed_loop"``, the 4-player
+one's ``"closed_loop_braking"``), its prior is fitted by ``empirical_prior --prediction ...`` and its encoder by the sleep phase of
 ``forward_kl`` (the highway's also sees each window's start state, ``VAEConfig.encoder_context``).
 The 2-player ones meet the prior targets of the inference report; ``BENCHMARKS.md``, "The
 open-loop prediction's bias, and a closed-loop observation model". The 4-player one

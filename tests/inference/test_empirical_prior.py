@@ -441,6 +441,8 @@ def test_refit_from_candidates_sets_the_prior_of_fewer_iterations(eb_vae, highwa
     expected, _ = ep.em_fit(c["z"], c["log_r"], c["log_lik"], (c["start_log_weights"], c["start_means"], c["start_stds"]), 1, 1e-3)
     record = ep.refit_from_candidates(eb_vae, tmp_path / "round0.npz", 1)
     assert record["iterations"] == 1 and record["episodes"] == 4
+    ess = ep.median_effective_sample_size(c["z"], c["log_r"], c["log_lik"], expected)
+    assert record["median_effective_sample_size"] == pytest.approx(ess) and 1 <= ess <= 5
     torch.testing.assert_close(eb_vae.prior_stds.double(), expected[2], check_dtype=False)
     torch.testing.assert_close(eb_vae.prior_means.double(), expected[1], check_dtype=False)
     other = dataclasses.replace(eb_vae.config, prior_components=3)

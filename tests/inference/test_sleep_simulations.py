@@ -5,22 +5,24 @@ import numpy as np
 import pytest
 import torch
 from bayes_inverse.inference.checkpoints import load_model, save_model
-from bayes_inverse.inference.forward_kl import ForwardKLConfig, main, simulate, train_encoder
-from bayes_inverse.inference.sleep_simulations import load_simulations, model_fingerprint, save_simulations
+from bayes_inverse.inference.forward_kl import ForwardKLConfig, main, simulate, train_encoder, with_encoder
+from bayes_inverse.inference.sleep_simulations import FIELDS, load_simulations, model_fingerprint, save_simulations
 
 
 def test_kept_simulations_load_as_made_and_pool_in_order(highway_data, eb_model, tmp_path):
     model = eb_model()
     a = simulate(model, highway_data, 30, torch.Generator().manual_seed(1))
     b = simulate(model, highway_data, 20, torch.Generator().manual_seed(2))
-    save_simulations(tmp_path / "a.npz", a, model, highway_data)
+    save_simulations(tmp_path / "a.npz", a, model, highway_data, seed=1)
     save_simulations(tmp_path / "b.npz", b, model, highway_data)
     one = load_simulations(tmp_path / "a.npz", model, highway_data)
-    for k in a:
+    for k in FIELDS:
         torch.testing.assert_close(one[k], a[k], rtol=0, atol=0)
     both = load_simulations([tmp_path / "a.npz", tmp_path / "b.npz"], model, highway_data)
-    for k in a:
+    for k in FIELDS:
         torch.testing.assert_close(both[k], torch.cat([a[k], b[k]]), rtol=0, atol=0)
+    assert one["seeds"] == [1] and both["seeds"] == [1, None]
+    assert not list(tmp_path.glob("*.partial"))
 
 
 def test_training_on_kept_simulations_is_training_on_fresh_ones(highway_data, eb_model, tmp_path):
@@ -40,52 +42,74 @@ def test_training_on_kept_simulations_is_training_on_fresh_ones(highway_data, eb
 def test_files_of_another_model_split_or_seed_are_refused(highway_data, eb_model, tmp_path):
     model = eb_model()
     sims = simulate(model, highway_data, 10, torch.Generator().manual_seed(1))
-    save_simulations(tmp_path / "a.npz", sims, model, highway_data)
+    save_simulations(tmp_path / "a.npz", sims, model, highway_data, seed=1)
     save_simulations(tmp_path / "again.npz", sims, model, highway_data)
     with pytest.raises(ValueError, match="same simulations"):
         load_simulations([tmp_path / "a.npz", tmp_path / "again.npz"], model, highway_data)
+    # one seed, another count: other latents, but the same start rows
+    more = simulate(model, highway_data, 12, torch.Generator().manual_seed(1))
+    save_simulations(tmp_path / "more.npz", more, model, highway_data, seed=1)
+    with pytest.raises(ValueError, match="under seed 1"):
+        load_simulations([tmp_path / "a.npz", tmp_path / "more.npz"], model, highway_data)
     other = eb_model()
     with torch.no_grad():
         other.prior_means.add_(0.01)
     assert model_fingerprint(other) != model_fingerprint(model)
     with pytest.raises(ValueError, match="another generative model"):
         load_simulations(tmp_path / "a.npz", other, highway_data)
-    # a fresh encoder is the same generative model
+    # a fresh encoder, of any size and input, is the same generative model
     enc = eb_model()
     torch.nn.init.zeros_(next(enc.encoder.parameters()))
     assert model_fingerprint(enc) == model_fingerprint(model)
+    assert model_fingerprint(with_encoder(model, 3, True, highway_data)) == model_fingerprint(model)
+    with torch.no_grad():  # the feature statistics are the generative model's
+        other = eb_model()
+        other.feature_std.mul_(1.01)
+    assert model_fingerprint(other) != model_fingerprint(model)
     train, _ = highway_data.split()
     with pytest.raises(ValueError, match="another training split"):
         load_simulations(tmp_path / "a.npz", model, train)
     np.savez(tmp_path / "bad.npz", z=np.zeros(3))
-    with pytest.raises(ValueError, match="not a file of sleep simulations"):
-        load_simulations(tmp_path / "bad.npz", model, highway_data)
+    np.save(tmp_path / "array.npy", np.zeros(3))
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    for name in ("bad.npz", "array.npy", "junk.npz"):
+        with pytest.raises(ValueError, match="not a file of sleep simulations"):
+            load_simulations(tmp_path / name, model, highway_data)
     with np.load(tmp_path / "a.npz") as f:
         fields = dict(f)
-    fields["mean"] = fields["mean"][:, :-1]
-    np.savez(tmp_path / "short.npz", **fields)
-    with pytest.raises(ValueError, match="shapes"):
-        load_simulations(tmp_path / "short.npz", model, highway_data)
+    broken = {"shapes": {"mean": fields["mean"][:, :-1]}, "rows integers": {"rows": fields["rows"].astype(float)},
+              "booleans": {"converged": fields["converged"].astype(np.int8)},
+              "index the": {"rows": fields["rows"] + len(highway_data)},
+              "non-finite": {"mean": np.where(np.arange(10)[:, None, None] == 3, np.nan, fields["mean"])}}
+    for match, change in broken.items():
+        np.savez(tmp_path / "broken.npz", **{**fields, **change})
+        with pytest.raises(ValueError, match=match):
+            load_simulations(tmp_path / "broken.npz", model, highway_data)
 
 
 def test_cli_shards_then_pools(highway_data, eb_model, tmp_path, capsys):
     model = eb_model()
     save_model(model, tmp_path / "prior.pt")
     data = str(highway_data.save(tmp_path / "hw.npz"))
-    base = ["--model", str(tmp_path / "prior.pt"), "--dataset", data, "--objective", "sleep", "--quiet"]
+    base = ["--model", str(tmp_path / "prior.pt"), "--dataset", data, "--quiet"]  # the sleep phase by default
     for seed in (1, 2):
-        main([*base, "--out", str(tmp_path / "unused"), "--simulations", "120", "--seed", str(seed),
-              "--save-simulations", str(tmp_path / f"s{seed}.npz"), "--simulate-only"])
+        main([*base, "--simulations", "120", "--seed", str(seed), "--save-simulations", str(tmp_path / f"s{seed}.npz"),
+              "--simulate-only"])
         made = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-        assert made["made"] == 120 and made["converged"] <= 120
-    assert not (tmp_path / "unused").exists()
-    main([*base, "--out", str(tmp_path / "sleep"), "--epochs", "2",
-          "--from-simulations", str(tmp_path / "s1.npz"), str(tmp_path / "s2.npz")])
+        assert made["made"] == 120 and made["converged"] == 120
+    shards = [str(tmp_path / "s1.npz"), str(tmp_path / "s2.npz")]
+    main([*base, "--out", str(tmp_path / "sleep"), "--epochs", "2", "--from-simulations", *shards])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     record = json.loads((tmp_path / "sleep" / "record.json").read_text())
-    assert record["sleep"]["simulations"] == 240 and len(record["sleep"]["from_simulations"]) == 2
+    assert record["sleep"]["simulations"] == 240 and record["config"]["simulations"] == 240
+    assert len(record["sleep"]["from_simulations"]) == 2 and record["config"]["objective"] == "sleep"
     torch.testing.assert_close(load_model(out["model"]).prior_means, model.prior_means)
-    with pytest.raises(SystemExit):
-        main([*base, "--out", str(tmp_path / "x"), "--simulate-only"])
-    with pytest.raises(SystemExit):
-        main([*base, "--out", str(tmp_path / "x"), "--objective", "wake", "--from-simulations", str(tmp_path / "s1.npz")])
+    bad = {"--simulate-only": ["--out", "x", "--simulate-only"],
+           "wake": ["--out", "x", "--objective", "wake", "--from-simulations", *shards],
+           "both ways": ["--out", "x", "--from-simulations", *shards, "--save-simulations", str(tmp_path / "s3.npz")],
+           "no --out": ["--from-simulations", *shards],
+           "a shard's seed": ["--out", "x", "--seed", "2", "--from-simulations", *shards]}
+    for why, extra in bad.items():
+        with pytest.raises(SystemExit):
+            main([*base, *extra])
+        assert "error" in capsys.readouterr().err, why
