@@ -25,7 +25,7 @@ import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.forward_kl import _known, _noisy_windows
+from bayes_inverse.inference.forward_kl import _known, _noisy_windows, sleep_validation_rows
 from bayes_inverse.inference.posterior_metrics import CALIBRATION_LEVELS, coverage, hdr_rank
 from bayes_inverse.inference.sleep_simulations import load_simulations
 from result_output import emit
@@ -51,7 +51,7 @@ def main() -> None:
         model = load_model(path)
         sims = load_simulations(args.simulations, model, train)
         ok = torch.nonzero(sims["converged"])[:, 0]
-        held_out = max(1, round(args.val_share * len(ok)))  # forward_kl.train_encoder's validation rows
+        held_out = sleep_validation_rows(len(ok), args.val_share)
         if args.draws > held_out:
             ap.error(f"--draws {args.draws} is more than the {held_out} simulations the training held out")
         ok = ok[: args.draws]

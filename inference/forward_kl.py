@@ -139,6 +139,11 @@ def posterior_log_density(model: StructuredVAE, windows: Tensor, z: Tensor, befo
     return mixture_log_density(z.to(mu), log_w, mu, std)
 
 
+def sleep_validation_rows(converged: int, share: float) -> int:
+    """How many of ``converged`` simulations the sleep phase holds out (its first ones) for the validation loss."""
+    return max(1, round(share * converged))
+
+
 def _held_out_episodes(episode: Tensor, share: float, generator: torch.Generator) -> Tensor:
     """Mask of the rows whose episode is held out: whole episodes in random order until about
     ``share`` of the rows (windows of one episode overlap, so a split by row would not hold out)."""
@@ -184,7 +189,7 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
         ok = sims["converged"]
         z, mean = sims["z"][ok], sims["mean"][ok]
         before, known = _known(model, data, sims["rows"][ok])
-        n_val = max(1, round(cfg.val_share * len(z)))
+        n_val = sleep_validation_rows(len(z), cfg.val_share)
         if len(z) - n_val < 1:
             raise ValueError(f"{int(ok.sum())} of {len(ok)} simulations converged: too few to train on")
         parts["sleep"] = {"train": (z[n_val:], mean[n_val:], before[n_val:], known[n_val:]),

@@ -107,7 +107,7 @@ def load_simulations(paths, model: StructuredVAE, data: WindowDataset) -> dict:
         raise ValueError("no simulation files given")
     want_model, want_data = model_fingerprint(model), data_fingerprint(data)
     sc = model.scenario
-    parts, seen, seeds = [], {}, {}
+    parts, seen, seeds, file_seeds = [], {}, {}, []
     for path in paths:
         f = _read(path)
         if str(f["model"]) != want_model:
@@ -140,7 +140,7 @@ def load_simulations(paths, model: StructuredVAE, data: WindowDataset) -> dict:
             seeds[seed] = path
         part["rows"] = rows.long()
         parts.append(part)
-        parts[-1]["seed"] = seed
+        file_seeds.append(seed)
     out = {k: torch.cat([p[k] for p in parts]) for k in FIELDS}
-    out["seeds"] = [p["seed"] for p in parts]
+    out["seeds"] = file_seeds
     return out
