@@ -56,13 +56,17 @@ from .checkpoints import load_model, save_model
 from .prior_candidates import load_candidates, refit_from_candidates, save_candidates  # noqa: F401 (re-exported)
 from .prior_em import em_fit, log_gauss, median_effective_sample_size  # noqa: F401 (re-exported)
 from .prior_proposals import (  # noqa: F401 (re-exported)
+    ADAPT_BLOCKS,
+    EPISODE_PROPOSALS,
     U_EDGE,
     adapted_moments,
     box_uniform_log_density,
     draw_candidates,
     encoder_proposal,
+    episode_moments,
     latents_inside,
     mixture_log_density_of_stages,
+    player_blocks,
     previous_stds,
     stage_sizes,
     staged_candidates,
@@ -87,6 +91,10 @@ class EmpiricalPriorConfig:
     proposal_share: float = 0.7  #: with a proposal model: the share of candidates from its per-window proposal
     proposal_widen: float = 1.5  #: with a proposal model: its posterior's stds times this; an adapted stage's too
     proposal_samples: int = 64  #: with a proposal model: its posterior draws per window (for the moments)
+    #: with a proposal model and ``episode_windows``: an episode's Gaussian from its windows'
+    #: (``prior_proposals.episode_moments``): ``"narrowest"``, its most concentrated window's, or
+    #: ``"product"``, the precision-weighted product of all its windows' Gaussians
+    episode_proposal: str = "narrowest"
     #: fit on the windows starting at this step or later only. Every episode has the same window
     #: starts, so the choice does not depend on the parameters: the chosen windows' marginal
     #: likelihood is maximized by the same prior (the true one, if the observation model, its noise
@@ -124,6 +132,10 @@ class EmpiricalPriorConfig:
     #: the density staged candidates are weighed by: ``"mixture"``, the stages' (lower variance,
     #: consistent), or ``"own"``, each candidate's own stage's (unbiased; ``prior_proposals``)
     stage_density: str = "mixture"
+    #: how the stages adapt: ``"joint"``, every coordinate to the whole likelihood's weights, or
+    #: ``"players"``, each player's hidden parameters to the weights of its own features' part of
+    #: the likelihood (``prior_proposals.adapted_moments``, ``player_blocks``)
+    adapt_blocks: str = "joint"
     #: score this many pilot candidates per unit (in ``pilot_stages`` adapted stages) by the
     #: ``pilot_prediction`` of the same observation model, and start each unit's stages from the
     #: Gaussian adapted to them (``prior_proposals``; 0: no pilot)
@@ -150,6 +162,10 @@ class EmpiricalPriorConfig:
             raise ValueError(f"pilot_candidates must be an integer >= 0, pilot_stages in [1, pilot_candidates] and "
                              f"pilot_prediction one of {PREDICTIONS}, got {self.pilot_candidates!r}, {self.pilot_stages!r}, "
                              f"{self.pilot_prediction!r}")
+        if self.episode_proposal not in EPISODE_PROPOSALS:
+            raise ValueError(f"episode_proposal must be one of {EPISODE_PROPOSALS}, got {self.episode_proposal!r}")
+        if self.adapt_blocks not in ADAPT_BLOCKS:
+            raise ValueError(f"adapt_blocks must be one of {ADAPT_BLOCKS}, got {self.adapt_blocks!r}")
         if self.stage_density not in ("mixture", "own"):
             raise ValueError(f"stage_density must be 'mixture' or 'own', got {self.stage_density!r}")
         i, n = self.shard
@@ -204,6 +220,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         if len(order) == 0:
             raise ValueError(f"shard {cfg.shard}: no unit of {len(groups)} in this part")
         g = torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=g)) + i)
+    blocks, feature_blocks = player_blocks(sc) if cfg.adapt_blocks == "players" else (None, None)
     fit, rounds = None, []
     if init is not None:
         fit = tuple(torch.as_tensor(t, dtype=torch.float64) for t in init)
@@ -220,10 +237,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         if proposal is not None:
             pm, ps = encoder_proposal(proposal, model, torch.as_tensor(sub.windows), cfg.proposal_samples, cfg.proposal_widen, g,
                                       torch.as_tensor(sub.before), sc.known_parameters(torch.as_tensor(sub.theta)))
-            # an episode's proposal: its most concentrated window's (the narrowest posterior)
-            best = ps.log().sum(-1).view(N, Pw).argmin(-1)
-            pick = torch.arange(N) * Pw + best
-            moments = (pm[pick], ps[pick])
+            moments = episode_moments(pm.view(N, Pw, -1), ps.view(N, Pw, -1), cfg.episode_proposal)
         known = sc.known_parameters(torch.as_tensor(sub.theta, dtype=torch.float64))
         before = torch.as_tensor(sub.before, dtype=torch.float64)
         windows = torch.as_tensor(sub.windows, dtype=torch.float64)
@@ -236,17 +250,21 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             with torch.no_grad():
                 theta_h = model.decode(z.to(model.box_low.dtype)).double()
             theta_w = theta_h.repeat_interleave(Pw, 0)  # each unit's candidates for each of its windows
-            ll = log_likelihood(model, theta_w, windows, before, known, cfg.batch, prediction=prediction)
-            return ll.view(N, Pw, -1).sum(1)
+            if blocks is None:
+                return log_likelihood(model, theta_w, windows, before, known, cfg.batch, prediction=prediction).view(N, Pw, -1).sum(1)
+            ll, parts = log_likelihood(model, theta_w, windows, before, known, cfg.batch, prediction=prediction,
+                                       feature_blocks=feature_blocks)
+            return ll.view(N, Pw, -1).sum(1), parts.view(N, Pw, *parts.shape[1:]).sum(1)
 
         t0 = time.perf_counter()
         pilot = None
         if cfg.pilot_candidates:  # each unit's first Gaussian from a cheaper prediction's candidates (prior_proposals)
             if cfg.noisy_windows:
                 windows = add_noise(windows)
-            zp, log_rp, llp, pilot_moments = staged_candidates(N, stage_sizes(cfg.pilot_candidates, cfg.pilot_stages), h, cfg, g,
-                                                               fit, moments, lambda z: unit_log_likelihood(z, cfg.pilot_prediction))
-            moments = adapted_moments(zp, log_rp, llp, fit, previous_stds(zp, pilot_moments[-1], cfg.std_floor), cfg)
+            zp, log_rp, llp, pilot_moments, blp = staged_candidates(
+                N, stage_sizes(cfg.pilot_candidates, cfg.pilot_stages), h, cfg, g, fit, moments,
+                lambda z: unit_log_likelihood(z, cfg.pilot_prediction), blocks=blocks)
+            moments = adapted_moments(zp, log_rp, llp, fit, previous_stds(zp, pilot_moments[-1], cfg.std_floor), cfg, blp, blocks)
             pilot = {"candidates": cfg.pilot_candidates, "stages": cfg.pilot_stages, "prediction": cfg.pilot_prediction,
                      "best_log_likelihood_per_window": float(llp.amax(-1).median() / Pw),
                      "seconds": time.perf_counter() - t0}
@@ -255,7 +273,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         if cfg.noisy_windows and pilot is None:  # the noise after the first stage's draws: the plain rounds' order
             first = draw_candidates(N, sizes[0], h, cfg, g, fit, moments)
             windows = add_noise(windows)
-        z, log_r, ll, _ = staged_candidates(N, sizes, h, cfg, g, fit, moments, unit_log_likelihood, first)
+        z, log_r, ll, _, _ = staged_candidates(N, sizes, h, cfg, g, fit, moments, unit_log_likelihood, first, blocks)
         seconds = time.perf_counter() - t0
         if fit is None:  # start: k-means of the windows' posterior means under the uniform prior
             w = torch.softmax(torch.where(torch.isfinite(ll), ll, torch.full_like(ll, -math.inf)), -1)
@@ -309,6 +327,9 @@ def main(argv=None) -> None:
     ap.add_argument("--proposal-share", type=float, default=d["proposal_share"])
     ap.add_argument("--proposal-widen", type=float, default=d["proposal_widen"],
                     help="the proposal model's posterior stds times this")
+    ap.add_argument("--episode-proposal", choices=EPISODE_PROPOSALS, default=d["episode_proposal"],
+                    help="with --proposal-model and --episode-windows: an episode's proposal from its windows' posteriors, "
+                         "its narrowest window's or their product")
     ap.add_argument("--save-candidates", default=None,
                     help="folder keeping each round's candidates and log-likelihoods (round<r>.npz), to study EM on them")
     ap.add_argument("--min-start", type=int, default=d["min_start"],
@@ -334,6 +355,9 @@ def main(argv=None) -> None:
                          "adapted to its candidates so far (sharp posteriors in many dimensions: the 4-player scenario)")
     ap.add_argument("--adapt-shrink", type=float, default=d["adapt_shrink"],
                     help="an adapted stage's stds are at least this times the unit's previous ones")
+    ap.add_argument("--adapt-blocks", choices=ADAPT_BLOCKS, default=d["adapt_blocks"],
+                    help="adapt each player's hidden parameters to its own features' part of the likelihood (players), "
+                         "or all of them to the whole likelihood (joint)")
     ap.add_argument("--stage-density", choices=("mixture", "own"), default=d["stage_density"],
                     help="weigh staged candidates by the stages' mixture (lower variance, consistent) or each by its "
                          "own stage's proposal (unbiased)")
@@ -367,8 +391,8 @@ def main(argv=None) -> None:
     torch.manual_seed(args.seed)
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
-                                                                 "proposal_share", "proposal_widen", "min_start", "episode_windows",
-                                                                 "adapt_stages", "adapt_shrink", "stage_density", "pilot_candidates",
+                                                                 "proposal_share", "proposal_widen", "episode_proposal", "min_start", "episode_windows",
+                                                                 "adapt_stages", "adapt_shrink", "adapt_blocks", "stage_density", "pilot_candidates",
                                                                  "pilot_stages", "pilot_prediction")},
                                noisy_windows=args.noisy_windows, shard=tuple(args.shard))
     t0 = time.perf_counter()

@@ -48,6 +48,10 @@ from .vae import StructuredVAE
 Tensor = torch.Tensor
 #: ``|u| < 1 - U_EDGE`` for the box's uniform latents ``atanh(u)``
 U_EDGE = 1e-6
+#: how ``episode_moments`` makes an episode's Gaussian from its windows'
+EPISODE_PROPOSALS = ("narrowest", "product")
+#: how adapted stages weigh each coordinate (``EmpiricalPriorConfig.adapt_blocks``)
+ADAPT_BLOCKS = ("joint", "players")
 
 
 def box_uniform_log_density(z: Tensor) -> Tensor:
@@ -114,23 +118,68 @@ def mixture_log_density_of_stages(z: Tensor, cfg, fit, stage_moments: list, size
     return torch.logsumexp(torch.stack(parts), 0)
 
 
-def adapted_moments(z: Tensor, log_r: Tensor, log_lik: Tensor, fit, previous_std: Tensor, cfg) -> tuple[Tensor, Tensor]:
+def adapted_moments(z: Tensor, log_r: Tensor, log_lik: Tensor, fit, previous_std: Tensor, cfg,
+                    block_log_lik: Tensor | None = None, blocks: list[list[int]] | None = None) -> tuple[Tensor, Tensor]:
     """Each unit's Gaussian for the next stage (module docstring) from its candidates ``z (n, s,
     h)`` so far, their proposal and observation log densities ``(n, s)`` and the unit's previous
     Gaussian's stds ``(n, h)``: the candidates weighed by ``pi(z) p(y | z) / r(z)``, ``pi`` the
     ``fit`` mixture (the box's uniform distribution where ``fit`` is None); their weighted mean,
     and their weighted std times ``proposal_widen`` but at least ``adapt_shrink`` times
     ``previous_std``. A unit with no finite weight keeps the mean of its candidates and its
-    previous stds."""
+    previous stds.
+
+    ``blocks`` (lists of latent coordinates, e.g. each human's: ``player_blocks``) with
+    ``block_log_lik (n, s, len(blocks))`` (the part of each candidate's log-likelihood that is
+    the block's own players' features): each block's coordinates are adapted with the weights
+    ``pi(z) p_b(y | z) / r(z)`` of that part alone, the other coordinates with the whole
+    likelihood's. Where each player's features depend mostly on its own parameters, a block's
+    weights are those of a problem of its own few coordinates, with far more effective
+    candidates than the joint ones (which in many dimensions sit on one candidate). Only where
+    the next stage draws changes; every candidate's weight in EM is still its whole
+    likelihood's."""
     log_pi = box_uniform_log_density(z) if fit is None else shared_mixture_log_density(z, *fit)
-    lw = torch.where(torch.isfinite(log_lik) & torch.isfinite(log_r), log_pi + log_lik - log_r,
-                     torch.full_like(log_lik, -math.inf))
-    ok = torch.isfinite(lw).any(-1, keepdim=True)
-    w = torch.where(ok, torch.softmax(torch.where(ok, lw, torch.zeros_like(lw)), -1), torch.full_like(lw, 1 / lw.shape[-1]))
-    mean = (w[..., None] * z).sum(1)
-    std = ((w[..., None] * (z - mean[:, None]) ** 2).sum(1)).sqrt()
+    good = torch.isfinite(log_lik) & torch.isfinite(log_r)
+
+    def moments_of(log_lik_part: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        lw = torch.where(good, log_pi + log_lik_part - log_r, torch.full_like(log_lik, -math.inf))
+        ok = torch.isfinite(lw).any(-1, keepdim=True)
+        w = torch.where(ok, torch.softmax(torch.where(ok, lw, torch.zeros_like(lw)), -1), torch.full_like(lw, 1 / lw.shape[-1]))
+        mean = (w[..., None] * z).sum(1)
+        return mean, ((w[..., None] * (z - mean[:, None]) ** 2).sum(1)).sqrt(), ok
+
+    mean, std, ok = moments_of(log_lik)
+    if blocks:
+        if block_log_lik is None or block_log_lik.shape != (*log_lik.shape, len(blocks)):
+            raise ValueError(f"blocks need block_log_lik of shape {(*log_lik.shape, len(blocks))}, got "
+                             f"{None if block_log_lik is None else tuple(block_log_lik.shape)}")
+        mean, std = mean.clone(), std.clone()
+        for b, coords in enumerate(blocks):
+            m_b, s_b, ok_b = moments_of(torch.where(torch.isfinite(block_log_lik[..., b]), block_log_lik[..., b],
+                                                    torch.full_like(log_lik, -math.inf)))
+            use = ok_b & ok
+            mean[:, coords] = torch.where(use, m_b[:, coords], mean[:, coords])
+            std[:, coords] = torch.where(use, s_b[:, coords], std[:, coords])
     std = torch.maximum(cfg.proposal_widen * std, cfg.adapt_shrink * previous_std)
     return mean, torch.where(ok, std, previous_std)
+
+
+def player_blocks(scenario) -> tuple[list[list[int]], list[list[int]]]:
+    """Per player with hidden parameters and observed features (``scenario.hidden_keys`` and
+    ``scenario.observed`` named ``<player>.<entry>``): its hidden parameters' positions in the
+    hidden vector and its features' columns in a window, as two lists of index lists in the
+    order of ``hidden_keys`` (for ``adapted_moments``' blocks)."""
+    hidden_at = {j: i for i, j in enumerate(scenario.hidden_indices)}
+    features = [c.name.split(".")[0] for c in scenario.observed]
+    owners: dict[str, list[int]] = {}
+    for key in scenario.hidden_keys:
+        owners.setdefault(key.split(".")[0], []).extend(hidden_at[j] for j in scenario.game.parameters.indices([key]))
+    hidden_blocks, feature_blocks = [], []
+    for owner, coords in owners.items():
+        cols = [i for i, f in enumerate(features) if f == owner]
+        if cols:
+            hidden_blocks.append(coords)
+            feature_blocks.append(cols)
+    return hidden_blocks, feature_blocks
 
 
 def previous_stds(z: Tensor, moments: tuple[Tensor, Tensor] | None, floor: float = 1e-3) -> Tensor:
@@ -145,27 +194,39 @@ def previous_stds(z: Tensor, moments: tuple[Tensor, Tensor] | None, floor: float
 
 
 def staged_candidates(n: int, sizes: list[int], h: int, cfg, generator: torch.Generator, fit, moments,
-                      unit_log_likelihood: Callable[[Tensor], Tensor], first: tuple[Tensor, Tensor] | None = None
-                      ) -> tuple[Tensor, Tensor, Tensor, list]:
+                      unit_log_likelihood: Callable[[Tensor], Tensor | tuple[Tensor, Tensor]],
+                      first: tuple[Tensor, Tensor] | None = None, blocks: list[list[int]] | None = None
+                      ) -> tuple[Tensor, Tensor, Tensor, list, Tensor | None]:
     """Candidates ``(n, sum(sizes), h)`` drawn in stages of ``sizes`` (module docstring), the
     first from ``fit`` and ``moments`` (``draw_candidates``), each later one from the Gaussians
     ``adapted_moments`` gives on all candidates so far; with their proposal log density (the
     stages' mixture, or with ``cfg.stage_density == "own"`` each one's own stage's) and their
     observation log-likelihoods ``(n, S)`` (``unit_log_likelihood(z (n, s, h))``), and
     the stages' moments (the first is ``moments``). ``first``: the first stage's candidates and
-    density, already drawn so (``draw_candidates`` with the same arguments)."""
+    density, already drawn so (``draw_candidates`` with the same arguments). ``blocks``: the
+    stages adapt each block of coordinates to its own part of the likelihood
+    (``adapted_moments``); ``unit_log_likelihood`` then returns the log-likelihoods and their
+    blocks' parts ``(n, s, len(blocks))``, and so does the last result (``None`` without
+    ``blocks``)."""
+    def score(z):
+        out = unit_log_likelihood(z)
+        return out if blocks else (out, None)
+
     z, log_r = first if first is not None else draw_candidates(n, sizes[0], h, cfg, generator, fit, moments)
-    ll = unit_log_likelihood(z)
+    ll, bl = score(z)
     stage_moments = [moments]
     for t in range(1, len(sizes)):
-        stage_moments.append(adapted_moments(z, log_r, ll, fit, previous_stds(z, stage_moments[-1], cfg.std_floor), cfg))
+        stage_moments.append(adapted_moments(z, log_r, ll, fit, previous_stds(z, stage_moments[-1], cfg.std_floor), cfg,
+                                             bl, blocks))
         z_t, log_r_t = draw_candidates(n, sizes[t], h, cfg, generator, fit, stage_moments[-1])
-        z, ll = torch.cat([z, z_t], 1), torch.cat([ll, unit_log_likelihood(z_t)], 1)
+        ll_t, bl_t = score(z_t)
+        z, ll = torch.cat([z, z_t], 1), torch.cat([ll, ll_t], 1)
+        bl = None if bl is None else torch.cat([bl, bl_t], 1)
         if cfg.stage_density == "own":
             log_r = torch.cat([log_r, log_r_t], 1)
         else:
             log_r = mixture_log_density_of_stages(z, cfg, fit, stage_moments, sizes[: t + 1])
-    return z, log_r, ll, stage_moments
+    return z, log_r, ll, stage_moments, bl
 
 
 def latents_inside(model: StructuredVAE, theta_h: Tensor) -> Tensor:
@@ -191,3 +252,25 @@ def encoder_proposal(source: StructuredVAE, model: StructuredVAE, windows: Tenso
         z = latents_inside(model, Belief(source).posterior_samples(windows, samples, generator, before=before,
                                                                    theta_known=theta_known))
     return z.mean(1), widen * z.std(1).clamp(min=1e-3)
+
+
+def episode_moments(mean: Tensor, std: Tensor, how: str = "narrowest") -> tuple[Tensor, Tensor]:
+    """An episode's Gaussian ``(N, h)`` from its windows' ``(N, P, h)`` (``encoder_proposal``
+    per window): ``"narrowest"``, the window's with the smallest volume (``sum log std``); or
+    ``"product"``, the windows' Gaussians multiplied (precisions summed, means weighted by
+    them). The episode's posterior is the prior times every window's likelihood, and each
+    window's amortized posterior is the prior times that window's alone, so where the windows
+    agree their product is near the episode's posterior, narrower than any one window's (it
+    counts the prior ``P`` times, so it is too narrow where the prior, not the windows, decides:
+    widen it, ``proposal_widen``)."""
+    if mean.shape != std.shape or mean.dim() != 3:
+        raise ValueError(f"mean and std must both be (episodes, windows, h), got {tuple(mean.shape)} and {tuple(std.shape)}")
+    if how == "narrowest":
+        i = std.log().sum(-1).argmin(-1)
+        n = torch.arange(len(i))
+        return mean[n, i], std[n, i]
+    if how == "product":
+        precision = std.pow(-2)
+        total = precision.sum(1)
+        return (precision * mean).sum(1) / total, total.rsqrt()
+    raise ValueError(f"how must be one of {EPISODE_PROPOSALS}, got {how!r}")

@@ -151,20 +151,32 @@ def refine_posterior(model: StructuredVAE, windows: Tensor, before: Tensor, thet
 
 @torch.no_grad()
 def log_likelihood(model: StructuredVAE, theta_h: Tensor, windows: Tensor, before: Tensor, theta_known: Tensor,
-                   batch: int = 4096, solver_options: SolverOptions | None = None, prediction: str | None = None) -> Tensor:
+                   batch: int = 4096, solver_options: SolverOptions | None = None, prediction: str | None = None,
+                   feature_blocks: list[list[int]] | None = None) -> Tensor | tuple[Tensor, Tensor]:
     """The model's observation log-likelihood ``log p(y | theta)`` up to its constant, ``(B, S)``,
     of ``S`` candidates ``theta_h (B, S, h)`` per window ``(B, W, F)``: one game solve each
     (``model.predict``: the model's prediction horizon; ``prediction``: another prediction than
-    the model's), in calls of ``batch`` games; ``-inf`` where the solve failed."""
+    the model's), in calls of ``batch`` games; ``-inf`` where the solve failed. With
+    ``feature_blocks`` (lists of feature columns) also each block's part ``(B, S, len(blocks))``:
+    the Gaussian's term of those columns alone, ``-||err_block||^2 / (2 s^2)`` (the robust
+    model's broad component left out), ``-inf`` where the solve failed."""
     B, S, h = theta_h.shape
     flat = theta_h.reshape(B * S, h)
     rows = torch.arange(B).repeat_interleave(S)
     out = torch.empty(B * S, dtype=torch.float64)
+    parts = None if feature_blocks is None else torch.empty(B * S, len(feature_blocks), dtype=torch.float64)
     for lo in range(0, B * S, batch):
         r = rows[lo : lo + batch]
         pred, sol = model.predict(flat[lo : lo + batch], before[r], theta_known[r], solver_options=solver_options,
                                   prediction=prediction)
         err = model.normalize(pred) - model.normalize(windows[r].to(pred.dtype))
         ll = -model.negative_log_likelihood(err)
-        out[lo : lo + batch] = torch.where(sol.converged & torch.isfinite(ll), ll, torch.full_like(ll, -math.inf))
-    return out.view(B, S)
+        ok = sol.converged & torch.isfinite(ll)
+        out[lo : lo + batch] = torch.where(ok, ll, torch.full_like(ll, -math.inf))
+        if parts is not None:
+            sq = torch.stack([(err[..., cols] ** 2).sum((-1, -2)) for cols in feature_blocks], -1)
+            part = -sq.double() / (2 * model.config.likelihood_variance)
+            parts[lo : lo + batch] = torch.where(ok[:, None] & torch.isfinite(part), part, torch.full_like(part, -math.inf))
+    if parts is None:
+        return out.view(B, S)
+    return out.view(B, S), parts.view(B, S, -1)

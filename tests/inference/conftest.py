@@ -52,3 +52,19 @@ def eb_model(highway, highway_data):
         return model
 
     return make
+
+
+@pytest.fixture(scope="session")
+def eb_prior():
+    """The mixture prior of ``eb_vae``: log weights, means and stds in the latent."""
+    return torch.log(torch.tensor([0.3, 0.7])), torch.tensor([[-0.8], [0.9]]), torch.tensor([[0.2], [0.3]])
+
+
+@pytest.fixture()
+def eb_vae(highway, highway_data, eb_prior):
+    """A highway VAE with the identity decoder and a two-component mixture prior (``eb_prior``)."""
+    torch.manual_seed(0)
+    cfg = VAEConfig(latent_dim=1, decoder="identity", latent_prior="mixture", prior_components=2)
+    model = StructuredVAE(highway, cfg, *feature_statistics(highway_data.windows))
+    model.set_latent_prior(*eb_prior)
+    return model
