@@ -23,23 +23,75 @@ from .checkpoints import load_model
 from .refinement import log_likelihood
 
 
-def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rng: np.random.Generator, batch: int = 4096):
-    """Weighted samples ``(B, n, h)``, weights ``(B, n)`` of the reference posterior: ``n`` draws
-    of the scenario's true prior per window, weighted by the model's own observation model
-    (``refinement.log_likelihood``: its prediction horizon, its likelihood variance), all the
-    windows' games solved together in calls of ``batch``."""
+def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rng: np.random.Generator, batch: int = 4096,
+                         mode_probs: np.ndarray | None = None, defensive: float = 0.2):
+    """Weighted samples ``(B, n, h)``, weights ``(B, n)`` of the reference posterior: the
+    scenario's true prior times the model's own observation model (``refinement.log_likelihood``:
+    its prediction, its likelihood variance), all the windows' games solved together in calls of
+    ``batch``. The ``n`` draws per window are the true prior's, or with ``mode_probs (B, K)`` (a
+    guess of each window's posterior mass per mode, e.g. the amortized posterior's,
+    ``posterior_metrics.mode_mass``) the true prior's within modes drawn from ``a = (1 -
+    defensive) mode_probs + defensive mode_weights``, weighed by ``mode_weights[m] / a[m]`` for a
+    draw of mode ``m``: the same target with the draws where the posterior is (the prior's
+    modes are separate, so a draw's density under another mode's component is nil; checked: a
+    draw that ``mode_of`` labels with another mode than it was drawn from raises)."""
     sc = model.scenario
-    cand = torch.stack([torch.as_tensor(sc.hidden(sc.sample_parameters(rng, n)[0])) for _ in idx])
+    B = len(idx)
+    if mode_probs is None:
+        cand = torch.stack([torch.as_tensor(sc.hidden(sc.sample_parameters(rng, n)[0])) for _ in idx])
+        log_ratio = torch.zeros(B, n, dtype=torch.float64)
+    else:
+        prior_w = np.asarray(sc.mode_weights, dtype=np.float64)
+        probs = np.asarray(mode_probs, dtype=np.float64)
+        if probs.shape != (B, len(prior_w)) or not np.isfinite(probs).all() or (probs < 0).any():
+            raise ValueError(f"mode_probs must be finite and >= 0 of shape ({B}, {len(prior_w)}), got {probs.shape}")
+        if not 0 < defensive <= 1:
+            raise ValueError(f"defensive must be in (0, 1], got {defensive}")
+        total = probs.sum(-1, keepdims=True)
+        if (total <= 0).any():
+            raise ValueError("every window's mode_probs must have a positive sum")
+        a = (1 - defensive) * probs / total + defensive * prior_w
+        draws, log_ratio = [], []
+        for b in range(B):
+            modes = rng.choice(len(prior_w), size=n, p=a[b] / a[b].sum())
+            theta, _ = sc.sample_parameters(rng, n, modes=modes)
+            if (sc.mode_of(theta) != modes).any():
+                raise ValueError(f"{sc.name}: a draw of the prior's mode is labelled another mode, so its modes overlap; "
+                                 "a reference by modes needs separate modes (use the prior's draws: mode_probs=None)")
+            draws.append(torch.as_tensor(sc.hidden(theta)))
+            log_ratio.append(torch.as_tensor(np.log(prior_w[modes]) - np.log(a[b][modes])))
+        cand, log_ratio = torch.stack(draws), torch.stack(log_ratio)
     known = sc.known_parameters(torch.as_tensor(data.theta[idx]))
     logw = log_likelihood(model, cand, torch.as_tensor(data.windows[idx]), torch.as_tensor(data.before[idx]), known, batch)
-    return cand, torch.softmax(logw, -1)
+    return cand, torch.softmax(logw + log_ratio, -1)
 
 
-def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int, is_samples: int) -> dict:
+#: the reference's proposals (``build_report(reference_proposal=)``): the true prior's draws, or
+#: its draws within modes allocated by the model's amortized posterior (``importance_posterior``)
+REFERENCE_PROPOSALS = ("prior", "modes")
+
+
+def reference_mode_probs(model, data: WindowDataset, idx: np.ndarray, seed: int, samples: int = 1000) -> np.ndarray:
+    """The model's amortized posterior mass per mode ``(B, K)`` on the windows ``idx`` of
+    ``data`` (``samples`` draws each from a generator of its own, seeded ``seed``): where a
+    reference by modes puts its draws (``importance_posterior(mode_probs=)``)."""
+    from .belief import Belief
+    from .posterior_metrics import mode_mass
+
+    sc = model.scenario
+    post = Belief(model, samples).posterior_samples(
+        torch.as_tensor(data.windows[idx], dtype=torch.float32), generator=torch.Generator().manual_seed(seed),
+        before=torch.as_tensor(data.before[idx]), theta_known=sc.known_parameters(torch.as_tensor(data.theta[idx])))
+    return mode_mass(sc, post.double(), data.theta[idx])
+
+
+def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int, is_samples: int,
+                  mode_probs: np.ndarray | None = None) -> dict:
     """What the reference posterior of ``build_report`` depends on: the dataset's bytes, the
     windows drawn (seed and counts) and the model's observation model (prediction horizon,
-    likelihood variance, feature normalization). Two models that agree on these have the same
-    reference, whatever their priors and encoders."""
+    likelihood variance, feature normalization); for a reference by modes also the draws'
+    allocation (``mode_probs``, hashed). Two models that agree on these have the same reference,
+    whatever their priors and encoders."""
     c = model.config
     return {"format": 1, "scenario": model.scenario.name, "dataset_sha256": hashlib.sha256(Path(dataset).read_bytes()).hexdigest(),
             "seed": seed, "windows": windows, "is_windows": is_windows, "is_samples": is_samples,
@@ -47,7 +99,9 @@ def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int,
             "feature_mean": model.feature_mean.tolist(), "feature_std": model.feature_std.tolist(),
             # the open-loop prediction's keys are those of the references cached before it had a name
             **({"prediction": c.prediction} if c.prediction != "open_loop" else {}),
-            **({"outlier_share": c.outlier_share, "outlier_variance": c.outlier_variance} if c.outlier_share else {})}
+            **({"outlier_share": c.outlier_share, "outlier_variance": c.outlier_variance} if c.outlier_share else {}),
+            **({"proposal": "modes", "mode_probs_sha256": hashlib.sha256(np.ascontiguousarray(mode_probs, dtype=np.float64).tobytes()).hexdigest()}
+               if mode_probs is not None else {})}
 
 
 def reference_path(cache: str | Path, key: dict) -> Path:
@@ -107,7 +161,7 @@ def reference_windows(rng: np.random.Generator, n: int, is_windows: int) -> np.n
 
 
 def fill_reference_cache(model_path: str, dataset: str, reference_cache: str | Path, windows: int = 500,
-                         is_windows: int = 40, is_samples: int = 2000, seed: int = 0) -> Path:
+                         is_windows: int = 40, is_samples: int = 2000, seed: int = 0, reference_proposal: str = "prior") -> Path:
     """Compute (or check) the reference posterior that ``build_report`` with the same arguments
     would use, and keep it in ``reference_cache`` (``cached_reference``), without the rest of the
     report: the same draws, so a later report reads it instead of solving. Returns its file."""
@@ -116,8 +170,11 @@ def fill_reference_cache(model_path: str, dataset: str, reference_cache: str | P
     model.scenario.check_config(data.config, what=f"dataset {dataset}")
     if is_windows < 1:
         raise ValueError(f"is_windows must be >= 1 for a reference, got {is_windows}")
+    if reference_proposal not in REFERENCE_PROPOSALS:
+        raise ValueError(f"reference_proposal must be one of {REFERENCE_PROPOSALS}, got {reference_proposal!r}")
     rng, sub = report_windows(data, windows, seed)
     j = reference_windows(rng, len(sub), is_windows)
-    key = reference_key(model, dataset, seed, windows, is_windows, is_samples)
-    cached_reference(reference_cache, key, lambda: importance_posterior(model, sub, j, is_samples, rng))
+    probs = reference_mode_probs(model, sub, j, seed + 2) if reference_proposal == "modes" else None
+    key = reference_key(model, dataset, seed, windows, is_windows, is_samples, probs)
+    cached_reference(reference_cache, key, lambda: importance_posterior(model, sub, j, is_samples, rng, mode_probs=probs))
     return reference_path(reference_cache, key)

@@ -54,11 +54,13 @@ from .mle import MLEstimator
 from .posterior_metrics import CALIBRATION_LEVELS, coverage, energy_distance, hdr_rank, kde_nll, mode_mass
 from .prior_summaries import humans_of, per_human_summary, prior_summary
 from .reference_posterior import (  # noqa: F401 (re-exported)
+    REFERENCE_PROPOSALS,
     cached_reference,
     fill_reference_cache,
     importance_posterior,
     learned_prior_posterior,
     reference_key,
+    reference_mode_probs,
     reference_path,
     reference_windows,
     report_windows,
@@ -90,12 +92,20 @@ def _summ(values: torch.Tensor, mask: np.ndarray) -> float | None:
 
 def build_report(model_path: str, dataset: str, windows: int = 500, samples: int = 1000, mle_calls: int = 5,
                  is_windows: int = 40, is_samples: int = 2000, seed: int = 0, refine: int = 0,
-                 reference_cache: str | Path | None = None) -> dict:
+                 reference_cache: str | Path | None = None, reference_proposal: str = "prior",
+                 learned_prior_exact: bool = True) -> dict:
     """The report (module docstring) as a dict; ``refine > 0``: also the importance-sampling
     refinement of the posterior (``refinement.refine_posterior``) with that many proposals per
     window, reported as the separate method "refined" beside the amortized posterior.
     ``reference_cache``: a folder where the reference posterior is kept and reused by reports of
-    models with the same observation model (``cached_reference``, ``reference_key``)."""
+    models with the same observation model (``cached_reference``, ``reference_key``).
+    ``reference_proposal``: ``"prior"``, the reference's draws are the true prior's; ``"modes"``,
+    the true prior's within modes allocated by this model's posterior mode masses (the same
+    target, for posteriors far sharper than the prior: ``reference_posterior.importance_posterior``).
+    ``learned_prior_exact``: also the model's exact posterior under its learned prior on the
+    reference's windows (``is_samples`` more solves per window)."""
+    if reference_proposal not in REFERENCE_PROPOSALS:
+        raise ValueError(f"reference_proposal must be one of {REFERENCE_PROPOSALS}, got {reference_proposal!r}")
     data = WindowDataset.load(dataset)
     model = load_model(model_path)
     sc = model.scenario
@@ -163,13 +173,16 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
                                               for gname, mask in groups.items() if mask.any()}}
     if is_windows > 0:
         j = reference_windows(rng, len(sub), is_windows)
-        key = None if reference_cache is None else reference_key(model, dataset, seed, windows, is_windows, is_samples)
-        ref_s, ref_w = cached_reference(reference_cache, key, lambda: importance_posterior(model, sub, j, is_samples, rng))
+        probs = reference_mode_probs(model, sub, j, seed + 2) if reference_proposal == "modes" else None
+        key = None if reference_cache is None else reference_key(model, dataset, seed, windows, is_windows, is_samples, probs)
+        ref_s, ref_w = cached_reference(reference_cache, key,
+                                        lambda: importance_posterior(model, sub, j, is_samples, rng, mode_probs=probs))
         ref_mean = (ref_w[..., None] * ref_s).sum(1)
         ed = energy_distance(ref_s, ref_w, post[j][:, :500])
         ess = 1.0 / (ref_w**2).sum(-1)
         report["importance_sampling"] = {
-            "windows": len(j), "prior_samples": is_samples, "median_effective_sample_size": float(ess.median()),
+            "windows": len(j), "prior_samples": is_samples, "proposal": reference_proposal,
+            "median_effective_sample_size": float(ess.median()),
             "energy_distance_mean": float(ed.mean()), "vae_vs_reference_mean_error": float((post[j].mean(1) - ref_mean).norm(dim=-1).mean()),
             "reference_posterior_mean_error": float((ref_mean - truth[j]).norm(dim=-1).mean()),
             "vae_posterior_mean_error": float(mean_err[j].mean()),
@@ -195,10 +208,11 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
         report["importance_sampling"].update({f"vae_mass_{m}": float(vae_mass[:, k].mean()) for k, m in enumerate(sc.mode_names)})
         # the exact posterior of the model itself, under its learned prior: what a perfect
         # encoder would give; its distance to the reference is the learned prior's share
-        lp_s, lp_w = learned_prior_posterior(model, sub, j, is_samples, torch.Generator().manual_seed(seed + 1))
         vae_j = post[j][:, :500]
-        rows = {"reference (true prior)": (ref_s, ref_w), "exact under the learned prior": (lp_s, lp_w),
-                "VAE": (vae_j, torch.full(vae_j.shape[:2], 1.0 / vae_j.shape[1], dtype=vae_j.dtype))}
+        rows = {"reference (true prior)": (ref_s, ref_w)}
+        if learned_prior_exact:
+            rows["exact under the learned prior"] = learned_prior_posterior(model, sub, j, is_samples, torch.Generator().manual_seed(seed + 1))
+        rows["VAE"] = (vae_j, torch.full(vae_j.shape[:2], 1.0 / vae_j.shape[1], dtype=vae_j.dtype))
         if refined is not None:
             rows["refined"] = (refined.samples[jj], refined.weights[jj])
         table_is = {}
@@ -214,7 +228,9 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
                                   float(energy_distance(ref_s[..., c:c + 1], ref_w, smp[..., c:c + 1], wt).mean())
                                   for c in range(smp.shape[-1])],
                               "energy_distance_to_reference_unbiased": float(energy_distance(ref_s, ref_w, smp, wt, unbiased=True).mean()),
-                              "energy_distance_to_learned_prior_exact": float(energy_distance(lp_s, lp_w, smp, wt).mean()),
+                              "energy_distance_to_learned_prior_exact": (
+                                  float(energy_distance(*rows["exact under the learned prior"], smp, wt).mean())
+                                  if learned_prior_exact else None),
                               "posterior_mean_error": float((((wt[..., None] * smp).sum(1)) - truth[j]).norm(dim=-1).mean()),
                               "coverage_50": cov["0.50"], "coverage_90": cov["0.90"],
                               **{f"mass_{m}": float(mm[:, k].mean()) for k, m in enumerate(sc.mode_names)}}
@@ -237,6 +253,11 @@ def main(argv=None) -> None:
     ap.add_argument("--reference-cache", default=None,
                     help="folder keeping the importance-sampling reference, reused by reports of models with the same "
                          "observation model and dataset (prediction horizon, likelihood variance, feature statistics)")
+    ap.add_argument("--reference-proposal", choices=REFERENCE_PROPOSALS, default="prior",
+                    help="the reference's draws: the true prior's, or its draws within modes allocated by the model's "
+                         "posterior mode masses (the same target; for sharp posteriors over many modes)")
+    ap.add_argument("--no-learned-prior-exact", action="store_true",
+                    help="leave out the model's exact posterior under its learned prior (is-samples solves per window)")
     ap.add_argument("--reference-only", action="store_true",
                     help="only compute the reference posterior into --reference-cache (the draws a report with the same "
                          "arguments uses), e.g. beside a training run")
@@ -245,11 +266,11 @@ def main(argv=None) -> None:
         if not args.reference_cache:
             ap.error("--reference-only needs --reference-cache")
         path = fill_reference_cache(args.model, args.dataset, args.reference_cache, args.windows, args.is_windows,
-                                    args.is_samples, args.seed)
+                                    args.is_samples, args.seed, args.reference_proposal)
         print(json.dumps({"reference": str(path)}))
         return
     rep = build_report(args.model, args.dataset, args.windows, args.samples, args.mle_calls, args.is_windows, args.is_samples, args.seed,
-                       args.refine, args.reference_cache)
+                       args.refine, args.reference_cache, args.reference_proposal, not args.no_learned_prior_exact)
     md = markdown(rep)
     if args.out:
         out = Path(args.out)

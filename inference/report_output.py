@@ -100,7 +100,7 @@ def markdown(report: dict) -> str:
     if "importance_sampling" in report:
         isr = dict(report["importance_sampling"])
         table_is = isr.pop("posteriors", None)
-        lines += ["", "Reference posterior by importance sampling: " + ", ".join(f"{k} {v:.4g}" for k, v in isr.items())]
+        lines += ["", "Reference posterior by importance sampling: " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in isr.items())]
         if table_is:
             names = [k[5:] for k in next(iter(table_is.values())) if k.startswith("mass_")]
             lines += ["", f"On these {isr['windows']} windows: each posterior's energy distance to the reference (true prior) and "
@@ -111,7 +111,7 @@ def markdown(report: dict) -> str:
             for name, r in table_is.items():
                 mass = " / ".join(f"{r['mass_' + m]:.3f}" for m in names)
                 lines.append(f"| {name} | {r['energy_distance_to_reference']:.4f} | {r['energy_distance_to_reference_unbiased']:.4f} | "
-                             f"{r['energy_distance_to_learned_prior_exact']:.4f} | "
+                             f"{'-' if r['energy_distance_to_learned_prior_exact'] is None else format(r['energy_distance_to_learned_prior_exact'], '.4f')} | "
                              f"{r['posterior_mean_error']:.4f} | {r['coverage_50']:.1f} | {r['coverage_90']:.1f} | {mass} |")
             first = next(iter(table_is.values()))
             if "energy_distance_by_true_mode" in first:

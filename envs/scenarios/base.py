@@ -147,9 +147,17 @@ class Scenario(abc.ABC):
                           modes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``theta (B, p)`` with the hidden entries drawn from the prior, and mode labels ``(B,)``.
 
-        The prior is a mixture with one component per entry of ``mode_names``; ``modes (B,)``
-        (integer labels) draws each sample from the given component instead of a random one.
+        The prior is a mixture with one component per entry of ``mode_names``, drawn with the
+        weights ``mode_weights``; ``modes (B,)`` (integer labels) draws each sample from the given
+        component instead of a random one.
         """
+
+    @property
+    def mode_weights(self) -> np.ndarray:
+        """The prior's weight of each mode ``(K,)``, the probabilities ``sample_parameters`` draws
+        the modes with (all modes equally likely unless a scenario overrides this)."""
+        k = len(self.mode_names)
+        return np.full(k, 1.0 / k)
 
     def mode_of(self, theta) -> np.ndarray:
         """Mode labels ``(B,)`` (int64) of parameter vectors ``theta (B, p)`` (numpy).
