@@ -18,7 +18,7 @@ For kept candidate files of a fit on episodes (``empirical_prior --save-candidat
     python benchmarks/fit_candidates_vs_truth.py --dataset data/intersection4.npz \
         --prior runs/eb4_cl/r123.fit.json --model runs/eb4_cl/r123.pt \
         --candidates runs/eb4_cl/r1_s0/round0.npz runs/eb4_cl/r1_s1/round0.npz ... \
-        [--likelihood-at-truth 8] [--out results/.../fit_candidates_vs_truth.json]
+        [--units-of <a file>] [--likelihood-at-truth 8] [--out results/.../fit_candidates_vs_truth.json]
 """
 from __future__ import annotations
 
@@ -73,6 +73,8 @@ def main() -> None:
     ap.add_argument("--model", required=True, help="the fit's model (its decoder, observation model and scenario)")
     ap.add_argument("--prior", required=True, help="the prior the candidates are weighed under (record or model)")
     ap.add_argument("--candidates", nargs="+", required=True)
+    ap.add_argument("--units-of", default=None, metavar="FILE",
+                    help="only the units a candidate file holds (e.g. a pilot's, to compare rounds on its episodes)")
     ap.add_argument("--likelihood-at-truth", type=int, default=0, metavar="E")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None)
@@ -82,6 +84,11 @@ def main() -> None:
     sc = model.scenario
     train, _ = WindowDataset.load(args.dataset).split()
     units = pooled_units(args.candidates, prior_of(args.prior))
+    if args.units_of:
+        only = {tuple(int(r) for r in rows) for rows in load_candidates(args.units_of)["rows"]}
+        units = {k: v for k, v in units.items() if k in only}
+        if len(units) != len(only):
+            raise SystemExit(f"--units-of {args.units_of}: {len(only) - len(units)} of its {len(only)} units are in no candidate file")
     keys = sorted(units)
     first_rows = np.array([k[0] for k in keys])
     truth = sc.hidden(train.theta[first_rows])
