@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.latent_prior import shared_mixture_log_density
 from bayes_inverse.inference.prior_candidates import load_candidates
+from bayes_inverse.inference.prior_em import candidate_log_weights
 from bayes_inverse.inference.prior_summaries import human_dim, own_modes
 from bayes_inverse.inference.refinement import log_likelihood
 from result_output import emit
@@ -47,15 +47,15 @@ def prior_of(path: str):
     return tuple(t.double() for t in (m.prior_log_weights, m.prior_means, m.prior_stds))
 
 
-def pooled_units(paths, fit) -> dict[tuple, tuple[torch.Tensor, torch.Tensor, list[float]]]:
+def pooled_units(paths, fit, prediction: str) -> dict[tuple, tuple[torch.Tensor, torch.Tensor, list[float]]]:
     """Per unit (its rows): candidates ``z (S, h)``, log weights normalized per file then
     equally weighted across files, and each file's effective sample size."""
     units: dict[tuple, list] = {}
     for path in paths:
         c = load_candidates(path)
-        lw = torch.where(torch.isfinite(c["log_lik"]),
-                         c["log_lik"] - c["log_r"] + shared_mixture_log_density(c["z"].double(), *fit),
-                         torch.full_like(c["log_lik"], -math.inf))
+        if c["prediction"] != prediction:
+            raise SystemExit(f"{path}: log-likelihoods of the {c['prediction']} prediction, the model's is {prediction}")
+        lw = candidate_log_weights(c["z"].double(), c["log_r"], c["log_lik"], fit)
         for rows, z, lw_u in zip(c["rows"], c["z"].double(), lw):
             units.setdefault(tuple(int(r) for r in rows), []).append((z, lw_u - torch.logsumexp(lw_u, 0)))
     out = {}
@@ -73,6 +73,8 @@ def main() -> None:
     ap.add_argument("--model", required=True, help="the fit's model (its decoder, observation model and scenario)")
     ap.add_argument("--prior", required=True, help="the prior the candidates are weighed under (record or model)")
     ap.add_argument("--candidates", nargs="+", required=True)
+    ap.add_argument("--min-start", type=int, default=0,
+                    help="the fit's --min-start: its candidate files' rows index the training windows starting there or later")
     ap.add_argument("--units-of", default=None, metavar="FILE",
                     help="only the units a candidate file holds (e.g. a pilot's, to compare rounds on its episodes)")
     ap.add_argument("--likelihood-at-truth", type=int, default=0, metavar="E")
@@ -83,7 +85,9 @@ def main() -> None:
     model = load_model(args.model)
     sc = model.scenario
     train, _ = WindowDataset.load(args.dataset).split()
-    units = pooled_units(args.candidates, prior_of(args.prior))
+    if args.min_start:
+        train = train.subset(train.start >= args.min_start)
+    units = pooled_units(args.candidates, prior_of(args.prior), model.config.prediction)
     if args.units_of:
         only = {tuple(int(r) for r in rows) for rows in load_candidates(args.units_of)["rows"]}
         units = {k: v for k, v in units.items() if k in only}
@@ -110,6 +114,8 @@ def main() -> None:
               "per_human_mode": per_mode}
     if args.likelihood_at_truth:
         left = [k for k in keys if names[sc.mode_of(train.theta[[k[0]]])[0], 0] == names[0, 0]][: args.likelihood_at_truth]
+        if not left:
+            raise SystemExit(f"no unit whose first human is in mode {names[0, 0]!r}")
         points = []
         for key in left:
             z, lw, _ = units[key]

@@ -54,7 +54,7 @@ from bayes_inverse.envs.datasets import WindowDataset
 
 from .checkpoints import load_model, save_model
 from .prior_candidates import load_candidates, refit_from_candidates, save_candidates  # noqa: F401 (re-exported)
-from .prior_em import em_fit, log_gauss, median_effective_sample_size  # noqa: F401 (re-exported)
+from .prior_em import candidate_log_weights, em_fit, log_gauss, median_effective_sample_size  # noqa: F401 (re-exported)
 from .prior_proposals import (  # noqa: F401 (re-exported)
     ADAPT_BLOCKS,
     EPISODE_PROPOSALS,
@@ -221,6 +221,8 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             raise ValueError(f"shard {cfg.shard}: no unit of {len(groups)} in this part")
         g = torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=g)) + i)
     blocks, feature_blocks = player_blocks(sc) if cfg.adapt_blocks == "players" else (None, None)
+    if not blocks:  # no player with hidden parameters and features of its own: the joint adaptation
+        blocks, feature_blocks = None, None
     fit, rounds = None, []
     if init is not None:
         fit = tuple(torch.as_tensor(t, dtype=torch.float64) for t in init)

@@ -50,12 +50,17 @@ def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Ten
     return (log_w, mean, std), trace
 
 
+def candidate_log_weights(z: Tensor, log_r: Tensor, log_lik: Tensor, fit: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+    """``log pi(z) + log p(y | z) - log r(z)`` ``(N, S)`` of candidates ``z (N, S, h)`` under the
+    mixture prior ``fit`` (unnormalized; failed solves: ``-inf``)."""
+    return torch.where(torch.isfinite(log_lik), log_lik - log_r + shared_mixture_log_density(z, *fit),
+                       torch.full_like(log_lik, -math.inf))
+
+
 def median_effective_sample_size(z: Tensor, log_r: Tensor, log_lik: Tensor, fit: tuple[Tensor, Tensor, Tensor]) -> float:
     """The median over units of the effective sample size of their candidates ``z (N, S, h)``
     weighed by ``pi(z) p(y | z) / r(z)`` under the mixture prior ``fit`` (failed solves: weight 0)."""
-    lw = torch.where(torch.isfinite(log_lik), log_lik - log_r + shared_mixture_log_density(z, *fit),
-                     torch.full_like(log_lik, -math.inf))
-    ess = 1.0 / (torch.softmax(lw, -1) ** 2).sum(-1)
+    ess = 1.0 / (torch.softmax(candidate_log_weights(z, log_r, log_lik, fit), -1) ** 2).sum(-1)
     return float(ess[torch.isfinite(ess)].median())
 
 

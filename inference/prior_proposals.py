@@ -210,7 +210,7 @@ def staged_candidates(n: int, sizes: list[int], h: int, cfg, generator: torch.Ge
     ``blocks``)."""
     def score(z):
         out = unit_log_likelihood(z)
-        return out if blocks else (out, None)
+        return out if blocks is not None else (out, None)
 
     z, log_r = first if first is not None else draw_candidates(n, sizes[0], h, cfg, generator, fit, moments)
     ll, bl = score(z)

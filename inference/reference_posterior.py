@@ -22,19 +22,25 @@ from bayes_inverse.envs.datasets import WindowDataset
 from .checkpoints import load_model
 from .refinement import log_likelihood
 
+#: a reference by modes: the share of its draws allocated by the prior's mode weights
+MODE_DEFENSIVE = 0.2
+
 
 def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rng: np.random.Generator, batch: int = 4096,
-                         mode_probs: np.ndarray | None = None, defensive: float = 0.2):
+                         mode_probs: np.ndarray | None = None, defensive: float | None = None):
     """Weighted samples ``(B, n, h)``, weights ``(B, n)`` of the reference posterior: the
     scenario's true prior times the model's own observation model (``refinement.log_likelihood``:
     its prediction, its likelihood variance), all the windows' games solved together in calls of
     ``batch``. The ``n`` draws per window are the true prior's, or with ``mode_probs (B, K)`` (a
     guess of each window's posterior mass per mode, e.g. the amortized posterior's,
     ``posterior_metrics.mode_mass``) the true prior's within modes drawn from ``a = (1 -
-    defensive) mode_probs + defensive mode_weights``, weighed by ``mode_weights[m] / a[m]`` for a
-    draw of mode ``m``: the same target with the draws where the posterior is (the prior's
-    modes are separate, so a draw's density under another mode's component is nil; checked: a
-    draw that ``mode_of`` labels with another mode than it was drawn from raises)."""
+    defensive) mode_probs + defensive mode_weights`` (``defensive``: ``MODE_DEFENSIVE`` by
+    default): the same target with the draws where the posterior is, each weighed by the ratio of
+    the prior's mixture to the allocation's, ``sum_k w_k p_k(theta) / sum_k a_k p_k(theta)``, with
+    each mode's component ``p_k`` from the scenario's Gaussian summaries
+    (``Scenario.mode_log_densities``). Where the modes are separate, as in every scenario here,
+    that is ``w_m / a_m`` for a draw of mode ``m`` whatever the summaries; only in an overlap
+    (the highway: about 2.5e-5 of draws) do they count."""
     sc = model.scenario
     B = len(idx)
     if mode_probs is None:
@@ -45,21 +51,23 @@ def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rn
         probs = np.asarray(mode_probs, dtype=np.float64)
         if probs.shape != (B, len(prior_w)) or not np.isfinite(probs).all() or (probs < 0).any():
             raise ValueError(f"mode_probs must be finite and >= 0 of shape ({B}, {len(prior_w)}), got {probs.shape}")
+        defensive = MODE_DEFENSIVE if defensive is None else defensive
         if not 0 < defensive <= 1:
             raise ValueError(f"defensive must be in (0, 1], got {defensive}")
         total = probs.sum(-1, keepdims=True)
         if (total <= 0).any():
             raise ValueError("every window's mode_probs must have a positive sum")
         a = (1 - defensive) * probs / total + defensive * prior_w
+        a = a / a.sum(-1, keepdims=True)
         draws, log_ratio = [], []
+        with np.errstate(divide="ignore"):
+            log_prior_w, log_a = np.log(prior_w), np.log(a)
         for b in range(B):
-            modes = rng.choice(len(prior_w), size=n, p=a[b] / a[b].sum())
+            modes = rng.choice(len(prior_w), size=n, p=a[b])
             theta, _ = sc.sample_parameters(rng, n, modes=modes)
-            if (sc.mode_of(theta) != modes).any():
-                raise ValueError(f"{sc.name}: a draw of the prior's mode is labelled another mode, so its modes overlap; "
-                                 "a reference by modes needs separate modes (use the prior's draws: mode_probs=None)")
+            dens = sc.mode_log_densities(theta)
+            log_ratio.append(torch.as_tensor(np.logaddexp.reduce(log_prior_w + dens, -1) - np.logaddexp.reduce(log_a[b] + dens, -1)))
             draws.append(torch.as_tensor(sc.hidden(theta)))
-            log_ratio.append(torch.as_tensor(np.log(prior_w[modes]) - np.log(a[b][modes])))
         cand, log_ratio = torch.stack(draws), torch.stack(log_ratio)
     known = sc.known_parameters(torch.as_tensor(data.theta[idx]))
     logw = log_likelihood(model, cand, torch.as_tensor(data.windows[idx]), torch.as_tensor(data.before[idx]), known, batch)
@@ -86,12 +94,13 @@ def reference_mode_probs(model, data: WindowDataset, idx: np.ndarray, seed: int,
 
 
 def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int, is_samples: int,
-                  mode_probs: np.ndarray | None = None) -> dict:
+                  mode_probs: np.ndarray | None = None, defensive: float | None = None) -> dict:
     """What the reference posterior of ``build_report`` depends on: the dataset's bytes, the
     windows drawn (seed and counts) and the model's observation model (prediction horizon,
-    likelihood variance, feature normalization); for a reference by modes also the draws'
-    allocation (``mode_probs``, hashed). Two models that agree on these have the same reference,
-    whatever their priors and encoders."""
+    likelihood variance, feature normalization). Two models that agree on these have the same
+    plain reference, whatever their priors and encoders. A reference by modes also depends on
+    its draws' allocation (``mode_probs``, hashed, and ``defensive``), which comes from a model's
+    own posterior: each model has its own."""
     c = model.config
     return {"format": 1, "scenario": model.scenario.name, "dataset_sha256": hashlib.sha256(Path(dataset).read_bytes()).hexdigest(),
             "seed": seed, "windows": windows, "is_windows": is_windows, "is_samples": is_samples,
@@ -100,7 +109,7 @@ def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int,
             # the open-loop prediction's keys are those of the references cached before it had a name
             **({"prediction": c.prediction} if c.prediction != "open_loop" else {}),
             **({"outlier_share": c.outlier_share, "outlier_variance": c.outlier_variance} if c.outlier_share else {}),
-            **({"proposal": "modes", "mode_probs_sha256": hashlib.sha256(np.ascontiguousarray(mode_probs, dtype=np.float64).tobytes()).hexdigest()}
+            **({"proposal": "modes", "defensive": MODE_DEFENSIVE if defensive is None else defensive, "mode_probs_sha256": hashlib.sha256(np.ascontiguousarray(mode_probs, dtype=np.float64).tobytes()).hexdigest()}
                if mode_probs is not None else {})}
 
 

@@ -9,7 +9,9 @@ For a random subset of the validation windows of a dataset:
   (``mle_calls * 10`` gradient steps) from a uniform or a learned-prior initial guess;
 - beyond the paper, on ``is_windows`` of them: a reference posterior by importance sampling
   (``is_samples`` draws from the scenario's true prior, one batched game solve each, weights
-  from the same Gaussian observation model as the VAE's), and its distance to the VAE's
+  from the same Gaussian observation model as the VAE's; or the true prior's draws within modes
+  allocated by the VAE's posterior mode masses and weighed back, ``reference_proposal="modes"``,
+  ``reference_posterior.importance_posterior``), and its distance to the VAE's
   posterior (energy distance; error of the VAE's posterior mean against the reference's). The
   energy distance is reported as the plain V-statistic (the issue's figure) and unbiased
   (``posterior_metrics.energy_distance(unbiased=True)``), beside the estimator's floor: the distance between the
@@ -98,7 +100,8 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     refinement of the posterior (``refinement.refine_posterior``) with that many proposals per
     window, reported as the separate method "refined" beside the amortized posterior.
     ``reference_cache``: a folder where the reference posterior is kept and reused by reports of
-    models with the same observation model (``cached_reference``, ``reference_key``).
+    models with the same observation model (``cached_reference``, ``reference_key``; a reference
+    by modes only by the same model's).
     ``reference_proposal``: ``"prior"``, the reference's draws are the true prior's; ``"modes"``,
     the true prior's within modes allocated by this model's posterior mode masses (the same
     target, for posteriors far sharper than the prior: ``reference_posterior.importance_posterior``).
@@ -252,7 +255,8 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None, help="folder for report.json and report.md")
     ap.add_argument("--reference-cache", default=None,
                     help="folder keeping the importance-sampling reference, reused by reports of models with the same "
-                         "observation model and dataset (prediction horizon, likelihood variance, feature statistics)")
+                         "observation model and dataset (prediction horizon, likelihood variance, feature statistics); "
+                         "a reference by modes only by the same model's")
     ap.add_argument("--reference-proposal", choices=REFERENCE_PROPOSALS, default="prior",
                     help="the reference's draws: the true prior's, or its draws within modes allocated by the model's "
                          "posterior mode masses (the same target; for sharp posteriors over many modes)")

@@ -168,14 +168,17 @@ class Scenario(abc.ABC):
         scenario) and weighted by how often the prior draws the mode. Scenarios whose modes
         are not separable this way should override it.
         """
+        return (self.mode_log_densities(theta) + self._mode_components()[2][None]).argmax(1).astype(np.int64)
+
+    def mode_log_densities(self, theta) -> np.ndarray:
+        """``(B, K)``: the log density of the hidden entries of ``theta (B, p)`` under each mode's
+        diagonal-Gaussian summary (the one ``mode_of`` labels by)."""
         theta = np.asarray(theta, dtype=np.float64)
         if theta.ndim != 2 or theta.shape[1] != self.game.param_dim:
             raise ValueError(f"theta must have shape (B, {self.game.param_dim}), got {theta.shape}")
-        mean, std, log_weight = self._mode_components()
-        h = theta[:, list(self.hidden_indices)]
-        z = (h[:, None, :] - mean[None]) / std[None]
-        loglik = -0.5 * (z**2).sum(-1) - np.log(std).sum(-1)[None] + log_weight[None]
-        return loglik.argmax(1).astype(np.int64)
+        mean, std, _ = self._mode_components()
+        z = (theta[:, list(self.hidden_indices)][:, None, :] - mean[None]) / std[None]
+        return -0.5 * (z**2).sum(-1) - np.log(std).sum(-1)[None] - 0.5 * self.hidden_dim * np.log(2 * np.pi)
 
     def _mode_components(self, samples: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per mode: mean and standard deviation ``(K, h)`` of the hidden entries and the log

@@ -250,6 +250,14 @@ def test_block_adaptation_follows_each_blocks_own_likelihood():
     mean, std = adapted_moments(z, log_r, ll, fit, previous, cfg, parts, [[0], [1]])
     torch.testing.assert_close(mean, torch.tensor([[0.0, 1.0, 6.0]], dtype=torch.float64), atol=1e-6, rtol=0)
     torch.testing.assert_close(std, torch.full((1, 3), 1e-3, dtype=torch.float64), atol=1e-6, rtol=0)
+    # a block whose part splits its weight between two candidates takes their weighted mean and spread
+    soft = parts.clone()
+    soft[0, :, 0] = torch.tensor([0.0, -0.5, -50.0], dtype=torch.float64)
+    mean, std = adapted_moments(z, log_r, ll, fit, previous, cfg, soft, [[0], [1]])
+    w1 = 1 / (1 + math.exp(0.5))  # candidate 1's share of block 0's weight
+    torch.testing.assert_close(mean[0, 0], torch.tensor(w1, dtype=torch.float64), atol=2e-3, rtol=0)
+    torch.testing.assert_close(std[0, 0], torch.tensor(math.sqrt(w1 * (1 - w1)), dtype=torch.float64), atol=2e-3, rtol=0)
+    torch.testing.assert_close(mean[0, 1:], torch.tensor([1.0, 6.0], dtype=torch.float64), atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="block_log_lik of shape"):
         adapted_moments(z, log_r, ll, fit, previous, cfg, parts[..., :1], [[0], [1]])
 
@@ -284,3 +292,32 @@ def test_a_fit_adapts_by_player_blocks(eb_vae, highway_data):
     assert players["rounds"][0]["median_effective_sample_size"] > 0.5 * joint["rounds"][0]["median_effective_sample_size"]
     with pytest.raises(ValueError, match="adapt_blocks must be one of"):
         EmpiricalPriorConfig(adapt_blocks="humans")
+
+
+def test_an_episodes_proposal_from_its_windows(eb_vae, highway_data, monkeypatch):
+    """With a proposal model and episodes of 3 windows, the first stage's per-episode Gaussian is
+    its narrowest window's or the product of its windows' (never wider than the narrowest one in
+    any coordinate), from the same amortized posteriors."""
+    import bayes_inverse.inference.empirical_prior as ep
+    from bayes_inverse.inference import load_pretrained
+
+    seen = {}
+    real = ep.staged_candidates
+
+    def recording(n, sizes, h, cfg, generator, fit, moments, *args, **kwargs):
+        seen[cfg.episode_proposal] = moments
+        return real(n, sizes, h, cfg, generator, fit, moments, *args, **kwargs)
+
+    monkeypatch.setattr(ep, "staged_candidates", recording)
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=4, candidates=8, rounds=1, iterations=5, episode_windows=3, adapt_stages=2)
+    start = (eb_vae.prior_log_weights.clone(), eb_vae.prior_means.clone(), eb_vae.prior_stds.clone())
+    proposal = load_pretrained("highway")
+    for how in ("narrowest", "product"):
+        eb_vae.set_latent_prior(*start)
+        record = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, episode_proposal=how), torch.Generator().manual_seed(0),
+                                     proposal=proposal)
+        assert record["config"]["episode_proposal"] == how and record["rounds"][0]["episodes"] == 4
+    (m_n, s_n), (m_p, s_p) = seen["narrowest"], seen["product"]
+    assert m_n.shape == m_p.shape == (4, 1)
+    assert (s_p <= s_n + 1e-12).all() and (s_p < s_n).any()

@@ -25,8 +25,9 @@ def highway_windows():
 
 
 def test_every_scenarios_modes_are_drawn_with_their_weights_and_are_separate():
-    """``mode_weights`` is what ``sample_parameters`` draws modes with, and a draw of a mode is
-    labelled that mode (what a reference by modes needs)."""
+    """``mode_weights`` is what ``sample_parameters`` draws modes with; a draw of a mode has
+    nearly all its summary density in that mode's component (what makes a reference by modes
+    weigh it by ``w_m / a_m``), and ``mode_of`` is the weighted densities' argmax."""
     for name in ("highway", "intersection", "intersection4", "merge"):
         sc = make_scenario(name)
         rng = np.random.default_rng(0)
@@ -35,7 +36,10 @@ def test_every_scenarios_modes_are_drawn_with_their_weights_and_are_separate():
         assert np.abs(share - sc.mode_weights).max() < 0.015, (name, share)
         for m in range(len(sc.mode_names)):
             theta, _ = sc.sample_parameters(rng, 2000, modes=np.full(2000, m))
-            assert (sc.mode_of(theta) == m).all()
+            dens = sc.mode_log_densities(theta)
+            own = np.exp(dens[:, m] - np.logaddexp.reduce(dens, -1))
+            assert np.median(own) > 1 - 1e-9 and (own < 0.5).mean() < 1e-3, (name, m)
+            np.testing.assert_array_equal(sc.mode_of(theta), (dens + sc._mode_components()[2]).argmax(1))
 
 
 def test_a_reference_by_modes_has_the_plain_references_target(highway_windows):
@@ -65,7 +69,7 @@ def test_a_reference_by_modes_has_the_plain_references_target(highway_windows):
     assert (results["right"][2] > results["wrong"][2]).all()
 
 
-def test_a_reference_by_modes_refuses_bad_allocations_and_overlapping_modes(intersection_windows, monkeypatch):
+def test_a_reference_by_modes_refuses_bad_allocations(intersection_windows):
     data, idx = intersection_windows
     model = load_model(SHIPPED / "intersection.pt")
     rng = np.random.default_rng(0)
@@ -75,9 +79,6 @@ def test_a_reference_by_modes_refuses_bad_allocations_and_overlapping_modes(inte
         importance_posterior(model, data, idx, 8, rng, mode_probs=np.zeros((3, 2)))
     with pytest.raises(ValueError, match="defensive"):
         importance_posterior(model, data, idx, 8, rng, mode_probs=np.ones((3, 2)), defensive=0.0)
-    monkeypatch.setattr(type(model.scenario), "mode_of", lambda self, theta: np.zeros(len(theta), dtype=np.int64))
-    with pytest.raises(ValueError, match="modes overlap"):
-        importance_posterior(model, data, idx, 8, rng, mode_probs=np.ones((3, 2)))
 
 
 def test_the_reference_key_of_a_reference_by_modes_holds_its_allocation(tmp_path, intersection_windows):
