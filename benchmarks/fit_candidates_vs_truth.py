@@ -23,7 +23,6 @@ For kept candidate files of a fit on episodes (``empirical_prior --save-candidat
 from __future__ import annotations
 
 import argparse
-import json
 import math
 
 import numpy as np
@@ -32,17 +31,17 @@ from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.prior_candidates import load_candidates
 from bayes_inverse.inference.prior_em import candidate_log_weights
+from bayes_inverse.inference.prior_starts import init_from_record
 from bayes_inverse.inference.prior_summaries import human_dim, own_modes
 from bayes_inverse.inference.refinement import log_likelihood
 from result_output import emit
 
 
-def prior_of(path: str):
-    """A fitted mixture ``(log weights, means, stds)`` from a fit's record (.json) or a model file."""
+def prior_of(path: str, model) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A fitted mixture ``(log weights, means, stds)`` for ``model``'s latent from a fit's record
+    (.json, ``prior_starts.init_from_record``) or a model file."""
     if path.endswith(".json"):
-        p = json.load(open(path))["prior"]
-        return torch.tensor(p["weights"], dtype=torch.float64).log(), torch.tensor(p["means"], dtype=torch.float64), \
-            torch.tensor(p["stds"], dtype=torch.float64)
+        return init_from_record(path, model.config.prior_components, model.config.latent_dim)
     m = load_model(path)
     return tuple(t.double() for t in (m.prior_log_weights, m.prior_means, m.prior_stds))
 
@@ -87,7 +86,7 @@ def main() -> None:
     train, _ = WindowDataset.load(args.dataset).split()
     if args.min_start:
         train = train.subset(train.start >= args.min_start)
-    units = pooled_units(args.candidates, prior_of(args.prior), model.config.prediction)
+    units = pooled_units(args.candidates, prior_of(args.prior, model), model.config.prediction)
     if args.units_of:
         only = {tuple(int(r) for r in rows) for rows in load_candidates(args.units_of)["rows"]}
         units = {k: v for k, v in units.items() if k in only}

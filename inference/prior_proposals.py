@@ -154,8 +154,7 @@ def adapted_moments(z: Tensor, log_r: Tensor, log_lik: Tensor, fit, previous_std
                              f"{None if block_log_lik is None else tuple(block_log_lik.shape)}")
         mean, std = mean.clone(), std.clone()
         for b, coords in enumerate(blocks):
-            m_b, s_b, ok_b = moments_of(torch.where(torch.isfinite(block_log_lik[..., b]), block_log_lik[..., b],
-                                                    torch.full_like(log_lik, -math.inf)))
+            m_b, s_b, ok_b = moments_of(block_log_lik[..., b])  # -inf where the solve failed, as log_lik
             use = ok_b & ok
             mean[:, coords] = torch.where(use, m_b[:, coords], mean[:, coords])
             std[:, coords] = torch.where(use, s_b[:, coords], std[:, coords])

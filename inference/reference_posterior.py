@@ -27,15 +27,14 @@ MODE_DEFENSIVE = 0.2
 
 
 def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rng: np.random.Generator, batch: int = 4096,
-                         mode_probs: np.ndarray | None = None, defensive: float | None = None):
+                         mode_probs: np.ndarray | None = None, defensive: float = MODE_DEFENSIVE):
     """Weighted samples ``(B, n, h)``, weights ``(B, n)`` of the reference posterior: the
     scenario's true prior times the model's own observation model (``refinement.log_likelihood``:
     its prediction, its likelihood variance), all the windows' games solved together in calls of
     ``batch``. The ``n`` draws per window are the true prior's, or with ``mode_probs (B, K)`` (a
     guess of each window's posterior mass per mode, e.g. the amortized posterior's,
     ``posterior_metrics.mode_mass``) the true prior's within modes drawn from ``a = (1 -
-    defensive) mode_probs + defensive mode_weights`` (``defensive``: ``MODE_DEFENSIVE`` by
-    default): the same target with the draws where the posterior is, each weighed by the ratio of
+    defensive) mode_probs + defensive mode_weights``: the same target with the draws where the posterior is, each weighed by the ratio of
     the prior's mixture to the allocation's, ``sum_k w_k p_k(theta) / sum_k a_k p_k(theta)``, with
     each mode's component ``p_k`` from the scenario's Gaussian summaries
     (``Scenario.mode_log_densities``). Where the modes are separate, as in every scenario here,
@@ -51,24 +50,20 @@ def importance_posterior(model, data: WindowDataset, idx: np.ndarray, n: int, rn
         probs = np.asarray(mode_probs, dtype=np.float64)
         if probs.shape != (B, len(prior_w)) or not np.isfinite(probs).all() or (probs < 0).any():
             raise ValueError(f"mode_probs must be finite and >= 0 of shape ({B}, {len(prior_w)}), got {probs.shape}")
-        defensive = MODE_DEFENSIVE if defensive is None else defensive
         if not 0 < defensive <= 1:
             raise ValueError(f"defensive must be in (0, 1], got {defensive}")
         total = probs.sum(-1, keepdims=True)
         if (total <= 0).any():
             raise ValueError("every window's mode_probs must have a positive sum")
-        a = (1 - defensive) * probs / total + defensive * prior_w
-        a = a / a.sum(-1, keepdims=True)
-        draws, log_ratio = [], []
+        a = (1 - defensive) * probs / total + defensive * prior_w  # (B, K), rows sum to 1
+        # every window's modes by the inverse of its allocation's distribution, then all draws at once
+        modes = (rng.random((B, n))[..., None] >= np.cumsum(a, -1)[:, None, :-1]).sum(-1)
+        theta, _ = sc.sample_parameters(rng, B * n, modes=modes.reshape(-1))
+        dens = sc.mode_log_densities(theta).reshape(B, n, -1)
         with np.errstate(divide="ignore"):
-            log_prior_w, log_a = np.log(prior_w), np.log(a)
-        for b in range(B):
-            modes = rng.choice(len(prior_w), size=n, p=a[b])
-            theta, _ = sc.sample_parameters(rng, n, modes=modes)
-            dens = sc.mode_log_densities(theta)
-            log_ratio.append(torch.as_tensor(np.logaddexp.reduce(log_prior_w + dens, -1) - np.logaddexp.reduce(log_a[b] + dens, -1)))
-            draws.append(torch.as_tensor(sc.hidden(theta)))
-        cand, log_ratio = torch.stack(draws), torch.stack(log_ratio)
+            log_ratio = (np.logaddexp.reduce(np.log(prior_w) + dens, -1)
+                         - np.logaddexp.reduce(np.log(a)[:, None, :] + dens, -1))
+        cand, log_ratio = torch.as_tensor(sc.hidden(theta)).reshape(B, n, -1), torch.as_tensor(log_ratio)
     known = sc.known_parameters(torch.as_tensor(data.theta[idx]))
     logw = log_likelihood(model, cand, torch.as_tensor(data.windows[idx]), torch.as_tensor(data.before[idx]), known, batch)
     return cand, torch.softmax(logw + log_ratio, -1)
@@ -94,7 +89,7 @@ def reference_mode_probs(model, data: WindowDataset, idx: np.ndarray, seed: int,
 
 
 def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int, is_samples: int,
-                  mode_probs: np.ndarray | None = None, defensive: float | None = None) -> dict:
+                  mode_probs: np.ndarray | None = None, defensive: float = MODE_DEFENSIVE) -> dict:
     """What the reference posterior of ``build_report`` depends on: the dataset's bytes, the
     windows drawn (seed and counts) and the model's observation model (prediction horizon,
     likelihood variance, feature normalization). Two models that agree on these have the same
@@ -109,7 +104,8 @@ def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int,
             # the open-loop prediction's keys are those of the references cached before it had a name
             **({"prediction": c.prediction} if c.prediction != "open_loop" else {}),
             **({"outlier_share": c.outlier_share, "outlier_variance": c.outlier_variance} if c.outlier_share else {}),
-            **({"proposal": "modes", "defensive": MODE_DEFENSIVE if defensive is None else defensive, "mode_probs_sha256": hashlib.sha256(np.ascontiguousarray(mode_probs, dtype=np.float64).tobytes()).hexdigest()}
+            **({"proposal": "modes", "defensive": defensive,
+                "mode_probs_sha256": hashlib.sha256(np.ascontiguousarray(mode_probs, dtype=np.float64).tobytes()).hexdigest()}
                if mode_probs is not None else {})}
 
 

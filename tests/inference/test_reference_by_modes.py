@@ -111,7 +111,8 @@ def test_the_report_with_a_reference_by_modes(tmp_path, intersection_windows):
 
 def test_under_a_flat_likelihood_a_reference_by_modes_is_the_prior(highway_windows):
     """With an uninformative observation model the posterior is the prior: whatever the
-    allocation, the reference's mass per mode is the prior's mode weights, not the allocation."""
+    allocation, the reference's mass per mode is the prior's mode weights, not the allocation
+    (5000 draws: the bound is over 3 standard errors of the mass for the most uneven one)."""
     import dataclasses
 
     data, idx = highway_windows
@@ -119,5 +120,5 @@ def test_under_a_flat_likelihood_a_reference_by_modes_is_the_prior(highway_windo
     model.config = dataclasses.replace(model.config, likelihood_variance=1e12)
     sc = model.scenario
     probs = np.array([[0.95, 0.05], [0.05, 0.95], [0.7, 0.3]])
-    s, w = importance_posterior(model, data, idx, 600, np.random.default_rng(2), mode_probs=probs)
+    s, w = importance_posterior(model, data, idx, 5000, np.random.default_rng(2), mode_probs=probs)
     np.testing.assert_allclose(mode_mass(sc, s, data.theta[idx], w), np.tile(sc.mode_weights, (3, 1)), atol=0.06)
