@@ -55,6 +55,7 @@ from bayes_inverse.envs.datasets import WindowDataset
 from .checkpoints import load_model, save_model
 from .prior_candidates import load_candidates, refit_from_candidates, save_candidates  # noqa: F401 (re-exported)
 from .prior_em import candidate_log_weights, em_fit, log_gauss, median_effective_sample_size  # noqa: F401 (re-exported)
+from .prior_newton import newton_adapter, window_precisions
 from .prior_proposals import (  # noqa: F401 (re-exported)
     ADAPT_BLOCKS,
     EPISODE_PROPOSALS,
@@ -72,10 +73,12 @@ from .prior_proposals import (  # noqa: F401 (re-exported)
     staged_candidates,
 )
 from .prior_starts import init_from_record, kmeans_start, mixture_init_from, mixture_of_samples  # noqa: F401 (re-exported)
-from .refinement import log_likelihood
+from .refinement import log_likelihood, residuals
 from .vae import PREDICTIONS, StructuredVAE, default_config
 
 Tensor = torch.Tensor
+#: how a fit's later stages adapt (``EmpiricalPriorConfig.adapt_method``)
+ADAPT_METHODS = ("moments", "gauss_newton")
 
 
 @dataclass(frozen=True)
@@ -136,6 +139,15 @@ class EmpiricalPriorConfig:
     #: ``"players"``, each player's hidden parameters to the weights of its own features' part of
     #: the likelihood (``prior_proposals.adapted_moments``, ``player_blocks``)
     adapt_blocks: str = "joint"
+    #: how a later stage's Gaussians are made: ``"moments"``, the weighted moments of the unit's
+    #: candidates so far (``prior_proposals.adapted_moments``), or ``"gauss_newton"``, a
+    #: Gauss-Newton step from its best candidate by finite differences through the prediction,
+    #: with the Laplace approximation's stds (``prior_newton``; ``2 h + 1`` more predictions per
+    #: window and stage)
+    adapt_method: str = "moments"
+    #: with ``adapt_method = "gauss_newton"``: steps per adaptation, each kept only where it
+    #: improves the unit's best point (``prior_newton.newton_adapter``)
+    newton_iterations: int = 1
     #: score this many pilot candidates per unit (in ``pilot_stages`` adapted stages) by the
     #: ``pilot_prediction`` of the same observation model, and start each unit's stages from the
     #: Gaussian adapted to them (``prior_proposals``; 0: no pilot)
@@ -166,6 +178,12 @@ class EmpiricalPriorConfig:
             raise ValueError(f"episode_proposal must be one of {EPISODE_PROPOSALS}, got {self.episode_proposal!r}")
         if self.adapt_blocks not in ADAPT_BLOCKS:
             raise ValueError(f"adapt_blocks must be one of {ADAPT_BLOCKS}, got {self.adapt_blocks!r}")
+        if self.adapt_method not in ADAPT_METHODS:
+            raise ValueError(f"adapt_method must be one of {ADAPT_METHODS}, got {self.adapt_method!r}")
+        if not (isinstance(self.newton_iterations, int) and self.newton_iterations >= 1):
+            raise ValueError(f"newton_iterations must be an integer >= 1, got {self.newton_iterations!r}")
+        if self.adapt_method == "gauss_newton" and self.adapt_blocks != "joint":
+            raise ValueError("adapt_method 'gauss_newton' adapts every coordinate at once; it takes adapt_blocks 'joint'")
         if self.stage_density not in ("mixture", "own"):
             raise ValueError(f"stage_density must be 'mixture' or 'own', got {self.stage_density!r}")
         i, n = self.shard
@@ -258,6 +276,21 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
                                        feature_blocks=feature_blocks)
             return ll.view(N, Pw, -1).sum(1), parts.view(N, Pw, *parts.shape[1:]).sum(1)
 
+        newton, newton_solves = None, [0]
+        if cfg.adapt_method == "gauss_newton":
+            def unit_residuals(z):  # (N, m, h) -> the residuals of each unit's windows (N, m, Pw, W, F), ok (N, m)
+                with torch.no_grad():
+                    theta_h = model.decode(z.to(model.box_low.dtype)).double()
+                err, ok = residuals(model, theta_h.repeat_interleave(Pw, 0), windows, before, known, cfg.batch)
+                newton_solves[0] += err.shape[0] * err.shape[1]
+                m = z.shape[1]
+                err = err.view(N, Pw, m, *err.shape[2:]).transpose(1, 2)
+                return err, ok.view(N, Pw, m).all(1)
+
+            newton = newton_adapter(
+                unit_residuals, fit, lambda e: window_precisions(e, mc.likelihood_variance, mc.outlier_share, mc.outlier_variance),
+                lambda e: -model.negative_log_likelihood(e).double().sum(1), cfg.proposal_widen, cfg.std_floor,
+                cfg.newton_iterations)
         t0 = time.perf_counter()
         pilot = None
         if cfg.pilot_candidates:  # each unit's first Gaussian from a cheaper prediction's candidates (prior_proposals)
@@ -275,7 +308,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         if cfg.noisy_windows and pilot is None:  # the noise after the first stage's draws: the plain rounds' order
             first = draw_candidates(N, sizes[0], h, cfg, g, fit, moments)
             windows = add_noise(windows)
-        z, log_r, ll, _, _ = staged_candidates(N, sizes, h, cfg, g, fit, moments, unit_log_likelihood, first, blocks)
+        z, log_r, ll, _, _ = staged_candidates(N, sizes, h, cfg, g, fit, moments, unit_log_likelihood, first, blocks, newton)
         seconds = time.perf_counter() - t0
         if fit is None:  # start: k-means of the windows' posterior means under the uniform prior
             w = torch.softmax(torch.where(torch.isfinite(ll), ll, torch.full_like(ll, -math.inf)), -1)
@@ -288,7 +321,8 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         ess_start = median_effective_sample_size(z, log_r, ll, fit)
         fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
         rounds.append({"round": r, "windows": N * Pw, "episodes": N if P else None, "window_starts": [int(sub.start.min()), int(sub.start.max())],
-                       "candidates": S, "stages": sizes, "pilot": pilot, "seconds_solves": seconds,
+                       "candidates": S, "stages": sizes, "pilot": pilot, "adapt_method": cfg.adapt_method,
+                       "newton_solves": newton_solves[0], "seconds_solves": seconds,
                        "converged_percent": float(100 * torch.isfinite(ll).double().mean()),
                        "median_effective_sample_size": median_effective_sample_size(z, log_r, ll, fit),
                        "median_effective_sample_size_at_start": ess_start,
@@ -360,6 +394,13 @@ def main(argv=None) -> None:
     ap.add_argument("--adapt-blocks", choices=ADAPT_BLOCKS, default=d["adapt_blocks"],
                     help="adapt each player's hidden parameters to its own features' part of the likelihood (players), "
                          "or all of them to the whole likelihood (joint)")
+    ap.add_argument("--adapt-method", choices=ADAPT_METHODS, default=d["adapt_method"],
+                    help="make a later stage's Gaussians from the weighted moments of the candidates so far (moments) "
+                         "or by a Gauss-Newton step from each unit's best candidate, with finite differences through "
+                         "the prediction (gauss_newton: 2 h + 1 more predictions per window and stage)")
+    ap.add_argument("--newton-iterations", type=int, default=d["newton_iterations"],
+                    help="with --adapt-method gauss_newton: steps per adaptation, each kept where it improves the "
+                         "unit's best point (search points, not candidates)")
     ap.add_argument("--stage-density", choices=("mixture", "own"), default=d["stage_density"],
                     help="weigh staged candidates by the stages' mixture (lower variance, consistent) or each by its "
                          "own stage's proposal (unbiased)")
@@ -394,7 +435,7 @@ def main(argv=None) -> None:
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
                                                                  "proposal_share", "proposal_widen", "episode_proposal", "min_start", "episode_windows",
-                                                                 "adapt_stages", "adapt_shrink", "adapt_blocks", "stage_density", "pilot_candidates",
+                                                                 "adapt_stages", "adapt_shrink", "adapt_blocks", "adapt_method", "newton_iterations", "stage_density", "pilot_candidates",
                                                                  "pilot_stages", "pilot_prediction")},
                                noisy_windows=args.noisy_windows, shard=tuple(args.shard))
     t0 = time.perf_counter()

@@ -192,9 +192,19 @@ def previous_stds(z: Tensor, moments: tuple[Tensor, Tensor] | None, floor: float
     return z.std(1).clamp(min=floor)
 
 
+def best_candidates(z: Tensor, log_lik: Tensor, fit) -> Tensor:
+    """Each unit's candidate ``(n, h)`` of the largest ``log pi(z) + log p(y | z)`` among ``z (n,
+    s, h)`` (``pi``: the ``fit`` mixture, or the box's uniform density); the first candidate
+    where none has a finite likelihood."""
+    log_pi = box_uniform_log_density(z) if fit is None else shared_mixture_log_density(z, *fit)
+    score = torch.where(torch.isfinite(log_lik), log_pi + log_lik, torch.full_like(log_lik, -math.inf))
+    return z[torch.arange(z.shape[0]), score.argmax(-1)]
+
+
 def staged_candidates(n: int, sizes: list[int], h: int, cfg, generator: torch.Generator, fit, moments,
                       unit_log_likelihood: Callable[[Tensor], Tensor | tuple[Tensor, Tensor]],
-                      first: tuple[Tensor, Tensor] | None = None, blocks: list[list[int]] | None = None
+                      first: tuple[Tensor, Tensor] | None = None, blocks: list[list[int]] | None = None,
+                      newton: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]] | None = None
                       ) -> tuple[Tensor, Tensor, Tensor, list, Tensor | None]:
     """Candidates ``(n, sum(sizes), h)`` drawn in stages of ``sizes`` (module docstring), the
     first from ``fit`` and ``moments`` (``draw_candidates``), each later one from the Gaussians
@@ -206,7 +216,11 @@ def staged_candidates(n: int, sizes: list[int], h: int, cfg, generator: torch.Ge
     stages adapt each block of coordinates to its own part of the likelihood
     (``adapted_moments``); ``unit_log_likelihood`` then returns the log-likelihoods and their
     blocks' parts ``(n, s, len(blocks))``, and so does the last result (``None`` without
-    ``blocks``)."""
+    ``blocks``). ``newton``: each later stage's Gaussians from ``newton(best, previous_std)``
+    instead (``prior_newton.newton_adapter``: a Gauss-Newton step from each unit's
+    ``best_candidates``), not from the weighted moments."""
+    if newton is not None and blocks is not None:
+        raise ValueError("Gauss-Newton stages adapt every coordinate at once: give newton or blocks, not both")
     def score(z):
         out = unit_log_likelihood(z)
         return out if blocks is not None else (out, None)
@@ -215,8 +229,11 @@ def staged_candidates(n: int, sizes: list[int], h: int, cfg, generator: torch.Ge
     ll, bl = score(z)
     stage_moments = [moments]
     for t in range(1, len(sizes)):
-        stage_moments.append(adapted_moments(z, log_r, ll, fit, previous_stds(z, stage_moments[-1], cfg.std_floor), cfg,
-                                             bl, blocks))
+        previous = previous_stds(z, stage_moments[-1], cfg.std_floor)
+        if newton is not None:
+            stage_moments.append(newton(best_candidates(z, ll, fit), previous))
+        else:
+            stage_moments.append(adapted_moments(z, log_r, ll, fit, previous, cfg, bl, blocks))
         z_t, log_r_t = draw_candidates(n, sizes[t], h, cfg, generator, fit, stage_moments[-1])
         ll_t, bl_t = score(z_t)
         z, ll = torch.cat([z, z_t], 1), torch.cat([ll, ll_t], 1)

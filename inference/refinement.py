@@ -150,6 +150,29 @@ def refine_posterior(model: StructuredVAE, windows: Tensor, before: Tensor, thet
 
 
 @torch.no_grad()
+def residuals(model: StructuredVAE, theta_h: Tensor, windows: Tensor, before: Tensor, theta_known: Tensor,
+              batch: int = 4096, solver_options: SolverOptions | None = None,
+              prediction: str | None = None) -> tuple[Tensor, Tensor]:
+    """The observation model's residuals ``normalize(prediction) - normalize(window)`` ``(B, S,
+    W, F)`` of ``S`` candidates ``theta_h (B, S, h)`` per window ``(B, W, F)`` (one game solve
+    each, in calls of ``batch``; ``prediction`` as in ``log_likelihood``) and whether each is a
+    prediction ``(B, S)`` (the solve converged and the residuals are finite)."""
+    B, S, h = theta_h.shape
+    flat = theta_h.reshape(B * S, h)
+    rows = torch.arange(B).repeat_interleave(S)
+    out = torch.empty(B * S, *windows.shape[1:], dtype=torch.float64)
+    ok = torch.empty(B * S, dtype=torch.bool)
+    for lo in range(0, B * S, batch):
+        r = rows[lo : lo + batch]
+        pred, sol = model.predict(flat[lo : lo + batch], before[r], theta_known[r], solver_options=solver_options,
+                                  prediction=prediction)
+        err = (model.normalize(pred) - model.normalize(windows[r].to(pred.dtype))).double()
+        out[lo : lo + batch] = err
+        ok[lo : lo + batch] = sol.converged & torch.isfinite(err).flatten(1).all(-1)
+    return out.view(B, S, *windows.shape[1:]), ok.view(B, S)
+
+
+@torch.no_grad()
 def log_likelihood(model: StructuredVAE, theta_h: Tensor, windows: Tensor, before: Tensor, theta_known: Tensor,
                    batch: int = 4096, solver_options: SolverOptions | None = None, prediction: str | None = None,
                    feature_blocks: list[list[int]] | None = None) -> Tensor | tuple[Tensor, Tensor]:
@@ -160,23 +183,20 @@ def log_likelihood(model: StructuredVAE, theta_h: Tensor, windows: Tensor, befor
     ``feature_blocks`` (lists of feature columns) also each block's part ``(B, S, len(blocks))``:
     the Gaussian's term of those columns alone, ``-||err_block||^2 / (2 s^2)`` (the robust
     model's broad component left out), ``-inf`` where the solve failed."""
-    B, S, h = theta_h.shape
-    flat = theta_h.reshape(B * S, h)
-    rows = torch.arange(B).repeat_interleave(S)
-    out = torch.empty(B * S, dtype=torch.float64)
-    parts = None if feature_blocks is None else torch.empty(B * S, len(feature_blocks), dtype=torch.float64)
-    for lo in range(0, B * S, batch):
-        r = rows[lo : lo + batch]
-        pred, sol = model.predict(flat[lo : lo + batch], before[r], theta_known[r], solver_options=solver_options,
-                                  prediction=prediction)
-        err = model.normalize(pred) - model.normalize(windows[r].to(pred.dtype))
-        ll = -model.negative_log_likelihood(err)
-        ok = sol.converged & torch.isfinite(ll)
-        out[lo : lo + batch] = torch.where(ok, ll, torch.full_like(ll, -math.inf))
+    B, S, _ = theta_h.shape
+    out = torch.empty(B, S, dtype=torch.float64)
+    parts = None if feature_blocks is None else torch.empty(B, S, len(feature_blocks), dtype=torch.float64)
+    step = max(1, batch // max(S, 1))  # windows per call: about ``batch`` games each
+    for lo in range(0, B, step):
+        sl = slice(lo, lo + step)
+        err, ok = residuals(model, theta_h[sl], windows[sl], before[sl], theta_known[sl], batch, solver_options, prediction)
+        ll = -model.negative_log_likelihood(err).double()
+        ok = ok & torch.isfinite(ll)
+        out[sl] = torch.where(ok, ll, torch.full_like(ll, -math.inf))
         if parts is not None:
             sq = torch.stack([(err[..., cols] ** 2).sum((-1, -2)) for cols in feature_blocks], -1)
-            part = -sq.double() / (2 * model.config.likelihood_variance)
-            parts[lo : lo + batch] = torch.where(ok[:, None] & torch.isfinite(part), part, torch.full_like(part, -math.inf))
+            part = -sq / (2 * model.config.likelihood_variance)
+            parts[sl] = torch.where(ok[..., None] & torch.isfinite(part), part, torch.full_like(part, -math.inf))
     if parts is None:
-        return out.view(B, S)
-    return out.view(B, S), parts.view(B, S, -1)
+        return out
+    return out, parts
