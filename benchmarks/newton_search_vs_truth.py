@@ -23,9 +23,8 @@ from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.prior_candidates import load_candidates
 from bayes_inverse.inference.prior_em import candidate_log_weights
-from bayes_inverse.inference.prior_newton import newton_adapter, window_precisions
+from bayes_inverse.inference.prior_newton import episode_residuals, model_newton_adapter
 from bayes_inverse.inference.prior_proposals import latents_inside
-from bayes_inverse.inference.refinement import residuals
 from fit_candidates_vs_truth import prior_of
 from result_output import emit
 
@@ -54,21 +53,14 @@ def main() -> None:
     windows, before = (torch.as_tensor(a, dtype=torch.float64) for a in (sub.windows, sub.before))
     known = sc.known_parameters(torch.as_tensor(sub.theta, dtype=torch.float64))
 
-    def unit_residuals(z):  # (N, m, h) -> (N, m, P, W, F), ok (N, m)
-        with torch.no_grad():
-            theta_h = model.decode(z.to(model.box_low.dtype)).double()
-        err, ok = residuals(model, theta_h.repeat_interleave(P, 0), windows, before, known)
-        m = z.shape[1]
-        return err.view(N, P, m, *err.shape[2:]).transpose(1, 2), ok.view(N, P, m).all(1)
+    unit_residuals = episode_residuals(model, windows, before, known, P)
 
     def unit_log_lik(z):  # (N, h) -> (N,)
         err, ok = unit_residuals(z[:, None])
         ll = -model.negative_log_likelihood(err[:, 0]).double().sum(1)
         return torch.where(ok[:, 0], ll, torch.full_like(ll, -float("inf")))
 
-    step = newton_adapter(unit_residuals, fit, lambda e: window_precisions(e, mc.likelihood_variance, mc.outlier_share,
-                                                                           mc.outlier_variance),
-                          lambda e: -model.negative_log_likelihood(e).double().sum(1), 1.0, 1e-3, iterations=1)
+    step = model_newton_adapter(model, unit_residuals, fit, 1.0, 1e-3, iterations=1)
     truth = torch.as_tensor(sc.hidden(train.theta[rows[:, 0]]), dtype=torch.float64)
     ll_truth = unit_log_lik(latents_inside(model, truth))
     lw = candidate_log_weights(c["z"].double(), c["log_r"], c["log_lik"], fit)

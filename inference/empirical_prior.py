@@ -55,7 +55,7 @@ from bayes_inverse.envs.datasets import WindowDataset
 from .checkpoints import load_model, save_model
 from .prior_candidates import load_candidates, refit_from_candidates, save_candidates  # noqa: F401 (re-exported)
 from .prior_em import candidate_log_weights, em_fit, log_gauss, median_effective_sample_size  # noqa: F401 (re-exported)
-from .prior_newton import newton_adapter, window_precisions
+from .prior_newton import episode_residuals, model_newton_adapter
 from .prior_proposals import (  # noqa: F401 (re-exported)
     ADAPT_BLOCKS,
     EPISODE_PROPOSALS,
@@ -73,7 +73,7 @@ from .prior_proposals import (  # noqa: F401 (re-exported)
     staged_candidates,
 )
 from .prior_starts import init_from_record, kmeans_start, mixture_init_from, mixture_of_samples  # noqa: F401 (re-exported)
-from .refinement import log_likelihood, residuals
+from .refinement import log_likelihood
 from .vae import PREDICTIONS, StructuredVAE, default_config
 
 Tensor = torch.Tensor
@@ -278,19 +278,12 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
 
         newton, newton_solves = None, [0]
         if cfg.adapt_method == "gauss_newton":
-            def unit_residuals(z):  # (N, m, h) -> the residuals of each unit's windows (N, m, Pw, W, F), ok (N, m)
-                with torch.no_grad():
-                    theta_h = model.decode(z.to(model.box_low.dtype)).double()
-                err, ok = residuals(model, theta_h.repeat_interleave(Pw, 0), windows, before, known, cfg.batch)
-                newton_solves[0] += err.shape[0] * err.shape[1]
-                m = z.shape[1]
-                err = err.view(N, Pw, m, *err.shape[2:]).transpose(1, 2)
-                return err, ok.view(N, Pw, m).all(1)
 
-            newton = newton_adapter(
-                unit_residuals, fit, lambda e: window_precisions(e, mc.likelihood_variance, mc.outlier_share, mc.outlier_variance),
-                lambda e: -model.negative_log_likelihood(e).double().sum(1), cfg.proposal_widen, cfg.std_floor,
-                cfg.newton_iterations)
+            def unit_residuals(z):  # windows late-bound: the noisy ones where noise is added below
+                newton_solves[0] += z.shape[0] * z.shape[1] * Pw
+                return episode_residuals(model, windows, before, known, Pw, cfg.batch)(z)
+
+            newton = model_newton_adapter(model, unit_residuals, fit, cfg.proposal_widen, cfg.std_floor, cfg.newton_iterations)
         t0 = time.perf_counter()
         pilot = None
         if cfg.pilot_candidates:  # each unit's first Gaussian from a cheaper prediction's candidates (prior_proposals)

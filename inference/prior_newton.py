@@ -41,6 +41,7 @@ import torch
 
 from .latent_prior import shared_mixture_log_density
 from .prior_proposals import box_uniform_log_density
+from .refinement import residuals
 
 Tensor = torch.Tensor
 #: the finite-difference step per coordinate: this times the unit's previous std, within ``FD_RANGE``
@@ -162,3 +163,33 @@ def newton_adapter(unit_residuals: Callable[[Tensor], tuple[Tensor, Tensor]], fi
         return best_mean, best_std
 
     return adapt
+
+
+def episode_residuals(model, windows: Tensor, before: Tensor, theta_known: Tensor, per_unit: int,
+                      batch: int = 4096) -> Callable[[Tensor], tuple[Tensor, Tensor]]:
+    """``unit_residuals`` for ``newton_adapter``: latents ``z (n, m, h)`` of ``n`` units whose
+    ``per_unit`` windows are consecutive rows of ``windows (n P, W, F)`` (with their ``before``
+    and ``theta_known``) -> each unit's windows' residuals ``(n, m, P, W, F)`` through
+    ``model``'s prediction (``refinement.residuals``) and whether all of them are predictions
+    ``(n, m)``."""
+    P = per_unit
+
+    def unit_residuals(z: Tensor) -> tuple[Tensor, Tensor]:
+        n, m = z.shape[:2]
+        with torch.no_grad():
+            theta_h = model.decode(z.to(model.box_low.dtype)).double()
+        err, ok = residuals(model, theta_h.repeat_interleave(P, 0), windows, before, theta_known, batch)
+        return err.view(n, P, m, *err.shape[2:]).transpose(1, 2), ok.view(n, P, m).all(1)
+
+    return unit_residuals
+
+
+def model_newton_adapter(model, unit_residuals: Callable[[Tensor], tuple[Tensor, Tensor]], fit, widen: float,
+                         std_floor: float, iterations: int = 1) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]:
+    """``newton_adapter`` with ``model``'s observation model: its windows' precisions
+    (``window_precisions`` of its variance and outlier share) and its log-likelihood summed over
+    a unit's windows."""
+    c = model.config
+    return newton_adapter(unit_residuals, fit,
+                          lambda e: window_precisions(e, c.likelihood_variance, c.outlier_share, c.outlier_variance),
+                          lambda e: -model.negative_log_likelihood(e).double().sum(1), widen, std_floor, iterations)
