@@ -7,11 +7,12 @@ per call, each kept only where it raises the unit's log-likelihood) on the unit'
 windows. After each step: each unit's log-likelihood minus its truth's on those windows, and the
 mean absolute error of its point against the truth (hidden units). A search that reaches the
 peak ends near 0 nats where the replay reproduces the episode (the truth is then the peak) and
-above 0 where it does not. ``iterations x units x windows x (2 h + 2)`` rollouts.
+above 0 where it does not. ``iterations x units x windows x (2 h + 2)`` rollouts (``h + 2``
+with ``--differences forward``).
 
     python benchmarks/newton_search_vs_truth.py --dataset data/intersection4.npz \
         --model runs/eb4_cl/r123.pt --prior runs/eb4_cl/r123.fit.json \
-        --candidates runs/eb4_r4p/players_product/round0.npz [--iterations 6] [--out <json>]
+        --candidates runs/eb4_r4p/players_product/round0.npz [--iterations 6] [--differences forward] [--out <json>]
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.prior_candidates import load_candidates
 from bayes_inverse.inference.prior_em import candidate_log_weights
-from bayes_inverse.inference.prior_newton import episode_residuals, model_newton_adapter
+from bayes_inverse.inference.prior_newton import DIFFERENCES, episode_residuals, model_newton_adapter
 from bayes_inverse.inference.prior_proposals import latents_inside
 from fit_candidates_vs_truth import prior_of
 from result_output import emit
@@ -36,6 +37,7 @@ def main() -> None:
     ap.add_argument("--prior", required=True, help="the prior the candidates are weighed under (record or model)")
     ap.add_argument("--candidates", required=True)
     ap.add_argument("--iterations", type=int, default=6)
+    ap.add_argument("--differences", choices=DIFFERENCES, default="central", help="the Jacobian's finite differences")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -60,7 +62,7 @@ def main() -> None:
         ll = -model.negative_log_likelihood(err[:, 0]).double().sum(1)
         return torch.where(ok[:, 0], ll, torch.full_like(ll, -float("inf")))
 
-    step = model_newton_adapter(model, unit_residuals, fit, 1.0, 1e-3, iterations=1)
+    step = model_newton_adapter(model, unit_residuals, fit, 1.0, 1e-3, iterations=1, differences=args.differences)
     truth = torch.as_tensor(sc.hidden(train.theta[rows[:, 0]]), dtype=torch.float64)
     ll_truth = unit_log_lik(latents_inside(model, truth))
     lw = candidate_log_weights(c["z"].double(), c["log_r"], c["log_lik"], fit)
@@ -82,7 +84,8 @@ def main() -> None:
         z = torch.where(better[:, None], z_new, z)
         std = torch.where(better[:, None], std_new, std)
         ll = torch.where(better, ll_new, ll)
-    emit({"candidates": args.candidates, "prior": args.prior, "units": N, "windows_per_unit": P, "trace": trace}, args.out)
+    emit({"candidates": args.candidates, "prior": args.prior, "units": N, "windows_per_unit": P,
+          "differences": args.differences, "trace": trace}, args.out)
 
 
 if __name__ == "__main__":

@@ -55,7 +55,7 @@ from bayes_inverse.envs.datasets import WindowDataset
 from .checkpoints import load_model, save_model
 from .prior_candidates import load_candidates, refit_from_candidates, save_candidates  # noqa: F401 (re-exported)
 from .prior_em import candidate_log_weights, em_fit, log_gauss, median_effective_sample_size  # noqa: F401 (re-exported)
-from .prior_newton import episode_residuals, model_newton_adapter
+from .prior_newton import DIFFERENCES, episode_residuals, model_newton_adapter
 from .prior_proposals import (  # noqa: F401 (re-exported)
     ADAPT_BLOCKS,
     EPISODE_PROPOSALS,
@@ -148,6 +148,9 @@ class EmpiricalPriorConfig:
     #: with ``adapt_method = "gauss_newton"``: steps per adaptation, each kept only where it
     #: improves the unit's best point (``prior_newton.newton_adapter``)
     newton_iterations: int = 1
+    #: with ``adapt_method = "gauss_newton"``: the Jacobian's finite differences, ``"central"``
+    #: (``2 h + 1`` predictions per window and step) or ``"forward"`` (``h + 1``)
+    newton_differences: str = "central"
     #: score this many pilot candidates per unit (in ``pilot_stages`` adapted stages) by the
     #: ``pilot_prediction`` of the same observation model, and start each unit's stages from the
     #: Gaussian adapted to them (``prior_proposals``; 0: no pilot)
@@ -182,6 +185,8 @@ class EmpiricalPriorConfig:
             raise ValueError(f"adapt_method must be one of {ADAPT_METHODS}, got {self.adapt_method!r}")
         if not (isinstance(self.newton_iterations, int) and self.newton_iterations >= 1):
             raise ValueError(f"newton_iterations must be an integer >= 1, got {self.newton_iterations!r}")
+        if self.newton_differences not in DIFFERENCES:
+            raise ValueError(f"newton_differences must be one of {DIFFERENCES}, got {self.newton_differences!r}")
         if self.adapt_method == "gauss_newton" and self.adapt_blocks != "joint":
             raise ValueError("adapt_method 'gauss_newton' adapts every coordinate at once; it takes adapt_blocks 'joint'")
         if self.stage_density not in ("mixture", "own"):
@@ -283,7 +288,8 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
                 newton_solves[0] += z.shape[0] * z.shape[1] * Pw
                 return episode_residuals(model, windows, before, known, Pw, cfg.batch)(z)
 
-            newton = model_newton_adapter(model, unit_residuals, fit, cfg.proposal_widen, cfg.std_floor, cfg.newton_iterations)
+            newton = model_newton_adapter(model, unit_residuals, fit, cfg.proposal_widen, cfg.std_floor, cfg.newton_iterations,
+                                          cfg.newton_differences)
         t0 = time.perf_counter()
         pilot = None
         if cfg.pilot_candidates:  # each unit's first Gaussian from a cheaper prediction's candidates (prior_proposals)
@@ -394,6 +400,9 @@ def main(argv=None) -> None:
     ap.add_argument("--newton-iterations", type=int, default=d["newton_iterations"],
                     help="with --adapt-method gauss_newton: steps per adaptation, each kept where it improves the "
                          "unit's best point (search points, not candidates)")
+    ap.add_argument("--newton-differences", choices=DIFFERENCES, default=d["newton_differences"],
+                    help="with --adapt-method gauss_newton: the Jacobian by central (2 h + 1 predictions per window and "
+                         "step) or forward differences (h + 1)")
     ap.add_argument("--stage-density", choices=("mixture", "own"), default=d["stage_density"],
                     help="weigh staged candidates by the stages' mixture (lower variance, consistent) or each by its "
                          "own stage's proposal (unbiased)")
@@ -428,7 +437,7 @@ def main(argv=None) -> None:
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
                                                                  "proposal_share", "proposal_widen", "episode_proposal", "min_start", "episode_windows",
-                                                                 "adapt_stages", "adapt_shrink", "adapt_blocks", "adapt_method", "newton_iterations", "stage_density", "pilot_candidates",
+                                                                 "adapt_stages", "adapt_shrink", "adapt_blocks", "adapt_method", "newton_iterations", "newton_differences", "stage_density", "pilot_candidates",
                                                                  "pilot_stages", "pilot_prediction")},
                                noisy_windows=args.noisy_windows, shard=tuple(args.shard))
     t0 = time.perf_counter()

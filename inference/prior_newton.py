@@ -11,7 +11,9 @@ off"). A Gauss-Newton step uses the residuals instead of the scalar likelihood:
 - at each unit's best candidate so far ``z0`` (the largest ``log pi(z) + log p(y | z)``), the
   residuals of its windows ``e(z)`` (``refinement.residuals``) at ``z0`` and at ``z0 +- d_j e_j``
   for every latent coordinate ``j``: ``2 h + 1`` predictions per window, batched over units
-  (the closed-loop prediction has no gradients, so the Jacobian is central differences);
+  (the closed-loop prediction has no gradients, so the Jacobian is central differences); or
+  forward differences, at ``z0 + d_j e_j`` only: ``h + 1`` predictions, exact for residuals
+  linear in ``z`` and off by ``O(d)`` otherwise;
 - each window's precision ``c``: ``1 / s^2`` for the Gaussian observation model, and for a robust
   one (``VAEConfig.outlier_share``) its components' precisions weighed by their
   responsibilities at ``z0`` (iteratively reweighted least squares), so that a window the
@@ -47,14 +49,19 @@ Tensor = torch.Tensor
 #: the finite-difference step per coordinate: this times the unit's previous std, within ``FD_RANGE``
 FD_FRACTION = 0.2
 FD_RANGE = (1e-4, 0.1)
+#: the finite differences of the Jacobian: ``central`` (``2 h + 1`` points) or ``forward`` (``h + 1``)
+DIFFERENCES = ("central", "forward")
 
 
-def difference_points(z0: Tensor, step: Tensor) -> Tensor:
+def difference_points(z0: Tensor, step: Tensor, differences: str = "central") -> Tensor:
     """``(n, 2h + 1, h)``: each unit's ``z0 (n, h)``, then ``z0 + step_j e_j`` for every ``j``,
-    then ``z0 - step_j e_j`` (``step (n, h)``)."""
-    n, h = z0.shape
+    then ``z0 - step_j e_j`` (``step (n, h)``); ``(n, h + 1, h)`` without the last block for
+    ``differences = "forward"``."""
+    if differences not in DIFFERENCES:
+        raise ValueError(f"differences must be one of {DIFFERENCES}, got {differences!r}")
     d = torch.diag_embed(step)  # (n, h, h): row j is step_j e_j
-    return torch.cat([z0[:, None], z0[:, None] + d, z0[:, None] - d], 1)
+    sides = [z0[:, None], z0[:, None] + d] + ([z0[:, None] - d] if differences == "central" else [])
+    return torch.cat(sides, 1)
 
 
 def window_precisions(err: Tensor, likelihood_variance: float, outlier_share: float = 0.0,
@@ -91,12 +98,19 @@ def gauss_newton_moments(z0: Tensor, err: Tensor, ok: Tensor, step: Tensor, fit,
                          trust: float = 3.0) -> tuple[Tensor, Tensor]:
     """Each unit's Gaussian ``(mean, std)`` ``(n, h)`` after one Gauss-Newton step (module
     docstring) from ``z0 (n, h)``, given the residuals ``err (n, 2h + 1, P, W, F)`` of its ``P``
-    windows at ``difference_points(z0, step)``, whether each is a prediction ``ok (n, 2h + 1)``,
+    windows at ``difference_points(z0, step)`` (``(n, h + 1, ...)``: forward differences),
+    whether each is a prediction ``ok (n, 2h + 1)``,
     and ``precisions`` (``err (..., W, F) -> (...)``, e.g. ``window_precisions``). A coordinate
     whose two differences failed gets no column (the prior's curvature alone); one failed side
     gives a one-sided difference. A unit whose ``z0`` is no prediction keeps ``z0`` and
     ``previous_std``."""
     n, h = z0.shape
+    if err.shape[1] == h + 1:  # forward differences: as central ones whose minus side failed
+        err = torch.cat([err, torch.full_like(err[:, 1:], math.nan)], 1)
+        ok = torch.cat([ok, torch.zeros_like(ok[:, 1:])], 1)
+    if err.shape[1] != 2 * h + 1 or ok.shape != err.shape[:2]:
+        raise ValueError(f"err must hold 2h + 1 = {2 * h + 1} or h + 1 = {h + 1} points per unit and ok match it, "
+                         f"got err {tuple(err.shape)}, ok {tuple(ok.shape)}")
     e0 = err[:, 0]  # (n, P, W, F)
     c = precisions(torch.nan_to_num(e0, nan=0.0, posinf=0.0, neginf=0.0))  # (n, P), at z0
     e0f = torch.where(ok[:, 0, None, None, None], e0, torch.zeros_like(e0))
@@ -125,21 +139,25 @@ def gauss_newton_moments(z0: Tensor, err: Tensor, ok: Tensor, step: Tensor, fit,
 
 def newton_adapter(unit_residuals: Callable[[Tensor], tuple[Tensor, Tensor]], fit,
                    precisions: Callable[[Tensor], Tensor], log_likelihood: Callable[[Tensor], Tensor],
-                   widen: float, std_floor: float, iterations: int = 1,
-                   trust: float = 3.0) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]:
+                   widen: float, std_floor: float, iterations: int = 1, trust: float = 3.0,
+                   differences: str = "central") -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]:
     """``(z0 (n, h), previous_std (n, h)) -> (mean, std)``: ``iterations`` Gauss-Newton steps per
     unit (``gauss_newton_moments``), their residuals from ``unit_residuals(z (n, m, h)) -> (err
     (n, m, P, W, F), ok (n, m))`` at ``difference_points`` with steps ``FD_FRACTION`` of the
-    current stds (within ``FD_RANGE``); for ``prior_proposals.staged_candidates``' ``newton``.
+    current stds (within ``FD_RANGE``), central or forward (``differences``); for
+    ``prior_proposals.staged_candidates``' ``newton``.
 
     Each iteration scores the point it differentiates at, ``log pi(z) + log_likelihood(err (n, P,
     W, F)) -> (n,)``. A point that improves on the unit's best so far becomes its best and the
     start of the next step; one that does not is replaced by the midpoint between it and the
     best (a step halved). The result is the Gaussian of the step from the best point. These
     search points are not candidates: they only place the next stage's proposal, so the
-    importance weights stay exact (``iterations x (2 h + 1)`` predictions per window)."""
+    importance weights stay exact (``iterations x (2 h + 1)`` predictions per window, or
+    ``iterations x (h + 1)`` with forward differences)."""
     if not (isinstance(iterations, int) and iterations >= 1):
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+    if differences not in DIFFERENCES:
+        raise ValueError(f"differences must be one of {DIFFERENCES}, got {differences!r}")
 
     def log_prior(z: Tensor) -> Tensor:
         return box_uniform_log_density(z) if fit is None else shared_mixture_log_density(z, *fit)
@@ -150,7 +168,7 @@ def newton_adapter(unit_residuals: Callable[[Tensor], tuple[Tensor, Tensor]], fi
         best_score = torch.full(z0.shape[:1], -math.inf, dtype=z0.dtype)
         for _ in range(iterations):
             step = (FD_FRACTION * std).clamp(*FD_RANGE)
-            err, ok = unit_residuals(difference_points(z, step))
+            err, ok = unit_residuals(difference_points(z, step, differences))
             ll = log_likelihood(torch.nan_to_num(err[:, 0], nan=0.0, posinf=0.0, neginf=0.0))
             score = torch.where(ok[:, 0] & torch.isfinite(ll), log_prior(z) + ll, torch.full_like(ll, -math.inf))
             mean, s = gauss_newton_moments(z, err, ok, step, fit, std, precisions, widen, std_floor, trust)
@@ -185,11 +203,13 @@ def episode_residuals(model, windows: Tensor, before: Tensor, theta_known: Tenso
 
 
 def model_newton_adapter(model, unit_residuals: Callable[[Tensor], tuple[Tensor, Tensor]], fit, widen: float,
-                         std_floor: float, iterations: int = 1) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]:
+                         std_floor: float, iterations: int = 1,
+                         differences: str = "central") -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]:
     """``newton_adapter`` with ``model``'s observation model: its windows' precisions
     (``window_precisions`` of its variance and outlier share) and its log-likelihood summed over
     a unit's windows."""
     c = model.config
     return newton_adapter(unit_residuals, fit,
                           lambda e: window_precisions(e, c.likelihood_variance, c.outlier_share, c.outlier_variance),
-                          lambda e: -model.negative_log_likelihood(e).double().sum(1), widen, std_floor, iterations)
+                          lambda e: -model.negative_log_likelihood(e).double().sum(1), widen, std_floor, iterations,
+                          differences=differences)

@@ -34,18 +34,28 @@ def linear_problem(n=5, h=3, P=2, W=4, F=2, seed=0):
     return A, b, unit_residuals
 
 
-def test_one_step_is_the_laplace_approximation_of_a_linear_gaussian_posterior():
+@pytest.mark.parametrize("differences", ["central", "forward"])
+def test_one_step_is_the_laplace_approximation_of_a_linear_gaussian_posterior(differences):
     """Linear residuals, a Gaussian observation model and a one-component prior: one step from
     anywhere lands on the exact posterior mean, and the stds are the posterior's times
-    ``widen``; the prior's curvature is its Gaussian's (or the box density's)."""
+    ``widen`` (central or forward differences: both exact here, the forward ones at ``h + 1``
+    points per unit); the prior's curvature is its Gaussian's (or the box density's)."""
     n, h, s2, widen = 5, 3, 0.3, 1.5
-    A, b, unit_residuals = linear_problem(n, h)
+    A, b, residuals_of = linear_problem(n, h)
+    points = []
+
+    def unit_residuals(z):
+        points.append(z.shape[1])
+        return residuals_of(z)
+
     fit = (torch.zeros(1, dtype=torch.float64), torch.full((1, h), 0.4, dtype=torch.float64),
            torch.full((1, h), 0.7, dtype=torch.float64))
     gauss = lambda e: -(e**2).sum((-1, -2, -3)) / (2 * s2)  # noqa: E731
-    adapt = newton_adapter(unit_residuals, fit, lambda e: window_precisions(e, s2), gauss, widen, 1e-6, trust=1e9)
+    adapt = newton_adapter(unit_residuals, fit, lambda e: window_precisions(e, s2), gauss, widen, 1e-6, trust=1e9,
+                           differences=differences)
     z0 = torch.randn(n, h, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     mean, std = adapt(z0, torch.ones(n, h, dtype=torch.float64))
+    assert points == [2 * h + 1 if differences == "central" else h + 1]
     Af = A.flatten(1, 3)  # (n, R, h)
     prec = Af.transpose(1, 2) @ Af / s2 + torch.eye(h, dtype=torch.float64) / 0.49
     rhs = (Af.transpose(1, 2) @ b.flatten(1)[..., None])[..., 0] / s2 + 0.4 / 0.49
@@ -56,6 +66,12 @@ def test_one_step_is_the_laplace_approximation_of_a_linear_gaussian_posterior():
     grad, hess = prior_curvature(z.detach(), None)
     torch.testing.assert_close(grad, z.grad)
     torch.testing.assert_close(hess, 2 / torch.cosh(z.detach()) ** 2)
+    with pytest.raises(ValueError, match="differences must be one of"):
+        newton_adapter(unit_residuals, fit, lambda e: window_precisions(e, s2), gauss, widen, 1e-6, differences="backward")
+    with pytest.raises(ValueError, match="err must hold"):
+        err, ok = residuals_of(difference_points(z0, torch.full((n, h), 0.1, dtype=torch.float64)))
+        gauss_newton_moments(z0, err[:, :h], ok[:, :h], torch.ones(n, h, dtype=torch.float64), fit,
+                             torch.ones(n, h, dtype=torch.float64), lambda e: window_precisions(e, s2), 1.0, 1e-6)
 
 
 def test_a_step_is_cut_to_the_trust_region_and_failures_degrade_gracefully():
@@ -148,16 +164,27 @@ def test_a_fit_adapts_by_gauss_newton_steps(eb_vae, highway_data):
     assert r_n["median_effective_sample_size"] > 1.3 * r_m["median_effective_sample_size"], (r_m, r_n)
     speed = lambda rec: float((torch.tensor(rec["prior"]["weights"]) * eb_vae.decode(torch.tensor(rec["prior"]["means"]).float()).flatten()).sum())  # noqa: E731
     assert abs(speed(newton) - speed(moments)) < 1.5
+    eb_vae.set_latent_prior(*start)
+    forward = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, adapt_method="gauss_newton", newton_differences="forward"),
+                                  torch.Generator().manual_seed(0))
+    r_f = forward["rounds"][0]
+    assert r_f["newton_solves"] == 8 * 3 * 2 * 2  # h + 1 = 2 predictions per window and later stage
+    assert r_f["median_effective_sample_size"] > 1.3 * r_m["median_effective_sample_size"], (r_m, r_f)
+    assert abs(speed(forward) - speed(moments)) < 1.5
     with pytest.raises(ValueError, match="adapt_blocks 'joint'"):
         EmpiricalPriorConfig(adapt_method="gauss_newton", adapt_blocks="players")
     with pytest.raises(ValueError, match="adapt_method must be one of"):
         EmpiricalPriorConfig(adapt_method="newton")
+    with pytest.raises(ValueError, match="newton_differences must be one of"):
+        EmpiricalPriorConfig(newton_differences="backward")
 
 
-def test_iterations_keep_improving_steps_and_halve_the_others():
+@pytest.mark.parametrize("differences", ["central", "forward"])
+def test_iterations_keep_improving_steps_and_halve_the_others(differences):
     """Residuals ``atan(z - c)`` from 3 away (a flat prior, no trust region): a single Gauss-Newton
     step overshoots to about ``c - 9.5``; iterations that keep only improving points and halve
-    the rest converge on ``c``."""
+    the rest converge on ``c``, with central or forward differences (whose Jacobian is off by
+    ``O(step)``, which moves the stds but not the root)."""
     n = 4
     c = torch.linspace(-1, 1, n, dtype=torch.float64)
 
@@ -168,9 +195,13 @@ def test_iterations_keep_improving_steps_and_halve_the_others():
     gauss = lambda e: -0.5 * (e**2).sum((-1, -2, -3))  # noqa: E731
     prec = lambda e: window_precisions(e, 1.0)  # noqa: E731
     z0, std = (c + 3)[:, None], torch.ones(n, 1, dtype=torch.float64)
-    one, _ = newton_adapter(unit_residuals, flat, prec, gauss, 1.0, 1e-6, iterations=1, trust=1e9)(z0, std)
-    torch.testing.assert_close(one[:, 0] - c, torch.full((n,), 3 - 10 * math.atan(3), dtype=torch.float64), atol=0.02, rtol=0)  # central differences of step 0.1
-    many, s = newton_adapter(unit_residuals, flat, prec, gauss, 1.0, 1e-6, iterations=8, trust=1e9)(z0, std)
+    one, _ = newton_adapter(unit_residuals, flat, prec, gauss, 1.0, 1e-6, iterations=1, trust=1e9,
+                            differences=differences)(z0, std)
+    assert (one[:, 0] - c < -9).all(), one
+    if differences == "central":  # the derivative at 3 to O(step^2): 1 / 10
+        torch.testing.assert_close(one[:, 0] - c, torch.full((n,), 3 - 10 * math.atan(3), dtype=torch.float64), atol=0.02, rtol=0)
+    many, s = newton_adapter(unit_residuals, flat, prec, gauss, 1.0, 1e-6, iterations=8, trust=1e9,
+                             differences=differences)(z0, std)
     torch.testing.assert_close(many[:, 0], c, atol=1e-6, rtol=0)
     torch.testing.assert_close(s[:, 0], torch.ones(n, dtype=torch.float64), atol=0.01, rtol=0)  # atan'(0) = 1: unit curvature
     with pytest.raises(ValueError, match="iterations must be"):
