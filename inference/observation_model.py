@@ -26,6 +26,7 @@ only (no gradients through the re-plans).
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -39,6 +40,21 @@ Tensor = torch.Tensor
 #: features (the VAE's); ``"positions_headings"``, the position and heading of every player
 #: (``px, py, th`` of planar models, ``p`` of 1-D ones), as the reference's MLE observed
 OBSERVATIONS = ("scenario", "positions_headings")
+
+
+def robust_log_components(err: Tensor, likelihood_variance: float, outlier_share: float,
+                          outlier_variance: float) -> tuple[Tensor, Tensor]:
+    """The robust observation model's two terms ``(narrow, broad)`` ``(...)`` of each window's
+    residuals ``err (..., W, F)`` (``VAEConfig.outlier_share = eps > 0``): ``log(1 - eps) -
+    ||err||^2 / (2 s^2)`` and ``log eps - ||err||^2 / (2 s_o^2) - D / 2 log(s_o^2 / s^2)``
+    (``D = W F``), both up to the Gaussian's constant. Their ``logaddexp`` is the window's
+    log-likelihood; ``sigmoid(narrow - broad)`` the narrow component's responsibility."""
+    sq = (err**2).sum((-1, -2))
+    D = err.shape[-1] * err.shape[-2]
+    narrow = math.log1p(-outlier_share) - sq / (2 * likelihood_variance)
+    broad = (math.log(outlier_share) - sq / (2 * outlier_variance)
+             - 0.5 * D * math.log(outlier_variance / likelihood_variance))
+    return narrow, broad
 
 
 def observation_features(scenario, kind: str = "scenario") -> Callable:

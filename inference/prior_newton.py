@@ -42,6 +42,7 @@ from collections.abc import Callable
 import torch
 
 from .latent_prior import shared_mixture_log_density
+from .observation_model import robust_log_components
 from .prior_proposals import box_uniform_log_density
 from .refinement import residuals
 
@@ -71,11 +72,7 @@ def window_precisions(err: Tensor, likelihood_variance: float, outlier_share: fl
     the robust model's two components (``StructuredVAE.negative_log_likelihood``)."""
     if not outlier_share:
         return torch.full(err.shape[:-2], 1.0 / likelihood_variance, dtype=err.dtype)
-    sq = (err**2).sum((-1, -2))
-    D = err.shape[-1] * err.shape[-2]
-    narrow = math.log1p(-outlier_share) - sq / (2 * likelihood_variance)
-    broad = (math.log(outlier_share) - sq / (2 * outlier_variance)
-             - 0.5 * D * math.log(outlier_variance / likelihood_variance))
+    narrow, broad = robust_log_components(err, likelihood_variance, outlier_share, outlier_variance)
     rho = torch.sigmoid(narrow - broad)
     return rho / likelihood_variance + (1 - rho) / outlier_variance
 

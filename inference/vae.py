@@ -74,7 +74,7 @@ from torch.nn import functional as F
 from .flow_decoder import CouplingFlow
 from .latent_prior import LatentPrior, mixture_log_density
 from .networks import mlp
-from .observation_model import Rollout, predict_window, rollout_window
+from .observation_model import Rollout, predict_window, robust_log_components, rollout_window
 from .vae_config import (  # noqa: F401 (the configuration, re-exported: ``from .vae import VAEConfig``)
     DECODERS,
     DEFAULT_CONFIGS,
@@ -179,14 +179,9 @@ class StructuredVAE(LatentPrior, nn.Module):
         with ``outlier_share = eps > 0`` the mixture's (``VAEConfig.outlier_share``), whose broad
         component carries ``D / 2 log(s_o^2 / s^2)`` more (``D = W F``) relative to that constant."""
         c = self.config
-        sq = (err**2).sum((-1, -2))
         if not c.outlier_share:
-            return sq / (2 * c.likelihood_variance)
-        D = err.shape[-1] * err.shape[-2]
-        narrow = math.log1p(-c.outlier_share) - sq / (2 * c.likelihood_variance)
-        broad = (math.log(c.outlier_share) - sq / (2 * c.outlier_variance)
-                 - 0.5 * D * math.log(c.outlier_variance / c.likelihood_variance))
-        return -torch.logaddexp(narrow, broad)
+            return (err**2).sum((-1, -2)) / (2 * c.likelihood_variance)
+        return -torch.logaddexp(*robust_log_components(err, c.likelihood_variance, c.outlier_share, c.outlier_variance))
 
     def observation_noise(self, shape: tuple[int, ...], generator: torch.Generator | None = None,
                           dtype: torch.dtype = torch.float64) -> Tensor:
