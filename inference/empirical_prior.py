@@ -52,6 +52,7 @@ from bayes_inverse.envs.datasets import WindowDataset
 
 from .prior_candidates import load_candidates, refit_from_candidates, save_candidates  # noqa: F401 (re-exported)
 from .prior_em import candidate_log_weights, em_fit, log_gauss, median_effective_sample_size  # noqa: F401 (re-exported)
+from .prior_factors import Factors, player_factors
 from .prior_newton import DIFFERENCES, episode_residuals, model_newton_adapter
 from .prior_proposals import (  # noqa: F401 (re-exported)
     ADAPT_BLOCKS,
@@ -76,6 +77,8 @@ from .vae import PREDICTIONS, StructuredVAE
 Tensor = torch.Tensor
 #: how a fit's later stages adapt (``EmpiricalPriorConfig.adapt_method``)
 ADAPT_METHODS = ("moments", "gauss_newton")
+#: the prior's structure (``EmpiricalPriorConfig.prior_factors``)
+PRIOR_FACTORS = ("joint", "players")
 
 
 @dataclass(frozen=True)
@@ -148,6 +151,10 @@ class EmpiricalPriorConfig:
     #: with ``adapt_method = "gauss_newton"``: the Jacobian's finite differences, ``"central"``
     #: (``2 h + 1`` predictions per window and step) or ``"forward"`` (``h + 1``)
     newton_differences: str = "central"
+    #: the prior's structure: ``"joint"``, ``K`` free components, or ``"players"``, a product
+    #: over the players with hidden parameters of ``C``-mode mixtures (``K = C^players`` tied
+    #: components; ``prior_factors``), for players drawn independently
+    prior_factors: str = "joint"
     #: score this many pilot candidates per unit (in ``pilot_stages`` adapted stages) by the
     #: ``pilot_prediction`` of the same observation model, and start each unit's stages from the
     #: Gaussian adapted to them (``prior_proposals``; 0: no pilot)
@@ -184,6 +191,8 @@ class EmpiricalPriorConfig:
             raise ValueError(f"newton_iterations must be an integer >= 1, got {self.newton_iterations!r}")
         if self.newton_differences not in DIFFERENCES:
             raise ValueError(f"newton_differences must be one of {DIFFERENCES}, got {self.newton_differences!r}")
+        if self.prior_factors not in PRIOR_FACTORS:
+            raise ValueError(f"prior_factors must be one of {PRIOR_FACTORS}, got {self.prior_factors!r}")
         if self.adapt_method == "gauss_newton" and self.adapt_blocks != "joint":
             raise ValueError("adapt_method 'gauss_newton' adapts every coordinate at once; it takes adapt_blocks 'joint'")
         if self.stage_density not in ("mixture", "own"):
@@ -206,6 +215,18 @@ def episode_window_rows(data: WindowDataset, per_episode: int) -> np.ndarray:
         rows = rows[np.argsort(data.start[rows], kind="stable")]
         out[i] = rows[np.round(np.linspace(0, len(rows) - 1, per_episode)).astype(np.int64)]
     return out
+
+
+def prior_factors_of(model: StructuredVAE, structure: str) -> Factors | None:
+    """The ties of ``model``'s mixture prior for ``EmpiricalPriorConfig.prior_factors``: none
+    for ``"joint"``; for ``"players"`` one block per player with hidden parameters
+    (``player_blocks``), each of ``C`` modes with ``C^players`` the model's components."""
+    if structure not in PRIOR_FACTORS:
+        raise ValueError(f"prior_factors must be one of {PRIOR_FACTORS}, got {structure!r}")
+    if structure == "joint":
+        return None
+    blocks, _ = player_blocks(model.scenario)
+    return player_factors(blocks, model.config.prior_components, model.config.latent_dim)
 
 
 def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: EmpiricalPriorConfig | None = None,
@@ -240,6 +261,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         if len(order) == 0:
             raise ValueError(f"shard {cfg.shard}: no unit of {len(groups)} in this part")
         g = torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=g)) + i)
+    factors = prior_factors_of(model, cfg.prior_factors)
     blocks, feature_blocks = player_blocks(sc) if cfg.adapt_blocks == "players" else (None, None)
     if not blocks:  # no player with hidden parameters and features of its own: the joint adaptation
         blocks, feature_blocks = None, None
@@ -315,7 +337,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         if candidates_out is not None:
             save_candidates(Path(candidates_out) / f"round{r}.npz", z, log_r, ll, groups[units], fit, mc.prediction)
         ess_start = median_effective_sample_size(z, log_r, ll, fit)
-        fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor)
+        fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor, factors)
         rounds.append({"round": r, "windows": N * Pw, "episodes": N if P else None, "window_starts": [int(sub.start.min()), int(sub.start.max())],
                        "candidates": S, "stages": sizes, "pilot": pilot, "adapt_method": cfg.adapt_method,
                        "newton_solves": newton_solves[0], "seconds_solves": seconds,

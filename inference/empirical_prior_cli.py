@@ -18,7 +18,7 @@ from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import WindowDataset
 
 from .checkpoints import load_model, save_model
-from .empirical_prior import ADAPT_METHODS, EmpiricalPriorConfig, fit_empirical_prior
+from .empirical_prior import ADAPT_METHODS, PRIOR_FACTORS, EmpiricalPriorConfig, fit_empirical_prior, prior_factors_of
 from .prior_candidates import refit_from_candidates
 from .prior_newton import DIFFERENCES
 from .prior_proposals import ADAPT_BLOCKS, EPISODE_PROPOSALS
@@ -97,6 +97,9 @@ def main(argv=None) -> None:
     ap.add_argument("--newton-differences", choices=DIFFERENCES, default=d["newton_differences"],
                     help="with --adapt-method gauss_newton: the Jacobian by central (2 h + 1 predictions per window and "
                          "step) or forward differences (h + 1)")
+    ap.add_argument("--prior-factors", choices=PRIOR_FACTORS, default=d["prior_factors"],
+                    help="the prior's structure: K free components (joint), or a product over the players of per-player "
+                         "mixtures of C modes each, K = C^players (players; for players drawn independently)")
     ap.add_argument("--stage-density", choices=("mixture", "own"), default=d["stage_density"],
                     help="weigh staged candidates by the stages' mixture (lower variance, consistent) or each by its "
                          "own stage's proposal (unbiased)")
@@ -131,7 +134,7 @@ def main(argv=None) -> None:
     model = StructuredVAE(sc, vcfg, *feature_statistics(train_set.windows))
     cfg = EmpiricalPriorConfig(**{k: getattr(args, k) for k in ("windows", "candidates", "rounds", "iterations", "widen", "defensive",
                                                                  "proposal_share", "proposal_widen", "episode_proposal", "min_start", "episode_windows",
-                                                                 "adapt_stages", "adapt_shrink", "adapt_blocks", "adapt_method", "newton_iterations", "newton_differences", "stage_density", "pilot_candidates",
+                                                                 "adapt_stages", "adapt_shrink", "adapt_blocks", "adapt_method", "newton_iterations", "newton_differences", "prior_factors", "stage_density", "pilot_candidates",
                                                                  "pilot_stages", "pilot_prediction")},
                                noisy_windows=args.noisy_windows, shard=tuple(args.shard))
     t0 = time.perf_counter()
@@ -139,7 +142,8 @@ def main(argv=None) -> None:
         if args.init_prior is not None or tuple(args.shard) != (0, 1):
             raise SystemExit("--from-candidates refits from the candidate files' own start on all their units: "
                              "--init-prior and --shard do not apply")
-        record = refit_from_candidates(model, args.from_candidates, args.iterations, cfg.std_floor, args.merge_repeated)
+        record = refit_from_candidates(model, args.from_candidates, args.iterations, cfg.std_floor, args.merge_repeated,
+                                       prior_factors_of(model, cfg.prior_factors))
     else:
         init = None
         if args.init_prior is not None and args.init_prior.endswith(".json"):

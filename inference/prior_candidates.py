@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .prior_em import em_fit, median_effective_sample_size
+from .prior_factors import Factors
 from .vae import PREDICTIONS, StructuredVAE
 
 Tensor = torch.Tensor
@@ -50,7 +51,7 @@ def load_candidates(path: str | Path) -> dict:
 
 
 def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floor: float = 1e-3,
-                          merge_repeated: bool = False) -> dict:
+                          merge_repeated: bool = False, factors: Factors | None = None) -> dict:
     """Set ``model``'s mixture prior to EM's fit (``iterations`` from the first file's start) on
     kept rounds' candidates (``save_candidates``; one path or several, e.g. shards of a round run
     as separate processes: their units pooled); no solve. A unit whose windows an earlier file
@@ -60,7 +61,9 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
     candidates are padded with weight-0 ones). Each candidate's importance weight uses its own
     proposal density ``log_r`` only, so files proposed from different fits (or whose EM started
     from different fits) pool as they are; the start is where EM begins. Returns the record of
-    the refit, with the units' median effective sample size under the fit (padding excluded)."""
+    the refit, with the units' median effective sample size under the fit (padding excluded).
+    ``factors``: a prior factored over blocks of coordinates (``prior_factors``; EM from the
+    tied start, keeping the ties)."""
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
     K, h = len(model.prior_log_weights), model.config.latent_dim
     units: dict[tuple, list] = {}  # unit (its windows' rows) -> [(z, log_r, log_lik) per file holding it]
@@ -95,7 +98,7 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
     log_r = torch.stack([padded(p, 1, 0.0) for p in units.values()])
     ll = torch.stack([padded(p, 2, -math.inf) for p in units.values()])
     start = (files[0]["start_log_weights"], files[0]["start_means"], files[0]["start_stds"])
-    fit, trace = em_fit(z, log_r, ll, start, iterations, std_floor)
+    fit, trace = em_fit(z, log_r, ll, start, iterations, std_floor, factors)
     ess = median_effective_sample_size(z, log_r, ll, fit)
     model.set_latent_prior(*fit)
     starts = sum(not all(torch.equal(c[k], files[0][k]) for k in ("start_log_weights", "start_means", "start_stds"))
@@ -103,5 +106,6 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
     return {"from_candidates": [str(p) for p in paths], "iterations": iterations, "files_with_another_start": starts,
             "episodes": int(z.shape[0]), "duplicate_units_dropped": dropped, "repeated_units_merged": merged,
             "candidates": int(z.shape[1]), "median_effective_sample_size": ess,
+            "factors": None if factors is None else [list(b) for b in factors.blocks],
             "em_trace": trace[:: max(1, len(trace) // 10)],
             "prior": {"weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()}}

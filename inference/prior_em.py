@@ -13,6 +13,7 @@ import math
 import torch
 
 from .latent_prior import shared_mixture_log_density
+from .prior_factors import Factors, factored_m_step, tie_mixture
 
 Tensor = torch.Tensor
 
@@ -24,12 +25,18 @@ def log_gauss(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
 
 
 def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Tensor, Tensor], iterations: int,
-           std_floor: float) -> tuple[tuple[Tensor, Tensor, Tensor], list[float]]:
+           std_floor: float, factors: Factors | None = None) -> tuple[tuple[Tensor, Tensor, Tensor], list[float]]:
     """EM for a diagonal Gaussian mixture prior on the importance-sampling estimate of the
     marginal likelihood (module docstring, step 2); candidates ``cand (N, S, h)`` with proposal
     and observation log densities ``log_r, log_lik (N, S)`` (``-inf``: a failed solve, weight 0),
     ``init = (log weights (K,), means (K, h), stds (K, h))``. Returns the fit and the mean
-    log-likelihood per window before each iteration and after the last."""
+    log-likelihood per window before each iteration and after the last. ``factors``: the
+    mixture is a product over blocks of coordinates (``prior_factors``; ``init`` is tied first
+    with ``tie_mixture``) and each M-step keeps the ties."""
+    if factors is not None:
+        if len(factors.codes) != len(init[0]):
+            raise ValueError(f"factors of {len(factors.codes)} joint components, init has {len(init[0])}")
+        init = tie_mixture(factors, init, std_floor)
     log_w, mean, std = (t.clone() for t in init)
     ok = torch.isfinite(log_lik) & torch.isfinite(log_r)
     lik = torch.where(ok, log_lik - log_r, torch.full_like(log_lik, -math.inf))
@@ -40,6 +47,9 @@ def em_fit(cand: Tensor, log_r: Tensor, log_lik: Tensor, init: tuple[Tensor, Ten
         joint = log_w + log_gauss(cand, mean, std) + lik[..., None]  # (N, S, K)
         trace.append(float((torch.logsumexp(joint.flatten(1), -1) - math.log(cand.shape[1])).mean()))
         g = torch.softmax(joint.flatten(1), -1).view_as(joint)  # responsibilities over (j, k), per window
+        if factors is not None:
+            log_w, mean, std = factored_m_step(factors, g, cand, std_floor)
+            continue
         nk = g.sum((0, 1)).clamp(min=1e-12)  # (K,)
         log_w = torch.log(nk / nk.sum())
         mean = torch.einsum("nsk,nsh->kh", g, cand) / nk[:, None]

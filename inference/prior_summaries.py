@@ -3,9 +3,9 @@
 - ``prior_summary``: per mode (``Scenario.mode_names``; samples labelled by
   ``Scenario.mode_of``), its weight and the mean of the hidden parameters within it;
 - ``per_human_summary``: for scenarios of several humans (joint modes named ``"a/b/c"``, one
-  part per human: the 4-player intersection), per human and per own mode, the weight and the
-  mean of that human's hidden parameters (the ``k``-th of equal slices of the hidden vector),
-  and the largest error of that mean.
+  part per human: the 4-player intersection), per human and per own mode, the weight, the
+  mean and the spread of that human's hidden parameters (the ``k``-th of equal slices of the
+  hidden vector), and the largest error of that mean.
 """
 from __future__ import annotations
 
@@ -61,8 +61,9 @@ def human_dim(scenario) -> int:
 
 
 def per_human_summary(belief: Belief, scenario, n: int = 20000, seed: int = 0) -> list[dict]:
-    """Per human: ``{"human": k, mode: {weight, true_weight, mean, true_mean, max_abs_mean_error}}``
-    for each of its own modes (module docstring; the same draws as ``prior_summary``)."""
+    """Per human: ``{"human": k, mode: {weight, true_weight, mean, true_mean, max_abs_mean_error,
+    std, true_std}}`` for each of its own modes (module docstring; the same draws as
+    ``prior_summary``; ``std``: the spread of that human's parameters within the mode)."""
     learned, modes, true_hidden, true_modes = _draws(belief, scenario, n, seed)
     names, h = own_modes(scenario), human_dim(scenario)
     humans = names.shape[1]
@@ -79,7 +80,9 @@ def per_human_summary(belief: Belief, scenario, n: int = 20000, seed: int = 0) -
             err = None if mean is None or true_mean is None else float(np.abs(mean - true_mean).max())
             row[mode] = {"weight": float(a.mean()), "true_weight": float(b.mean()),
                          "mean": None if mean is None else mean.tolist(),
-                         "true_mean": None if true_mean is None else true_mean.tolist(), "max_abs_mean_error": err}
+                         "true_mean": None if true_mean is None else true_mean.tolist(), "max_abs_mean_error": err,
+                         "std": learned[a, sl].std(0).tolist() if a.sum() > 1 else None,
+                         "true_std": true_hidden[b, sl].std(0).tolist() if b.sum() > 1 else None}
         out.append(row)
     return out
 

@@ -12,6 +12,7 @@ from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.empirical_prior_cli import main
+from bayes_inverse.inference.latent_prior import shared_mixture_log_density
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +37,15 @@ def test_a_fit_writes_its_prior_and_its_candidates_refit_to_it(tmp_path, capsys,
     again = json.loads(refit.with_suffix(".fit.json").read_text())["prior"]
     for key in ("weights", "means", "stds"):  # EM from the same start on the same candidates
         torch.testing.assert_close(torch.tensor(again[key]), torch.tensor(record["prior"][key]), rtol=1e-5, atol=1e-6)
+    tied = tmp_path / "tied.pt"  # one human: the prior factored over the players is the joint one
+    main([*common, "--iterations", "30", "--from-candidates", str(tmp_path / "cands" / "round0.npz"),
+          "--prior-factors", "players", "--out", str(tied)])
+    rec = json.loads(tied.with_suffix(".fit.json").read_text())
+    assert rec["factors"] == [[0]]
+    grid = torch.linspace(-3, 3, 31, dtype=torch.float64)[:, None]
+    density = lambda p: shared_mixture_log_density(grid, torch.tensor(p["weights"], dtype=torch.float64).log(),  # noqa: E731
+                                                   torch.tensor(p["means"], dtype=torch.float64), torch.tensor(p["stds"], dtype=torch.float64))
+    torch.testing.assert_close(density(rec["prior"]), density(record["prior"]), atol=1e-5, rtol=0)
     with pytest.raises(SystemExit, match="--init-prior and --shard do not apply"):
         main([*common, "--from-candidates", str(tmp_path / "cands" / "round0.npz"), "--shard", "0", "2",
               "--out", str(tmp_path / "never.pt")])
@@ -45,4 +55,4 @@ def test_a_fit_writes_its_prior_and_its_candidates_refit_to_it(tmp_path, capsys,
 def test_the_module_runs_as_the_command():
     r = subprocess.run([sys.executable, "-m", "bayes_inverse.inference.empirical_prior", "--help"],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "--newton-differences" in r.stdout, r.stderr
+    assert r.returncode == 0 and "--newton-differences" in r.stdout and "--prior-factors" in r.stdout, r.stderr
