@@ -12,12 +12,20 @@ below) is the observation model's own best prior on these episodes' windows, up 
 error. A prior there within the targets says the fit's search is what is missing; one off the
 truth says the observation model and the windows put it there.
 
-The episodes are the fit's (``--seed``, ``--shard``, ``--episodes`` as ``empirical_prior``'s
-``--seed``, ``--shard``, ``--windows``: the same permutation), each with its
-``--episode-windows`` windows (with ``--noisy-windows`` the observation model's noise added,
-the fit's ``--noisy-windows``); one closed-loop rollout per candidate and window. Writes the
-candidates as a fit's round (``--save-candidates DIR``: ``DIR/round0.npz``; EM's start from
-``--init-prior``, a fit's record) and prints the median ESS under the truth's own component.
+The episodes are the fit's round 0 (``--seed``, ``--shard``, ``--episodes``, ``--min-start``
+as ``empirical_prior``'s ``--seed``, ``--shard``, ``--windows``, ``--min-start``: the same
+permutation; no wrap-around), each with its ``--episode-windows`` windows; with
+``--noisy-windows`` the observation model's noise is added, other draws than the fit's, so do
+not pool these candidates with a fit's (``--merge-repeated`` would treat different windows as
+one unit). One closed-loop rollout per candidate and window. Writes the candidates as a fit's
+round (``--save-candidates DIR``: ``DIR/round0.npz``; EM's start from ``--init-prior``, a fit's
+record) and prints the median ESS under the truth's own component; the refit's record has the
+ESS under the refitted prior.
+
+The proposal knows the truth's modes, so a ceiling near the truth is partly where the
+candidates were put: ``--centre-shift c`` moves every proposal centre by ``c`` of its true
+stds in every coordinate (in the latent), a control. Fitted centres that follow the shift say
+the candidates, not the windows, placed them.
 
     python benchmarks/prior_ceiling_episodes.py --model runs/eb4_cl/r123.pt --dataset data/intersection4.npz \
         --init-prior runs/eb4_cl/r123.fit.json --episodes 20 --shard 0 2 --seed 24 --candidates 48 \
@@ -69,6 +77,9 @@ def main() -> None:
     ap.add_argument("--candidates", type=int, default=48)
     ap.add_argument("--widen", type=float, default=1.5)
     ap.add_argument("--episode-windows", type=int, default=5)
+    ap.add_argument("--min-start", type=int, default=0)
+    ap.add_argument("--centre-shift", type=float, default=0.0,
+                    help="move every proposal centre by this many of its true stds in every coordinate (a control)")
     ap.add_argument("--noisy-windows", action="store_true")
     ap.add_argument("--batch", type=int, default=4096)
     ap.add_argument("--threads", type=int, default=1)
@@ -81,6 +92,8 @@ def main() -> None:
     model = load_model(args.model)
     sc, mc = model.scenario, model.config
     train, _ = WindowDataset.load(args.dataset).split()
+    if args.min_start:
+        train = train.subset(train.start >= args.min_start)
     groups = episode_window_rows(train, args.episode_windows)
     g = torch.Generator().manual_seed(args.seed)
     order = torch.randperm(len(groups), generator=g).numpy()  # the fit's permutation of its units
@@ -95,10 +108,11 @@ def main() -> None:
             windows.shape, generator=g, dtype=torch.float64)
     before = torch.as_tensor(sub.before, dtype=torch.float64)
     known = sc.known_parameters(torch.as_tensor(sub.theta, dtype=torch.float64))
-    modes = sc.mode_of(train.theta[groups[units, 0]])
+    modes = np.asarray(train.modes[groups[units, 0]])  # the modes the episodes were drawn from
     gauss = mode_latent_gaussians(model, modes, args.widen)
     zm = torch.stack([gauss[int(m)][0] for m in modes])
     zs = torch.stack([gauss[int(m)][1] for m in modes])
+    zm = zm + args.centre_shift * zs / args.widen
     z = zm[:, None] + zs[:, None] * torch.randn(N, S, zm.shape[-1], generator=g, dtype=torch.float64)
     log_r = (-0.5 * ((z - zm[:, None]) / zs[:, None]) ** 2 - torch.log(zs[:, None]) - 0.5 * math.log(2 * math.pi)).sum(-1)
     t0 = time.perf_counter()
@@ -109,12 +123,13 @@ def main() -> None:
     start = init_from_record(args.init_prior, mc.prior_components, mc.latent_dim)
     path = Path(args.save_candidates) / "round0.npz"
     save_candidates(path, z, log_r, ll, groups[units], start, mc.prediction)
-    # under the truth's own component (a Gaussian in the latent at the proposal's centre, unwidened)
-    log_pi = (-0.5 * ((z - zm[:, None]) / (zs[:, None] / args.widen)) ** 2 - torch.log(zs[:, None] / args.widen)).sum(-1)
+    # under the truth's own component (a Gaussian in the latent at the mode's centre, unwidened)
+    zt, st = zm - args.centre_shift * zs / args.widen, zs / args.widen
+    log_pi = (-0.5 * ((z - zt[:, None]) / st[:, None]) ** 2 - torch.log(st[:, None])).sum(-1)
     lw = torch.where(torch.isfinite(ll), ll + log_pi - log_r, torch.full_like(ll, -math.inf))
     ess = 1 / (torch.softmax(lw, -1) ** 2).sum(-1)
     emit({"candidates": str(path), "episodes": N, "candidates_per_episode": S, "windows_per_episode": P,
-          "widen": args.widen, "noisy_windows": args.noisy_windows, "seconds_rollouts": seconds,
+          "widen": args.widen, "centre_shift": args.centre_shift, "noisy_windows": args.noisy_windows, "seconds_rollouts": seconds,
           "converged_percent": float(100 * torch.isfinite(ll).double().mean()),
           "median_effective_sample_size_under_true_component": float(ess[torch.isfinite(ess)].median())}, args.out)
 

@@ -52,7 +52,7 @@ from bayes_inverse.envs.datasets import WindowDataset
 
 from .prior_candidates import load_candidates, refit_from_candidates, save_candidates  # noqa: F401 (re-exported)
 from .prior_em import candidate_log_weights, em_fit, log_gauss, median_effective_sample_size  # noqa: F401 (re-exported)
-from .prior_factors import Factors, player_factors
+from .prior_factors import Factors, player_factors, tie_mixture
 from .prior_newton import DIFFERENCES, episode_residuals, model_newton_adapter
 from .prior_proposals import (  # noqa: F401 (re-exported)
     ADAPT_BLOCKS,
@@ -226,7 +226,11 @@ def prior_factors_of(model: StructuredVAE, structure: str) -> Factors | None:
     if structure == "joint":
         return None
     blocks, _ = player_blocks(model.scenario)
-    return player_factors(blocks, model.config.prior_components, model.config.latent_dim)
+    h = model.config.latent_dim
+    if sorted(i for b in blocks for i in b) != list(range(h)):
+        raise ValueError(f"prior_factors 'players' needs every hidden parameter to belong to a player with features of "
+                         f"its own; {model.scenario.name}'s players cover {blocks} of {h}")
+    return player_factors(blocks, model.config.prior_components, h)
 
 
 def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: EmpiricalPriorConfig | None = None,
@@ -334,6 +338,8 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             means = (w[..., None] * z).sum(1)[ok]
             fit = kmeans_start(means, K, cfg.std_floor,
                                torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=g))))
+        if factors is not None:  # EM's start, and the ESS at it, with the ties
+            fit = tie_mixture(factors, fit, cfg.std_floor)
         if candidates_out is not None:
             save_candidates(Path(candidates_out) / f"round{r}.npz", z, log_r, ll, groups[units], fit, mc.prediction)
         ess_start = median_effective_sample_size(z, log_r, ll, fit)
@@ -351,7 +357,12 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
             "prior": {"weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()}}
 
 
-if __name__ == "__main__":  # the command line lives in empirical_prior_cli
-    from .empirical_prior_cli import main
+def main(argv=None) -> None:
+    """The command line (``empirical_prior_cli.main``)."""
+    from .empirical_prior_cli import main as cli
 
+    cli(argv)
+
+
+if __name__ == "__main__":
     main()

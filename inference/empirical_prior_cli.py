@@ -90,7 +90,8 @@ def main(argv=None) -> None:
     ap.add_argument("--adapt-method", choices=ADAPT_METHODS, default=d["adapt_method"],
                     help="make a later stage's Gaussians from the weighted moments of the candidates so far (moments) "
                          "or by a Gauss-Newton step from each unit's best candidate, with finite differences through "
-                         "the prediction (gauss_newton: 2 h + 1 more predictions per window and stage)")
+                         "the prediction (gauss_newton: 2 h + 1 more predictions per window and stage, h + 1 with forward "
+                         "differences)")
     ap.add_argument("--newton-iterations", type=int, default=d["newton_iterations"],
                     help="with --adapt-method gauss_newton: steps per adaptation, each kept where it improves the "
                          "unit's best point (search points, not candidates)")

@@ -46,8 +46,9 @@ def product_factors(blocks, per_block: int, h: int) -> Factors:
     flat = sorted(i for b in blocks for i in b)
     if not blocks or flat != list(range(h)):
         raise ValueError(f"blocks must partition the latent's {h} coordinates, got {blocks}")
-    if not (isinstance(per_block, int) and per_block >= 1):
+    if isinstance(per_block, bool) or not (int(per_block) == per_block and per_block >= 1):
         raise ValueError(f"per_block must be an integer >= 1, got {per_block!r}")
+    per_block = int(per_block)
     codes = torch.tensor(list(itertools.product(range(per_block), repeat=len(blocks))), dtype=torch.long)
     return Factors(blocks, codes.view(-1, len(blocks)), per_block)
 
@@ -98,22 +99,31 @@ def factored_m_step(factors: Factors, g: Tensor, cand: Tensor, std_floor: float)
 
 
 def _weighted_kmeans(points: Tensor, weights: Tensor, C: int, iterations: int = 50) -> Tensor:
-    """Labels ``(K,)`` of weighted k-means of ``points (K, d)`` into ``C`` groups, deterministic:
-    farthest-point seeds from the heaviest point, then Lloyd's iterations."""
+    """Labels ``(K,)`` of weighted k-means of ``points (K, d)`` into ``C`` non-empty groups
+    (``K >= C``), deterministic: seeds from the heaviest point, each next one the point of the
+    largest weighted squared distance to the seeds so far; then Lloyd's iterations. A group left
+    empty (fewer than ``C`` distinct points, or an iteration that empties one) takes the point of
+    a larger group farthest from that group's centre, so every group has a point."""
+    K = len(points)
     seeds = [int(weights.argmax())]
     for _ in range(1, C):
-        d = torch.cdist(points, points[seeds]).amin(-1)
-        seeds.append(int(d.argmax()))
+        score = torch.cdist(points, points[seeds]).amin(-1) ** 2 * weights.clamp(min=1e-12)
+        score[seeds] = -1.0  # a point is one group's seed only, even among equal points
+        seeds.append(int(score.argmax()))
     centres = points[seeds].clone()
     labels = torch.cdist(points, centres).argmin(-1)
+    labels[seeds] = torch.arange(C)
     for _ in range(iterations):
         for c in range(C):
-            inside = labels == c
-            if inside.any():
-                w = weights[inside].clamp(min=1e-12)
-                centres[c] = (w[:, None] * points[inside]).sum(0) / w.sum()
+            if not (labels == c).any():  # refill from the larger groups' farthest point
+                counts = torch.bincount(labels, minlength=C)
+                far = torch.where(counts[labels] > 1, (points - centres[labels]).norm(dim=-1), torch.full((K,), -1.0, dtype=points.dtype))
+                labels[int(far.argmax())] = c
+        for c in range(C):
+            w = weights[labels == c].clamp(min=1e-12)
+            centres[c] = (w[:, None] * points[labels == c]).sum(0) / w.sum()
         new = torch.cdist(points, centres).argmin(-1)
-        if torch.equal(new, labels):
+        if torch.equal(new, labels) or torch.bincount(new, minlength=C).min() == 0:
             break
         labels = new
     return labels
@@ -154,7 +164,7 @@ def is_tied(factors: Factors, fit: tuple[Tensor, Tensor, Tensor], atol: float = 
     """Whether the joint mixture ``fit`` has the ties: per block, components of one mode share
     their mean and std there, and the weights are the products of the modes' weights."""
     lw, m, s = (torch.as_tensor(t, dtype=torch.float64) for t in fit)
-    w = lw.exp()
+    w = torch.softmax(lw, 0)
     prod = torch.ones_like(w)
     for b, coords in enumerate(factors.blocks):
         idx = list(coords)

@@ -96,7 +96,7 @@ def gauss_newton_moments(z0: Tensor, err: Tensor, ok: Tensor, step: Tensor, fit,
     """Each unit's Gaussian ``(mean, std)`` ``(n, h)`` after one Gauss-Newton step (module
     docstring) from ``z0 (n, h)``, given the residuals ``err (n, 2h + 1, P, W, F)`` of its ``P``
     windows at ``difference_points(z0, step)`` (``(n, h + 1, ...)``: forward differences),
-    whether each is a prediction ``ok (n, 2h + 1)``,
+    whether each is a prediction ``ok (n, 2h + 1)`` (or ``(n, h + 1)``),
     and ``precisions`` (``err (..., W, F) -> (...)``, e.g. ``window_precisions``). A coordinate
     whose two differences failed gets no column (the prior's curvature alone); one failed side
     gives a one-sided difference. A unit whose ``z0`` is no prediction keeps ``z0`` and

@@ -24,12 +24,15 @@ def tiny_dataset(tmp_path_factory):
 def test_a_fit_writes_its_prior_and_its_candidates_refit_to_it(tmp_path, capsys, tiny_dataset):
     common = ["--dataset", str(tiny_dataset), "--components", "2", "--likelihood-variance", "0.1", "--threads", "1"]
     out = tmp_path / "fit.pt"
-    main([*common, "--windows", "6", "--candidates", "8", "--rounds", "1", "--iterations", "30",
+    main([*common, "--windows", "6", "--candidates", "8", "--rounds", "1", "--iterations", "30", "--adapt-stages", "2",
+          "--adapt-method", "gauss_newton", "--newton-differences", "forward",
           "--save-candidates", str(tmp_path / "cands"), "--out", str(out), "--seed", "3"])
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     record = json.loads(out.with_suffix(".fit.json").read_text())
     assert printed["model"] == str(out) and printed["prior"] == record["prior"]
     assert record["rounds"][0]["windows"] == 6 and record["rounds"][0]["candidates"] == 8
+    assert (record["config"]["adapt_method"], record["config"]["newton_differences"]) == ("gauss_newton", "forward")
+    assert record["rounds"][0]["newton_solves"] == 6 * 2  # h + 1 = 2 rollouts per window, one later stage
     model = load_model(out)
     torch.testing.assert_close(model.prior_log_weights.exp().double(), torch.tensor(record["prior"]["weights"], dtype=torch.float64))
     refit = tmp_path / "refit.pt"

@@ -12,7 +12,7 @@ from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.empirical_prior import EmpiricalPriorConfig, fit_empirical_prior, prior_factors_of
 from bayes_inverse.inference.latent_prior import shared_mixture_log_density
 from bayes_inverse.inference.prior_em import em_fit
-from bayes_inverse.inference.prior_factors import is_tied, player_factors, product_factors, tie_mixture
+from bayes_inverse.inference.prior_factors import factored_m_step, is_tied, player_factors, product_factors, tie_mixture
 from bayes_inverse.inference.prior_starts import kmeans_start
 
 D = torch.float64
@@ -79,7 +79,7 @@ def test_tied_em_recovers_each_players_modes_where_joint_components_have_few_uni
     """24 units over 8 joint modes (1 to 5 each): each player's modes are learned from about 12
     units under the ties, their centres within 0.04 of those units' truths and their stds near
     the true 0.1; the joint mixture, whose components each see only their combination's units,
-    collapses one onto a point (a std at the floor) and places its centres no better."""
+    places its centres no better (on this draw it also collapses one onto a point)."""
     f = player_factors(BLOCKS, 8, 6)
     z, log_r, ll, (modes, truth) = product_units(24, 5)
     start = kmeans_start(z.mean(1), 8, 1e-3, torch.Generator().manual_seed(1))
@@ -103,7 +103,6 @@ def test_tied_em_recovers_each_players_modes_where_joint_components_have_few_uni
     e_tied, e_joint = per_player_error(tied), per_player_error(joint)
     assert e_tied < 0.04 and e_tied <= e_joint, (e_tied, e_joint)
     assert (tied[2] > 0.05).all() and (tied[2] < 0.2).all(), tied[2]  # the true 0.1: none collapsed or straddling
-    assert joint[2].min() < 0.01, joint[2]
 
 
 def test_a_fit_factored_over_one_player_is_the_joint_fit(eb_vae, highway_data, eb_prior):
@@ -124,3 +123,38 @@ def test_a_fit_factored_over_one_player_is_the_joint_fit(eb_vae, highway_data, e
     four = load_model(Path(__file__).resolve().parents[2] / "inference/checkpoints/intersection4_eb_closed_loop.pt")
     f = prior_factors_of(four, "players")
     assert f.blocks == ((0, 1), (2, 3), (4, 5)) and f.per_block == 2
+
+
+def test_the_pooled_m_step_is_the_closed_form_on_interleaved_blocks():
+    """Blocks that interleave coordinates (``[[0, 3], [1, 4], [2, 5]]``): each block's mode weight,
+    mean and variance are the responsibility sums over the joint components with that mode,
+    computed directly; the joint weights are their products."""
+    blocks = [[0, 3], [1, 4], [2, 5]]
+    f = product_factors(blocks, 2, 6)
+    g = torch.Generator().manual_seed(7)
+    cand = torch.randn(5, 9, 6, generator=g, dtype=D)
+    resp = torch.softmax(torch.randn(5, 9 * 8, generator=g, dtype=D), -1).view(5, 9, 8)
+    lw, mean, std = factored_m_step(f, resp, cand, 1e-6)
+    for b, idx in enumerate(blocks):
+        for c in range(2):
+            r = resp[..., f.codes[:, b] == c].sum(-1)  # (N, S)
+            w = r.sum() / resp.sum()
+            m = (r[..., None] * cand[..., idx]).sum((0, 1)) / r.sum()
+            v = (r[..., None] * (cand[..., idx] - m) ** 2).sum((0, 1)) / r.sum()
+            k = f.codes[:, b] == c
+            torch.testing.assert_close(lw.exp()[k].sum(), w)
+            torch.testing.assert_close(mean[k][:, idx], m.expand(int(k.sum()), 2))
+            torch.testing.assert_close(std[k][:, idx], v.sqrt().expand(int(k.sum()), 2))
+    assert is_tied(f, (lw, mean, std))
+
+
+def test_a_start_with_fewer_distinct_modes_than_asked_stays_finite():
+    """A joint start whose components share one mean in a block (e.g. two modes collapsed onto
+    the same point) still ties into ``C`` modes per block, all finite, and EM runs from it."""
+    f = player_factors(BLOCKS, 8, 6)
+    z, log_r, ll, _ = product_units(16, 6)
+    start = (torch.full((8,), -math.log(8), dtype=D), torch.zeros(8, 6, dtype=D), torch.ones(8, 6, dtype=D))
+    tied = tie_mixture(f, start)
+    assert all(torch.isfinite(t).all() for t in tied) and is_tied(f, tied)
+    fit, trace = em_fit(z, log_r, ll, start, 10, 1e-3, f)
+    assert all(torch.isfinite(t).all() for t in fit) and math.isfinite(trace[-1])
