@@ -1,7 +1,8 @@
 """Where an empirical-Bayes fit's candidates put each episode, against its truth.
 
 For kept candidate files of a fit on episodes (``empirical_prior --save-candidates``, with
-``--episode-windows``), weighed under a fitted prior (``--prior``: a fit's record or model):
+``--episode-windows``), weighed under a fitted prior (``--prior``: a fit's record or model, or
+``box``: the box's uniform prior, each candidate by its likelihood alone):
 
 - per unit: the effective sample size, and the error of its weighted posterior mean against the
   truth in each hidden coordinate (files holding the same units, e.g. several rounds, are
@@ -31,15 +32,19 @@ from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.prior_candidates import load_candidates
 from bayes_inverse.inference.prior_em import candidate_log_weights
+from bayes_inverse.inference.prior_proposals import box_uniform_log_density
 from bayes_inverse.inference.prior_starts import init_from_record
 from bayes_inverse.inference.prior_summaries import human_dim, own_modes
 from bayes_inverse.inference.refinement import log_likelihood
 from result_output import emit
 
 
-def prior_of(path: str, model) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def prior_of(path: str, model) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
     """A fitted mixture ``(log weights, means, stds)`` for ``model``'s latent from a fit's record
-    (.json, ``prior_starts.init_from_record``) or a model file."""
+    (.json, ``prior_starts.init_from_record``) or a model file; ``None`` for ``"box"``: the box's
+    uniform prior (each candidate weighed by its likelihood alone, in the hidden parameters)."""
+    if path == "box":
+        return None
     if path.endswith(".json"):
         return init_from_record(path, model.config.prior_components, model.config.latent_dim)
     m = load_model(path)
@@ -54,7 +59,12 @@ def pooled_units(paths, fit, prediction: str) -> dict[tuple, tuple[torch.Tensor,
         c = load_candidates(path)
         if c["prediction"] != prediction:
             raise SystemExit(f"{path}: log-likelihoods of the {c['prediction']} prediction, the model's is {prediction}")
-        lw = candidate_log_weights(c["z"].double(), c["log_r"], c["log_lik"], fit)
+        if fit is None:
+            z = c["z"].double()
+            lw = torch.where(torch.isfinite(c["log_lik"]), c["log_lik"] - c["log_r"] + box_uniform_log_density(z),
+                             torch.full_like(c["log_lik"], -math.inf))
+        else:
+            lw = candidate_log_weights(c["z"].double(), c["log_r"], c["log_lik"], fit)
         for rows, z, lw_u in zip(c["rows"], c["z"].double(), lw):
             units.setdefault(tuple(int(r) for r in rows), []).append((z, lw_u - torch.logsumexp(lw_u, 0)))
     out = {}
@@ -70,7 +80,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--model", required=True, help="the fit's model (its decoder, observation model and scenario)")
-    ap.add_argument("--prior", required=True, help="the prior the candidates are weighed under (record or model)")
+    ap.add_argument("--prior", required=True, help="the prior the candidates are weighed under (record or model, or box)")
     ap.add_argument("--candidates", nargs="+", required=True)
     ap.add_argument("--min-start", type=int, default=0,
                     help="the fit's --min-start: its candidate files' rows index the training windows starting there or later")

@@ -49,6 +49,8 @@ def main() -> None:
     if c["prediction"] != mc.prediction:
         raise SystemExit(f"{args.candidates}: log-likelihoods of the {c['prediction']} prediction, the model's is {mc.prediction}")
     fit = prior_of(args.prior, model)
+    if fit is None:
+        raise SystemExit("--prior: a fit's record or model (its heaviest candidates are under that prior), not box")
     rows = np.asarray(c["rows"])
     N, P = rows.shape
     sub = train.subset(rows.reshape(-1))
