@@ -128,6 +128,9 @@ class EmpiricalPriorConfig:
     #: dataset's units out without overlap (their candidate files pooled by
     #: ``refit_from_candidates``); each part draws its candidates from a stream of its own
     shard: tuple[int, int] = (0, 1)
+    #: skip this many of the part's units (in the seed's order) before round 0: a later fit
+    #: over the units an earlier one with the same seed, shard and ``windows`` did not reach
+    skip_units: int = 0
     #: draw each round's candidates in this many stages, each unit's later stages from a
     #: Gaussian adapted to its candidates so far (``prior_proposals``; 1: one stage)
     adapt_stages: int = 1
@@ -197,6 +200,8 @@ class EmpiricalPriorConfig:
             raise ValueError("adapt_method 'gauss_newton' adapts every coordinate at once; it takes adapt_blocks 'joint'")
         if self.stage_density not in ("mixture", "own"):
             raise ValueError(f"stage_density must be 'mixture' or 'own', got {self.stage_density!r}")
+        if not (isinstance(self.skip_units, int) and self.skip_units >= 0):
+            raise ValueError(f"skip_units must be an integer >= 0, got {self.skip_units!r}")
         i, n = self.shard
         if not (isinstance(i, int) and isinstance(n, int) and 0 <= i < n):
             raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {self.shard}")
@@ -275,7 +280,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         if fit[0].shape != (K,) or fit[1].shape != (K, h) or fit[2].shape != (K, h):
             raise ValueError(f"init must be log weights ({K},), means and stds ({K}, {h}); got {[tuple(t.shape) for t in fit]}")
     for r in range(cfg.rounds):
-        units = order[(r * cfg.windows) % len(order):][: cfg.windows]
+        units = order[(cfg.skip_units + r * cfg.windows) % len(order):][: cfg.windows]
         if len(units) < cfg.windows:  # wrap around a small dataset
             units = np.concatenate([units, order[: cfg.windows - len(units)]])
         units = np.sort(units)

@@ -112,6 +112,9 @@ def main(argv=None) -> None:
     ap.add_argument("--shard", type=int, nargs=2, default=(0, 1), metavar=("I", "N"),
                     help="fit the I-th of N disjoint parts of the units (same --seed in every part; pool the parts' "
                          "--save-candidates with --from-candidates)")
+    ap.add_argument("--skip-units", type=int, default=d["skip_units"],
+                    help="skip this many of the part's units before round 0 (the units an earlier fit with the same "
+                         "--seed, --shard and --windows did not reach)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)
@@ -137,7 +140,7 @@ def main(argv=None) -> None:
                                                                  "proposal_share", "proposal_widen", "episode_proposal", "min_start", "episode_windows",
                                                                  "adapt_stages", "adapt_shrink", "adapt_blocks", "adapt_method", "newton_iterations", "newton_differences", "prior_factors", "stage_density", "pilot_candidates",
                                                                  "pilot_stages", "pilot_prediction")},
-                               noisy_windows=args.noisy_windows, shard=tuple(args.shard))
+                               noisy_windows=args.noisy_windows, shard=tuple(args.shard), skip_units=args.skip_units)
     t0 = time.perf_counter()
     if args.from_candidates:
         if args.init_prior is not None or tuple(args.shard) != (0, 1):

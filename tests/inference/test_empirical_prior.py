@@ -14,6 +14,7 @@ from bayes_inverse.inference.empirical_prior import (
     box_uniform_log_density,
     em_fit,
     fit_empirical_prior,
+    load_candidates,
     mixture_init_from,
     mixture_of_samples,
 )
@@ -274,3 +275,21 @@ def test_predict_takes_another_prediction_for_one_call(eb_vae, highway_data, bat
     assert eb_vae.config.prediction == "open_loop"
     with pytest.raises(ValueError, match="prediction must be one of"):
         eb_vae.predict(theta, before, known, prediction="nope")
+
+
+def test_skip_units_takes_the_units_a_shorter_fit_did_not_reach(eb_vae, highway_data, tmp_path):
+    """With the same seed and shard, a fit skipping ``windows`` units takes the units of a
+    two-round fit's second round; a negative skip is refused."""
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=3, candidates=4, rounds=2, iterations=2, episode_windows=2, shard=(0, 1))
+    start = (eb_vae.prior_log_weights.clone(), eb_vae.prior_means.clone(), eb_vae.prior_stds.clone())
+    fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(4), candidates_out=tmp_path / "two")
+    eb_vae.set_latent_prior(*start)
+    fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, rounds=1, skip_units=3), torch.Generator().manual_seed(4),
+                        candidates_out=tmp_path / "skip")
+    second = load_candidates(tmp_path / "two" / "round1.npz")["rows"]
+    skipped = load_candidates(tmp_path / "skip" / "round0.npz")["rows"]
+    np.testing.assert_array_equal(np.asarray(skipped), np.asarray(second))
+    assert not set(map(tuple, np.asarray(skipped).tolist())) & set(map(tuple, np.asarray(load_candidates(tmp_path / "two" / "round0.npz")["rows"]).tolist()))
+    with pytest.raises(ValueError, match="skip_units must be"):
+        EmpiricalPriorConfig(skip_units=-1)
