@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 
-from .prior_candidates import load_candidates, refit_from_candidates, save_candidates  # noqa: F401 (re-exported)
+from .prior_candidates import load_candidates, refit_from_candidates, save_candidates, window_digests  # noqa: F401 (re-exported)
 from .prior_em import candidate_log_weights, em_fit, log_gauss, median_effective_sample_size  # noqa: F401 (re-exported)
 from .prior_factors import Factors, player_factors, tie_mixture
 from .prior_newton import DIFFERENCES, episode_residuals, model_newton_adapter
@@ -346,7 +346,8 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
         if factors is not None:  # EM's start, and the ESS at it, with the ties
             fit = tie_mixture(factors, fit, cfg.std_floor)
         if candidates_out is not None:
-            save_candidates(Path(candidates_out) / f"round{r}.npz", z, log_r, ll, groups[units], fit, mc.prediction)
+            save_candidates(Path(candidates_out) / f"round{r}.npz", z, log_r, ll, groups[units], fit, mc.prediction,
+                            window_digests(windows, N))
         ess_start = median_effective_sample_size(z, log_r, ll, fit)
         fit, trace = em_fit(z, log_r, ll, fit, cfg.iterations, cfg.std_floor, factors)
         rounds.append({"round": r, "windows": N * Pw, "episodes": N if P else None, "window_starts": [int(sub.start.min()), int(sub.start.max())],

@@ -78,7 +78,8 @@ def main(argv=None) -> None:
                          "repeated units dropped, EM started from the first file's start)")
     ap.add_argument("--merge-repeated", action="store_true",
                     help="with --from-candidates: a unit several files hold (e.g. two rounds over the same episodes) "
-                         "keeps all their candidates (each under its own proposal) instead of the first file's")
+                         "keeps all their candidates (each under its own proposal) instead of the first file's; refused where "
+                         "the files scored it on other windows (--noisy-windows rounds: another noise draw each)")
     ap.add_argument("--adapt-stages", type=int, default=d["adapt_stages"],
                     help="draw each round's candidates in this many stages, each unit's later ones from a Gaussian "
                          "adapted to its candidates so far (sharp posteriors in many dimensions: the 4-player scenario)")

@@ -8,6 +8,7 @@ round run as separate processes, pooled.
 """
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
 
@@ -21,32 +22,49 @@ from .vae import PREDICTIONS, StructuredVAE
 Tensor = torch.Tensor
 
 
+def window_digests(windows: Tensor, units: int) -> np.ndarray:
+    """One 63-bit digest per unit of the windows its log-likelihoods were scored on
+    (``windows (units * P, ...)``, unit ``n``'s rows ``n P .. n P + P - 1``, as scored: with any
+    noise added), so that a merge can tell the same windows from another noise draw of them."""
+    per_unit = windows.detach().to(torch.float64).reshape(units, -1).contiguous().numpy()
+    return np.array([int.from_bytes(hashlib.blake2b(u.tobytes(), digest_size=8).digest(), "little") >> 1
+                     for u in per_unit], dtype=np.int64)
+
+
 def save_candidates(path: Path, z: Tensor, log_r: Tensor, log_lik: Tensor, rows: np.ndarray,
-                    start: tuple[Tensor, Tensor, Tensor], prediction: str = "open_loop") -> None:
+                    start: tuple[Tensor, Tensor, Tensor], prediction: str = "open_loop",
+                    digests: np.ndarray | None = None) -> None:
     """Keep one round's candidates ``z (N, S, h)``, their proposal and observation log densities
-    ``(N, S)``, the dataset rows of each unit's windows ``(N, P)``, EM's start and the
-    observation model's prediction the log-likelihoods are of (numbers and one string only)."""
+    ``(N, S)``, the dataset rows of each unit's windows ``(N, P)``, EM's start, the
+    observation model's prediction the log-likelihoods are of and, where given, each unit's
+    ``window_digests`` (numbers and one string only)."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    extra = {} if digests is None else {"window_digests": np.asarray(digests, dtype=np.int64)}
     np.savez(path, z=z.numpy(), log_r=log_r.numpy(), log_lik=log_lik.numpy(), rows=np.asarray(rows),
              start_log_weights=start[0].numpy(), start_means=start[1].numpy(), start_stds=start[2].numpy(),
-             prediction=np.array(prediction))
+             prediction=np.array(prediction), **extra)
 
 
 def load_candidates(path: str | Path) -> dict:
-    """A round's candidates as ``save_candidates`` kept them (tensors, as saved), and their
-    ``prediction`` (a string; ``"open_loop"`` for files kept before it was recorded)."""
+    """A round's candidates as ``save_candidates`` kept them (tensors, as saved), their
+    ``prediction`` (a string; ``"open_loop"`` for files kept before it was recorded) and
+    ``window_digests`` (``None`` for files kept before they were recorded)."""
     with np.load(path, allow_pickle=False) as f:
         need = {"z", "log_r", "log_lik", "rows", "start_log_weights", "start_means", "start_stds"}
         if not need <= set(f.files):
             raise ValueError(f"{path}: not a round's candidates (fields {sorted(f.files)}, expected {sorted(need)})")
         out = {k: torch.as_tensor(f[k]) for k in need}
         prediction = str(f["prediction"]) if "prediction" in f.files else "open_loop"
+        out["window_digests"] = np.asarray(f["window_digests"]) if "window_digests" in f.files else None
     if prediction not in PREDICTIONS:
         raise ValueError(f"{path}: prediction {prediction!r} is not one of {PREDICTIONS}")
     out["prediction"] = prediction
     n, s, _ = out["z"].shape
-    if out["log_r"].shape != (n, s) or out["log_lik"].shape != (n, s) or len(out["rows"]) != n:
-        raise ValueError(f"{path}: inconsistent shapes {[(k, tuple(v.shape)) for k, v in out.items()]}")
+    digests = out["window_digests"]
+    if out["log_r"].shape != (n, s) or out["log_lik"].shape != (n, s) or len(out["rows"]) != n or \
+            (digests is not None and digests.shape != (n,)):
+        raise ValueError(f"{path}: inconsistent shapes "
+                         f"{[(k, tuple(v.shape)) for k, v in out.items() if hasattr(v, 'shape')]}")
     return out
 
 
@@ -67,7 +85,8 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
     K, h = len(model.prior_log_weights), model.config.latent_dim
     units: dict[tuple, list] = {}  # unit (its windows' rows) -> [(z, log_r, log_lik) per file holding it]
-    files, dropped, merged = [], 0, 0
+    scored: dict[tuple, tuple] = {}  # unit -> (its windows' digest or None, the first file holding it)
+    files, dropped, merged, unchecked = [], 0, 0, 0
     for path in paths:
         c = load_candidates(path)
         if c["z"].shape[-1] != h or c["start_means"].shape != (K, h):
@@ -79,12 +98,23 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
         if files and not merge_repeated and c["z"].shape[1:] != files[0]["z"].shape[1:]:
             raise ValueError(f"{path}: {tuple(c['z'].shape[1:])} candidates per unit, {paths[0]} has "
                              f"{tuple(files[0]['z'].shape[1:])} (--merge-repeated pools units of any count)")
+        digests = c["window_digests"]
         for n, row in enumerate(c["rows"].tolist()):
             key = tuple(row)
+            digest = None if digests is None else int(digests[n])
             if key in units and not merge_repeated:
                 dropped += 1
                 continue
-            merged += key in units
+            if key in units:
+                seen, first = scored[key]
+                if seen is not None and digest is not None and seen != digest:
+                    raise ValueError(f"{path}: the unit of dataset rows {list(key)} was scored on other windows than in "
+                                     f"{first} (another noise draw: --noisy-windows rounds each add their own), so their "
+                                     f"candidates' likelihoods are of different data and do not merge (--merge-repeated)")
+                merged += 1
+                unchecked += seen is None or digest is None
+            else:
+                scored[key] = (digest, path)
             units.setdefault(key, []).append((c["z"][n], c["log_r"][n], c["log_lik"][n]))
         files.append(c)
     S = max(sum(len(p[0]) for p in parts) for parts in units.values())
@@ -105,6 +135,7 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
                  for c in files[1:])
     return {"from_candidates": [str(p) for p in paths], "iterations": iterations, "files_with_another_start": starts,
             "episodes": int(z.shape[0]), "duplicate_units_dropped": dropped, "repeated_units_merged": merged,
+            "repeated_units_merged_unchecked": unchecked,
             "candidates": int(z.shape[1]), "median_effective_sample_size": ess,
             "factors": None if factors is None else [list(b) for b in factors.blocks],
             "em_trace": trace[:: max(1, len(trace) // 10)],

@@ -154,3 +154,37 @@ def test_merging_repeated_units_pools_their_candidates(eb_vae, highway_data, tmp
     torch.testing.assert_close(eb_vae.prior_means.double(), expected[1], check_dtype=False)
     with pytest.raises(ValueError, match="merge-repeated"):
         ep.refit_from_candidates(eb_vae, [tmp_path / "a" / "round0.npz", tmp_path / "b" / "round0.npz"], 3)
+
+
+def test_merging_refuses_candidates_scored_on_another_noise_draw(eb_vae, highway_data, tmp_path, eb_prior):
+    """Each unit's file keeps a digest of the windows its likelihoods were scored on: rounds
+    over the same windows merge (checked), rounds with ``noisy_windows`` (each its own noise
+    draw) are refused, and files kept before the digests merge, counted as unchecked."""
+    import bayes_inverse.inference.empirical_prior as ep
+
+    train, _ = highway_data.split()
+    cfg = EmpiricalPriorConfig(windows=3, candidates=3, rounds=1, iterations=1, episode_windows=2)
+    for name, seed, noisy in (("a", 1, False), ("b", 2, False), ("na", 1, True), ("nb", 2, True)):
+        fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, noisy_windows=noisy), torch.Generator().manual_seed(seed),
+                            init=eb_prior, candidates_out=tmp_path / name)
+    a, b, na = (ep.load_candidates(tmp_path / x / "round0.npz") for x in ("a", "b", "na"))
+    assert a["window_digests"].shape == (3,) and len(set(a["window_digests"].tolist())) == 3
+    where = {tuple(r): int(d) for r, d in zip(a["rows"].tolist(), a["window_digests"])}
+    same = [(tuple(r), int(d)) for r, d in zip(b["rows"].tolist(), b["window_digests"]) if tuple(r) in where]
+    assert same and all(where[r] == d for r, d in same)  # the same episode's plain windows: the same digest
+    assert all(where.get(tuple(r), -1) != int(d) for r, d in zip(na["rows"].tolist(), na["window_digests"]))
+    record = ep.refit_from_candidates(eb_vae, [tmp_path / "a" / "round0.npz", tmp_path / "b" / "round0.npz"], 1, merge_repeated=True)
+    assert record["repeated_units_merged"] == len(same) and record["repeated_units_merged_unchecked"] == 0
+    nb = ep.load_candidates(tmp_path / "nb" / "round0.npz")
+    if {tuple(r) for r in na["rows"].tolist()} & {tuple(r) for r in nb["rows"].tolist()}:
+        with pytest.raises(ValueError, match="other windows"):
+            ep.refit_from_candidates(eb_vae, [tmp_path / "na" / "round0.npz", tmp_path / "nb" / "round0.npz"], 1, merge_repeated=True)
+    with pytest.raises(ValueError, match="other windows"):  # the same units, noiseless and noisy
+        ep.refit_from_candidates(eb_vae, [tmp_path / "a" / "round0.npz", tmp_path / "na" / "round0.npz"], 1, merge_repeated=True)
+    # without merging, a repeated unit is dropped whatever its windows
+    assert ep.refit_from_candidates(eb_vae, [tmp_path / "a" / "round0.npz", tmp_path / "na" / "round0.npz"], 1)["episodes"] == 3
+    with np.load(tmp_path / "na" / "round0.npz") as f:  # a file kept before the digests
+        np.savez(tmp_path / "old.npz", **{k: f[k] for k in f.files if k != "window_digests"})
+    assert ep.load_candidates(tmp_path / "old.npz")["window_digests"] is None
+    old = ep.refit_from_candidates(eb_vae, [tmp_path / "a" / "round0.npz", tmp_path / "old.npz"], 1, merge_repeated=True)
+    assert old["repeated_units_merged"] == old["repeated_units_merged_unchecked"] == 3
