@@ -113,6 +113,8 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
                                      f"candidates' likelihoods are of different data and do not merge (--merge-repeated)")
                 merged += 1
                 unchecked += seen is None or digest is None
+                if seen is None and digest is not None:  # later files check against the first digest kept
+                    scored[key] = (digest, path)
             else:
                 scored[key] = (digest, path)
             units.setdefault(key, []).append((c["z"][n], c["log_r"][n], c["log_lik"][n]))

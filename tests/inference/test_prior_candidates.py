@@ -188,3 +188,6 @@ def test_merging_refuses_candidates_scored_on_another_noise_draw(eb_vae, highway
     assert ep.load_candidates(tmp_path / "old.npz")["window_digests"] is None
     old = ep.refit_from_candidates(eb_vae, [tmp_path / "a" / "round0.npz", tmp_path / "old.npz"], 1, merge_repeated=True)
     assert old["repeated_units_merged"] == old["repeated_units_merged_unchecked"] == 3
+    with pytest.raises(ValueError, match="other windows"):  # a digest after an unchecked file is still checked
+        ep.refit_from_candidates(eb_vae, [tmp_path / "old.npz", tmp_path / "a" / "round0.npz", tmp_path / "na" / "round0.npz"], 1,
+                                 merge_repeated=True)
