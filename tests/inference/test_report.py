@@ -8,7 +8,15 @@ from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
 from bayes_inverse.inference.checkpoints import SHIPPED
 from bayes_inverse.inference.posterior_metrics import coverage, energy_distance, hdr_rank, kde_nll, mode_mass
-from bayes_inverse.inference.report import SATURATED, build_report, decoder_saturation, markdown, reliability_figure
+from bayes_inverse.inference.report import (
+    OUTSIDE,
+    SATURATED,
+    build_report,
+    decoder_saturation,
+    markdown,
+    reliability_figure,
+)
+from bayes_inverse.inference.window_support import outside_training_range, state_labels
 
 
 def test_kde_nll_and_energy_distance():
@@ -95,6 +103,20 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     sat = rep["saturation"]
     assert sat["level"] == SATURATED and sat["all"]["windows"] == 12 and 0 <= sat["all"]["saturated_percent"] <= 100
     assert "Decoder saturation" in md
+    worst = rep["worst_windows"]  # the 10 of largest error, largest first, from the held-out episodes
+    assert len(worst) == 10 and [r["posterior_mean_error"] for r in worst] == sorted((r["posterior_mean_error"] for r in worst), reverse=True)
+    assert all(r["episode"] >= 2 and r["heaviest_mode"] in sc.mode_names and 0 < r["heaviest_mode_mass"] <= 1 for r in worst)
+    assert worst[0]["posterior_mean_error"] == pytest.approx(max(r["posterior_mean_error"] for r in worst))
+    train, val = data.split()
+    labels = state_labels(sc)
+    for r in worst:  # each listed coordinate, and only those, lies outside the training start states' range
+        row = np.flatnonzero((val.episode == r["episode"]) & (val.start == r["start"]))
+        assert len(row) == 1
+        out = outside_training_range(train.before, val.before[row])[0]
+        assert r["start_outside_training_range"] == [labels[c] for c in np.flatnonzero(out)]
+    assert OUTSIDE in rep["table"] and "outside the training range" in md
+    n_out = rep["table"][OUTSIDE]["windows"]
+    assert 0 <= n_out <= 12 and (n_out > 0) == (rep["table"][OUTSIDE]["VAE posterior mean"] is not None)
 
 
 def test_decoder_saturation_is_the_largest_pre_tanh_output_at_the_posterior_mean(highway_vae, highway_data):

@@ -1,0 +1,36 @@
+"""Whether a window starts where the training windows start.
+
+An amortized encoder learns its map from windows to posteriors on the start states it was
+trained on (the training windows', or the sleep phase's simulations from them). A held-out
+window whose start state leaves that range asks it to extrapolate, and its posterior can be
+confidently wrong even where the likelihood is clear. The report groups windows by this check
+and names, for its worst windows, which coordinates of the start state left the range.
+
+The check is per coordinate: a coordinate of ``before`` (the joint state just before the
+window) below the training windows' minimum or above their maximum. It is a coarse test (a
+start state can be unusual in a combination of coordinates each inside its range), but it is
+cheap, needs no model, and says which coordinate is out.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def state_labels(scenario) -> list[str]:
+    """Names ``player.component`` of the coordinates of the scenario's joint state."""
+    names = []
+    for player, dyn in zip(scenario.player_names, scenario.game.dynamics.subsystems):
+        names += [f"{player}.{c}" for c in dyn.state_names]
+    return names
+
+
+def outside_training_range(train_before: np.ndarray, before: np.ndarray) -> np.ndarray:
+    """Per window and coordinate, whether the start state ``before (B, n)`` lies outside the
+    range ``[min, max]`` of the training start states ``train_before (N, n)``: ``(B, n)`` bool."""
+    train_before, before = np.asarray(train_before, dtype=np.float64), np.asarray(before, dtype=np.float64)
+    if train_before.ndim != 2 or len(train_before) == 0:
+        raise ValueError(f"train_before must be (N, n) with N >= 1, got shape {train_before.shape}")
+    if before.ndim != 2 or before.shape[1] != train_before.shape[1]:
+        raise ValueError(f"before must be (B, {train_before.shape[1]}), got shape {before.shape}")
+    lo, hi = train_before.min(0), train_before.max(0)
+    return (before < lo) | (before > hi)

@@ -1,0 +1,27 @@
+import numpy as np
+import pytest
+from bayes_inverse.envs import make_scenario
+from bayes_inverse.inference.window_support import outside_training_range, state_labels
+
+
+def test_a_coordinate_beyond_the_training_range_is_flagged_and_its_bounds_are_inside():
+    rng = np.random.default_rng(0)
+    train = rng.uniform(0, 1, (200, 3))
+    before = np.stack([train.min(0), train.max(0), [0.5, 1.5, 0.5], [-0.1, 0.5, 2.0]])
+    out = outside_training_range(train, before)
+    np.testing.assert_array_equal(out, [[False] * 3, [False] * 3, [False, True, False], [True, False, True]])
+
+
+def test_the_range_check_refuses_mismatched_shapes():
+    with pytest.raises(ValueError, match=r"before must be \(B, 3\)"):
+        outside_training_range(np.zeros((4, 3)), np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="N >= 1"):
+        outside_training_range(np.zeros((0, 3)), np.zeros((2, 3)))
+
+
+def test_state_labels_name_every_coordinate_of_the_joint_state():
+    sc = make_scenario("intersection4")
+    labels = state_labels(sc)
+    n = sc.game.structure.xoff[-1]
+    assert len(labels) == n == len(set(labels))
+    assert "human_n.th" in labels and labels[sc.state_slice(0)][0].startswith("robot.")
