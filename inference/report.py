@@ -35,13 +35,14 @@ For a random subset of the validation windows of a dataset:
 
 - the worst windows: the ``WORST_WINDOWS`` of largest posterior-mean error, with episode,
   start step, NLL of the truth, the posterior's heaviest mode and which coordinates of the
-  start state lie outside the training windows' range (``window_support``).
+  start state and which features of the window leave the training windows' range
+  (``window_support``).
 
 Everything is broken down per mode and by how informative the window is: the window's
 position in the episode (early windows show little of a human's intent), and for the highway
 whether the human is blocked by the robot (``v_ref < v_des``) or drives freely; and by whether
-the window's start state lies outside the training windows' range in some coordinate (where
-an amortized encoder extrapolates).
+the window's start state or features leave the training windows' range (where an amortized
+encoder extrapolates).
 
     python -m bayes_inverse.inference.report --model inference/checkpoints/intersection.pt \\
         --dataset data/intersection.npz --out runs/report_intersection
@@ -75,11 +76,11 @@ from .reference_posterior import (  # noqa: F401 (re-exported)
 )
 from .refinement import RefinementConfig, refine_posterior
 from .report_output import markdown, reliability_figure
-from .window_support import outside_training_range, state_labels
+from .window_support import features_outside_training_range, outside_training_range, state_labels
 
 SATURATED = 2.5  #: |pre-tanh output| beyond which the report counts the decoder as saturated (tanh' < 0.027)
 WORST_WINDOWS = 10  #: how many of its windows of largest posterior-mean error the report lists
-OUTSIDE = "start state outside the training range"  #: the group of windows that ``window_support`` flags
+OUTSIDE = "start state or window outside the training range"  #: the group of windows that ``window_support`` flags
 
 
 @torch.no_grad()
@@ -102,19 +103,18 @@ def _summ(values: torch.Tensor, mask: np.ndarray) -> float | None:
 
 
 def worst_windows(scenario, sub: WindowDataset, mean_err: torch.Tensor, nll: torch.Tensor, mass: np.ndarray,
-                  outside: np.ndarray | None, n: int = WORST_WINDOWS) -> list[dict]:
+                  outside: list[list[str]] | None, n: int = WORST_WINDOWS) -> list[dict]:
     """The ``n`` windows of largest posterior-mean error, largest first: episode, start step,
-    true mode, error, NLL of the truth, the posterior's heaviest mode and its mass, and the
-    coordinates of the start state outside the training range (``window_support``; ``None``
-    without a training split)."""
-    labels = state_labels(scenario) if outside is not None else None
+    true mode, error, NLL of the truth, the posterior's heaviest mode and its mass, and
+    ``outside``'s entry for it: the names of the start state's coordinates and the window's
+    features outside the training range (``window_support``; ``None`` without a training split)."""
     rows = []
     for i in torch.argsort(mean_err, descending=True)[:n].tolist():
         k = int(np.argmax(mass[i]))
         rows.append({"episode": int(sub.episode[i]), "start": int(sub.start[i]), "true_mode": scenario.mode_names[int(sub.modes[i])],
                      "posterior_mean_error": float(mean_err[i]), "nll_of_truth": float(nll[i]),
                      "heaviest_mode": scenario.mode_names[k], "heaviest_mode_mass": float(mass[i, k]),
-                     "start_outside_training_range": None if outside is None else [labels[c] for c in np.flatnonzero(outside[i])]})
+                     "outside_training_range": None if outside is None else outside[i]})
     return rows
 
 
@@ -174,9 +174,13 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     groups.update({f"mode {m}": sub.modes == k for k, m in enumerate(sc.mode_names) if (sub.modes == k).any()})
     groups.update(informativeness(sc, sub))
     train, _ = data.split()
-    outside = outside_training_range(train.before, sub.before) if len(train) else None
-    if outside is not None:
-        groups[OUTSIDE] = outside.any(-1)
+    outside = None
+    if len(train):  # which coordinates of the start state, then which features of the window, leave the training range
+        labels = state_labels(sc) + [f"{f} (window)" for f in sub.feature_names]
+        flags = np.concatenate([outside_training_range(train.before, sub.before),
+                                features_outside_training_range(train.windows, sub.windows)], -1)
+        outside = [[labels[c] for c in np.flatnonzero(f)] for f in flags]
+        groups[OUTSIDE] = flags.any(-1)
     table = {}
     for gname, mask in groups.items():
         table[gname] = {"windows": int(mask.sum()), "VAE posterior mean": _summ(mean_err, mask), "VAE MAP": _summ(map_err, mask),

@@ -99,11 +99,11 @@ def markdown(report: dict) -> str:
             lines.append(f"| {g} | {r['windows']} | {post} | {true} |")
     if report.get("worst_windows"):
         lines += ["", "The windows of largest posterior-mean error: the posterior's heaviest mode and its mass, and the "
-                  "coordinates of the start state outside the training windows' range.", "",
+                  "coordinates of the start state and the features of the window outside the training windows' range.", "",
                   "| episode | start | true mode | mean error | NLL of truth | heaviest mode (mass) | outside the training range |",
                   "|---:|---:|---|---:|---:|---|---|"]
         for r in report["worst_windows"]:
-            out = r["start_outside_training_range"]
+            out = r["outside_training_range"]
             out = "-" if out is None else (", ".join(out) or "none")
             lines.append(f"| {r['episode']} | {r['start']} | {r['true_mode']} | {r['posterior_mean_error']:.4f} | "
                          f"{r['nll_of_truth']:.1f} | {r['heaviest_mode']} ({r['heaviest_mode_mass']:.3f}) | {out} |")

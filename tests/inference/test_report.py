@@ -16,7 +16,7 @@ from bayes_inverse.inference.report import (
     markdown,
     reliability_figure,
 )
-from bayes_inverse.inference.window_support import outside_training_range, state_labels
+from bayes_inverse.inference.window_support import features_outside_training_range, outside_training_range, state_labels
 
 
 def test_kde_nll_and_energy_distance():
@@ -108,12 +108,13 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     assert all(r["episode"] >= 2 and r["heaviest_mode"] in sc.mode_names and 0 < r["heaviest_mode_mass"] <= 1 for r in worst)
     assert worst[0]["posterior_mean_error"] == pytest.approx(max(r["posterior_mean_error"] for r in worst))
     train, val = data.split()
-    labels = state_labels(sc)
-    for r in worst:  # each listed coordinate, and only those, lies outside the training start states' range
+    labels = state_labels(sc) + [f"{f} (window)" for f in data.feature_names]
+    for r in worst:  # each listed coordinate or feature, and only those, lies outside the training windows' range
         row = np.flatnonzero((val.episode == r["episode"]) & (val.start == r["start"]))
         assert len(row) == 1
-        out = outside_training_range(train.before, val.before[row])[0]
-        assert r["start_outside_training_range"] == [labels[c] for c in np.flatnonzero(out)]
+        out = np.concatenate([outside_training_range(train.before, val.before[row])[0],
+                              features_outside_training_range(train.windows, val.windows[row])[0]])
+        assert r["outside_training_range"] == [labels[c] for c in np.flatnonzero(out)]
     assert OUTSIDE in rep["table"] and "outside the training range" in md
     n_out = rep["table"][OUTSIDE]["windows"]
     assert 0 <= n_out <= 12 and (n_out > 0) == (rep["table"][OUTSIDE]["VAE posterior mean"] is not None)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 from bayes_inverse.envs import make_scenario
-from bayes_inverse.inference.window_support import outside_training_range, state_labels
+from bayes_inverse.inference.window_support import features_outside_training_range, outside_training_range, state_labels
 
 
 def test_a_coordinate_beyond_the_training_range_is_flagged_and_its_bounds_are_inside():
@@ -25,3 +25,14 @@ def test_state_labels_name_every_coordinate_of_the_joint_state():
     n = sc.game.structure.xoff[-1]
     assert len(labels) == n == len(set(labels))
     assert "human_n.th" in labels and labels[sc.state_slice(0)][0].startswith("robot.")
+
+
+def test_a_feature_that_leaves_the_training_range_at_any_step_is_flagged():
+    rng = np.random.default_rng(1)
+    train = rng.uniform(0, 1, (50, 6, 2))
+    inside = rng.uniform(0.2, 0.8, (3, 4, 2))
+    inside[1, 2, 0] = 1.3  # feature 0 goes above at one step
+    inside[2, 0, 1] = -0.2  # feature 1 goes below at the first step
+    np.testing.assert_array_equal(features_outside_training_range(train, inside), [[False, False], [True, False], [False, True]])
+    with pytest.raises(ValueError, match=r"windows must be \(B, W, 2\)"):
+        features_outside_training_range(train, np.zeros((2, 4, 3)))
