@@ -78,9 +78,21 @@ def _bordered_adjoint_solve(K: Tensor, AE: Tensor, E: Tensor, g: Tensor, counts:
             rhs = torch.cat((gb, gb.new_zeros(gb.shape[0], n)), 1)
         else:
             J, rhs = Kb, gb
+        # a system with a non-finite entry (an instance whose solve diverged) is replaced by the
+        # identity before the factorization: LAPACK may return invalid pivots for it, which
+        # would make lu_solve raise for the whole batch; it is reported as not solved
+        finite = torch.isfinite(J).flatten(1).all(-1) & torch.isfinite(rhs).all(-1)
+        if not finite.all():
+            eye = torch.eye(J.shape[-1], dtype=J.dtype, device=J.device).expand_as(J)
+            J = torch.where(finite[:, None, None], J, eye)
+            rhs = torch.where(finite[:, None], rhs, torch.zeros_like(rhs))
         LU, piv, info = torch.linalg.lu_factor_ex(J)
+        valid = ((piv >= 1) & (piv <= J.shape[-1])).all(-1)
+        if not valid.all():  # invalid pivots all the same: that instance is solved as the identity
+            piv = torch.where(valid[:, None], piv, torch.arange(1, J.shape[-1] + 1, dtype=piv.dtype, device=piv.device))
+            LU = torch.where(valid[:, None, None], LU, torch.eye(J.shape[-1], dtype=J.dtype, device=J.device))
         w[idx, :M + n] = torch.linalg.lu_solve(LU, piv, rhs[..., None], adjoint=True).squeeze(-1)
-        solved[idx] = info == 0
+        solved[idx] = (info == 0) & finite & valid
     return w, solved
 
 

@@ -76,6 +76,28 @@ def test_bucketed_bordered_solve_matches_each_instance_alone(bucket_rows, monkey
         assert (w[b, M + n:] == 0).all()
 
 
+def test_a_non_finite_bordered_system_is_reported_and_leaves_the_others_alone():
+    """An instance whose backward system holds NaN or inf (its solve diverged) is reported as
+    not solved, and the batch's other instances get their own solutions: LAPACK can return
+    invalid pivots for such a system, which must not make the whole batch raise."""
+    from bayes_inverse.solver.implicit import _bordered_adjoint_solve
+
+    gen = torch.Generator().manual_seed(1)
+    B, M, nE = 4, 200, 3  # large enough for the blocked factorization
+    counts = torch.tensor([0, 2, 3, 1])
+    K = torch.randn(B, M, M, generator=gen, dtype=torch.float64) + 4 * torch.eye(M, dtype=torch.float64)
+    AE = torch.randn(B, nE, M, generator=gen, dtype=torch.float64) * (torch.arange(nE)[None, :, None] < counts[:, None, None])
+    E = torch.ones(B, nE, dtype=torch.float64)
+    g = torch.randn(B, M, generator=gen, dtype=torch.float64)
+    alone = [_bordered_adjoint_solve(K[b:b + 1], AE[b:b + 1], E[b:b + 1], g[b:b + 1], counts[b:b + 1])[0] for b in (0, 2)]
+    K[1, :, 0] = float("nan")
+    K[3, 5, 7] = float("inf")
+    w, solved = _bordered_adjoint_solve(K, AE, E, g, counts)
+    assert solved.tolist() == [True, False, True, False]
+    torch.testing.assert_close(w[0, :M], alone[0][0, :M])
+    torch.testing.assert_close(w[2], alone[1][0])
+
+
 def test_gradients_alone_and_batched_with_mixed_active_counts(intersection_game, mid_episode, instances):
     """An instance's implicit gradient does not depend on the active constraints of the
     others in its batch (the bordered systems are bucketed by active count)."""
