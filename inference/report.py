@@ -56,6 +56,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
+from bayes_inverse.envs.observation import ObservationLayout
 
 from .belief import Belief, kmeans
 from .checkpoints import load_model
@@ -76,7 +77,7 @@ from .reference_posterior import (  # noqa: F401 (re-exported)
 )
 from .refinement import RefinementConfig, refine_posterior
 from .report_output import markdown, reliability_figure
-from .window_support import features_outside_training_range, outside_training_range, state_labels
+from .window_support import features_outside_training_range, outside_training_range
 
 SATURATED = 2.5  #: |pre-tanh output| beyond which the report counts the decoder as saturated (tanh' < 0.027)
 WORST_WINDOWS = 10  #: how many of its windows of largest posterior-mean error the report lists
@@ -176,7 +177,7 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     train, _ = data.split()
     outside = None
     if len(train):  # which coordinates of the start state, then which features of the window, leave the training range
-        labels = state_labels(sc) + [f"{f} (window)" for f in sub.feature_names]
+        labels = list(ObservationLayout.of(sc).state_names) + [f"{f} (window)" for f in sub.feature_names]
         flags = np.concatenate([outside_training_range(train.before, sub.before),
                                 features_outside_training_range(train.windows, sub.windows)], -1)
         outside = [[labels[c] for c in np.flatnonzero(f)] for f in flags]

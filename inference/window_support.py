@@ -18,14 +18,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def state_labels(scenario) -> list[str]:
-    """Names ``player.component`` of the coordinates of the scenario's joint state."""
-    names = []
-    for player, dyn in zip(scenario.player_names, scenario.game.dynamics.subsystems):
-        names += [f"{player}.{c}" for c in dyn.state_names]
-    return names
-
-
 def outside_training_range(train_before: np.ndarray, before: np.ndarray) -> np.ndarray:
     """Per window and coordinate, whether the start state ``before (B, n)`` lies outside the
     range ``[min, max]`` of the training start states ``train_before (N, n)``: ``(B, n)`` bool."""

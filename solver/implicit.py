@@ -87,12 +87,8 @@ def _bordered_adjoint_solve(K: Tensor, AE: Tensor, E: Tensor, g: Tensor, counts:
             J = torch.where(finite[:, None, None], J, eye)
             rhs = torch.where(finite[:, None], rhs, torch.zeros_like(rhs))
         LU, piv, info = torch.linalg.lu_factor_ex(J)
-        valid = ((piv >= 1) & (piv <= J.shape[-1])).all(-1)
-        if not valid.all():  # invalid pivots all the same: that instance is solved as the identity
-            piv = torch.where(valid[:, None], piv, torch.arange(1, J.shape[-1] + 1, dtype=piv.dtype, device=piv.device))
-            LU = torch.where(valid[:, None, None], LU, torch.eye(J.shape[-1], dtype=J.dtype, device=J.device))
         w[idx, :M + n] = torch.linalg.lu_solve(LU, piv, rhs[..., None], adjoint=True).squeeze(-1)
-        solved[idx] = (info == 0) & finite & valid
+        solved[idx] = (info == 0) & finite
     return w, solved
 
 

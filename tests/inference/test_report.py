@@ -6,6 +6,7 @@ import pytest
 import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
+from bayes_inverse.envs.observation import ObservationLayout
 from bayes_inverse.inference.checkpoints import SHIPPED
 from bayes_inverse.inference.posterior_metrics import coverage, energy_distance, hdr_rank, kde_nll, mode_mass
 from bayes_inverse.inference.report import (
@@ -16,7 +17,7 @@ from bayes_inverse.inference.report import (
     markdown,
     reliability_figure,
 )
-from bayes_inverse.inference.window_support import features_outside_training_range, outside_training_range, state_labels
+from bayes_inverse.inference.window_support import features_outside_training_range, outside_training_range
 
 
 def test_kde_nll_and_energy_distance():
@@ -108,7 +109,7 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     assert all(r["episode"] >= 2 and r["heaviest_mode"] in sc.mode_names and 0 < r["heaviest_mode_mass"] <= 1 for r in worst)
     assert worst[0]["posterior_mean_error"] == pytest.approx(max(r["posterior_mean_error"] for r in worst))
     train, val = data.split()
-    labels = state_labels(sc) + [f"{f} (window)" for f in data.feature_names]
+    labels = list(ObservationLayout.of(sc).state_names) + [f"{f} (window)" for f in data.feature_names]
     for r in worst:  # each listed coordinate or feature, and only those, lies outside the training windows' range
         row = np.flatnonzero((val.episode == r["episode"]) & (val.start == r["start"]))
         assert len(row) == 1

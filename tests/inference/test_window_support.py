@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 from bayes_inverse.envs import make_scenario
-from bayes_inverse.inference.window_support import features_outside_training_range, outside_training_range, state_labels
+from bayes_inverse.envs.observation import ObservationLayout
+from bayes_inverse.inference.window_support import features_outside_training_range, outside_training_range
 
 
 def test_a_coordinate_beyond_the_training_range_is_flagged_and_its_bounds_are_inside():
@@ -19,9 +20,9 @@ def test_the_range_check_refuses_mismatched_shapes():
         outside_training_range(np.zeros((0, 3)), np.zeros((2, 3)))
 
 
-def test_state_labels_name_every_coordinate_of_the_joint_state():
+def test_the_reports_state_labels_name_every_coordinate_of_the_joint_state():
     sc = make_scenario("intersection4")
-    labels = state_labels(sc)
+    labels = list(ObservationLayout.of(sc).state_names)  # the names the report gives out-of-range coordinates
     n = sc.game.structure.xoff[-1]
     assert len(labels) == n == len(set(labels))
     assert "human_n.th" in labels and labels[sc.state_slice(0)][0].startswith("robot.")
