@@ -77,11 +77,13 @@ from .reference_posterior import (  # noqa: F401 (re-exported)
 )
 from .refinement import RefinementConfig, refine_posterior
 from .report_output import markdown, reliability_figure
+from .truth_fit import MISFIT_LEVEL, misfit_at_truth, misfit_threshold
 from .window_support import features_outside_training_range, outside_training_range
 
 SATURATED = 2.5  #: |pre-tanh output| beyond which the report counts the decoder as saturated (tanh' < 0.027)
 WORST_WINDOWS = 10  #: how many of its windows of largest posterior-mean error the report lists
 OUTSIDE = "start state or window outside the training range"  #: the group of windows that ``window_support`` flags
+MISFIT = "the model misfits the window at the truth"  #: the group of windows that ``truth_fit`` flags
 
 
 @torch.no_grad()
@@ -103,18 +105,27 @@ def _summ(values: torch.Tensor, mask: np.ndarray) -> float | None:
     return float(values[m].mean()) if m.any() else None
 
 
+def _median(values: torch.Tensor, mask: np.ndarray) -> float | None:
+    """The median over the group (the NLL's mean can be one window's: a truth far in a tail)."""
+    m = torch.as_tensor(mask)
+    return float(np.median(values[m].double().numpy())) if m.any() else None
+
+
 def worst_windows(scenario, sub: WindowDataset, mean_err: torch.Tensor, nll: torch.Tensor, mass: np.ndarray,
-                  outside: list[list[str]] | None, n: int = WORST_WINDOWS) -> list[dict]:
+                  outside: list[list[str]] | None, misfit: torch.Tensor, n: int = WORST_WINDOWS) -> list[dict]:
     """The ``n`` windows of largest posterior-mean error, largest first: episode, start step,
-    true mode, error, NLL of the truth, the posterior's heaviest mode and its mass, and
-    ``outside``'s entry for it: the names of the start state's coordinates and the window's
-    features outside the training range (``window_support``; ``None`` without a training split)."""
+    true mode, error, NLL of the truth, the posterior's heaviest mode and its mass, the
+    observation model's misfit at the truth (``misfit``, ``truth_fit.misfit_at_truth``; ``None``
+    where the prediction failed), and ``outside``'s entry for it: the names of the start state's
+    coordinates and the window's features outside the training range (``window_support``;
+    ``None`` without a training split)."""
     rows = []
     for i in torch.argsort(mean_err, descending=True)[:n].tolist():
         k = int(np.argmax(mass[i]))
         rows.append({"episode": int(sub.episode[i]), "start": int(sub.start[i]), "true_mode": scenario.mode_names[int(sub.modes[i])],
                      "posterior_mean_error": float(mean_err[i]), "nll_of_truth": float(nll[i]),
                      "heaviest_mode": scenario.mode_names[k], "heaviest_mode_mass": float(mass[i, k]),
+                     "misfit_at_truth": float(misfit[i]) if torch.isfinite(misfit[i]) else None,
                      "outside_training_range": None if outside is None else outside[i]})
     return rows
 
@@ -182,12 +193,19 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
                                 features_outside_training_range(train.windows, sub.windows)], -1)
         outside = [[labels[c] for c in np.flatnonzero(f)] for f in flags]
         groups[OUTSIDE] = flags.any(-1)
+    # whether the observation model explains the window at the truth (one prediction each): where
+    # it does not, even the exact posterior is off, whatever the encoder does
+    misfit = misfit_at_truth(model, truth, w, before, known)
+    misfit_limit = misfit_threshold(int(np.prod(sub.windows.shape[1:])))
+    groups[MISFIT] = (misfit > misfit_limit).numpy()
     table = {}
     for gname, mask in groups.items():
         table[gname] = {"windows": int(mask.sum()), "VAE posterior mean": _summ(mean_err, mask), "VAE MAP": _summ(map_err, mask),
-                        "VAE NLL of truth": _summ(nll, mask), **{k: _summ(v, mask) for k, v in estimates.items()}}
+                        "VAE NLL of truth": _summ(nll, mask),
+                        "VAE median NLL of truth": _median(nll, mask), **{k: _summ(v, mask) for k, v in estimates.items()}}
         if refined is not None:
             table[gname].update({"refined posterior mean": _summ(r_err, mask), "refined NLL of truth": _summ(r_nll, mask),
+                                 "refined median NLL of truth": _median(r_nll, mask),
                                  "refined median ESS": float(r_ess[torch.as_tensor(mask)].median()) if mask.any() else None})
     report = {"model": model_path, "dataset": dataset, "scenario": sc.name, "windows": len(idx), "samples": samples,
               "mle_gradient_steps": mle_calls * mle.config.steps, "table": table,
@@ -203,7 +221,9 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
                                     "posterior": {m: float(mass[mask, k].mean()) for k, m in enumerate(sc.mode_names)},
                                     "truth": {m: float((sub.modes[mask] == k).mean()) for k, m in enumerate(sc.mode_names)}}
                             for gname, mask in groups.items() if mask.any()}}
-    report["worst_windows"] = worst_windows(sc, sub, mean_err, nll, mass, outside)
+    report["worst_windows"] = worst_windows(sc, sub, mean_err, nll, mass, outside, misfit)
+    report["truth_fit"] = {"level": MISFIT_LEVEL, "threshold": misfit_limit, "misfitted_windows": int(groups[MISFIT].sum()),
+                           "median_misfit": float(misfit.median()) if torch.isfinite(misfit.median()) else None}
     if refined is not None:
         report["refinement"] = {"proposals": refine, **{k: v for k, v in vars(RefinementConfig(proposals=refine)).items() if k != "proposals"},
                                 "converged_percent": float(100 * refined.converged.double().mean()),

@@ -36,9 +36,9 @@ def reliability_figure(report: dict, path: Path) -> Path:
 
 
 def markdown(report: dict) -> str:
-    cols = ["windows", "VAE posterior mean", "VAE MAP", "VAE NLL of truth", "R-MLE", "BP-MLE"]
+    cols = ["windows", "VAE posterior mean", "VAE MAP", "VAE NLL of truth", "VAE median NLL of truth", "R-MLE", "BP-MLE"]
     if "refinement" in report:
-        cols += ["refined posterior mean", "refined NLL of truth", "refined median ESS"]
+        cols += ["refined posterior mean", "refined NLL of truth", "refined median NLL of truth", "refined median ESS"]
     lines = [f"Inference quality, {report['scenario']}: {report['windows']} held-out windows, {report['samples']} posterior "
              f"samples, MLE after {report['mle_gradient_steps']} gradient steps. Errors: Euclidean norm of the hidden-parameter "
              "error.", "", "| group | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
@@ -98,15 +98,22 @@ def markdown(report: dict) -> str:
             true = " / ".join(f"{r['truth'][m]:.3f}" for m in names)
             lines.append(f"| {g} | {r['windows']} | {post} | {true} |")
     if report.get("worst_windows"):
-        lines += ["", "The windows of largest posterior-mean error: the posterior's heaviest mode and its mass, and the "
+        tf = report.get("truth_fit")
+        limit = "" if tf is None else (f" (above {tf['threshold']:.0f}, the chi-square quantile {tf['level']:g} of the window's "
+                                       f"entries, the model misfits the window at the truth: {tf['misfitted_windows']} of the "
+                                       f"{report['windows']} windows)")
+        lines += ["", "The windows of largest posterior-mean error: the posterior's heaviest mode and its mass, the "
+                  "observation model's squared residuals at the true parameters in units of its variance" + limit + ", and the "
                   "coordinates of the start state and the features of the window outside the training windows' range.", "",
-                  "| episode | start | true mode | mean error | NLL of truth | heaviest mode (mass) | outside the training range |",
-                  "|---:|---:|---|---:|---:|---|---|"]
+                  "| episode | start | true mode | mean error | NLL of truth | heaviest mode (mass) | misfit at truth | "
+                  "outside the training range |", "|---:|---:|---|---:|---:|---|---:|---|"]
         for r in report["worst_windows"]:
             out = r["outside_training_range"]
             out = "-" if out is None else (", ".join(out) or "none")
+            fit = r.get("misfit_at_truth", "-")
+            fit = "failed" if fit is None else (fit if isinstance(fit, str) else f"{fit:.3g}")
             lines.append(f"| {r['episode']} | {r['start']} | {r['true_mode']} | {r['posterior_mean_error']:.4f} | "
-                         f"{r['nll_of_truth']:.1f} | {r['heaviest_mode']} ({r['heaviest_mode_mass']:.3f}) | {out} |")
+                         f"{r['nll_of_truth']:.1f} | {r['heaviest_mode']} ({r['heaviest_mode_mass']:.3f}) | {fit} | {out} |")
     if "importance_sampling" in report:
         isr = dict(report["importance_sampling"])
         table_is = isr.pop("posteriors", None)

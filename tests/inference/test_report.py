@@ -10,6 +10,7 @@ from bayes_inverse.envs.observation import ObservationLayout
 from bayes_inverse.inference.checkpoints import SHIPPED
 from bayes_inverse.inference.posterior_metrics import coverage, energy_distance, hdr_rank, kde_nll, mode_mass
 from bayes_inverse.inference.report import (
+    MISFIT,
     OUTSIDE,
     SATURATED,
     build_report,
@@ -119,6 +120,12 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     assert OUTSIDE in rep["table"] and "outside the training range" in md
     n_out = rep["table"][OUTSIDE]["windows"]
     assert 0 <= n_out <= 12 and (n_out > 0) == (rep["table"][OUTSIDE]["VAE posterior mean"] is not None)
+    # the observation model's fit at the truth: the misfitted group is the windows above the threshold
+    tf = rep["truth_fit"]
+    assert tf["threshold"] > 0 and rep["table"][MISFIT]["windows"] == tf["misfitted_windows"]
+    assert all((r["misfit_at_truth"] is None or r["misfit_at_truth"] >= 0) for r in worst) and "misfit at truth" in md
+    assert tf["misfitted_windows"] >= sum(r["misfit_at_truth"] is None or r["misfit_at_truth"] > tf["threshold"] for r in worst)
+    assert rep["table"]["all"]["VAE median NLL of truth"] is not None and "VAE median NLL of truth" in md
 
 
 def test_decoder_saturation_is_the_largest_pre_tanh_output_at_the_posterior_mean(highway_vae, highway_data):
