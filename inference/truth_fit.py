@@ -13,8 +13,11 @@ which for a window drawn from the observation model at the truth is chi-square d
 distribution's ``level`` quantile (``misfit_threshold``) is one the model misfits at the truth;
 a failed prediction counts as a misfit (``m = inf``). The data's windows are nearly noiseless,
 so most have ``m`` near 0 under a closed-loop model and a misfit is a window the prediction does
-not reproduce (on the 4-player intersection: a cold-started rollout that takes another branch of
-the game than the data's warm-started one).
+not reproduce. On the 4-player intersection that is the rollout's cold start: replayed warm from
+its episode's start, as the data were made, every misfitted window of the report's 300 is
+reproduced (``m < 1e-15``), while the rollout that starts cold at the window finds another
+equilibrium (``benchmarks/warm_replay_misfits.py``; ``BENCHMARKS.md``, "The observation model's
+misfit at the truth").
 """
 from __future__ import annotations
 
