@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -222,8 +223,9 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
                                     "truth": {m: float((sub.modes[mask] == k).mean()) for k, m in enumerate(sc.mode_names)}}
                             for gname, mask in groups.items() if mask.any()}}
     report["worst_windows"] = worst_windows(sc, sub, mean_err, nll, mass, outside, misfit)
+    median_misfit = float(misfit.median())
     report["truth_fit"] = {"level": MISFIT_LEVEL, "threshold": misfit_limit, "misfitted_windows": int(groups[MISFIT].sum()),
-                           "median_misfit": float(misfit.median()) if torch.isfinite(misfit.median()) else None}
+                           "median_misfit": median_misfit if math.isfinite(median_misfit) else None}
     if refined is not None:
         report["refinement"] = {"proposals": refine, **{k: v for k, v in vars(RefinementConfig(proposals=refine)).items() if k != "proposals"},
                                 "converged_percent": float(100 * refined.converged.double().mean()),

@@ -40,6 +40,7 @@ def test_the_closed_loop_explains_its_own_windows_and_a_shifted_feature_is_its_s
     torch.testing.assert_close(m2[fine], torch.full_like(m2[fine], expected), rtol=0.02, atol=0.05)
     assert expected > misfit_threshold(int(np.prod(w.shape[1:])))  # a misfit: 600 against about 180
 
+
 def test_a_failed_prediction_is_a_misfit_and_a_window_alone_is_as_in_the_batch(closed_loop):
     model, truth, (w, before, known) = closed_loop
     m = misfit_at_truth(model, truth, w, before, known)
