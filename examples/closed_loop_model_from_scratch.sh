@@ -1,0 +1,79 @@
+#!/bin/bash
+# A closed-loop empirical-Bayes model of a 2-player scenario from nothing but its dataset: no
+# earlier model, no open-loop chain. Two worker processes (one per core) run each stage.
+#
+#   examples/closed_loop_model_from_scratch.sh data/intersection.npz runs/cl_scratch
+#
+# 1. Round 0: every shard's first half of its training episodes, candidates from the box's
+#    uniform distribution in adapted stages (`--adapt-stages`); the shards pooled by EM.
+# 2. A quick sleep encoder of that prior (`PROPOSAL_SIMULATIONS` simulations).
+# 3. Round 1: the other half, proposed by that encoder; both rounds' candidates pooled by EM, so
+#    every training episode is in the final prior once.
+# 4. The model's sleep encoder (`SIMULATIONS` simulations, made in two shards).
+# Run it from the repository root. Each stage's wall time goes to OUT/timings.txt; the model is
+# OUT/model.pt (load it with `inference.checkpoints.load_model`). Settings by environment
+# variables: EPISODES (per shard and round), CANDIDATES, COMPONENTS, POSTERIOR_COMPONENTS,
+# VARIANCE, PROPOSAL_SIMULATIONS, SIMULATIONS, SEED, and ENCODER_FLAGS (e.g. --encoder-context).
+set -euo pipefail
+DATASET=${1:?usage: $0 DATASET OUT}
+OUT=${2:?usage: $0 DATASET OUT}
+EPISODES=${EPISODES:-140}
+CANDIDATES=${CANDIDATES:-60}
+COMPONENTS=${COMPONENTS:-2}
+POSTERIOR_COMPONENTS=${POSTERIOR_COMPONENTS:-2}
+VARIANCE=${VARIANCE:-0.1}
+PROPOSAL_SIMULATIONS=${PROPOSAL_SIMULATIONS:-3000}
+SIMULATIONS=${SIMULATIONS:-20000}
+SEED=${SEED:-0}
+ENCODER_FLAGS=${ENCODER_FLAGS:-}
+PY=${PY:-.venv/bin/python}
+export OMP_NUM_THREADS=1
+mkdir -p "$OUT"
+FIT="$PY -m bayes_inverse.inference.empirical_prior --dataset $DATASET --components $COMPONENTS
+     --likelihood-variance $VARIANCE --prediction closed_loop --episode-windows 5 --noisy-windows
+     --windows $EPISODES --candidates $CANDIDATES --rounds 1 --widen 3 --proposal-widen 2.0 --seed $SEED --threads 1"
+KL="$PY -m bayes_inverse.inference.forward_kl --dataset $DATASET --threads 1 --quiet"
+t0=$(date +%s)
+stage() { echo "$1 $(( $(date +%s) - t0 )) s" >> "$OUT/timings.txt"; }
+: > "$OUT/timings.txt"
+
+for i in 0 1; do
+  $FIT --shard $i 2 --adapt-stages 3 --save-candidates "$OUT/round0_s$i" --out "$OUT/round0_s$i/prior.pt" \
+    > "$OUT/round0_s$i.log" 2>&1 &
+done
+wait
+$PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
+  --prediction closed_loop --from-candidates "$OUT"/round0_s0/round0.npz "$OUT"/round0_s1/round0.npz \
+  --out "$OUT/round0/prior.pt" > "$OUT/round0.log" 2>&1
+stage round0
+
+half=$(( PROPOSAL_SIMULATIONS / 2 ))
+for i in 0 1; do
+  $KL --model "$OUT/round0/prior.pt" --simulations $half --seed $((SEED + 1 + i)) \
+    --save-simulations "$OUT/proposal_sims_s$i.npz" --simulate-only > "$OUT/proposal_sims_s$i.log" 2>&1 &
+done
+wait
+$KL --model "$OUT/round0/prior.pt" --from-simulations "$OUT"/proposal_sims_s0.npz "$OUT"/proposal_sims_s1.npz \
+  --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/proposal" > "$OUT/proposal.log" 2>&1
+stage proposal_encoder
+
+for i in 0 1; do
+  $FIT --shard $i 2 --skip-units $EPISODES --init-prior "$OUT/round0/prior.pt" --proposal-model "$OUT/proposal/model.pt" \
+    --save-candidates "$OUT/round1_s$i" --out "$OUT/round1_s$i/prior.pt" > "$OUT/round1_s$i.log" 2>&1 &
+done
+wait
+$PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
+  --prediction closed_loop --from-candidates "$OUT"/round1_s0/round0.npz "$OUT"/round1_s1/round0.npz \
+  "$OUT"/round0_s0/round0.npz "$OUT"/round0_s1/round0.npz --out "$OUT/prior.pt" > "$OUT/prior.log" 2>&1
+stage round1
+
+half=$(( SIMULATIONS / 2 ))
+for i in 0 1; do
+  $KL --model "$OUT/prior.pt" --simulations $half --seed $((SEED + 11 + i)) \
+    --save-simulations "$OUT/sims_s$i.npz" --simulate-only > "$OUT/sims_s$i.log" 2>&1 &
+done
+wait
+$KL --model "$OUT/prior.pt" --from-simulations "$OUT"/sims_s0.npz "$OUT"/sims_s1.npz \
+  --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/encoder" > "$OUT/encoder.log" 2>&1
+cp "$OUT/encoder/model.pt" "$OUT/model.pt"
+stage encoder
