@@ -4,20 +4,22 @@
 #
 #   examples/closed_loop_model_from_scratch.sh data/intersection.npz runs/cl_scratch
 #
-# 1. Round 0: every shard's first half of its training episodes, candidates from the box's
-#    uniform distribution in adapted stages (`--adapt-stages`); the shards pooled by EM.
+# 1. Round 0: `START_EPISODES` training episodes per shard, candidates from the box's uniform
+#    distribution in adapted stages (`--adapt-stages`); the shards pooled by EM. This prior only
+#    starts round 1 and its proposals: from the box a few candidates per episode carry its weight
+#    (median ESS about 4 of 60), which widens the modes EM fits to them.
 # 2. A quick sleep encoder of that prior (`PROPOSAL_SIMULATIONS` simulations).
-# 3. Round 1: the other half, proposed by that encoder; both rounds' candidates pooled by EM, so
-#    every training episode is in the final prior once.
+# 3. Round 1: every training episode, proposed by that encoder's posteriors; the final prior is
+#    EM on these candidates alone.
 # 4. The model's sleep encoder (`SIMULATIONS` simulations, made in two shards).
 # Run it from the repository root. Each stage's wall time goes to OUT/timings.txt; the model is
 # OUT/model.pt (load it with `inference.checkpoints.load_model`). Settings by environment
-# variables: EPISODES (per shard and round), CANDIDATES, COMPONENTS, POSTERIOR_COMPONENTS,
+# variables: START_EPISODES (round 0, per shard), CANDIDATES, COMPONENTS, POSTERIOR_COMPONENTS,
 # VARIANCE, PROPOSAL_SIMULATIONS, SIMULATIONS, SEED, and ENCODER_FLAGS (e.g. --encoder-context).
 set -euo pipefail
 DATASET=${1:?usage: $0 DATASET OUT}
 OUT=${2:?usage: $0 DATASET OUT}
-EPISODES=${EPISODES:-140}
+START_EPISODES=${START_EPISODES:-70}
 CANDIDATES=${CANDIDATES:-60}
 COMPONENTS=${COMPONENTS:-2}
 POSTERIOR_COMPONENTS=${POSTERIOR_COMPONENTS:-2}
@@ -29,16 +31,18 @@ ENCODER_FLAGS=${ENCODER_FLAGS:-}
 PY=${PY:-.venv/bin/python}
 export OMP_NUM_THREADS=1
 mkdir -p "$OUT"
+TRAIN=$($PY -c "import sys, numpy as np; print(int(np.load(sys.argv[1], allow_pickle=False)['train_episodes']))" "$DATASET")
+EPISODES=$(( (TRAIN + 1) / 2 ))  # round 1: every training episode, half in each shard
 FIT="$PY -m bayes_inverse.inference.empirical_prior --dataset $DATASET --components $COMPONENTS
      --likelihood-variance $VARIANCE --prediction closed_loop --episode-windows 5 --noisy-windows
-     --windows $EPISODES --candidates $CANDIDATES --rounds 1 --widen 3 --proposal-widen 2.0 --seed $SEED --threads 1"
+     --candidates $CANDIDATES --rounds 1 --widen 3 --proposal-widen 2.0 --seed $SEED --threads 1"
 KL="$PY -m bayes_inverse.inference.forward_kl --dataset $DATASET --threads 1 --quiet"
 t0=$(date +%s)
 stage() { echo "$1 $(( $(date +%s) - t0 )) s" >> "$OUT/timings.txt"; }
 : > "$OUT/timings.txt"
 
 for i in 0 1; do
-  $FIT --shard $i 2 --adapt-stages 3 --save-candidates "$OUT/round0_s$i" --out "$OUT/round0_s$i/prior.pt" \
+  $FIT --shard $i 2 --windows $START_EPISODES --adapt-stages 3 --save-candidates "$OUT/round0_s$i" --out "$OUT/round0_s$i/prior.pt" \
     > "$OUT/round0_s$i.log" 2>&1 &
 done
 wait
@@ -58,13 +62,12 @@ $KL --model "$OUT/round0/prior.pt" --from-simulations "$OUT"/proposal_sims_s0.np
 stage proposal_encoder
 
 for i in 0 1; do
-  $FIT --shard $i 2 --skip-units $EPISODES --init-prior "$OUT/round0/prior.pt" --proposal-model "$OUT/proposal/model.pt" \
+  $FIT --shard $i 2 --windows $EPISODES --init-prior "$OUT/round0/prior.pt" --proposal-model "$OUT/proposal/model.pt" \
     --save-candidates "$OUT/round1_s$i" --out "$OUT/round1_s$i/prior.pt" > "$OUT/round1_s$i.log" 2>&1 &
 done
 wait
 $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
-  --prediction closed_loop --from-candidates "$OUT"/round1_s0/round0.npz "$OUT"/round1_s1/round0.npz \
-  "$OUT"/round0_s0/round0.npz "$OUT"/round0_s1/round0.npz --out "$OUT/prior.pt" > "$OUT/prior.log" 2>&1
+  --prediction closed_loop --from-candidates "$OUT"/round1_s0/round0.npz "$OUT"/round1_s1/round0.npz --out "$OUT/prior.pt" > "$OUT/prior.log" 2>&1
 stage round1
 
 half=$(( SIMULATIONS / 2 ))

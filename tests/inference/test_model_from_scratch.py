@@ -1,5 +1,5 @@
 """``examples/closed_loop_model_from_scratch.sh``, the closed-loop model from a dataset alone, on a
-tiny highway dataset: every stage runs, every training episode enters the final prior once, the
+tiny highway dataset: every stage runs, round 1 scores every training episode once, the
 model's prior is the pooled fit's and its encoder is the sleep phase's."""
 import json
 import os
@@ -19,7 +19,7 @@ def test_the_script_makes_a_closed_loop_model_from_every_training_episode(tmp_pa
     data, _ = generate_dataset(make_scenario("highway"), episodes=8, train_episodes=8, seed=0, progress=False)
     dataset = data.save(tmp_path / "tiny.npz")
     out = tmp_path / "run"
-    env = {**os.environ, "PY": sys.executable, "EPISODES": "2", "CANDIDATES": "6", "PROPOSAL_SIMULATIONS": "24",
+    env = {**os.environ, "PY": sys.executable, "START_EPISODES": "2", "CANDIDATES": "6", "PROPOSAL_SIMULATIONS": "24",
            "SIMULATIONS": "24", "SEED": "5"}
     r = subprocess.run(["bash", str(SCRIPT), str(dataset), str(out)], cwd=SCRIPT.parents[1], env=env,
                        capture_output=True, text=True, timeout=600)
@@ -27,7 +27,8 @@ def test_the_script_makes_a_closed_loop_model_from_every_training_episode(tmp_pa
     stages = [line.split()[0] for line in (out / "timings.txt").read_text().splitlines()]
     assert stages == ["round0", "proposal_encoder", "round1", "encoder"]
     fit = json.loads((out / "prior.fit.json").read_text())
-    assert fit["episodes"] == 8 and fit["duplicate_units_dropped"] == 0  # two rounds x two shards x two episodes
+    assert fit["episodes"] == 8 and fit["duplicate_units_dropped"] == 0  # round 1: every training episode, four per shard
+    assert json.loads((out / "round0" / "prior.fit.json").read_text())["episodes"] == 4  # START_EPISODES per shard
     round1 = json.loads((out / "round1_s0" / "prior.fit.json").read_text())
     assert round1["proposal_model"] and round1["init_prior"]
     model = load_model(out / "model.pt")
