@@ -39,13 +39,17 @@ FIT="$PY -m bayes_inverse.inference.empirical_prior --dataset $DATASET --compone
 KL="$PY -m bayes_inverse.inference.forward_kl --dataset $DATASET --threads 1 --quiet"
 t0=$(date +%s)
 stage() { echo "$1 $(( $(date +%s) - t0 )) s" >> "$OUT/timings.txt"; }
+wait_all() {  # every background worker, failing where one failed (a plain `wait` returns 0)
+  local pid
+  for pid in $(jobs -p); do wait "$pid" || { echo "a worker failed: see $OUT/*.log" >&2; exit 1; }; done
+}
 : > "$OUT/timings.txt"
 
 for i in 0 1; do
   $FIT --shard $i 2 --windows $START_EPISODES --adapt-stages 3 --save-candidates "$OUT/round0_s$i" --out "$OUT/round0_s$i/prior.pt" \
     > "$OUT/round0_s$i.log" 2>&1 &
 done
-wait
+wait_all
 $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
   --prediction closed_loop --from-candidates "$OUT"/round0_s0/round0.npz "$OUT"/round0_s1/round0.npz \
   --out "$OUT/round0/prior.pt" > "$OUT/round0.log" 2>&1
@@ -56,7 +60,7 @@ for i in 0 1; do
   $KL --model "$OUT/round0/prior.pt" --simulations $half --seed $((SEED + 1 + i)) \
     --save-simulations "$OUT/proposal_sims_s$i.npz" --simulate-only > "$OUT/proposal_sims_s$i.log" 2>&1 &
 done
-wait
+wait_all
 $KL --model "$OUT/round0/prior.pt" --from-simulations "$OUT"/proposal_sims_s0.npz "$OUT"/proposal_sims_s1.npz \
   --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/proposal" > "$OUT/proposal.log" 2>&1
 stage proposal_encoder
@@ -65,7 +69,7 @@ for i in 0 1; do
   $FIT --shard $i 2 --windows $EPISODES --init-prior "$OUT/round0/prior.pt" --proposal-model "$OUT/proposal/model.pt" \
     --save-candidates "$OUT/round1_s$i" --out "$OUT/round1_s$i/prior.pt" > "$OUT/round1_s$i.log" 2>&1 &
 done
-wait
+wait_all
 $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
   --prediction closed_loop --from-candidates "$OUT"/round1_s0/round0.npz "$OUT"/round1_s1/round0.npz --out "$OUT/prior.pt" > "$OUT/prior.log" 2>&1
 stage round1
@@ -75,7 +79,7 @@ for i in 0 1; do
   $KL --model "$OUT/prior.pt" --simulations $half --seed $((SEED + 11 + i)) \
     --save-simulations "$OUT/sims_s$i.npz" --simulate-only > "$OUT/sims_s$i.log" 2>&1 &
 done
-wait
+wait_all
 $KL --model "$OUT/prior.pt" --from-simulations "$OUT"/sims_s0.npz "$OUT"/sims_s1.npz \
   --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/encoder" > "$OUT/encoder.log" 2>&1
 cp "$OUT/encoder/model.pt" "$OUT/model.pt"
