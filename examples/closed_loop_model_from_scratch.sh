@@ -44,6 +44,16 @@ wait_all() {  # every background worker, failing where one failed (a plain `wait
   for pid in $(jobs -p); do wait "$pid" || { echo "a worker failed: see $OUT/*.log" >&2; exit 1; }; done
 }
 : > "$OUT/timings.txt"
+sleep_encoder() {  # PRIOR SIMULATIONS FIRST_SEED SIMS_NAME RUN: simulations in two shards, then the encoder in OUT/RUN
+  local prior=$1 half=$(( $2 / 2 )) seed=$3 sims=$4 run=$5 i
+  for i in 0 1; do
+    $KL --model "$prior" --simulations $half --seed $((seed + i)) \
+      --save-simulations "$OUT/${sims}_s$i.npz" --simulate-only > "$OUT/${sims}_s$i.log" 2>&1 &
+  done
+  wait_all
+  $KL --model "$prior" --from-simulations "$OUT/${sims}_s0.npz" "$OUT/${sims}_s1.npz" \
+    --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/$run" > "$OUT/$run.log" 2>&1
+}
 
 for i in 0 1; do
   $FIT --shard $i 2 --windows $START_EPISODES --adapt-stages 3 --save-candidates "$OUT/round0_s$i" --out "$OUT/round0_s$i/prior.pt" \
@@ -55,14 +65,7 @@ $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components
   --out "$OUT/round0/prior.pt" > "$OUT/round0.log" 2>&1
 stage round0
 
-half=$(( PROPOSAL_SIMULATIONS / 2 ))
-for i in 0 1; do
-  $KL --model "$OUT/round0/prior.pt" --simulations $half --seed $((SEED + 1 + i)) \
-    --save-simulations "$OUT/proposal_sims_s$i.npz" --simulate-only > "$OUT/proposal_sims_s$i.log" 2>&1 &
-done
-wait_all
-$KL --model "$OUT/round0/prior.pt" --from-simulations "$OUT"/proposal_sims_s0.npz "$OUT"/proposal_sims_s1.npz \
-  --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/proposal" > "$OUT/proposal.log" 2>&1
+sleep_encoder "$OUT/round0/prior.pt" $PROPOSAL_SIMULATIONS $((SEED + 1)) proposal_sims proposal
 stage proposal_encoder
 
 for i in 0 1; do
@@ -74,13 +77,6 @@ $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components
   --prediction closed_loop --from-candidates "$OUT"/round1_s0/round0.npz "$OUT"/round1_s1/round0.npz --out "$OUT/prior.pt" > "$OUT/prior.log" 2>&1
 stage round1
 
-half=$(( SIMULATIONS / 2 ))
-for i in 0 1; do
-  $KL --model "$OUT/prior.pt" --simulations $half --seed $((SEED + 11 + i)) \
-    --save-simulations "$OUT/sims_s$i.npz" --simulate-only > "$OUT/sims_s$i.log" 2>&1 &
-done
-wait_all
-$KL --model "$OUT/prior.pt" --from-simulations "$OUT"/sims_s0.npz "$OUT"/sims_s1.npz \
-  --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/encoder" > "$OUT/encoder.log" 2>&1
+sleep_encoder "$OUT/prior.pt" $SIMULATIONS $((SEED + 11)) sims encoder
 cp "$OUT/encoder/model.pt" "$OUT/model.pt"
 stage encoder
