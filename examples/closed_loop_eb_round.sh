@@ -39,17 +39,11 @@ PY=${PY:-.venv/bin/python}
 export OMP_NUM_THREADS=1
 for f in "$DATASET" "$PRIOR" "$PROPOSAL"; do [ -f "$f" ] || { echo "no such file: $f" >&2; exit 2; }; done
 mkdir -p "$OUT"
-TRAIN=$($PY -c "import sys, numpy as np; print(int(np.load(sys.argv[1], allow_pickle=False)['train_episodes']))" "$DATASET")
+source "$(dirname "$0")/workers.sh"
+TRAIN=$(training_episodes "$DATASET")
 EPISODES=$(( (TRAIN + 1) / 2 ))  # every training episode, half in each shard
 EB="$PY -m bayes_inverse.inference.empirical_prior --dataset $DATASET $MODEL_FLAGS --threads 1"
 KL="$PY -m bayes_inverse.inference.forward_kl --dataset $DATASET --model $OUT/prior.pt"
-t0=$(date +%s)
-stage() { echo "$1 $(( $(date +%s) - t0 )) s" >> "$OUT/timings.txt"; }
-wait_all() {  # every background worker, failing where one failed (a plain `wait` returns 0)
-  local pid
-  for pid in $(jobs -p); do wait "$pid" || { echo "a worker failed: see $OUT/*.log" >&2; exit 1; }; done
-}
-: > "$OUT/timings.txt"
 
 for i in 0 1; do
   $EB $ROUND_FLAGS --windows $EPISODES --candidates $CANDIDATES --rounds 1 --init-prior "$PRIOR" \

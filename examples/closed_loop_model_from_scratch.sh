@@ -31,19 +31,13 @@ ENCODER_FLAGS=${ENCODER_FLAGS:-}
 PY=${PY:-.venv/bin/python}
 export OMP_NUM_THREADS=1
 mkdir -p "$OUT"
-TRAIN=$($PY -c "import sys, numpy as np; print(int(np.load(sys.argv[1], allow_pickle=False)['train_episodes']))" "$DATASET")
+source "$(dirname "$0")/workers.sh"
+TRAIN=$(training_episodes "$DATASET")
 EPISODES=$(( (TRAIN + 1) / 2 ))  # round 1: every training episode, half in each shard
 FIT="$PY -m bayes_inverse.inference.empirical_prior --dataset $DATASET --components $COMPONENTS
      --likelihood-variance $VARIANCE --prediction closed_loop --episode-windows 5 --noisy-windows
      --candidates $CANDIDATES --rounds 1 --widen 3 --proposal-widen 2.0 --seed $SEED --threads 1"
 KL="$PY -m bayes_inverse.inference.forward_kl --dataset $DATASET --threads 1 --quiet"
-t0=$(date +%s)
-stage() { echo "$1 $(( $(date +%s) - t0 )) s" >> "$OUT/timings.txt"; }
-wait_all() {  # every background worker, failing where one failed (a plain `wait` returns 0)
-  local pid
-  for pid in $(jobs -p); do wait "$pid" || { echo "a worker failed: see $OUT/*.log" >&2; exit 1; }; done
-}
-: > "$OUT/timings.txt"
 sleep_encoder() {  # PRIOR SIMULATIONS FIRST_SEED SIMS_NAME RUN: simulations in two shards, then the encoder in OUT/RUN
   local prior=$1 half=$(( $2 / 2 )) seed=$3 sims=$4 run=$5 i
   for i in 0 1; do
