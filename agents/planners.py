@@ -22,7 +22,8 @@ robot's first control. They differ in what they plan against:
 As in the reference, every planner but B-PinE and B-Cont follows the ground-truth plan until
 the first full observation window exists (the first 15 steps). If a planner's solve fails for
 an episode, the robot brakes (the scenario's safe control) and ``last_step["fallback"]`` says
-so. Randomness (posterior samples, k-means seeding, initial guesses) comes from one generator
+so; ``last_solution`` is that step's batched ``GameSolution`` (per-instance status, iterations and
+residual). Randomness (posterior samples, k-means seeding, initial guesses) comes from one generator
 per episode (``EpisodeStreams``), seeded at every ``reset`` from the episode's seed, so an
 episode plays the same alone and in any batch.
 
@@ -77,6 +78,7 @@ class GamePlanner(Agent):
         self.solver_options = solver_options
         self.profile = DEFAULT_PROFILE if profile is None else get_profile(profile)
         self._warm = None
+        self.last_solution = None  #: the latest step's batched solve (``GameSolution``)
         self._generator: EpisodeStreams | None = None
         self._rs = scenario.control_slice(scenario.robot)
 
@@ -128,6 +130,7 @@ class GamePlanner(Agent):
         ``x``, and the fallback mask."""
         game = self.planning_game(False) if game is None else game
         sol = solve(game, self.game_states(game, x), theta, warm_start=self._warm, options=self.solver_options)
+        self.last_solution = sol
         self._warm = shift_warm_start(game, sol, steps=self.profile.warm_start_shift)
         return self._apply(x, self.robot_controls(game, sol), sol.converged, on_failure)
 

@@ -281,9 +281,9 @@ one's ``"closed_loop_braking"``), its prior is fitted by ``empirical_prior --pre
 The 2-player ones meet the prior targets of the inference report; ``BENCHMARKS.md``, "The
 open-loop prediction's bias, and a closed-loop observation model". The 4-player one
 (``intersection4_eb_closed_loop``, a robust likelihood, a prior tied over the players, 8
-posterior components; round 6's prior, 75,000 sleep simulations) meets its centre targets and
-misses its weight target by 0.004 (the training episodes' share); ``BENCHMARKS.md``, "Round 6's
-model shipped". The agents' run time
+posterior components; round 7 of its closed-loop chain, 75,000 sleep simulations) meets its
+centre targets and misses its weight target by 0.003 (the training episodes' share); ``BENCHMARKS.md``,
+"Round 7: a third converged round". The agents' run time
 is that of any VAE: the closed loop is only in training."""
 
 PROFILES: dict[str, EvalProfile] = {p.name: p for p in (DEFAULT, ORIGINAL, BOUNDED_VAE, EMPIRICAL_BAYES, CLOSED_LOOP_EB)}

@@ -19,6 +19,8 @@ def test_every_agent_runs_on_every_scenario(scenario, agent):
         u = a.act(obs, info)
         assert u.shape == env.action_space.shape and np.isfinite(u).all()
         assert a.last_step["fallback"].shape == (2,)
+        # every agent here is a game planner: its fallbacks are the unconverged instances of its step's solve
+        np.testing.assert_array_equal(a.last_step["fallback"], ~a.last_solution.converged.numpy())
         obs, rew, term, trunc, info = env.step(u)
     assert np.isfinite(rew).all()
     if agent in ("St-BP", "R-MLE", "BP-MLE"):  # the estimate it planned with, for the study's mode statistics
