@@ -21,7 +21,14 @@ on these windows. ``--simulations`` (kept sleep simulations, ``forward_kl --save
 the first ``--rated`` of the rows the encoder's training held out, as ``sleep_calibration.py``)
 rates the first two on the model's own windows instead, where the learned prior's exact
 posterior is calibrated by construction: the control for the importance posteriors' few
-effective samples (the true prior is not these windows' prior, so it is not rated there). Per posterior: the mean error and the 50 % / 90 % coverage of the truth, overall,
+effective samples (the true prior is not these windows' prior, so it is not rated there).
+``--fresh-truth`` keeps the rated windows' start states and known parameters but draws each
+window's hidden parameters afresh from the scenario's true prior and its window from the
+model's prediction at them, plus the model's noise: windows from the model whose prior is the
+true one, where the true-prior exact posterior is calibrated by construction. Against the data's
+windows (whose start states come from the same episode as their truth, and so depend on it), it
+tells the true prior's estimator apart from what the pairing of truth and start state does.
+``--posteriors`` picks which of the three to rate. Per posterior: the mean error and the 50 % / 90 % coverage of the truth, overall,
 per true mode and per informativeness group; and each importance posterior's median effective
 sample size. The windows are the report's (``report --windows --seed``); the rated ones are the
 stream's next draw (``reference_windows``, as the report's reference windows); the noise is
@@ -48,6 +55,8 @@ from bayes_inverse.inference.refinement import RefinementConfig, refine_posterio
 from bayes_inverse.inference.report import informativeness
 from bayes_inverse.inference.sleep_simulations import load_simulations
 from result_output import emit
+
+POSTERIORS = ("amortized", "learned_prior_exact", "true_prior_exact")
 
 
 def rate(samples: torch.Tensor, truth: torch.Tensor, groups: dict, weights: torch.Tensor | None = None) -> dict:
@@ -85,6 +94,24 @@ def simulated_windows(model, data: WindowDataset, paths: list[str], n: int, val_
                          train.config, train.train_episodes, train.feature_names)
 
 
+def fresh_truth_windows(model, rated: WindowDataset, rng: np.random.Generator, g: torch.Generator | None) -> WindowDataset:
+    """``rated`` with each window's hidden parameters drawn afresh from the scenario's true prior
+    and its window the model's prediction at them plus the model's noise (start states and known
+    parameters kept; no noise with ``g`` None); windows whose prediction failed are left out."""
+    sc = model.scenario
+    theta_new, _ = sc.sample_parameters(rng, len(rated))
+    theta = sc.with_hidden(torch.as_tensor(rated.theta, dtype=torch.float64), torch.as_tensor(sc.hidden(theta_new))).numpy()
+    known = sc.known_parameters(torch.as_tensor(theta))
+    with torch.no_grad():
+        pred, report = model.predict(torch.as_tensor(np.asarray(sc.hidden(theta)), dtype=torch.float64),
+                                     torch.as_tensor(rated.before, dtype=torch.float64), known)
+    pred = pred.double()
+    y = pred if g is None else pred + model.observation_noise(pred.shape, g).double() * model.feature_std.double()
+    ok = (report.converged & torch.isfinite(y).flatten(1).all(-1)).numpy()
+    out = dataclasses.replace(rated, windows=y.numpy(), theta=theta, modes=sc.mode_of(theta))
+    return out.subset(ok)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True)
@@ -98,6 +125,9 @@ def main(argv=None) -> None:
     ap.add_argument("--noiseless", action="store_true", help="rate the windows as they are, without the model's noise")
     ap.add_argument("--simulations", nargs="*", default=None, help="rate the model's own windows: its kept sleep simulations")
     ap.add_argument("--val-share", type=float, default=0.1, help="with --simulations: the encoder training's --val-share")
+    ap.add_argument("--fresh-truth", action="store_true",
+                    help="the rated windows' start states with fresh truths from the true prior and windows from the model")
+    ap.add_argument("--posteriors", nargs="+", default=list(POSTERIORS), choices=POSTERIORS, help="which posteriors to rate")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     for name in ("windows", "rated", "samples", "proposals", "reference_draws"):
@@ -108,6 +138,8 @@ def main(argv=None) -> None:
     model = load_model(args.model)
     sc = model.scenario
     sc.check_config(data.config, what=f"dataset {args.dataset}")
+    if args.simulations and args.fresh_truth:
+        ap.error("--simulations and --fresh-truth are two different windows: give one")
     if args.simulations:
         rated = simulated_windows(model, data, args.simulations, args.rated, args.val_share, args.seed)
     else:
@@ -118,12 +150,16 @@ def main(argv=None) -> None:
             windows = windows + model.observation_noise(windows.shape, g) * model.feature_std.double()
         j = reference_windows(rng, len(sub), args.rated)
         rated = dataclasses.replace(sub.subset(j), windows=windows[j].numpy())
+        if args.fresh_truth:
+            g = None if args.noiseless else torch.Generator().manual_seed(args.seed + 7)
+            rated = fresh_truth_windows(model, rated, np.random.default_rng(args.seed + 6), g)
     truth = torch.as_tensor(np.asarray(sc.hidden(rated.theta)), dtype=torch.float64)
     groups = {"all": np.ones(len(rated), dtype=bool),
               **{f"mode {name}": rated.modes == k for k, name in enumerate(sc.mode_names)}, **informativeness(sc, rated)}
     before = torch.as_tensor(rated.before)
     known = sc.known_parameters(torch.as_tensor(rated.theta))
-    out = {"dataset": args.dataset, "model": args.model, "simulations": args.simulations, "windows": len(rated),
+    out = {"dataset": args.dataset, "model": args.model, "simulations": args.simulations, "fresh_truth": args.fresh_truth,
+           "windows": len(rated),
            "noisy": not args.noiseless or bool(args.simulations),
            "samples": args.samples, "proposals": args.proposals, "reference_draws": args.reference_draws, "posteriors": {}}
 
@@ -134,15 +170,16 @@ def main(argv=None) -> None:
     out["posteriors"]["amortized"] = {"groups": rate(post, truth, groups)}
 
     t1 = time.perf_counter()
-    ref = refine_posterior(model, torch.as_tensor(rated.windows), before, known, RefinementConfig(proposals=args.proposals),
-                           generator=torch.Generator().manual_seed(args.seed + 4))
-    ess = ref.effective_sample_size.numpy()
-    out["posteriors"]["learned_prior_exact"] = {
-        "groups": rate(ref.samples, truth, groups, ref.weights), "median_ess": float(np.median(ess)),
-        "unconverged_share": float(1 - ref.converged.double().mean()), "seconds": time.perf_counter() - t1}
+    if "learned_prior_exact" in args.posteriors:
+        ref = refine_posterior(model, torch.as_tensor(rated.windows), before, known, RefinementConfig(proposals=args.proposals),
+                               generator=torch.Generator().manual_seed(args.seed + 4))
+        ess = ref.effective_sample_size.numpy()
+        out["posteriors"]["learned_prior_exact"] = {
+            "groups": rate(ref.samples, truth, groups, ref.weights), "median_ess": float(np.median(ess)),
+            "unconverged_share": float(1 - ref.converged.double().mean()), "seconds": time.perf_counter() - t1}
 
     t2 = time.perf_counter()
-    if args.simulations:  # the true prior is not the prior of the model's own windows
+    if args.simulations or "true_prior_exact" not in args.posteriors:  # (not the prior of the model's own windows)
         out["seconds"] = t2 - t0
         emit(out, args.out)
         return

@@ -27,7 +27,11 @@ Both cost one batched game solve per simulation or candidate, made once before t
 every epoch for the sleep phase), so it runs in minutes for as many epochs as wanted.
 The sleep phase's simulations can be made in shards, one process each under its own seed, and
 pooled (``--save-simulations F --simulate-only``, then ``--from-simulations F1 F2 ...``;
-``inference/sleep_simulations.py``). ``objective = "both"`` adds the two losses. Solves that did not converge are dropped
+``inference/sleep_simulations.py``). ``--sleep-episodes N`` draws the sleep phase's joint as the
+data were made instead: ``N`` closed-loop episodes of the scenario from prior draws, every window
+with the start state its own episode reached (``sleep_simulations.simulate_episodes``; the
+start state then carries what the play says about the hidden parameters, as in the data).
+``objective = "both"`` adds the two losses. Solves that did not converge are dropped
 (simulations) or weighted 0 (candidates), and counted in the record. Nothing of the decoder
 or the prior changes.
 
@@ -44,13 +48,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 
 from .checkpoints import load_model, save_model
 from .latent_prior import mixture_log_density
 from .refinement import log_likelihood
-from .sleep_simulations import ENCODER_PREFIXES, load_simulations, save_simulations
+from .sleep_simulations import ENCODER_PREFIXES, load_simulations, save_simulations, simulate_episodes
 from .vae import StructuredVAE
 
 Tensor = torch.Tensor
@@ -307,8 +312,18 @@ def main(argv=None) -> None:
                     help="only make and keep the simulations (--save-simulations), e.g. one shard per process")
     ap.add_argument("--from-simulations", nargs="+", metavar="FILE",
                     help="train on kept simulations (pooled; each shard made under its own --seed) instead of new ones")
+    ap.add_argument("--sleep-episodes", type=int, default=0, metavar="N",
+                    help="the sleep phase on the windows of N simulated closed-loop episodes of prior draws "
+                         "(sleep_simulations.simulate_episodes) instead of --simulations window simulations")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.sleep_episodes < 0:
+        ap.error(f"--sleep-episodes must be >= 0, got {args.sleep_episodes}")
+    if args.sleep_episodes and (args.from_simulations or args.save_simulations or args.simulate_only):
+        ap.error("--sleep-episodes simulates episodes for this training: it takes none of --from-simulations, "
+                 "--save-simulations, --simulate-only")
+    if args.sleep_episodes and args.objective not in (None, "sleep"):
+        ap.error(f"--sleep-episodes is the sleep phase's: --objective sleep, got {args.objective}")
     if args.posterior_components < 0:
         ap.error(f"--posterior-components must be >= 0 (0: the model's), got {args.posterior_components}")
     if args.simulate_only and not args.save_simulations:
@@ -318,7 +333,7 @@ def main(argv=None) -> None:
     if (args.from_simulations or args.save_simulations) and args.objective == "wake":
         ap.error("simulations are the sleep phase's: --objective sleep or both")
     if args.objective is None:
-        args.objective = "sleep" if (args.from_simulations or args.save_simulations) else d["objective"]
+        args.objective = "sleep" if (args.from_simulations or args.save_simulations or args.sleep_episodes) else d["objective"]
     if not args.simulate_only and not args.out:
         ap.error("--out is required (the run folder), except with --simulate-only")
     if args.threads:
@@ -347,9 +362,16 @@ def main(argv=None) -> None:
             print(json.dumps({"simulations": str(path), "made": cfg.simulations, "converged": int(sims["converged"].sum()),
                               "seconds": time.perf_counter() - t0}))
             return
-    record = train_encoder(model, train_set, cfg, g, simulations=sims,
+    windows, episodes = train_set, None
+    if args.sleep_episodes:  # their own streams, apart from the training's noise (g)
+        ss = np.random.SeedSequence([args.seed, 1])
+        windows, sims, episodes = simulate_episodes(model, args.sleep_episodes, np.random.default_rng(ss),
+                                                    torch.Generator().manual_seed(int(ss.generate_state(1)[0])))
+    record = train_encoder(model, windows, cfg, g, simulations=sims,
                            on_epoch=None if args.quiet else lambda row: print(json.dumps(row), flush=True))
     record.update({"init": args.model, "dataset": args.dataset, "seed": args.seed})
+    if episodes is not None:
+        record["sleep"]["episodes"] = episodes
     if args.from_simulations:
         record["sleep"]["from_simulations"] = list(args.from_simulations)
     out = Path(args.out)

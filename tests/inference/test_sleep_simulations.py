@@ -113,3 +113,48 @@ def test_cli_shards_then_pools(highway_data, eb_model, tmp_path, capsys):
         with pytest.raises(SystemExit):
             main([*base, *extra])
         assert "error" in capsys.readouterr().err, why
+
+
+def test_episode_simulations_are_the_scenarios_play_from_prior_draws(highway_data, eb_model):
+    """``simulate_episodes``: every window of every episode, each row's latent the one its
+    episode's hidden parameters decode from, the windows the scenario's observations of its
+    states, the same for the same streams."""
+    from bayes_inverse.inference.sleep_simulations import simulate_episodes
+
+    model = eb_model()
+    sc = model.scenario
+    make = lambda: simulate_episodes(model, 3, np.random.default_rng(4), torch.Generator().manual_seed(4))  # noqa: E731
+    data, sims, summary = make()
+    per = sc.episode_steps + 1 - sc.window
+    assert len(data) == 3 * per and summary["episodes"] == 3 and summary["windows"] == len(data)
+    assert set(np.unique(data.episode)) == {0, 1, 2} and data.train_episodes == 3
+    torch.testing.assert_close(model.decode(sims["z"]).double(), torch.as_tensor(sc.hidden(data.theta)), rtol=0, atol=1e-6)
+    assert sims["converged"].all() and torch.equal(sims["rows"], torch.arange(len(data)))
+    torch.testing.assert_close(sims["mean"], model.normalize(torch.as_tensor(data.windows, dtype=sims["mean"].dtype)))
+    # consecutive windows of an episode overlap: the second's first frame is the first's second
+    np.testing.assert_array_equal(data.windows[1, 0], data.windows[0, 1])
+    again, sims2, _ = make()
+    np.testing.assert_array_equal(again.windows, data.windows)
+    torch.testing.assert_close(sims2["z"], sims["z"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="episodes"):
+        simulate_episodes(model, 0, np.random.default_rng(0), torch.Generator())
+
+
+def test_cli_sleep_episodes(highway_data, eb_model, tmp_path, capsys):
+    model = eb_model()
+    save_model(model, tmp_path / "prior.pt")
+    data = str(highway_data.save(tmp_path / "hw.npz"))
+    base = ["--model", str(tmp_path / "prior.pt"), "--dataset", data, "--quiet"]
+    main([*base, "--out", str(tmp_path / "ep"), "--epochs", "2", "--sleep-episodes", "10"])
+    record = json.loads((tmp_path / "ep" / "record.json").read_text())
+    per = model.scenario.episode_steps + 1 - model.scenario.window
+    assert record["config"]["objective"] == "sleep" and record["sleep"]["episodes"]["episodes"] == 10
+    assert record["sleep"]["simulations"] == 10 * per
+    torch.testing.assert_close(load_model(tmp_path / "ep" / "model.pt").prior_means, model.prior_means)
+    bad = {"wake": ["--out", "x", "--sleep-episodes", "4", "--objective", "wake"],
+           "kept": ["--out", "x", "--sleep-episodes", "4", "--save-simulations", str(tmp_path / "s.npz")],
+           "negative": ["--out", "x", "--sleep-episodes", "-1"]}
+    for why, extra in bad.items():
+        with pytest.raises(SystemExit):
+            main([*base, *extra])
+        assert "error" in capsys.readouterr().err, why

@@ -1,0 +1,116 @@
+"""Experiment (issue: inference quality): a sleep phase on whole simulated episodes.
+
+The sleep phase (``forward_kl --objective sleep``) pairs each prior draw ``theta`` with the start
+state of a *random* training window and predicts the window from there. In that joint the start
+state says nothing about ``theta``. In the data it says a lot: it is where the humans' own play
+toward their goals has brought them. So an encoder calibrated on the sleep phase's joint need
+not be calibrated on the data. ``calibration_noisy_reference.py`` finds that even the exact
+posterior under the true prior under-covers on the data's noisy windows, while it is
+calibrated on windows whose truth is drawn afresh for their start states.
+
+This script draws the sleep phase's joint the way the data were made. Each of ``--episodes``
+episodes gets a prior draw ``theta``, initial states for it, and the scenario's own closed-loop
+play (``BatchedSimulation``, as ``datasets.generate_episodes``). The episodes are sliced into
+windows, each with its own start state. A fresh encoder is trained on those windows with
+``train_encoder`` and the model's noise; decoder, prior and observation model stay the model's.
+With ``--baseline-simulations`` (the model's kept sleep simulations) a second fresh encoder is
+trained with the same settings on them, for comparison. Both are written to ``--out``. Rate
+them with ``calibration_noisy_windows.py``, which needs no solve. ::
+
+    python benchmarks/episode_sleep.py --dataset data/intersection.npz \\
+        --model inference/checkpoints/intersection_eb_closed_loop_from_box.pt --episodes 1000 \\
+        --baseline-simulations runs/cl_scratch2/sims_s0.npz runs/cl_scratch2/sims_s1.npz --out runs/episode_sleep
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from bayes_inverse.envs.core import BatchedSimulation
+from bayes_inverse.envs.datasets import WindowDataset, slice_windows
+from bayes_inverse.inference.checkpoints import load_model, save_model
+from bayes_inverse.inference.forward_kl import ForwardKLConfig, train_encoder, with_encoder
+from bayes_inverse.inference.sleep_simulations import load_simulations
+
+
+@torch.no_grad()
+def simulate_episodes(model, episodes: int, seed: int) -> tuple[WindowDataset, dict, dict]:
+    """``episodes`` closed-loop episodes of ``model``'s scenario, each with hidden parameters
+    from the model's prior: their windows (a dataset whose every episode is a training one),
+    the sleep phase's simulations of them (latents, z-scored noise-free windows, all
+    converged, rows indexing that dataset) and a summary."""
+    sc = model.scenario
+    rng = np.random.default_rng(seed)
+    g = torch.Generator().manual_seed(seed)
+    t0 = time.perf_counter()
+    theta, _ = sc.sample_parameters(rng, episodes)  # the known entries as the scenario draws them
+    z = model.draw_prior_latents(g, episodes, 1)[:, 0].to(model.feature_mean.dtype)
+    theta = sc.with_hidden(torch.as_tensor(theta, dtype=torch.float64), model.decode(z).double()).numpy()
+    modes = sc.mode_of(theta)
+    x0 = sc.sample_initial_states(rng, episodes, theta)
+    sim = BatchedSimulation(sc, episodes, external=())
+    sim.reset(rng, x0=x0, theta=theta, modes=modes)
+    while not sim.done:
+        sim.step({})
+    data = slice_windows(sc, sim.states.cpu().numpy(), theta, modes, episodes)
+    ep = torch.as_tensor(data.episode)
+    sims = {"z": z[ep], "mean": model.normalize(torch.as_tensor(data.windows, dtype=model.feature_mean.dtype)),
+            "converged": torch.ones(len(data), dtype=torch.bool), "rows": torch.arange(len(data))}
+    fb = sim.fallbacks.cpu().numpy()
+    summary = {"episodes": episodes, "windows": len(data), "seconds": time.perf_counter() - t0,
+               "fallback_steps": int(fb.sum()), "episodes_with_fallbacks": int((fb > 0).sum()), "seed": seed}
+    return data, sims, summary
+
+
+def fresh_encoder(model):
+    """A copy of ``model`` with a newly initialized encoder of the same architecture."""
+    k = model.config.posterior_components
+    return with_encoder(with_encoder(model, components=k + 1), components=k)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--dataset", required=True, help="the dataset the model was fitted to (for the baseline's rows)")
+    ap.add_argument("--model", required=True, help="the model whose decoder, prior and observation model are kept")
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=101, help="the episodes' seed; the encoders train under seed + 1")
+    ap.add_argument("--epochs", type=int, default=40)
+    ap.add_argument("--baseline-simulations", nargs="*", default=None, help="the model's kept window simulations")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    if args.episodes < 10:
+        ap.error(f"--episodes must be >= 10 (a tenth is held out), got {args.episodes}")
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    model = load_model(args.model)
+    data = WindowDataset.load(args.dataset)
+    model.scenario.check_config(data.config, what=f"dataset {args.dataset}")
+    cfg = ForwardKLConfig(objective="sleep", epochs=args.epochs)
+    record = {"model": args.model, "dataset": args.dataset, "epochs": args.epochs}
+
+    windows, sims, record["episodes"] = simulate_episodes(model, args.episodes, args.seed)
+    enc = fresh_encoder(model)
+    rec = train_encoder(enc, windows, cfg, generator=torch.Generator().manual_seed(args.seed + 1), simulations=sims)
+    record["episode_encoder"] = {"seconds": rec["seconds"], "last": rec["history"][-1]}
+    save_model(enc, out / "episode_encoder.pt", extra={"episode_sleep": record["episodes"]})
+
+    if args.baseline_simulations:
+        train, _ = data.split()
+        base = load_simulations(args.baseline_simulations, model, train)
+        enc = fresh_encoder(model)
+        rec = train_encoder(enc, train, cfg, generator=torch.Generator().manual_seed(args.seed + 1), simulations=base)
+        record["window_encoder"] = {"simulations": args.baseline_simulations, "converged": int(base["converged"].sum()),
+                                    "seconds": rec["seconds"], "last": rec["history"][-1]}
+        save_model(enc, out / "window_encoder.pt")
+    (out / "record.json").write_text(json.dumps(record, indent=1))
+    print(json.dumps(record, indent=1))
+
+
+if __name__ == "__main__":
+    main()
