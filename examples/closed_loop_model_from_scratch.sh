@@ -11,11 +11,16 @@
 # 2. A quick sleep encoder of that prior (`PROPOSAL_SIMULATIONS` simulations).
 # 3. Round 1: every training episode, proposed by that encoder's posteriors; the final prior is
 #    EM on these candidates alone.
-# 4. The model's sleep encoder (`SIMULATIONS` simulations, made in two shards).
+# 4. The model's sleep encoder: `SIMULATIONS` window simulations made in two shards (start states
+#    of random training windows). With SLEEP_EPISODES=N > 0 it trains instead on the windows of N
+#    closed-loop episodes simulated from the prior (`forward_kl --sleep-episodes`: each window's
+#    start state the one its own episode reached, as in the data); on the 2-player intersection that
+#    calibrated no better (BENCHMARKS, "Whose miscalibration is it?").
 # Run it from the repository root. Each stage's wall time goes to OUT/timings.txt; the model is
 # OUT/model.pt (load it with `inference.checkpoints.load_model`). Settings by environment
 # variables: START_EPISODES (round 0, per shard), CANDIDATES, COMPONENTS, POSTERIOR_COMPONENTS,
-# VARIANCE, PROPOSAL_SIMULATIONS, SIMULATIONS, SEED, and ENCODER_FLAGS (e.g. --encoder-context).
+# VARIANCE, PROPOSAL_SIMULATIONS, SLEEP_EPISODES, SIMULATIONS, SEED, and ENCODER_FLAGS (e.g.
+# --encoder-context).
 set -euo pipefail
 DATASET=${1:?usage: $0 DATASET OUT}
 OUT=${2:?usage: $0 DATASET OUT}
@@ -25,6 +30,7 @@ COMPONENTS=${COMPONENTS:-2}
 POSTERIOR_COMPONENTS=${POSTERIOR_COMPONENTS:-2}
 VARIANCE=${VARIANCE:-0.1}
 PROPOSAL_SIMULATIONS=${PROPOSAL_SIMULATIONS:-3000}
+SLEEP_EPISODES=${SLEEP_EPISODES:-0}
 SIMULATIONS=${SIMULATIONS:-20000}
 SEED=${SEED:-0}
 ENCODER_FLAGS=${ENCODER_FLAGS:-}
@@ -71,6 +77,11 @@ $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components
   --prediction closed_loop --from-candidates "$OUT"/round1_s0/round0.npz "$OUT"/round1_s1/round0.npz --out "$OUT/prior.pt" > "$OUT/prior.log" 2>&1
 stage round1
 
-sleep_encoder "$OUT/prior.pt" $SIMULATIONS $((SEED + 11)) sims encoder
+if [ "$SLEEP_EPISODES" -gt 0 ]; then  # one process: the episodes are simulated in one batch
+  $KL --model "$OUT/prior.pt" --sleep-episodes $SLEEP_EPISODES --seed $((SEED + 11)) \
+    --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/encoder" > "$OUT/encoder.log" 2>&1
+else
+  sleep_encoder "$OUT/prior.pt" $SIMULATIONS $((SEED + 11)) sims encoder
+fi
 cp "$OUT/encoder/model.pt" "$OUT/model.pt"
 stage encoder

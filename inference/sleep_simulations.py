@@ -160,9 +160,11 @@ def simulate_episodes(model: StructuredVAE, episodes: int, rng: np.random.Genera
     a random training window, so their start states say nothing about the hidden parameters. Here
     each window's start state is where its episode's own play brought the players, as in the data,
     where it says much about them: an encoder trained on these windows learns the posterior given
-    the window and what its start state implies, and is calibrated on the data's windows where
-    the other one need not be (``BENCHMARKS.md``, "Whose miscalibration is it?"). The players
-    play the scenario's game, not the model's prediction.
+    the window and what its start state implies under the model's prior. Measured (``BENCHMARKS.md``,
+    "Whose miscalibration is it?"): on the data's noisy windows such an encoder covers the truth no
+    better than the window simulations' on the 2-player intersection, and worse on the 4-player
+    one, where the sharper posterior exposes its prior's offsets. The players play the scenario's
+    game, not the model's prediction.
 
     Returns the windows (a dataset whose episodes are all training ones), the simulations of
     ``forward_kl.simulate``'s form with ``rows`` indexing that dataset (z-scored noise-free

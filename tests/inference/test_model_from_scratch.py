@@ -24,7 +24,7 @@ def dataset(tmp_path_factory):
 
 def run_script(dataset, out, **settings):
     env = {**os.environ, "PY": sys.executable, "START_EPISODES": "2", "CANDIDATES": "6", "PROPOSAL_SIMULATIONS": "24",
-           "SIMULATIONS": "24", "SEED": "5", **settings}
+           "SIMULATIONS": "24", "SLEEP_EPISODES": "2", "SEED": "5", **settings}
     return subprocess.run(["bash", str(SCRIPT), str(dataset), str(out)], cwd=SCRIPT.parents[1], env=env,
                           capture_output=True, text=True, timeout=600)
 
@@ -46,6 +46,16 @@ def test_the_script_makes_a_closed_loop_model_from_every_training_episode(tmp_pa
     torch.testing.assert_close(model.prior_means.double(), torch.tensor(fit["prior"]["means"], dtype=torch.float64))
     trained = load_model(out / "encoder" / "model.pt")
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), trained.state_dict().values()))
+    record = json.loads((out / "encoder" / "record.json").read_text())  # the sleep phase on 2 simulated episodes
+    assert record["sleep"]["episodes"]["episodes"] == 2 and record["init"] == str(out / "prior.pt")
+
+
+def test_the_scripts_window_simulations_encoder(tmp_path, dataset):
+    out = tmp_path / "run"
+    r = run_script(dataset, out, SLEEP_EPISODES="0")
+    assert r.returncode == 0, r.stdout + r.stderr + "".join(p.read_text() for p in out.glob("*.log"))
+    record = json.loads((out / "encoder" / "record.json").read_text())
+    assert "episodes" not in record["sleep"] and len(record["sleep"]["from_simulations"]) == 2
 
 
 def test_a_failed_worker_stops_the_script_before_the_next_stage(tmp_path, dataset):
