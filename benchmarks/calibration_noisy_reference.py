@@ -49,29 +49,15 @@ from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.forward_kl import _noisy_windows, sleep_validation_rows
-from bayes_inverse.inference.posterior_metrics import coverage, hdr_rank, mode_mass
+from bayes_inverse.inference.posterior_metrics import mode_mass
 from bayes_inverse.inference.reference_posterior import importance_posterior, reference_windows, report_windows
 from bayes_inverse.inference.refinement import RefinementConfig, refine_posterior
 from bayes_inverse.inference.report import informativeness
 from bayes_inverse.inference.sleep_simulations import load_simulations
+from calibration_noisy_windows import rate_samples
 from result_output import emit
 
 POSTERIORS = ("amortized", "learned_prior_exact", "true_prior_exact")
-
-
-def rate(samples: torch.Tensor, truth: torch.Tensor, groups: dict, weights: torch.Tensor | None = None) -> dict:
-    """Mean error and 50 % / 90 % coverage of ``truth (B, h)`` by the (weighted) posterior
-    samples ``(B, S, h)``, per group (boolean masks over the ``B`` windows)."""
-    mean = samples.mean(1) if weights is None else (weights[..., None] * samples).sum(1)
-    err = (mean - truth).norm(dim=-1)
-    ranks = hdr_rank(samples, truth, weights=weights)
-    out = {}
-    for name, m in groups.items():
-        if m.any():
-            c = coverage(ranks, m, levels=(0.5, 0.9))
-            out[name] = {"windows": int(m.sum()), "mean_error": float(err[torch.as_tensor(m)].mean()),
-                         "coverage_50": c["0.50"], "coverage_90": c["0.90"]}
-    return out
 
 
 def simulated_windows(model, data: WindowDataset, paths: list[str], n: int, val_share: float, seed: int) -> WindowDataset:
@@ -167,7 +153,7 @@ def main(argv=None) -> None:
     post = Belief(model, args.samples).posterior_samples(torch.as_tensor(rated.windows, dtype=torch.float32),
                                                          generator=torch.Generator().manual_seed(args.seed + 2),
                                                          before=before, theta_known=known).double()
-    out["posteriors"]["amortized"] = {"groups": rate(post, truth, groups)}
+    out["posteriors"]["amortized"] = {"groups": rate_samples(post, truth, groups)}
 
     t1 = time.perf_counter()
     if "learned_prior_exact" in args.posteriors:
@@ -175,7 +161,7 @@ def main(argv=None) -> None:
                                generator=torch.Generator().manual_seed(args.seed + 4))
         ess = ref.effective_sample_size.numpy()
         out["posteriors"]["learned_prior_exact"] = {
-            "groups": rate(ref.samples, truth, groups, ref.weights), "median_ess": float(np.median(ess)),
+            "groups": rate_samples(ref.samples, truth, groups, ref.weights), "median_ess": float(np.median(ess)),
             "unconverged_share": float(1 - ref.converged.double().mean()), "seconds": time.perf_counter() - t1}
 
     t2 = time.perf_counter()
@@ -187,7 +173,7 @@ def main(argv=None) -> None:
     cand, w = importance_posterior(model, rated, np.arange(len(rated)), args.reference_draws,
                                    np.random.default_rng(args.seed + 5), mode_probs=probs)
     out["posteriors"]["true_prior_exact"] = {
-        "groups": rate(cand, truth, groups, w), "median_ess": float(np.median((1.0 / (w**2).sum(-1)).numpy())),
+        "groups": rate_samples(cand, truth, groups, w), "median_ess": float(np.median((1.0 / (w**2).sum(-1)).numpy())),
         "seconds": time.perf_counter() - t2}
     out["seconds"] = time.perf_counter() - t0
     emit(out, args.out)

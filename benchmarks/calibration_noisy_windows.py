@@ -30,14 +30,12 @@ from bayes_inverse.inference.report import informativeness, report_windows
 from result_output import emit
 
 
-def rate(model, windows: torch.Tensor, truth: torch.Tensor, groups: dict, samples: int, seed: int, before=None,
-         theta_known=None) -> dict:
-    """Mean error and 50 % / 90 % coverage of the truth by ``model``'s posterior on ``windows``
-    (start states ``before`` and known parameters ``theta_known``, for an encoder that takes them), per group."""
-    post = Belief(model, samples).posterior_samples(windows.float(), generator=torch.Generator().manual_seed(seed),
-                                                    before=before, theta_known=theta_known).double()
-    err = (post.mean(1) - truth).norm(dim=-1)
-    ranks = hdr_rank(post, truth)
+def rate_samples(samples: torch.Tensor, truth: torch.Tensor, groups: dict, weights: torch.Tensor | None = None) -> dict:
+    """Mean error and 50 % / 90 % coverage of ``truth (B, h)`` by the (weighted) posterior
+    samples ``(B, S, h)``, per group (boolean masks over the ``B`` windows)."""
+    mean = samples.mean(1) if weights is None else (weights[..., None] * samples).sum(1)
+    err = (mean - truth).norm(dim=-1)
+    ranks = hdr_rank(samples, truth, weights=weights)
     out = {}
     for name, m in groups.items():
         if m.any():
@@ -45,6 +43,15 @@ def rate(model, windows: torch.Tensor, truth: torch.Tensor, groups: dict, sample
             out[name] = {"windows": int(m.sum()), "mean_error": float(err[torch.as_tensor(m)].mean()),
                          "coverage_50": c["0.50"], "coverage_90": c["0.90"]}
     return out
+
+
+def rate(model, windows: torch.Tensor, truth: torch.Tensor, groups: dict, samples: int, seed: int, before=None,
+         theta_known=None) -> dict:
+    """``rate_samples`` of ``model``'s posterior on ``windows`` (start states ``before`` and known
+    parameters ``theta_known``, for an encoder that takes them)."""
+    post = Belief(model, samples).posterior_samples(windows.float(), generator=torch.Generator().manual_seed(seed),
+                                                    before=before, theta_known=theta_known).double()
+    return rate_samples(post, truth, groups)
 
 
 def main(argv=None) -> None:
