@@ -8,14 +8,17 @@ not be calibrated on the data. ``calibration_noisy_reference.py`` finds that eve
 posterior under the true prior under-covers on the data's noisy windows, while it is
 calibrated on windows whose truth is drawn afresh for their start states.
 
-This script draws the sleep phase's joint the way the data were made. Each of ``--episodes``
+This script draws the sleep phase's joint the way the data were made
+(``sleep_simulations.simulate_episodes``, as ``forward_kl --sleep-episodes``). Each of ``--episodes``
 episodes gets a prior draw ``theta``, initial states for it, and the scenario's own closed-loop
 play (``BatchedSimulation``, as ``datasets.generate_episodes``). The episodes are sliced into
 windows, each with its own start state. A fresh encoder is trained on those windows with
 ``train_encoder`` and the model's noise; decoder, prior and observation model stay the model's.
 With ``--baseline-simulations`` (the model's kept sleep simulations) a second fresh encoder is
 trained with the same settings on them, for comparison. Both are written to ``--out``. Rate
-them with ``calibration_noisy_windows.py``, which needs no solve. ::
+them with ``calibration_noisy_windows.py``, which needs no solve. ``--true-prior`` (diagnosis
+only) draws the episodes' truths from the scenario's true prior instead: the data's own
+process, so that encoder shows what the model's prior costs. ::
 
     python benchmarks/episode_sleep.py --dataset data/intersection.npz \\
         --model inference/checkpoints/intersection_eb_closed_loop_from_box.pt --episodes 1000 \\
@@ -30,38 +33,26 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bayes_inverse.envs.core import BatchedSimulation
-from bayes_inverse.envs.datasets import WindowDataset, slice_windows
+from bayes_inverse.envs.datasets import WindowDataset, generate_episodes, slice_windows
 from bayes_inverse.inference.checkpoints import load_model, save_model
 from bayes_inverse.inference.forward_kl import ForwardKLConfig, train_encoder, with_encoder
-from bayes_inverse.inference.sleep_simulations import load_simulations
+from bayes_inverse.inference.sleep_simulations import load_simulations, simulate_episodes
 
 
 @torch.no_grad()
-def simulate_episodes(model, episodes: int, seed: int) -> tuple[WindowDataset, dict, dict]:
-    """``episodes`` closed-loop episodes of ``model``'s scenario, each with hidden parameters
-    from the model's prior: their windows (a dataset whose every episode is a training one),
-    the sleep phase's simulations of them (latents, z-scored noise-free windows, all
-    converged, rows indexing that dataset) and a summary."""
+def true_prior_episodes(model, episodes: int, seed: int) -> tuple[WindowDataset, dict, dict]:
+    """The oracle's joint, for diagnosis only: the data's own process (``generate_episodes``, the
+    scenario's true prior) sliced into windows, each row's latent the one that decodes to its
+    truth (``latent_of``; an identity or flow decoder). An encoder trained on it is the best an
+    encoder of this observation noise can do on the data when the prior is right."""
     sc = model.scenario
-    rng = np.random.default_rng(seed)
-    g = torch.Generator().manual_seed(seed)
     t0 = time.perf_counter()
-    theta, _ = sc.sample_parameters(rng, episodes)  # the known entries as the scenario draws them
-    z = model.draw_prior_latents(g, episodes, 1)[:, 0].to(model.feature_mean.dtype)
-    theta = sc.with_hidden(torch.as_tensor(theta, dtype=torch.float64), model.decode(z).double()).numpy()
-    modes = sc.mode_of(theta)
-    x0 = sc.sample_initial_states(rng, episodes, theta)
-    sim = BatchedSimulation(sc, episodes, external=())
-    sim.reset(rng, x0=x0, theta=theta, modes=modes)
-    while not sim.done:
-        sim.step({})
-    data = slice_windows(sc, sim.states.cpu().numpy(), theta, modes, episodes)
-    ep = torch.as_tensor(data.episode)
-    sims = {"z": z[ep], "mean": model.normalize(torch.as_tensor(data.windows, dtype=model.feature_mean.dtype)),
-            "converged": torch.ones(len(data), dtype=torch.bool), "rows": torch.arange(len(data))}
-    fb = sim.fallbacks.cpu().numpy()
-    summary = {"episodes": episodes, "windows": len(data), "seconds": time.perf_counter() - t0,
+    states, theta, modes, fb = generate_episodes(sc, episodes, seed, progress=False)
+    data = slice_windows(sc, states, theta, modes, episodes)
+    z = model.latent_of(torch.as_tensor(np.asarray(sc.hidden(data.theta)), dtype=model.box_low.dtype)).to(model.feature_mean.dtype)
+    mean = model.normalize(torch.as_tensor(data.windows, dtype=model.feature_mean.dtype))
+    sims = {"z": z, "mean": mean, "converged": torch.isfinite(mean).flatten(1).all(-1), "rows": torch.arange(len(data))}
+    summary = {"episodes": episodes, "windows": len(data), "seconds": time.perf_counter() - t0, "prior": "true",
                "fallback_steps": int(fb.sum()), "episodes_with_fallbacks": int((fb > 0).sum()), "seed": seed}
     return data, sims, summary
 
@@ -80,6 +71,8 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=101, help="the episodes' seed; the encoders train under seed + 1")
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--baseline-simulations", nargs="*", default=None, help="the model's kept window simulations")
+    ap.add_argument("--true-prior", action="store_true",
+                    help="diagnosis: the episodes' truths from the scenario's true prior (the data's process), not the model's")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
@@ -94,7 +87,13 @@ def main(argv=None) -> None:
     cfg = ForwardKLConfig(objective="sleep", epochs=args.epochs)
     record = {"model": args.model, "dataset": args.dataset, "epochs": args.epochs}
 
-    windows, sims, record["episodes"] = simulate_episodes(model, args.episodes, args.seed)
+    if args.true_prior:
+        windows, sims, record["episodes"] = true_prior_episodes(model, args.episodes, args.seed)
+    else:
+        ss = np.random.SeedSequence([args.seed, 1])
+        windows, sims, record["episodes"] = simulate_episodes(model, args.episodes, np.random.default_rng(ss),
+                                                              torch.Generator().manual_seed(int(ss.generate_state(1)[0])))
+        record["episodes"]["seed"] = args.seed
     enc = fresh_encoder(model)
     rec = train_encoder(enc, windows, cfg, generator=torch.Generator().manual_seed(args.seed + 1), simulations=sims)
     record["episode_encoder"] = {"seconds": rec["seconds"], "last": rec["history"][-1]}
