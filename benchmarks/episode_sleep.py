@@ -27,6 +27,7 @@ process, so that encoder shows what the model's prior costs. ::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -74,7 +75,9 @@ def main(argv=None) -> None:
     ap.add_argument("--model", required=True, help="the model whose decoder, prior and observation model are kept")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=101, help="the episodes' seed; the encoders train under seed + 1")
-    ap.add_argument("--epochs", type=int, default=40)
+    ap.add_argument("--epochs", type=int, nargs="+", default=[40],
+                    help="one fresh episode encoder per count (episode_encoder.pt, or episode_encoder_e<N>.pt for several); "
+                         "the baseline trains for the first")
     ap.add_argument("--baseline-simulations", nargs="*", default=None, help="the model's kept window simulations")
     ap.add_argument("--true-prior", action="store_true",
                     help="diagnosis: the episodes' truths from the scenario's true prior (the data's process), not the model's")
@@ -89,7 +92,9 @@ def main(argv=None) -> None:
     model = load_model(args.model)
     data = WindowDataset.load(args.dataset)
     model.scenario.check_config(data.config, what=f"dataset {args.dataset}")
-    cfg = ForwardKLConfig(objective="sleep", epochs=args.epochs)
+    if min(args.epochs) < 1:
+        ap.error(f"--epochs must be >= 1, got {args.epochs}")
+    cfg = ForwardKLConfig(objective="sleep", epochs=args.epochs[0])
     record = {"model": args.model, "dataset": args.dataset, "epochs": args.epochs}
 
     if args.true_prior:
@@ -99,10 +104,13 @@ def main(argv=None) -> None:
         windows, sims, record["episodes"] = simulate_episodes(model, args.episodes, np.random.default_rng(ss),
                                                               torch.Generator().manual_seed(int(ss.generate_state(1)[0])))
         record["episodes"]["seed"] = args.seed
-    enc = fresh_encoder(model)
-    rec = train_encoder(enc, windows, cfg, generator=torch.Generator().manual_seed(args.seed + 1), simulations=sims)
-    record["episode_encoder"] = {"seconds": rec["seconds"], "last": rec["history"][-1]}
-    save_model(enc, out / "episode_encoder.pt", extra={"episode_sleep": record["episodes"]})
+    for epochs in args.epochs:  # a fresh encoder per count, on the same episodes
+        enc = fresh_encoder(model)
+        rec = train_encoder(enc, windows, dataclasses.replace(cfg, epochs=epochs),
+                            generator=torch.Generator().manual_seed(args.seed + 1), simulations=sims)
+        name = "episode_encoder" if len(args.epochs) == 1 else f"episode_encoder_e{epochs}"
+        record[name] = {"epochs": epochs, "seconds": rec["seconds"], "last": rec["history"][-1]}
+        save_model(enc, out / f"{name}.pt", extra={"episode_sleep": record["episodes"]})
 
     if args.baseline_simulations:
         train, _ = data.split()
