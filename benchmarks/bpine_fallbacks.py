@@ -46,7 +46,7 @@ def replay(spec: TrialSpec, model_path: str, trials: list[int]) -> dict:
     env = BayesInverseVectorEnv(num_envs=len(trials), scenario=profile.scenario(spec.scenario), **profile.env_kwargs())
     sc = env.scenario
     agent = BayesPinE(sc, model=load_model(model_path, sc), seed=spec.seed, **profile.agent_kwargs())
-    draws = [sc.sample_episodes(np.random.default_rng(spec.trial_seed(t)), 1) for t in trials]
+    draws = [spec.episodes(sc, t, 1) for t in trials]  # each trial's own draw, as the study's
     x0, theta, modes = (np.concatenate([d[j] for d in draws]) for j in range(3))
     obs, info = env.reset(seed=spec.trial_seed(trials[0]), options={"x0": x0, "theta": theta, "modes": modes})
     agent.reset(obs, info, seeds=[spec.agent_seed(t) for t in trials])

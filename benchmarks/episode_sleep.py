@@ -63,12 +63,6 @@ def true_prior_episodes(model, episodes: int, seed: int) -> tuple[WindowDataset,
     return data, sims, summary
 
 
-def fresh_encoder(model):
-    """A copy of ``model`` with a newly initialized encoder of the same architecture."""
-    k = model.config.posterior_components
-    return with_encoder(with_encoder(model, components=k + 1), components=k)
-
-
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True, help="the dataset the model was fitted to (for the baseline's rows)")
@@ -100,12 +94,12 @@ def main(argv=None) -> None:
     if args.true_prior:
         windows, sims, record["episodes"] = true_prior_episodes(model, args.episodes, args.seed)
     else:
-        ss = np.random.SeedSequence([args.seed, 1])
-        windows, sims, record["episodes"] = simulate_episodes(model, args.episodes, np.random.default_rng(ss),
-                                                              torch.Generator().manual_seed(int(ss.generate_state(1)[0])))
+        episode_seed, latent_seed = (int(v) for v in np.random.SeedSequence([args.seed, 1]).generate_state(2))
+        windows, sims, record["episodes"] = simulate_episodes(model, args.episodes, episode_seed,
+                                                              torch.Generator().manual_seed(latent_seed))
         record["episodes"]["seed"] = args.seed
     for epochs in args.epochs:  # a fresh encoder per count, on the same episodes
-        enc = fresh_encoder(model)
+        enc = with_encoder(model, fresh=True)
         rec = train_encoder(enc, windows, dataclasses.replace(cfg, epochs=epochs),
                             generator=torch.Generator().manual_seed(args.seed + 1), simulations=sims)
         name = "episode_encoder" if len(args.epochs) == 1 else f"episode_encoder_e{epochs}"
@@ -115,7 +109,7 @@ def main(argv=None) -> None:
     if args.baseline_simulations:
         train, _ = data.split()
         base = load_simulations(args.baseline_simulations, model, train)
-        enc = fresh_encoder(model)
+        enc = with_encoder(model, fresh=True)
         rec = train_encoder(enc, train, cfg, generator=torch.Generator().manual_seed(args.seed + 1), simulations=base)
         record["window_encoder"] = {"simulations": args.baseline_simulations, "converged": int(base["converged"].sum()),
                                     "seconds": rec["seconds"], "last": rec["history"][-1]}

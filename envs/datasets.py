@@ -175,16 +175,18 @@ def _json(path, fields: dict, name: str, kind: type):
 
 
 def generate_episodes(scenario: Scenario, episodes: int, seed: int, batch_size: int | None = None,
-                      solver_options: SolverOptions | None = None, progress: bool = True, device: str = "cpu"):
+                      solver_options: SolverOptions | None = None, progress: bool = True, device: str = "cpu",
+                      hidden: np.ndarray | None = None):
     """Closed-loop ground-truth episodes: ``states (E, S+1, n)``, ``theta (E, p)``,
-    ``modes (E,)`` and the number of fallback steps per episode ``(E,)``."""
+    ``modes (E,)`` and the number of fallback steps per episode ``(E,)``. ``hidden (E, h)``: the
+    players' hidden parameters in place of the scenario's prior draws (``Scenario.sample_episodes``)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     batch_size = episodes if batch_size is None else batch_size
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     rng = np.random.default_rng(seed)
-    x0, theta, modes = scenario.sample_episodes(rng, episodes)
+    x0, theta, modes = scenario.sample_episodes(rng, episodes, hidden)
     out_states, out_fb = [], []
     bar = None
     if progress:

@@ -259,15 +259,16 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
 
 
 def with_encoder(model: StructuredVAE, components: int | None = None, context: bool | None = None,
-                 data: WindowDataset | None = None) -> StructuredVAE:
+                 data: WindowDataset | None = None, fresh: bool = False) -> StructuredVAE:
     """A copy of ``model`` with a fresh encoder of ``components`` posterior components that sees
     the windows' start states and known parameters or not (``context``; ``None``: as ``model``'s);
     everything else (decoder, prior and feature statistics) the same, copied. ``model`` itself,
-    its encoder as trained, if both are its own. A new context encoder's normalization comes from
+    its encoder as trained, if both are its own (unless ``fresh``: a new encoder of the same
+    architecture). A new context encoder's normalization comes from
     ``data``'s rows, or is ``model``'s own where it has one and no ``data`` is given."""
     k = model.config.posterior_components if components is None else components
     c = model.config.encoder_context if context is None else context
-    if k == model.config.posterior_components and c == model.config.encoder_context:
+    if not fresh and k == model.config.posterior_components and c == model.config.encoder_context:
         return model
     cfg = dataclasses.replace(model.config, posterior_components=k, encoder_context=c)
     new = StructuredVAE(model.scenario, cfg, model.feature_mean.clone(), model.feature_std.clone())
@@ -364,9 +365,9 @@ def main(argv=None) -> None:
             return
     windows, episodes = train_set, None
     if args.sleep_episodes:  # their own streams, apart from the training's noise (g)
-        ss = np.random.SeedSequence([args.seed, 1])
-        windows, sims, episodes = simulate_episodes(model, args.sleep_episodes, np.random.default_rng(ss),
-                                                    torch.Generator().manual_seed(int(ss.generate_state(1)[0])))
+        episode_seed, latent_seed = (int(v) for v in np.random.SeedSequence([args.seed, 1]).generate_state(2))
+        windows, sims, episodes = simulate_episodes(model, args.sleep_episodes, episode_seed,
+                                                    torch.Generator().manual_seed(latent_seed))
     record = train_encoder(model, windows, cfg, g, simulations=sims,
                            on_epoch=None if args.quiet else lambda row: print(json.dumps(row), flush=True))
     record.update({"init": args.model, "dataset": args.dataset, "seed": args.seed})

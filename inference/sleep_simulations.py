@@ -30,8 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bayes_inverse.envs.core import BatchedSimulation
-from bayes_inverse.envs.datasets import WindowDataset, slice_windows
+from bayes_inverse.envs.datasets import WindowDataset, generate_episodes, slice_windows
 
 from .vae import StructuredVAE
 
@@ -149,12 +148,12 @@ def load_simulations(paths, model: StructuredVAE, data: WindowDataset) -> dict:
 
 
 @torch.no_grad()
-def simulate_episodes(model: StructuredVAE, episodes: int, rng: np.random.Generator,
+def simulate_episodes(model: StructuredVAE, episodes: int, seed: int,
                       generator: torch.Generator) -> tuple[WindowDataset, dict, dict]:
     """The sleep phase's joint drawn as the data were made: ``episodes`` closed-loop episodes of
-    ``model``'s scenario (its ``BatchedSimulation``, as ``datasets.generate_episodes``), each with
-    latents ``z ~ p(z)`` (from ``generator``), their decoded hidden parameters, known parameters
-    and initial states drawn by the scenario (from ``rng``), sliced into every window.
+    ``model``'s scenario (``datasets.generate_episodes`` under ``seed``: the known parameters and
+    initial states drawn by the scenario), each played with the hidden parameters decoded from
+    latents ``z ~ p(z)`` (from ``generator``), sliced into every window.
 
     The window simulations (``forward_kl.simulate``) pair each prior draw with the start state of
     a random training window, so their start states say nothing about the hidden parameters. Here
@@ -174,19 +173,12 @@ def simulate_episodes(model: StructuredVAE, episodes: int, rng: np.random.Genera
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     sc = model.scenario
     t0 = time.perf_counter()
-    theta, _ = sc.sample_parameters(rng, episodes)  # the known entries as the scenario draws them
     z = model.draw_prior_latents(generator, episodes, 1)[:, 0].to(model.feature_mean.dtype)
-    theta = sc.with_hidden(torch.as_tensor(theta, dtype=torch.float64), model.decode(z).double()).numpy()
-    modes = sc.mode_of(theta)
-    sim = BatchedSimulation(sc, episodes, external=())
-    sim.reset(rng, x0=sc.sample_initial_states(rng, episodes, theta), theta=theta, modes=modes)
-    while not sim.done:
-        sim.step({})
-    data = slice_windows(sc, sim.states.cpu().numpy(), theta, modes, episodes)
+    states, theta, modes, fb = generate_episodes(sc, episodes, seed, progress=False, hidden=model.decode(z).double().numpy())
+    data = slice_windows(sc, states, theta, modes, episodes)
     mean = model.normalize(torch.as_tensor(data.windows, dtype=model.feature_mean.dtype))
     sims = {"z": z[torch.as_tensor(data.episode)], "mean": mean, "converged": torch.isfinite(mean).flatten(1).all(-1),
             "rows": torch.arange(len(data))}
-    fb = sim.fallbacks.cpu().numpy()
     summary = {"episodes": episodes, "windows": len(data), "fallback_steps": int(fb.sum()),
                "episodes_with_fallbacks": int((fb > 0).sum()), "seconds": time.perf_counter() - t0}
     return data, sims, summary

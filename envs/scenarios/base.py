@@ -137,9 +137,19 @@ class Scenario(abc.ABC):
     def sample_initial_states(self, rng: np.random.Generator, batch: int, theta: np.ndarray | None = None) -> np.ndarray:
         """Joint initial states ``(B, n)`` (some scenarios make them depend on ``theta``)."""
 
-    def sample_episodes(self, rng: np.random.Generator, batch: int):
-        """``(x0 (B, n), theta (B, p), modes (B,))``: parameters first, then initial states."""
+    def sample_episodes(self, rng: np.random.Generator, batch: int, hidden: np.ndarray | None = None):
+        """``(x0 (B, n), theta (B, p), modes (B,))``: parameters first, then initial states.
+        ``hidden (B, h)``: the hidden entries to use in place of the prior's draws (e.g. another
+        prior's); the known entries are drawn as always, the modes are ``mode_of`` these and the
+        initial states are drawn for them."""
         theta, modes = self.sample_parameters(rng, batch)
+        if hidden is not None:
+            hidden = np.asarray(hidden, dtype=theta.dtype)
+            if hidden.shape != (batch, self.hidden_dim) or not np.isfinite(hidden).all():
+                raise ValueError(f"hidden must be finite of shape ({batch}, {self.hidden_dim}), got {hidden.shape}")
+            theta = theta.copy()
+            theta[:, list(self.hidden_indices)] = hidden
+            modes = self.mode_of(theta)
         return self.sample_initial_states(rng, batch, theta), theta, modes
 
     @abc.abstractmethod

@@ -23,6 +23,22 @@ def test_windows_are_slices_of_the_episodes(highway):
     assert set(train.episode) == {0, 1} and set(val.episode) == {2}
 
 
+def test_episodes_with_given_hidden_parameters(highway):
+    """``hidden``: the episodes play those hidden parameters; the known entries are the default
+    draw's (the same stream), the modes are ``mode_of`` them; a wrong shape is refused."""
+    _, theta0, _, _ = generate_episodes(highway, 3, seed=2, progress=False)
+    h = np.asarray(highway.hidden(theta0))[::-1].copy()  # the same values, other episodes
+    states, theta, modes, _ = generate_episodes(highway, 3, seed=2, progress=False, hidden=h)
+    idx = list(highway.hidden_indices)
+    np.testing.assert_array_equal(theta[:, idx], h)
+    known = [i for i in range(theta.shape[1]) if i not in idx]
+    np.testing.assert_array_equal(theta[:, known], theta0[:, known])
+    np.testing.assert_array_equal(modes, highway.mode_of(theta))
+    assert np.isfinite(states).all()
+    with pytest.raises(ValueError, match="hidden"):
+        generate_episodes(highway, 3, seed=2, progress=False, hidden=h[:2])
+
+
 def test_round_trip_and_config_check(tmp_path, highway):
     data, summary = generate_dataset(highway, episodes=2, seed=1, progress=False)
     path = data.save(tmp_path / "h.npz")

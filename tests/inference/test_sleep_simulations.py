@@ -62,6 +62,10 @@ def test_files_of_another_model_split_or_seed_are_refused(highway_data, eb_model
     torch.nn.init.zeros_(next(enc.encoder.parameters()))
     assert model_fingerprint(enc) == model_fingerprint(model)
     assert model_fingerprint(with_encoder(model, 3, True, highway_data)) == model_fingerprint(model)
+    fresh = with_encoder(model, fresh=True)  # the same architecture, a new encoder
+    assert fresh is not model and model_fingerprint(fresh) == model_fingerprint(model)
+    assert any(not torch.equal(a, b) for a, b in zip(fresh.encoder.parameters(), model.encoder.parameters()))
+    assert with_encoder(model) is model
     with torch.no_grad():  # the feature statistics are the generative model's
         other = eb_model()
         other.feature_std.mul_(1.01)
@@ -123,7 +127,7 @@ def test_episode_simulations_are_the_scenarios_play_from_prior_draws(highway_dat
 
     model = eb_model()
     sc = model.scenario
-    make = lambda: simulate_episodes(model, 3, np.random.default_rng(4), torch.Generator().manual_seed(4))  # noqa: E731
+    make = lambda: simulate_episodes(model, 3, 4, torch.Generator().manual_seed(4))  # noqa: E731
     data, sims, summary = make()
     per = sc.episode_steps + 1 - sc.window
     assert len(data) == 3 * per and summary["episodes"] == 3 and summary["windows"] == len(data)
@@ -137,7 +141,7 @@ def test_episode_simulations_are_the_scenarios_play_from_prior_draws(highway_dat
     np.testing.assert_array_equal(again.windows, data.windows)
     torch.testing.assert_close(sims2["z"], sims["z"], rtol=0, atol=0)
     with pytest.raises(ValueError, match="episodes"):
-        simulate_episodes(model, 0, np.random.default_rng(0), torch.Generator())
+        simulate_episodes(model, 0, 0, torch.Generator())
 
 
 def test_cli_sleep_episodes(highway_data, eb_model, tmp_path, capsys):
