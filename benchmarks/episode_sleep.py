@@ -37,7 +37,12 @@ import torch
 from bayes_inverse.envs.datasets import WindowDataset, generate_episodes, slice_windows
 from bayes_inverse.inference.checkpoints import load_model, save_model
 from bayes_inverse.inference.forward_kl import ForwardKLConfig, train_encoder, with_encoder
-from bayes_inverse.inference.sleep_simulations import load_simulations, simulate_episodes
+from bayes_inverse.inference.sleep_simulations import (
+    load_episode_simulations,
+    load_simulations,
+    save_episode_simulations,
+    simulate_episodes,
+)
 
 
 @torch.no_grad()
@@ -75,9 +80,22 @@ def main(argv=None) -> None:
     ap.add_argument("--baseline-simulations", nargs="*", default=None, help="the model's kept window simulations")
     ap.add_argument("--true-prior", action="store_true",
                     help="diagnosis: the episodes' truths from the scenario's true prior (the data's process), not the model's")
+    ap.add_argument("--save-episodes", default=None, metavar="PATH",
+                    help="keep the simulated episodes (sleep_simulations.save_episode_simulations), to pool shards later")
+    ap.add_argument("--simulate-only", action="store_true", help="with --save-episodes: stop after simulating")
+    ap.add_argument("--episodes-from", nargs="+", default=None, metavar="PATH",
+                    help="train on these kept episode shards (each its own --seed) instead of simulating")
+    ap.add_argument("--keep-best", action="store_true",
+                    help="keep each encoder at its epoch of lowest validation loss (ForwardKLConfig.keep_best)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
+    if args.simulate_only and not args.save_episodes:
+        ap.error("--simulate-only needs --save-episodes")
+    if args.episodes_from and (args.save_episodes or args.true_prior):
+        ap.error("--episodes-from trains on kept episodes: it takes neither --save-episodes nor --true-prior")
+    if args.save_episodes and args.true_prior:
+        ap.error("--save-episodes keeps the model's own episodes, not --true-prior's")
     if args.episodes < 10:
         ap.error(f"--episodes must be >= 10 (a tenth is held out), got {args.episodes}")
     torch.set_num_threads(args.threads)
@@ -88,22 +106,32 @@ def main(argv=None) -> None:
     model.scenario.check_config(data.config, what=f"dataset {args.dataset}")
     if min(args.epochs) < 1:
         ap.error(f"--epochs must be >= 1, got {args.epochs}")
-    cfg = ForwardKLConfig(objective="sleep", epochs=args.epochs[0])
+    cfg = ForwardKLConfig(objective="sleep", epochs=args.epochs[0], keep_best=args.keep_best)
     record = {"model": args.model, "dataset": args.dataset, "epochs": args.epochs}
 
-    if args.true_prior:
+    if args.episodes_from:
+        windows, sims, record["episodes"] = load_episode_simulations(args.episodes_from, model)
+        if args.seed in record["episodes"]["seeds"]:
+            ap.error(f"--seed {args.seed} is a shard's: the training's noise would repeat that shard's draws")
+    elif args.true_prior:
         windows, sims, record["episodes"] = true_prior_episodes(model, args.episodes, args.seed)
     else:
         episode_seed, latent_seed = (int(v) for v in np.random.SeedSequence([args.seed, 1]).generate_state(2))
         windows, sims, record["episodes"] = simulate_episodes(model, args.episodes, episode_seed,
                                                               torch.Generator().manual_seed(latent_seed))
         record["episodes"]["seed"] = args.seed
+        if args.save_episodes:
+            save_episode_simulations(args.save_episodes, windows, sims, model, args.seed, record["episodes"])
+            if args.simulate_only:
+                print(json.dumps(record["episodes"], indent=1))
+                return
     for epochs in args.epochs:  # a fresh encoder per count, on the same episodes
         enc = with_encoder(model, fresh=True)
         rec = train_encoder(enc, windows, dataclasses.replace(cfg, epochs=epochs),
                             generator=torch.Generator().manual_seed(args.seed + 1), simulations=sims)
         name = "episode_encoder" if len(args.epochs) == 1 else f"episode_encoder_e{epochs}"
-        record[name] = {"epochs": epochs, "seconds": rec["seconds"], "last": rec["history"][-1]}
+        record[name] = {"epochs": epochs, "seconds": rec["seconds"], "last": rec["history"][-1],
+                        "best_epoch": rec.get("best_epoch"), "history": rec["history"]}
         save_model(enc, out / f"{name}.pt", extra={"episode_sleep": record["episodes"]})
 
     if args.baseline_simulations:

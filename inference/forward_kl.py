@@ -41,6 +41,7 @@ or the prior changes.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -77,6 +78,8 @@ class ForwardKLConfig:
     lr_final: float = 1e-5  #: cosine decay to this
     val_share: float = 0.1  #: share of the simulations / windows held out for the validation loss
     solve_batch: int = 4096  #: games per solver call
+    #: keep the encoder of the epoch with the lowest validation loss (the sum of the objectives'), not the last one's
+    keep_best: bool = False
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
@@ -180,7 +183,8 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
     record: the targets' solves and convergence, the wake weights' median effective sample
     size, and per epoch the training and validation losses (``sleep_val``: mean ``-log q(z |
     y)`` on held-out simulations with one noise draw; ``wake_val``: the wake loss on the windows
-    of held-out episodes). ``on_epoch``: called with each epoch's row of that history.
+    of held-out episodes), and with ``config.keep_best`` the ``best_epoch`` whose encoder is kept
+    (the lowest sum of the validation losses). ``on_epoch``: called with each epoch's row of that history.
     ``simulations``: the sleep phase's simulations as ``simulate`` returns them, made before
     (e.g. in shards, ``sleep_simulations.load_simulations``) instead of ``config.simulations``
     new ones."""
@@ -223,6 +227,7 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
     n_batches = max(math.ceil(s / cfg.batch_size) for s in sizes.values())
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.epochs * n_batches, eta_min=cfg.lr_final)
     history = []
+    best = (math.inf, 0, None)  # (validation loss, epoch, encoder state) for keep_best
     for epoch in range(cfg.epochs):
         # each objective's rows in n_batches batches (the smaller set's batches are smaller, or
         # empty where it has fewer rows than batches)
@@ -254,6 +259,12 @@ def train_encoder(model: StructuredVAE, data: WindowDataset, config: ForwardKLCo
         history.append(row)
         if on_epoch is not None:
             on_epoch(row)
+        val = sum(row[f"{k}_val"] for k in parts)
+        if cfg.keep_best and val < best[0]:
+            best = (val, epoch + 1, copy.deepcopy(model.encoder.state_dict()))
+    if cfg.keep_best and best[2] is not None:
+        model.encoder.load_state_dict(best[2])
+        record["best_epoch"] = best[1]
     record.update({"seconds": time.perf_counter() - t0, "history": history})
     return record
 
@@ -303,6 +314,8 @@ def main(argv=None) -> None:
         ap.add_argument(f"--{name.replace('_', '-')}", type=int, default=d[name])
     for name in ("lr", "lr_final", "val_share"):
         ap.add_argument(f"--{name.replace('_', '-')}", type=float, default=d[name])
+    ap.add_argument("--keep-best", action="store_true",
+                    help="keep the encoder of the epoch with the lowest validation loss, not the last one's")
     ap.add_argument("--posterior-components", type=int, default=0, help="components of q (0: the model's)")
     ap.add_argument("--encoder-context", action="store_true",
                     help="a fresh encoder that also sees each window's start state and known parameters (VAEConfig.encoder_context)")

@@ -182,3 +182,69 @@ def simulate_episodes(model: StructuredVAE, episodes: int, seed: int,
     summary = {"episodes": episodes, "windows": len(data), "fallback_steps": int(fb.sum()),
                "episodes_with_fallbacks": int((fb > 0).sum()), "seconds": time.perf_counter() - t0}
     return data, sims, summary
+
+
+def save_episode_simulations(path: str | Path, data: WindowDataset, sims: dict, model: StructuredVAE,
+                             seed: int, summary: dict | None = None) -> Path:
+    """Keep ``simulate_episodes``' output (``data``, ``sims``) of ``model`` under ``seed`` at
+    ``path`` (``.npz``): the windows as a window dataset (``WindowDataset.save``'s fields) plus
+    each window's latent, the seed, the generative model's fingerprint and the summary (JSON).
+    Returns the path written; the file appears whole or not at all."""
+    path = Path(path)
+    if not path.name.endswith(".npz"):
+        raise ValueError(f"episode simulations are written to an .npz, got {path}")
+    if len(sims["z"]) != len(data):
+        raise ValueError(f"sims hold {len(sims['z'])} latents for {len(data)} windows")
+    tmp = data.save(path.with_name(path.stem + ".partial.npz"))
+    with np.load(tmp, allow_pickle=False) as f:
+        fields = {k: f[k] for k in f.files}
+    with tmp.open("wb") as f:
+        np.savez_compressed(f, **fields, z=sims["z"].numpy(), model=np.array(model_fingerprint(model)),
+                            seed=np.array(int(seed)), summary=np.array(json.dumps(summary or {})))
+    os.replace(tmp, path)
+    return path
+
+
+def load_episode_simulations(paths, model: StructuredVAE) -> tuple[WindowDataset, dict, dict]:
+    """The episode simulations of one file or several (``save_episode_simulations``), pooled in
+    the given order as ``simulate_episodes`` returns them: the windows (episodes renumbered
+    across files, all training ones), the simulations with ``rows`` indexing them, and a summary
+    (episodes, windows, fallback steps and seconds summed; the files' seeds). Raises
+    ``ValueError`` for a file that is not such a file, of another scenario or generative model,
+    or that repeats another file's seed."""
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    if not paths:
+        raise ValueError("no episode simulation files given")
+    sc, want = model.scenario, model_fingerprint(model)
+    parts, seeds, total = [], {}, {"episodes": 0, "windows": 0, "fallback_steps": 0, "episodes_with_fallbacks": 0,
+                                   "seconds": 0.0}
+    for path in paths:
+        data = WindowDataset.load(path, sc)
+        with np.load(path, allow_pickle=False) as f:
+            missing = sorted({"z", "model", "seed", "summary"} - set(f.files))
+            if missing:
+                raise ValueError(f"{path}: not a file of episode simulations (missing field(s) {missing})")
+            z, fp, seed, summary = f["z"], str(f["model"]), int(f["seed"]), json.loads(str(f["summary"]))
+        if fp != want:
+            raise ValueError(f"{path}: simulated with another generative model (decoder, prior, features or "
+                             f"prediction) than the model given")
+        if z.shape != (len(data), model.config.latent_dim) or not np.isfinite(z).all():
+            raise ValueError(f"{path}: field 'z' must be finite of shape {(len(data), model.config.latent_dim)}, "
+                             f"found {z.shape}")
+        if seed in seeds:
+            raise ValueError(f"{path} was simulated under seed {seed}, as {seeds[seed]} was: give each shard its own --seed")
+        seeds[seed] = path
+        for k in total:
+            total[k] += summary.get(k, 0)
+        parts.append((data, z))
+    offsets = np.cumsum([0] + [int(d.episode.max()) + 1 if len(d) else 0 for d, _ in parts])
+    cat = lambda name: np.concatenate([getattr(d, name) for d, _ in parts])  # noqa: E731
+    episode = np.concatenate([d.episode + o for (d, _), o in zip(parts, offsets)])
+    first = parts[0][0]
+    data = WindowDataset(cat("windows"), cat("before"), cat("theta"), cat("modes"), episode, cat("start"), first.config,
+                         int(offsets[-1]), first.feature_names)
+    mean = model.normalize(torch.as_tensor(data.windows, dtype=model.feature_mean.dtype))
+    sims = {"z": torch.as_tensor(np.concatenate([z for _, z in parts])).to(model.feature_mean.dtype), "mean": mean,
+            "converged": torch.isfinite(mean).flatten(1).all(-1), "rows": torch.arange(len(data))}
+    total.update(seeds=list(seeds), files=[str(p) for p in paths])
+    return data, sims, total

@@ -1,4 +1,5 @@
 """The sleep phase's simulations kept on disk and pooled from shards (``inference/sleep_simulations.py``)."""
+import dataclasses
 import json
 
 import numpy as np
@@ -149,8 +150,9 @@ def test_cli_sleep_episodes(highway_data, eb_model, tmp_path, capsys):
     save_model(model, tmp_path / "prior.pt")
     data = str(highway_data.save(tmp_path / "hw.npz"))
     base = ["--model", str(tmp_path / "prior.pt"), "--dataset", data, "--quiet"]
-    main([*base, "--out", str(tmp_path / "ep"), "--epochs", "2", "--sleep-episodes", "10"])
+    main([*base, "--out", str(tmp_path / "ep"), "--epochs", "2", "--sleep-episodes", "10", "--keep-best"])
     record = json.loads((tmp_path / "ep" / "record.json").read_text())
+    assert record["config"]["keep_best"] and record["best_epoch"] in (1, 2)
     per = model.scenario.episode_steps + 1 - model.scenario.window
     assert record["config"]["objective"] == "sleep" and record["sleep"]["episodes"]["episodes"] == 10
     assert record["sleep"]["simulations"] == 10 * per
@@ -162,3 +164,60 @@ def test_cli_sleep_episodes(highway_data, eb_model, tmp_path, capsys):
         with pytest.raises(SystemExit):
             main([*base, *extra])
         assert "error" in capsys.readouterr().err, why
+
+
+def test_kept_episode_simulations_pool_with_episodes_renumbered(eb_model, tmp_path):
+    """``save_episode_simulations`` / ``load_episode_simulations``: a shard loads as simulated;
+    shards pool in order with their episodes renumbered; a repeated seed or another generative
+    model is refused."""
+    from bayes_inverse.inference.sleep_simulations import (
+        load_episode_simulations,
+        save_episode_simulations,
+        simulate_episodes,
+    )
+
+    model = eb_model()
+    a = simulate_episodes(model, 2, 7, torch.Generator().manual_seed(7))
+    b = simulate_episodes(model, 3, 8, torch.Generator().manual_seed(8))
+    save_episode_simulations(tmp_path / "a.npz", a[0], a[1], model, 7, a[2])
+    save_episode_simulations(tmp_path / "b.npz", b[0], b[1], model, 8, b[2])
+    assert not list(tmp_path.glob("*partial*"))
+    data, sims, summary = load_episode_simulations([tmp_path / "a.npz", tmp_path / "b.npz"], model)
+    np.testing.assert_array_equal(data.windows, np.concatenate([a[0].windows, b[0].windows]))
+    np.testing.assert_array_equal(data.episode, np.concatenate([a[0].episode, b[0].episode + 2]))
+    assert data.train_episodes == 5 and summary["episodes"] == 5 and summary["seeds"] == [7, 8]
+    assert summary["windows"] == len(data) and summary["fallback_steps"] == a[2]["fallback_steps"] + b[2]["fallback_steps"]
+    for k in ("z", "mean", "converged"):
+        torch.testing.assert_close(sims[k], torch.cat([a[1][k], b[1][k]]), rtol=0, atol=0)
+    assert torch.equal(sims["rows"], torch.arange(len(data)))
+    save_episode_simulations(tmp_path / "again.npz", b[0], b[1], model, 7)
+    with pytest.raises(ValueError, match="under seed 7"):
+        load_episode_simulations([tmp_path / "a.npz", tmp_path / "again.npz"], model)
+    other = eb_model()
+    with torch.no_grad():
+        other.prior_means.add_(0.01)
+    with pytest.raises(ValueError, match="another generative model"):
+        load_episode_simulations(tmp_path / "a.npz", other)
+    save_simulations(tmp_path / "windows.npz", simulate(model, a[0], 4, torch.Generator()), model, a[0], seed=1)
+    with pytest.raises(ValueError, match="not a window dataset"):
+        load_episode_simulations(tmp_path / "windows.npz", model)
+    with pytest.raises(ValueError, match=r"\.npz"):
+        save_episode_simulations(tmp_path / "a.bin", a[0], a[1], model, 7)
+
+
+def test_keep_best_keeps_the_epoch_of_lowest_validation_loss(highway_data, eb_model):
+    """``ForwardKLConfig(keep_best=True)``: the encoder left is the one after the epoch whose
+    validation loss was lowest (``best_epoch``), whatever came after it."""
+    model = eb_model()
+    sims = simulate(model, highway_data, 300, torch.Generator().manual_seed(3))
+    states = []
+    cfg = ForwardKLConfig(objective="sleep", epochs=6, batch_size=32, lr=3e-2, lr_final=3e-2, keep_best=True)
+    rec = train_encoder(model, highway_data, cfg, torch.Generator().manual_seed(4), simulations=sims,
+                        on_epoch=lambda row: states.append({k: v.clone() for k, v in model.encoder.state_dict().items()}))
+    vals = [row["sleep_val"] for row in rec["history"]]
+    assert rec["best_epoch"] == 1 + int(np.argmin(vals)) < len(vals), vals  # lr 3e-2 overshoots: not the last
+    for k, v in model.encoder.state_dict().items():
+        torch.testing.assert_close(v, states[rec["best_epoch"] - 1][k], rtol=0, atol=0, msg=k)
+    last = train_encoder(eb_model(), highway_data, dataclasses.replace(cfg, keep_best=False), torch.Generator().manual_seed(4),
+                         simulations=sims)
+    assert "best_epoch" not in last and [r["sleep_val"] for r in last["history"]] == vals
