@@ -94,8 +94,6 @@ def main(argv=None) -> None:
         ap.error("--simulate-only needs --save-episodes")
     if args.episodes_from and (args.save_episodes or args.true_prior):
         ap.error("--episodes-from trains on kept episodes: it takes neither --save-episodes nor --true-prior")
-    if args.save_episodes and args.true_prior:
-        ap.error("--save-episodes keeps the model's own episodes, not --true-prior's")
     if args.episodes < 10:
         ap.error(f"--episodes must be >= 10 (a tenth is held out), got {args.episodes}")
     torch.set_num_threads(args.threads)
@@ -115,6 +113,8 @@ def main(argv=None) -> None:
             ap.error(f"--seed {args.seed} is a shard's: the training's noise would repeat that shard's draws")
     elif args.true_prior:
         windows, sims, record["episodes"] = true_prior_episodes(model, args.episodes, args.seed)
+        if args.save_episodes:
+            save_episode_simulations(args.save_episodes, windows, sims, model, args.seed, record["episodes"])
     else:
         episode_seed, latent_seed = (int(v) for v in np.random.SeedSequence([args.seed, 1]).generate_state(2))
         windows, sims, record["episodes"] = simulate_episodes(model, args.episodes, episode_seed,
@@ -122,9 +122,9 @@ def main(argv=None) -> None:
         record["episodes"]["seed"] = args.seed
         if args.save_episodes:
             save_episode_simulations(args.save_episodes, windows, sims, model, args.seed, record["episodes"])
-            if args.simulate_only:
-                print(json.dumps(record["episodes"], indent=1))
-                return
+    if args.simulate_only:
+        print(json.dumps(record["episodes"], indent=1))
+        return
     for epochs in args.epochs:  # a fresh encoder per count, on the same episodes
         enc = with_encoder(model, fresh=True)
         rec = train_encoder(enc, windows, dataclasses.replace(cfg, epochs=epochs),

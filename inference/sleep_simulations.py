@@ -211,7 +211,8 @@ def load_episode_simulations(paths, model: StructuredVAE) -> tuple[WindowDataset
     across files, all training ones), the simulations with ``rows`` indexing them, and a summary
     (episodes, windows, fallback steps and seconds summed; the files' seeds). Raises
     ``ValueError`` for a file that is not such a file, of another scenario or generative model,
-    or that repeats another file's seed."""
+    that repeats another file's seed, or whose episodes' truths come from another prior than
+    another file's (the summary's ``prior``: the model's unless a diagnosis says otherwise)."""
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
     if not paths:
         raise ValueError("no episode simulation files given")
@@ -234,7 +235,10 @@ def load_episode_simulations(paths, model: StructuredVAE) -> tuple[WindowDataset
         if seed in seeds:
             raise ValueError(f"{path} was simulated under seed {seed}, as {seeds[seed]} was: give each shard its own --seed")
         seeds[seed] = path
-        for k in total:
+        prior = summary.get("prior", "model")
+        if total.setdefault("prior", prior) != prior:
+            raise ValueError(f"{path}: its truths are from the {prior} prior, another file's from the {total['prior']} prior")
+        for k in ("episodes", "windows", "fallback_steps", "episodes_with_fallbacks", "seconds"):
             total[k] += summary.get(k, 0)
         parts.append((data, z))
     offsets = np.cumsum([0] + [int(d.episode.max()) + 1 if len(d) else 0 for d, _ in parts])

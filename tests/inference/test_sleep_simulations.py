@@ -185,7 +185,7 @@ def test_kept_episode_simulations_pool_with_episodes_renumbered(eb_model, tmp_pa
     data, sims, summary = load_episode_simulations([tmp_path / "a.npz", tmp_path / "b.npz"], model)
     np.testing.assert_array_equal(data.windows, np.concatenate([a[0].windows, b[0].windows]))
     np.testing.assert_array_equal(data.episode, np.concatenate([a[0].episode, b[0].episode + 2]))
-    assert data.train_episodes == 5 and summary["episodes"] == 5 and summary["seeds"] == [7, 8]
+    assert data.train_episodes == 5 and summary["episodes"] == 5 and summary["seeds"] == [7, 8] and summary["prior"] == "model"
     assert summary["windows"] == len(data) and summary["fallback_steps"] == a[2]["fallback_steps"] + b[2]["fallback_steps"]
     for k in ("z", "mean", "converged"):
         torch.testing.assert_close(sims[k], torch.cat([a[1][k], b[1][k]]), rtol=0, atol=0)
@@ -193,6 +193,9 @@ def test_kept_episode_simulations_pool_with_episodes_renumbered(eb_model, tmp_pa
     save_episode_simulations(tmp_path / "again.npz", b[0], b[1], model, 7)
     with pytest.raises(ValueError, match="under seed 7"):
         load_episode_simulations([tmp_path / "a.npz", tmp_path / "again.npz"], model)
+    save_episode_simulations(tmp_path / "true.npz", b[0], b[1], model, 9, {**b[2], "prior": "true"})
+    with pytest.raises(ValueError, match="true prior"):
+        load_episode_simulations([tmp_path / "a.npz", tmp_path / "true.npz"], model)
     other = eb_model()
     with torch.no_grad():
         other.prior_means.add_(0.01)
