@@ -25,14 +25,17 @@ import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.posterior_metrics import coverage, hdr_rank
+from bayes_inverse.inference.posterior_metrics import coverage, coverage_standard_error, hdr_rank
 from bayes_inverse.inference.report import informativeness, report_windows
 from result_output import emit
 
 
-def rate_samples(samples: torch.Tensor, truth: torch.Tensor, groups: dict, weights: torch.Tensor | None = None) -> dict:
+def rate_samples(samples: torch.Tensor, truth: torch.Tensor, groups: dict, weights: torch.Tensor | None = None,
+                 episodes: np.ndarray | None = None) -> dict:
     """Mean error and 50 % / 90 % coverage of ``truth (B, h)`` by the (weighted) posterior
-    samples ``(B, S, h)``, per group (boolean masks over the ``B`` windows)."""
+    samples ``(B, S, h)``, per group (boolean masks over the ``B`` windows). With ``episodes
+    (B,)``: also how many episodes a group's windows come from and the coverages' standard
+    errors with each episode one cluster (``coverage_standard_error``)."""
     mean = samples.mean(1) if weights is None else (weights[..., None] * samples).sum(1)
     err = (mean - truth).norm(dim=-1)
     ranks = hdr_rank(samples, truth, weights=weights)
@@ -42,16 +45,20 @@ def rate_samples(samples: torch.Tensor, truth: torch.Tensor, groups: dict, weigh
             c = coverage(ranks, m, levels=(0.5, 0.9))
             out[name] = {"windows": int(m.sum()), "mean_error": float(err[torch.as_tensor(m)].mean()),
                          "coverage_50": c["0.50"], "coverage_90": c["0.90"]}
+            if episodes is not None:
+                out[name].update(episodes=len(np.unique(np.asarray(episodes)[m])),
+                                 se_50=coverage_standard_error(ranks, m, episodes, 0.5),
+                                 se_90=coverage_standard_error(ranks, m, episodes, 0.9))
     return out
 
 
 def rate(model, windows: torch.Tensor, truth: torch.Tensor, groups: dict, samples: int, seed: int, before=None,
-         theta_known=None) -> dict:
+         theta_known=None, episodes=None) -> dict:
     """``rate_samples`` of ``model``'s posterior on ``windows`` (start states ``before`` and known
     parameters ``theta_known``, for an encoder that takes them)."""
     post = Belief(model, samples).posterior_samples(windows.float(), generator=torch.Generator().manual_seed(seed),
                                                     before=before, theta_known=theta_known).double()
-    return rate_samples(post, truth, groups)
+    return rate_samples(post, truth, groups, episodes=episodes)
 
 
 def main(argv=None) -> None:
@@ -78,15 +85,17 @@ def main(argv=None) -> None:
         groups = {"all": np.ones(len(sub), dtype=bool),  # the report's groups
                   **{f"mode {name}": sub.modes == k for k, name in enumerate(sc.mode_names)}, **informativeness(sc, sub)}
         windows = torch.as_tensor(sub.windows, dtype=torch.float64)
-        ctx = {"before": torch.as_tensor(sub.before), "theta_known": sc.known_parameters(torch.as_tensor(sub.theta))}
+        ctx = {"before": torch.as_tensor(sub.before), "theta_known": sc.known_parameters(torch.as_tensor(sub.theta)),
+               "episodes": sub.episode}
         row = {"likelihood_variance": model.config.likelihood_variance, "prediction": model.config.prediction,
                "encoder_context": model.config.encoder_context,
                "noiseless": rate(model, windows, truth, groups, args.samples, args.seed, **ctx)}
         g = torch.Generator().manual_seed(args.seed + 1)
         noisy = [rate(model, windows + model.observation_noise(windows.shape, g) * model.feature_std.double(), truth, groups,
                       args.samples, args.seed + 1 + d, **ctx) for d in range(args.noise_draws)]
-        row["noisy"] = {name: {k: (v if k == "windows" else float(np.mean([n[name][k] for n in noisy]))) for k, v in noisy[0][name].items()}
-                        for name in noisy[0]}
+        # the draws' mean; a standard error is the draws' mean too (they share the episodes, so it is not divided down)
+        row["noisy"] = {name: {k: (v if k in ("windows", "episodes") else float(np.mean([n[name][k] for n in noisy])))
+                               for k, v in noisy[0][name].items()} for name in noisy[0]}
         out["models"][path] = row
     emit(out, args.out)
 

@@ -76,6 +76,23 @@ def coverage(ranks: torch.Tensor, mask: np.ndarray, levels=CALIBRATION_LEVELS) -
     return {f"{a:.2f}": float(100 * (r < a).double().mean()) for a in levels}
 
 
+def coverage_standard_error(ranks: torch.Tensor, mask: np.ndarray, episodes: np.ndarray, level: float) -> float:
+    """Standard error (percentage points) of ``coverage``'s figure at ``level`` over the windows
+    in ``mask``, with the windows of one episode ``episodes (B,)`` as one cluster: the windows of
+    an episode share its truth and overlap, so they are not independent draws, and the
+    binomial error of the window count understates the spread (cluster-robust, with the
+    ``G / (G - 1)`` correction of ``G`` episodes; ``nan`` for one episode)."""
+    m = np.asarray(mask, dtype=bool)
+    hit = (ranks[torch.as_tensor(m)] < level).double().numpy()
+    ep = np.asarray(episodes)[m]
+    _, cluster = np.unique(ep, return_inverse=True)
+    groups = cluster.max() + 1 if len(cluster) else 0
+    if groups < 2:
+        return float("nan")
+    resid = np.bincount(cluster, weights=hit - hit.mean(), minlength=groups)
+    return float(100 * np.sqrt(groups / (groups - 1) * (resid**2).sum()) / len(hit))
+
+
 def energy_distance(x: torch.Tensor, wx: torch.Tensor, y: torch.Tensor, wy: torch.Tensor | None = None,
                     unbiased: bool = False) -> torch.Tensor:
     """Energy distance between weighted samples ``x (B, S, h)`` (weights ``wx (B, S)``, rows
