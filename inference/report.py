@@ -62,7 +62,15 @@ from bayes_inverse.envs.observation import ObservationLayout
 from .belief import Belief, kmeans
 from .checkpoints import load_model
 from .mle import MLEstimator
-from .posterior_metrics import CALIBRATION_LEVELS, coverage, energy_distance, hdr_rank, kde_nll, mode_mass
+from .posterior_metrics import (
+    CALIBRATION_LEVELS,
+    coverage,
+    coverage_standard_error,
+    energy_distance,
+    hdr_rank,
+    kde_nll,
+    mode_mass,
+)
 from .prior_summaries import humans_of, per_human_summary, prior_summary
 from .reference_posterior import (  # noqa: F401 (re-exported)
     REFERENCE_PROPOSALS,
@@ -80,6 +88,11 @@ from .refinement import RefinementConfig, refine_posterior
 from .report_output import markdown, reliability_figure
 from .truth_fit import MISFIT_LEVEL, misfit_at_truth, misfit_threshold
 from .window_support import features_outside_training_range, outside_training_range
+
+
+def _finite(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
 
 SATURATED = 2.5  #: |pre-tanh output| beyond which the report counts the decoder as saturated (tanh' < 0.027)
 WORST_WINDOWS = 10  #: how many of its windows of largest posterior-mean error the report lists
@@ -211,7 +224,12 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     report = {"model": model_path, "dataset": dataset, "scenario": sc.name, "windows": len(idx), "samples": samples,
               "mle_gradient_steps": mle_calls * mle.config.steps, "table": table,
               "calibration": {"levels": [float(a) for a in CALIBRATION_LEVELS],
-                              "coverage": {gname: coverage(ranks, mask) for gname, mask in groups.items()}},
+                              "coverage": {gname: coverage(ranks, mask) for gname, mask in groups.items()},
+                              # the windows of an episode share its truth: the figures' error is the episodes' (clustered)
+                              "episodes": {gname: len(np.unique(sub.episode[mask])) for gname, mask in groups.items()},
+                              "standard_error": {gname: ({f"{a:.2f}": _finite(coverage_standard_error(ranks, mask, sub.episode, a))
+                                                          for a in (0.5, 0.9)} if mask.any() else None)
+                                                 for gname, mask in groups.items()}},
               "prior": prior_summary(belief, sc, seed=seed),
               **({"prior_per_human": per_human_summary(belief, sc, seed=seed)} if humans_of(sc) > 1 else {}),
               "saturation": {"level": SATURATED, **{gname: {"windows": int(mask.sum()),

@@ -47,11 +47,16 @@ def markdown(report: dict) -> str:
         lines.append(f"| {g} | " + " | ".join(vals) + " |")
     cal = report.get("calibration")
     if cal:
+        se, eps = cal.get("standard_error", {}), cal.get("episodes", {})  # absent in reports made before they were
         lines += ["", "Calibration: coverage of the truth by the posterior's 50 % and 90 % highest-density regions "
-                  "(percent of windows; nominal 50 / 90).", "", "| group | windows | 50 % HDR | 90 % HDR |", "|---|---:|---:|---:|"]
+                  "(percent of windows; nominal 50 / 90). ± is the standard error with each episode's windows one "
+                  "cluster (they share its truth): with few held-out episodes it is several points.", "",
+                  "| group | windows | episodes | 50 % HDR | 90 % HDR |", "|---|---:|---:|---:|---:|"]
+        pm = lambda g, a: f" ± {se[g][a]:.1f}" if se.get(g) and se[g][a] is not None else ""  # noqa: E731
         for g, cov in cal["coverage"].items():
             if cov is not None:
-                lines.append(f"| {g} | {report['table'][g]['windows']} | {cov['0.50']:.1f} | {cov['0.90']:.1f} |")
+                lines.append(f"| {g} | {report['table'][g]['windows']} | {eps.get(g, '-')} | {cov['0.50']:.1f}{pm(g, '0.50')} | "
+                             f"{cov['0.90']:.1f}{pm(g, '0.90')} |")
     if report.get("refinement"):
         rf = report["refinement"]
         lines += ["", f"Refined posterior (importance sampling through the solver, `refinement.py`): {rf['proposals']} proposals "

@@ -94,6 +94,10 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     assert "| exact under the learned prior |" in md
     cov = rep["calibration"]["coverage"]["all"]
     assert all(0 <= v <= 100 for v in cov.values()) and list(cov.values()) == sorted(cov.values())
+    eps, se = rep["calibration"]["episodes"]["all"], rep["calibration"]["standard_error"]["all"]
+    assert 1 <= eps <= 12 and set(se) == {"0.50", "0.90"}
+    assert all(v is None if eps == 1 else v >= 0 for v in se.values())
+    assert f"| all | 12 | {eps} |" in md
     prior = rep["prior"]
     assert set(prior) == set(sc.mode_names) and abs(sum(r["weight"] for r in prior.values()) - 1) < 1e-9
     assert abs(prior["fast"]["true_mean"][0] - 14) < 0.3  # the true prior's fast mode is 14 m/s
