@@ -160,11 +160,13 @@ def simulate_episodes(model: StructuredVAE, episodes: int, seed: int,
     each window's start state is where its episode's own play brought the players, as in the data,
     where it says much about them: an encoder trained on these windows learns the posterior given
     the window and what its start state implies under the model's prior. Measured (``BENCHMARKS.md``,
-    "Whose miscalibration is it?"): on the data's noisy windows, with 1000-1230 episodes, such an
+    "Whose miscalibration is it?" and "Thirty held-out episodes"): with 1000-1230 episodes such an
     encoder covers the truth no better than the window simulations' on the 2-player intersection,
     and worse on the 4-player one, where it overfits the episodes' few distinct parameter draws
-    (one per episode, against one per window simulation). The players play the scenario's game,
-    not the model's prediction.
+    (one per episode, against one per window simulation). With 2500-6250 4-player episodes
+    (``save_episode_simulations`` shards) it no longer overfits, is sharper than the window
+    encoder and as calibrated on held-out episodes. The players play the scenario's game, not the
+    model's prediction.
 
     Returns the windows (a dataset whose episodes are all training ones), the simulations of
     ``forward_kl.simulate``'s form with ``rows`` indexing that dataset (z-scored noise-free
