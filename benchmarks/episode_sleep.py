@@ -42,6 +42,7 @@ from bayes_inverse.inference.sleep_simulations import (
     load_simulations,
     save_episode_simulations,
     simulate_episodes,
+    windows_as_simulations,
 )
 
 
@@ -59,9 +60,8 @@ def true_prior_episodes(model, episodes: int, seed: int) -> tuple[WindowDataset,
     inside = ((hidden > model.box_low) & (hidden < model.box_high)).all(-1).numpy()
     states, theta, modes = states[inside], theta[inside], modes[inside]
     data = slice_windows(sc, states, theta, modes, int(inside.sum()))
-    z = model.latent_of(torch.as_tensor(np.asarray(sc.hidden(data.theta)), dtype=model.box_low.dtype)).to(model.feature_mean.dtype)
-    mean = model.normalize(torch.as_tensor(data.windows, dtype=model.feature_mean.dtype))
-    sims = {"z": z, "mean": mean, "converged": torch.isfinite(mean).flatten(1).all(-1), "rows": torch.arange(len(data))}
+    z = model.latent_of(torch.as_tensor(np.asarray(sc.hidden(data.theta)), dtype=model.box_low.dtype))
+    sims = windows_as_simulations(model, data, z)
     summary = {"episodes": int(inside.sum()), "outside_the_box": int((~inside).sum()), "windows": len(data),
                "seconds": time.perf_counter() - t0, "prior": "true",
                "fallback_steps": int(fb.sum()), "episodes_with_fallbacks": int((fb > 0).sum()), "seed": seed}

@@ -65,8 +65,14 @@ class WindowDataset:
         train = self.episode < self.train_episodes
         return self.subset(train), self.subset(~train)
 
-    def save(self, path: str | Path) -> Path:
-        """Write the dataset; returns the path written (``.npz`` appended if missing, as numpy does)."""
+    def save(self, path: str | Path, extra: dict[str, np.ndarray] | None = None) -> Path:
+        """Write the dataset; returns the path written (``.npz`` appended if missing, as numpy does).
+        ``extra``: more arrays to keep in the same file under their own names (``load`` ignores
+        them; e.g. ``sleep_simulations.save_episode_simulations``'s latents)."""
+        extra = extra or {}
+        clash = sorted(set(extra) & set(_FIELDS))
+        if clash:
+            raise ValueError(f"extra fields may not replace the dataset's own: {clash}")
         path = Path(path).expanduser()
         if not path.name.endswith(".npz"):
             path = path.with_name(path.name + ".npz")
@@ -74,7 +80,7 @@ class WindowDataset:
         np.savez_compressed(
             path, windows=self.windows, before=self.before, theta=self.theta, modes=self.modes, episode=self.episode,
             start=self.start, config=json.dumps(self.config, sort_keys=True), train_episodes=self.train_episodes,
-            feature_names=json.dumps(list(self.feature_names)), format_version=FORMAT_VERSION,
+            feature_names=json.dumps(list(self.feature_names)), format_version=FORMAT_VERSION, **extra,
         )
         return path
 

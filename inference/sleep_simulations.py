@@ -147,6 +147,17 @@ def load_simulations(paths, model: StructuredVAE, data: WindowDataset) -> dict:
     return out
 
 
+SUMMED = ("episodes", "windows", "fallback_steps", "episodes_with_fallbacks", "seconds")  #: summary entries pooled shards add up
+
+
+def windows_as_simulations(model: StructuredVAE, data: WindowDataset, z: Tensor) -> dict:
+    """Noise-free windows ``data`` with each row's latent ``z (N, latent)`` in ``forward_kl.simulate``'s
+    form: the z-scored windows as ``mean``, ``converged`` where they are finite, ``rows`` indexing ``data``."""
+    mean = model.normalize(torch.as_tensor(data.windows, dtype=model.feature_mean.dtype))
+    return {"z": z.to(model.feature_mean.dtype), "mean": mean, "converged": torch.isfinite(mean).flatten(1).all(-1),
+            "rows": torch.arange(len(data))}
+
+
 @torch.no_grad()
 def simulate_episodes(model: StructuredVAE, episodes: int, seed: int,
                       generator: torch.Generator) -> tuple[WindowDataset, dict, dict]:
@@ -178,9 +189,7 @@ def simulate_episodes(model: StructuredVAE, episodes: int, seed: int,
     z = model.draw_prior_latents(generator, episodes, 1)[:, 0].to(model.feature_mean.dtype)
     states, theta, modes, fb = generate_episodes(sc, episodes, seed, progress=False, hidden=model.decode(z).double().numpy())
     data = slice_windows(sc, states, theta, modes, episodes)
-    mean = model.normalize(torch.as_tensor(data.windows, dtype=model.feature_mean.dtype))
-    sims = {"z": z[torch.as_tensor(data.episode)], "mean": mean, "converged": torch.isfinite(mean).flatten(1).all(-1),
-            "rows": torch.arange(len(data))}
+    sims = windows_as_simulations(model, data, z[torch.as_tensor(data.episode)])
     summary = {"episodes": episodes, "windows": len(data), "fallback_steps": int(fb.sum()),
                "episodes_with_fallbacks": int((fb > 0).sum()), "seconds": time.perf_counter() - t0}
     return data, sims, summary
@@ -197,12 +206,9 @@ def save_episode_simulations(path: str | Path, data: WindowDataset, sims: dict, 
         raise ValueError(f"episode simulations are written to an .npz, got {path}")
     if len(sims["z"]) != len(data):
         raise ValueError(f"sims hold {len(sims['z'])} latents for {len(data)} windows")
-    tmp = data.save(path.with_name(path.stem + ".partial.npz"))
-    with np.load(tmp, allow_pickle=False) as f:
-        fields = {k: f[k] for k in f.files}
-    with tmp.open("wb") as f:
-        np.savez_compressed(f, **fields, z=sims["z"].numpy(), model=np.array(model_fingerprint(model)),
-                            seed=np.array(int(seed)), summary=np.array(json.dumps(summary or {})))
+    tmp = data.save(path.with_name(path.stem + ".partial.npz"),
+                    extra={"z": sims["z"].numpy(), "model": np.array(model_fingerprint(model)), "seed": np.array(int(seed)),
+                           "summary": np.array(json.dumps(summary or {}))})
     os.replace(tmp, path)
     return path
 
@@ -219,8 +225,7 @@ def load_episode_simulations(paths, model: StructuredVAE) -> tuple[WindowDataset
     if not paths:
         raise ValueError("no episode simulation files given")
     sc, want = model.scenario, model_fingerprint(model)
-    parts, seeds, total = [], {}, {"episodes": 0, "windows": 0, "fallback_steps": 0, "episodes_with_fallbacks": 0,
-                                   "seconds": 0.0}
+    parts, seeds, total = [], {}, dict.fromkeys(SUMMED, 0)
     for path in paths:
         data = WindowDataset.load(path, sc)
         with np.load(path, allow_pickle=False) as f:
@@ -240,7 +245,7 @@ def load_episode_simulations(paths, model: StructuredVAE) -> tuple[WindowDataset
         prior = summary.get("prior", "model")
         if total.setdefault("prior", prior) != prior:
             raise ValueError(f"{path}: its truths are from the {prior} prior, another file's from the {total['prior']} prior")
-        for k in ("episodes", "windows", "fallback_steps", "episodes_with_fallbacks", "seconds"):
+        for k in SUMMED:
             total[k] += summary.get(k, 0)
         parts.append((data, z))
     offsets = np.cumsum([0] + [int(d.episode.max()) + 1 if len(d) else 0 for d, _ in parts])
@@ -249,8 +254,6 @@ def load_episode_simulations(paths, model: StructuredVAE) -> tuple[WindowDataset
     first = parts[0][0]
     data = WindowDataset(cat("windows"), cat("before"), cat("theta"), cat("modes"), episode, cat("start"), first.config,
                          int(offsets[-1]), first.feature_names)
-    mean = model.normalize(torch.as_tensor(data.windows, dtype=model.feature_mean.dtype))
-    sims = {"z": torch.as_tensor(np.concatenate([z for _, z in parts])).to(model.feature_mean.dtype), "mean": mean,
-            "converged": torch.isfinite(mean).flatten(1).all(-1), "rows": torch.arange(len(data))}
+    sims = windows_as_simulations(model, data, torch.as_tensor(np.concatenate([z for _, z in parts])))
     total.update(seeds=list(seeds), files=[str(p) for p in paths])
     return data, sims, total

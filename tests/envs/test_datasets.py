@@ -48,6 +48,13 @@ def test_round_trip_and_config_check(tmp_path, highway):
     assert back.config == highway.config() and back.feature_names == ("robot.v", "human.v")
     with pytest.raises(ValueError, match="different configuration"):
         WindowDataset.load(path, make_scenario("intersection"))
+    # extra arrays ride along, the dataset loads as before, and they may not replace its own fields
+    more = data.save(tmp_path / "x.npz", extra={"z": np.arange(3.0)})
+    np.testing.assert_array_equal(WindowDataset.load(more, highway).windows, data.windows)
+    with np.load(more) as f:
+        np.testing.assert_array_equal(f["z"], np.arange(3.0))
+    with pytest.raises(ValueError, match="windows"):
+        data.save(tmp_path / "y.npz", extra={"windows": np.zeros(1)})
 
 
 def test_generation_is_deterministic_by_seed(highway):
