@@ -9,18 +9,27 @@
 #    starts round 1 and its proposals: from the box a few candidates per episode carry its weight
 #    (median ESS about 4 of 60), which widens the modes EM fits to them.
 # 2. A quick sleep encoder of that prior (`PROPOSAL_SIMULATIONS` simulations).
-# 3. Round 1: every training episode, proposed by that encoder's posteriors; the final prior is
-#    EM on these candidates alone.
-# 4. The model's sleep encoder: `SIMULATIONS` window simulations made in two shards (start states
-#    of random training windows). With SLEEP_EPISODES=N > 0 it trains instead on the windows of N
-#    closed-loop episodes simulated from the prior (`forward_kl --sleep-episodes`: each window's
-#    start state the one its own episode reached, as in the data); on the 2-player intersection that
-#    calibrated no better (BENCHMARKS, "Whose miscalibration is it?").
-# Run it from the repository root. Each stage's wall time goes to OUT/timings.txt; the model is
-# OUT/model.pt (load it with `inference.checkpoints.load_model`). Settings by environment
-# variables: START_EPISODES (round 0, per shard), CANDIDATES, COMPONENTS, POSTERIOR_COMPONENTS,
-# VARIANCE, PROPOSAL_SIMULATIONS, SLEEP_EPISODES, SIMULATIONS, SEED, and ENCODER_FLAGS (e.g.
-# --encoder-context).
+# 3. Round 1: every training episode, proposed by that encoder's posteriors; the round's prior is
+#    EM on these candidates alone (OUT/round1/prior.pt).
+# 4. That prior's sleep encoder (OUT/encoder1): `SIMULATIONS` window simulations made in two
+#    shards (start states of random training windows). With SLEEP_EPISODES=N > 0 it trains
+#    instead on the windows of N closed-loop episodes simulated from the prior (`forward_kl
+#    --sleep-episodes`: each window's start state the one its own episode reached, as in the
+#    data); on the 2-player intersection that calibrated no better (BENCHMARKS, "Whose
+#    miscalibration is it?").
+# 5. Rounds 2, ..., ROUNDS (default 2): `LATER_EPISODES` training episodes per shard (default 140,
+#    half of the 2-player intersection's; at most every one), from the last round's prior and
+#    proposed by its encoder, then that round's prior and encoder as in 3 and 4. On the 2-player
+#    intersection round 2 narrows the modes round 1 leaves wide; scoring every episode in it took
+#    43 min instead of 17 and calibrated no better (BENCHMARKS, "Round 2 from the box").
+# Run it from the repository root. The model is OUT/model.pt, the last round's encoder (load it
+# with `inference.checkpoints.load_model`), and its prior OUT/prior.pt. Each stage's wall time,
+# counted from the start, goes to OUT/timings.txt. With RESUME=1 the script continues a run in OUT
+# (interrupted, or with fewer ROUNDS): the stages listed there are skipped and the clock goes on
+# from the last one's time. Settings by environment variables: START_EPISODES (round 0, per
+# shard), LATER_EPISODES (rounds 2 and later, per shard), CANDIDATES, COMPONENTS,
+# POSTERIOR_COMPONENTS, VARIANCE, PROPOSAL_SIMULATIONS, SLEEP_EPISODES, SIMULATIONS, ROUNDS, SEED,
+# RESUME and ENCODER_FLAGS (e.g. --encoder-context).
 set -euo pipefail
 DATASET=${1:?usage: $0 DATASET OUT}
 OUT=${2:?usage: $0 DATASET OUT}
@@ -32,17 +41,22 @@ VARIANCE=${VARIANCE:-0.1}
 PROPOSAL_SIMULATIONS=${PROPOSAL_SIMULATIONS:-3000}
 SLEEP_EPISODES=${SLEEP_EPISODES:-0}
 SIMULATIONS=${SIMULATIONS:-20000}
+LATER_EPISODES=${LATER_EPISODES:-140}
+ROUNDS=${ROUNDS:-2}
 SEED=${SEED:-0}
 ENCODER_FLAGS=${ENCODER_FLAGS:-}
 PY=${PY:-.venv/bin/python}
 export OMP_NUM_THREADS=1
+[ "$ROUNDS" -ge 1 ] 2>/dev/null || { echo "ROUNDS must be a whole number >= 1, got '$ROUNDS'" >&2; exit 2; }
+[ "$LATER_EPISODES" -ge 1 ] 2>/dev/null || { echo "LATER_EPISODES must be a whole number >= 1, got '$LATER_EPISODES'" >&2; exit 2; }
 mkdir -p "$OUT"
 source "$(dirname "$0")/workers.sh"
 TRAIN=$(training_episodes "$DATASET")
 EPISODES=$(( (TRAIN + 1) / 2 ))  # round 1: every training episode, half in each shard
+LATER=$(( LATER_EPISODES < EPISODES ? LATER_EPISODES : EPISODES ))
 FIT="$PY -m bayes_inverse.inference.empirical_prior --dataset $DATASET --components $COMPONENTS
      --likelihood-variance $VARIANCE --prediction closed_loop --episode-windows 5 --noisy-windows
-     --candidates $CANDIDATES --rounds 1 --widen 3 --proposal-widen 2.0 --seed $SEED --threads 1"
+     --candidates $CANDIDATES --rounds 1 --widen 3 --proposal-widen 2.0 --threads 1"
 KL="$PY -m bayes_inverse.inference.forward_kl --dataset $DATASET --threads 1 --quiet"
 sleep_encoder() {  # PRIOR SIMULATIONS FIRST_SEED SIMS_NAME RUN: simulations in two shards, then the encoder in OUT/RUN
   local prior=$1 half=$(( $2 / 2 )) seed=$3 sims=$4 run=$5 i
@@ -54,34 +68,52 @@ sleep_encoder() {  # PRIOR SIMULATIONS FIRST_SEED SIMS_NAME RUN: simulations in 
   $KL --model "$prior" --from-simulations "$OUT/${sims}_s0.npz" "$OUT/${sims}_s1.npz" \
     --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/$run" > "$OUT/$run.log" 2>&1
 }
+model_encoder() {  # ROUND: the round's prior's sleep encoder in OUT/encoderROUND
+  local r=$1 seed=$((SEED + 1 + 10 * $1))  # round 1: seed 11, as before rounds were added
+  if [ "$SLEEP_EPISODES" -gt 0 ]; then  # one process: the episodes are simulated in one batch
+    $KL --model "$OUT/round$r/prior.pt" --sleep-episodes $SLEEP_EPISODES --seed $seed \
+      --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/encoder$r" > "$OUT/encoder$r.log" 2>&1
+  else
+    sleep_encoder "$OUT/round$r/prior.pt" $SIMULATIONS $seed sims$r encoder$r
+  fi
+}
 
-for i in 0 1; do
-  $FIT --shard $i 2 --windows $START_EPISODES --adapt-stages 3 --save-candidates "$OUT/round0_s$i" --out "$OUT/round0_s$i/prior.pt" \
-    > "$OUT/round0_s$i.log" 2>&1 &
-done
-wait_all
-$PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
-  --prediction closed_loop --from-candidates "$OUT"/round0_s0/round0.npz "$OUT"/round0_s1/round0.npz \
-  --out "$OUT/round0/prior.pt" > "$OUT/round0.log" 2>&1
-stage round0
-
-sleep_encoder "$OUT/round0/prior.pt" $PROPOSAL_SIMULATIONS $((SEED + 1)) proposal_sims proposal
-stage proposal_encoder
-
-for i in 0 1; do
-  $FIT --shard $i 2 --windows $EPISODES --init-prior "$OUT/round0/prior.pt" --proposal-model "$OUT/proposal/model.pt" \
-    --save-candidates "$OUT/round1_s$i" --out "$OUT/round1_s$i/prior.pt" > "$OUT/round1_s$i.log" 2>&1 &
-done
-wait_all
-$PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
-  --prediction closed_loop --from-candidates "$OUT"/round1_s0/round0.npz "$OUT"/round1_s1/round0.npz --out "$OUT/prior.pt" > "$OUT/prior.log" 2>&1
-stage round1
-
-if [ "$SLEEP_EPISODES" -gt 0 ]; then  # one process: the episodes are simulated in one batch
-  $KL --model "$OUT/prior.pt" --sleep-episodes $SLEEP_EPISODES --seed $((SEED + 11)) \
-    --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/encoder" > "$OUT/encoder.log" 2>&1
-else
-  sleep_encoder "$OUT/prior.pt" $SIMULATIONS $((SEED + 11)) sims encoder
+if ! finished round0; then
+  for i in 0 1; do
+    $FIT --seed $SEED --shard $i 2 --windows $START_EPISODES --adapt-stages 3 --save-candidates "$OUT/round0_s$i" \
+      --out "$OUT/round0_s$i/prior.pt" > "$OUT/round0_s$i.log" 2>&1 &
+  done
+  wait_all
+  $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
+    --prediction closed_loop --from-candidates "$OUT"/round0_s0/round0.npz "$OUT"/round0_s1/round0.npz \
+    --out "$OUT/round0/prior.pt" > "$OUT/round0.log" 2>&1
+  stage round0
 fi
-cp "$OUT/encoder/model.pt" "$OUT/model.pt"
-stage encoder
+
+if ! finished proposal_encoder; then
+  sleep_encoder "$OUT/round0/prior.pt" $PROPOSAL_SIMULATIONS $((SEED + 1)) proposal_sims proposal
+  stage proposal_encoder
+fi
+
+for r in $(seq 1 "$ROUNDS"); do
+  if [ "$r" = 1 ]; then init="$OUT/round0/prior.pt" proposal="$OUT/proposal/model.pt" seed=$SEED episodes=$EPISODES
+  else init="$OUT/round$((r - 1))/prior.pt" proposal="$OUT/encoder$((r - 1))/model.pt" seed=$((SEED + r - 1)) episodes=$LATER
+  fi
+  if ! finished round$r; then
+    for i in 0 1; do
+      $FIT --seed $seed --shard $i 2 --windows $episodes --init-prior "$init" --proposal-model "$proposal" \
+        --save-candidates "$OUT/round${r}_s$i" --out "$OUT/round${r}_s$i/prior.pt" > "$OUT/round${r}_s$i.log" 2>&1 &
+    done
+    wait_all
+    $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
+      --prediction closed_loop --from-candidates "$OUT/round${r}_s0/round0.npz" "$OUT/round${r}_s1/round0.npz" \
+      --out "$OUT/round$r/prior.pt" > "$OUT/round$r.log" 2>&1
+    stage round$r
+  fi
+  if ! finished encoder$r; then
+    model_encoder $r
+    stage encoder$r
+  fi
+done
+for f in prior.pt prior.json prior.fit.json; do cp "$OUT/round$ROUNDS/$f" "$OUT/$f"; done
+cp "$OUT/encoder$ROUNDS/model.pt" "$OUT/model.pt"

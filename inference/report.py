@@ -147,7 +147,7 @@ def worst_windows(scenario, sub: WindowDataset, mean_err: torch.Tensor, nll: tor
 def build_report(model_path: str, dataset: str, windows: int = 500, samples: int = 1000, mle_calls: int = 5,
                  is_windows: int = 40, is_samples: int = 2000, seed: int = 0, refine: int = 0,
                  reference_cache: str | Path | None = None, reference_proposal: str = "prior",
-                 learned_prior_exact: bool = True) -> dict:
+                 learned_prior_exact: bool = True, training_dataset: str | None = None) -> dict:
     """The report (module docstring) as a dict; ``refine > 0``: also the importance-sampling
     refinement of the posterior (``refinement.refine_posterior``) with that many proposals per
     window, reported as the separate method "refined" beside the amortized posterior.
@@ -158,7 +158,11 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     the true prior's within modes allocated by this model's posterior mode masses (the same
     target, for posteriors far sharper than the prior: ``reference_posterior.importance_posterior``).
     ``learned_prior_exact``: also the model's exact posterior under its learned prior on the
-    reference's windows (``is_samples`` more solves per window)."""
+    reference's windows (``is_samples`` more solves per window).
+    ``training_dataset``: the dataset whose training split sets the training range (the group
+    "outside the training range"), for a ``dataset`` of held-out episodes only (``datasets
+    --train-episodes 0``); by default ``dataset``'s own training split, and with neither the group
+    is left out."""
     if reference_proposal not in REFERENCE_PROPOSALS:
         raise ValueError(f"reference_proposal must be one of {REFERENCE_PROPOSALS}, got {reference_proposal!r}")
     data = WindowDataset.load(dataset)
@@ -199,7 +203,14 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     groups = {"all": np.ones(len(idx), dtype=bool)}
     groups.update({f"mode {m}": sub.modes == k for k, m in enumerate(sc.mode_names) if (sub.modes == k).any()})
     groups.update(informativeness(sc, sub))
-    train, _ = data.split()
+    if training_dataset is None:
+        train, _ = data.split()
+    else:
+        train_data = WindowDataset.load(training_dataset)
+        sc.check_config(train_data.config, what=f"training dataset {training_dataset}")
+        train, _ = train_data.split()
+        if len(train) == 0:
+            raise ValueError(f"training dataset {training_dataset} has no training episodes (train_episodes = 0)")
     outside = None
     if len(train):  # which coordinates of the start state, then which features of the window, leave the training range
         labels = list(ObservationLayout.of(sc).state_names) + [f"{f} (window)" for f in sub.feature_names]
@@ -221,7 +232,8 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
             table[gname].update({"refined posterior mean": _summ(r_err, mask), "refined NLL of truth": _summ(r_nll, mask),
                                  "refined median NLL of truth": _median(r_nll, mask),
                                  "refined median ESS": float(r_ess[torch.as_tensor(mask)].median()) if mask.any() else None})
-    report = {"model": model_path, "dataset": dataset, "scenario": sc.name, "windows": len(idx), "samples": samples,
+    report = {"model": model_path, "dataset": dataset, "training_dataset": training_dataset,
+              "scenario": sc.name, "windows": len(idx), "samples": samples,
               "mle_gradient_steps": mle_calls * mle.config.steps, "table": table,
               "calibration": {"levels": [float(a) for a in CALIBRATION_LEVELS],
                               "coverage": {gname: coverage(ranks, mask) for gname, mask in groups.items()},
@@ -338,6 +350,9 @@ def main(argv=None) -> None:
                          "posterior mode masses (the same target; for sharp posteriors over many modes)")
     ap.add_argument("--no-learned-prior-exact", action="store_true",
                     help="leave out the model's exact posterior under its learned prior (is-samples solves per window)")
+    ap.add_argument("--training-dataset", default=None,
+                    help="the dataset whose training split sets the training range, for a --dataset of held-out "
+                         "episodes only (default: --dataset's own training split)")
     ap.add_argument("--reference-only", action="store_true",
                     help="only compute the reference posterior into --reference-cache (the draws a report with the same "
                          "arguments uses), e.g. beside a training run")
@@ -350,7 +365,8 @@ def main(argv=None) -> None:
         print(json.dumps({"reference": str(path)}))
         return
     rep = build_report(args.model, args.dataset, args.windows, args.samples, args.mle_calls, args.is_windows, args.is_samples, args.seed,
-                       args.refine, args.reference_cache, args.reference_proposal, not args.no_learned_prior_exact)
+                       args.refine, args.reference_cache, args.reference_proposal, not args.no_learned_prior_exact,
+                       args.training_dataset)
     md = markdown(rep)
     if args.out:
         out = Path(args.out)

@@ -1,6 +1,7 @@
 """``examples/closed_loop_model_from_scratch.sh``, the closed-loop model from a dataset alone, on a
-tiny highway dataset: every stage runs, round 1 scores every training episode once, the
-model's prior is the pooled fit's and its encoder is the sleep phase's."""
+tiny highway dataset: every stage runs, each round scores every training episode once, the
+model's prior is the last round's pooled fit and its encoder that prior's sleep phase; a resumed
+run skips what is done and ends with the model of one uninterrupted run."""
 import json
 import os
 import subprocess
@@ -29,33 +30,70 @@ def run_script(dataset, out, **settings):
                           capture_output=True, text=True, timeout=600)
 
 
-def test_the_script_makes_a_closed_loop_model_from_every_training_episode(tmp_path, dataset):
-    out = tmp_path / "run"
-    r = run_script(dataset, out)
+@pytest.fixture(scope="module")
+def two_rounds(tmp_path_factory, dataset):
+    out = tmp_path_factory.mktemp("two_rounds") / "run"
+    r = run_script(dataset, out)  # ROUNDS defaults to 2
     assert r.returncode == 0, r.stdout + r.stderr + "".join(p.read_text() for p in out.glob("*.log"))
-    stages = [line.split()[0] for line in (out / "timings.txt").read_text().splitlines()]
-    assert stages == ["round0", "proposal_encoder", "round1", "encoder"]
-    fit = json.loads((out / "prior.fit.json").read_text())
-    assert fit["episodes"] == 8 and fit["duplicate_units_dropped"] == 0  # round 1: every training episode, four per shard
+    return out
+
+
+def stages(out):
+    return [line.split()[0] for line in (out / "timings.txt").read_text().splitlines()]
+
+
+def test_the_script_makes_a_closed_loop_model_from_every_training_episode(two_rounds):
+    out = two_rounds
+    assert stages(out) == ["round0", "proposal_encoder", "round1", "encoder1", "round2", "encoder2"]
     assert json.loads((out / "round0" / "prior.fit.json").read_text())["episodes"] == 4  # START_EPISODES per shard
+    for r in (1, 2):  # every training episode, four per shard
+        fit = json.loads((out / f"round{r}" / "prior.fit.json").read_text())
+        assert fit["episodes"] == 8 and fit["duplicate_units_dropped"] == 0
     round1 = json.loads((out / "round1_s0" / "prior.fit.json").read_text())
-    assert round1["proposal_model"] and round1["init_prior"]
+    assert round1["init_prior"] == str(out / "round0" / "prior.pt") and round1["proposal_model"] == str(out / "proposal" / "model.pt")
+    round2 = json.loads((out / "round2_s1" / "prior.fit.json").read_text())  # from round 1's prior, proposed by its encoder
+    assert round2["init_prior"] == str(out / "round1" / "prior.pt") and round2["proposal_model"] == str(out / "encoder1" / "model.pt")
+    assert (out / "prior.fit.json").read_bytes() == (out / "round2" / "prior.fit.json").read_bytes()
+    fit = json.loads((out / "prior.fit.json").read_text())
     model = load_model(out / "model.pt")
     assert model.config.prediction == "closed_loop" and len(model.prior_log_weights) == 2
     torch.testing.assert_close(model.prior_log_weights.exp().double(), torch.tensor(fit["prior"]["weights"], dtype=torch.float64))
     torch.testing.assert_close(model.prior_means.double(), torch.tensor(fit["prior"]["means"], dtype=torch.float64))
-    trained = load_model(out / "encoder" / "model.pt")
+    trained = load_model(out / "encoder2" / "model.pt")
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), trained.state_dict().values()))
-    record = json.loads((out / "encoder" / "record.json").read_text())  # the sleep phase on 2 simulated episodes
-    assert record["sleep"]["episodes"]["episodes"] == 2 and record["init"] == str(out / "prior.pt")
+    record = json.loads((out / "encoder2" / "record.json").read_text())  # the sleep phase on 2 simulated episodes
+    assert record["sleep"]["episodes"]["episodes"] == 2 and record["init"] == str(out / "round2" / "prior.pt")
+
+
+def test_a_resumed_run_skips_the_finished_stages_and_ends_where_one_run_does(tmp_path, dataset, two_rounds):
+    out = tmp_path / "run"
+    r = run_script(dataset, out, ROUNDS="1")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert stages(out) == ["round0", "proposal_encoder", "round1", "encoder1"]
+    first = {p: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.name != "timings.txt"}
+    seconds = int((out / "timings.txt").read_text().splitlines()[-1].split()[1])
+    r = run_script(dataset, out, ROUNDS="2", RESUME="1")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert stages(out) == ["round0", "proposal_encoder", "round1", "encoder1", "round2", "encoder2"]
+    assert int((out / "timings.txt").read_text().splitlines()[-2].split()[1]) >= seconds  # the clock goes on
+    changed = [p for p, b in first.items() if p.read_bytes() != b and p.name not in ("model.pt", "prior.pt", "prior.json", "prior.fit.json")]
+    assert not changed  # round 0, its encoder, round 1 and its encoder were not rerun
+    resumed, contiguous = load_model(out / "model.pt"), load_model(two_rounds / "model.pt")
+    assert all(torch.equal(a, b) for a, b in zip(resumed.state_dict().values(), contiguous.state_dict().values()))
 
 
 def test_the_scripts_window_simulations_encoder(tmp_path, dataset):
     out = tmp_path / "run"
-    r = run_script(dataset, out, SLEEP_EPISODES="0")
+    r = run_script(dataset, out, SLEEP_EPISODES="0", ROUNDS="1")
     assert r.returncode == 0, r.stdout + r.stderr + "".join(p.read_text() for p in out.glob("*.log"))
-    record = json.loads((out / "encoder" / "record.json").read_text())
+    record = json.loads((out / "encoder1" / "record.json").read_text())
     assert "episodes" not in record["sleep"] and len(record["sleep"]["from_simulations"]) == 2
+    assert (out / "model.pt").read_bytes() == (out / "encoder1" / "model.pt").read_bytes()
+
+
+def test_rounds_must_be_a_whole_number(tmp_path, dataset):
+    r = run_script(dataset, tmp_path / "run", ROUNDS="0")
+    assert r.returncode == 2 and "ROUNDS must be a whole number >= 1, got '0'" in r.stderr
 
 
 def test_a_failed_worker_stops_the_script_before_the_next_stage(tmp_path, dataset):

@@ -132,6 +132,27 @@ def test_report_on_a_few_held_out_windows(tmp_path):
     assert rep["table"]["all"]["VAE median NLL of truth"] is not None and "VAE median NLL of truth" in md
 
 
+def test_a_report_on_held_out_episodes_takes_the_training_range_from_another_dataset(tmp_path):
+    sc = make_scenario("highway")
+    train_data, _ = generate_dataset(sc, episodes=2, train_episodes=2, seed=5, progress=False)
+    held, _ = generate_dataset(sc, episodes=2, train_episodes=0, seed=6, progress=False)  # every episode held out
+    train_path, held_path = train_data.save(tmp_path / "train.npz"), held.save(tmp_path / "held.npz")
+    kw = dict(windows=10, samples=100, mle_calls=1, is_windows=0)
+    alone = build_report(str(SHIPPED / "highway.pt"), str(held_path), **kw)
+    assert OUTSIDE not in alone["table"] and alone["training_dataset"] is None  # no training split, no range
+    rep = build_report(str(SHIPPED / "highway.pt"), str(held_path), training_dataset=str(train_path), **kw)
+    assert rep["training_dataset"] == str(train_path) and rep["table"]["all"] == alone["table"]["all"]
+    labels = list(ObservationLayout.of(sc).state_names) + [f"{f} (window)" for f in held.feature_names]
+    for r in rep["worst_windows"]:  # flagged against the other dataset's training windows
+        row = np.flatnonzero((held.episode == r["episode"]) & (held.start == r["start"]))
+        out = np.concatenate([outside_training_range(train_data.before, held.before[row])[0],
+                              features_outside_training_range(train_data.windows, held.windows[row])[0]])
+        assert r["outside_training_range"] == [labels[c] for c in np.flatnonzero(out)]
+    assert OUTSIDE in rep["table"]
+    with pytest.raises(ValueError, match="no training episodes"):
+        build_report(str(SHIPPED / "highway.pt"), str(held_path), training_dataset=str(held_path), **kw)
+
+
 def test_decoder_saturation_is_the_largest_pre_tanh_output_at_the_posterior_mean(highway_vae, highway_data):
     w = torch.as_tensor(highway_data.windows[:5])
     with torch.no_grad():
