@@ -26,10 +26,10 @@
 # with `inference.checkpoints.load_model`), and its prior OUT/prior.pt. Each stage's wall time,
 # counted from the start, goes to OUT/timings.txt. With RESUME=1 the script continues a run in OUT
 # (interrupted, or with fewer ROUNDS): the stages listed there are skipped and the clock goes on
-# from the last one's time. Settings by environment variables: START_EPISODES (round 0, per
-# shard), LATER_EPISODES (rounds 2 and later, per shard), CANDIDATES, COMPONENTS,
-# POSTERIOR_COMPONENTS, VARIANCE, PROPOSAL_SIMULATIONS, SLEEP_EPISODES, SIMULATIONS, ROUNDS, SEED,
-# RESUME and ENCODER_FLAGS (e.g. --encoder-context).
+# from the last one's time (the settings are not checked: give the run's own). Settings by
+# environment variables: START_EPISODES (round 0, per shard), LATER_EPISODES (rounds 2 and later,
+# per shard), CANDIDATES, COMPONENTS, POSTERIOR_COMPONENTS, VARIANCE, PROPOSAL_SIMULATIONS,
+# SLEEP_EPISODES, SIMULATIONS, ROUNDS, SEED, RESUME and ENCODER_FLAGS (e.g. --encoder-context).
 set -euo pipefail
 DATASET=${1:?usage: $0 DATASET OUT}
 OUT=${2:?usage: $0 DATASET OUT}
@@ -99,6 +99,9 @@ for r in $(seq 1 "$ROUNDS"); do
   if [ "$r" = 1 ]; then init="$OUT/round0/prior.pt" proposal="$OUT/proposal/model.pt" seed=$SEED episodes=$EPISODES
   else init="$OUT/round$((r - 1))/prior.pt" proposal="$OUT/encoder$((r - 1))/model.pt" seed=$((SEED + r - 1)) episodes=$LATER
   fi
+  for f in "$init" "$proposal"; do  # e.g. a RESUME of a folder of another layout
+    [ -f "$f" ] || { echo "no $f, which round $r starts from: its stage did not finish in $OUT" >&2; exit 2; }
+  done
   if ! finished round$r; then
     for i in 0 1; do
       $FIT --seed $seed --shard $i 2 --windows $episodes --init-prior "$init" --proposal-model "$proposal" \

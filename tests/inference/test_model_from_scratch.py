@@ -91,6 +91,15 @@ def test_the_scripts_window_simulations_encoder(tmp_path, dataset):
     assert (out / "model.pt").read_bytes() == (out / "encoder1" / "model.pt").read_bytes()
 
 
+def test_a_resume_without_the_last_rounds_files_stops_with_a_clear_error(tmp_path, dataset):
+    out = tmp_path / "run"
+    r = run_script(dataset, out, ROUNDS="1")
+    assert r.returncode == 0, r.stdout + r.stderr
+    (out / "round1" / "prior.pt").unlink()  # e.g. a folder of the script's one-round layout
+    r = run_script(dataset, out, ROUNDS="2", RESUME="1")
+    assert r.returncode == 2 and f"no {out / 'round1' / 'prior.pt'}, which round 2 starts from" in r.stderr
+
+
 def test_rounds_must_be_a_whole_number(tmp_path, dataset):
     r = run_script(dataset, tmp_path / "run", ROUNDS="0")
     assert r.returncode == 2 and "ROUNDS must be a whole number >= 1, got '0'" in r.stderr
