@@ -169,6 +169,14 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     model = load_model(model_path)
     sc = model.scenario
     sc.check_config(data.config, what=f"dataset {dataset}")
+    if training_dataset is None:
+        train, _ = data.split()
+    else:  # checked before anything is solved
+        train_data = WindowDataset.load(training_dataset)
+        sc.check_config(train_data.config, what=f"training dataset {training_dataset}")
+        train, _ = train_data.split()
+        if len(train) == 0:
+            raise ValueError(f"training dataset {training_dataset} has no training episodes (train_episodes = 0)")
     rng, sub = report_windows(data, windows, seed)
     idx = np.arange(len(sub))
     g = torch.Generator().manual_seed(seed)
@@ -203,14 +211,6 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     groups = {"all": np.ones(len(idx), dtype=bool)}
     groups.update({f"mode {m}": sub.modes == k for k, m in enumerate(sc.mode_names) if (sub.modes == k).any()})
     groups.update(informativeness(sc, sub))
-    if training_dataset is None:
-        train, _ = data.split()
-    else:
-        train_data = WindowDataset.load(training_dataset)
-        sc.check_config(train_data.config, what=f"training dataset {training_dataset}")
-        train, _ = train_data.split()
-        if len(train) == 0:
-            raise ValueError(f"training dataset {training_dataset} has no training episodes (train_episodes = 0)")
     outside = None
     if len(train):  # which coordinates of the start state, then which features of the window, leave the training range
         labels = list(ObservationLayout.of(sc).state_names) + [f"{f} (window)" for f in sub.feature_names]
