@@ -68,6 +68,11 @@ sleep_encoder() {  # PRIOR SIMULATIONS FIRST_SEED SIMS_NAME RUN: simulations in 
   $KL --model "$prior" --from-simulations "$OUT/${sims}_s0.npz" "$OUT/${sims}_s1.npz" \
     --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/$run" > "$OUT/$run.log" 2>&1
 }
+pool() {  # ROUND: EM on both shards' kept candidates, the round's prior OUT/ROUND/prior.pt
+  $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
+    --prediction closed_loop --from-candidates "$OUT/$1_s0/round0.npz" "$OUT/$1_s1/round0.npz" \
+    --out "$OUT/$1/prior.pt" > "$OUT/$1.log" 2>&1
+}
 model_encoder() {  # ROUND: the round's prior's sleep encoder in OUT/encoderROUND
   local r=$1 seed=$((SEED + 1 + 10 * $1))  # round 1: seed 11, as before rounds were added
   if [ "$SLEEP_EPISODES" -gt 0 ]; then  # one process: the episodes are simulated in one batch
@@ -84,9 +89,7 @@ if ! finished round0; then
       --out "$OUT/round0_s$i/prior.pt" > "$OUT/round0_s$i.log" 2>&1 &
   done
   wait_all
-  $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
-    --prediction closed_loop --from-candidates "$OUT"/round0_s0/round0.npz "$OUT"/round0_s1/round0.npz \
-    --out "$OUT/round0/prior.pt" > "$OUT/round0.log" 2>&1
+  pool round0
   stage round0
 fi
 
@@ -108,9 +111,7 @@ for r in $(seq 1 "$ROUNDS"); do
         --save-candidates "$OUT/round${r}_s$i" --out "$OUT/round${r}_s$i/prior.pt" > "$OUT/round${r}_s$i.log" 2>&1 &
     done
     wait_all
-    $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
-      --prediction closed_loop --from-candidates "$OUT/round${r}_s0/round0.npz" "$OUT/round${r}_s1/round0.npz" \
-      --out "$OUT/round$r/prior.pt" > "$OUT/round$r.log" 2>&1
+    pool round$r
     stage round$r
   fi
   if ! finished encoder$r; then
