@@ -88,13 +88,28 @@ def config_from_json(d: dict) -> EvalConfig:
     return EvalConfig(**d)
 
 
+def agents_model(cfg: EvalConfig) -> dict:
+    """The shipped VAE checkpoint the configuration's agents load: ``{"checkpoint": name,
+    "sha256": ...}`` (``sha256`` ``None`` where none is shipped under that name). A run folder
+    keeps it in ``model.json``, so that a run is not resumed with another model."""
+    from bayes_inverse.inference.checkpoints import SHIPPED
+
+    profile = get_profile(cfg.profile)
+    name = profile.model_name(profile.scenario(cfg.scenario))
+    side = SHIPPED / f"{name}.json"
+    sha = json.loads(side.read_text()).get("sha256") if side.exists() else None
+    return {"checkpoint": name, "sha256": sha}
+
+
 def run_study(cfg: EvalConfig, out: Path, progress: bool = True, workers: int | None = None) -> dict:
     """Run (or resume) the study ``cfg`` into the run folder ``out`` (``workers``: processes of
     the ``processes`` backend, default one per core; not part of the stored configuration).
 
     The configuration is checked before ``out`` is created; ``out/config.json`` holds it, and a
     folder holding another configuration is refused. The folder is locked for the whole run
-    (``harness.RunFolderInUse`` if another process runs into it)."""
+    (``harness.RunFolderInUse`` if another process runs into it). ``out/model.json`` records the
+    shipped checkpoint the agents load (``agents_model``); a folder whose run loaded another one
+    is refused too."""
     check_config(cfg)
     out = Path(out)
     with run_folder_lock(out):
@@ -109,9 +124,17 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool, workers: int | None =
         stored = {**{k: v for k, v in _jsonable(cfg).items() if k not in stored}, **stored}
         if stored != _jsonable(cfg):
             raise ValueError(f"{out} holds a run with another configuration ({stored}); use a new --out")
-    tmp = cfg_path.with_name(".config.json.tmp")
-    tmp.write_text(json.dumps(_jsonable(cfg), indent=2))
-    tmp.replace(cfg_path)
+    model = agents_model(cfg)
+    model_path = out / "model.json"
+    if model_path.exists():
+        stored = json.loads(model_path.read_text())
+        if stored != model:
+            raise ValueError(f"{out} holds a run whose agents loaded the model {stored}, where this configuration's "
+                             f"load {model} (a shipped checkpoint or the profile changed); use a new --out")
+    for path, value in ((cfg_path, _jsonable(cfg)), (model_path, model)):
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(value, indent=2))
+        tmp.replace(path)
     agents = list(dict.fromkeys(("GT",) + tuple(cfg.agents)))
     scenario = get_profile(cfg.profile).scenario(cfg.scenario)
     records, timing = {}, {}

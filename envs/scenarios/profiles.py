@@ -83,6 +83,7 @@ class EvalProfile:
     mle_solver: tuple = ()
     mle_prediction_horizon: int | None = None
     model_checkpoint: str | None = None
+    model_checkpoints: tuple = ()
 
     def __post_init__(self):
         for field, allowed in (("human_on_failure", HUMAN_ON_FAILURE), ("gt_on_failure", GT_ON_FAILURE),
@@ -103,6 +104,16 @@ class EvalProfile:
             if not ok:
                 raise ValueError(f"profile {self.name!r}: model_checkpoint must be a checkpoint name in which only "
                                  f"'{{scenario}}' is replaced, got {self.model_checkpoint!r}")
+        try:
+            pairs = tuple((k, v) for k, v in self.model_checkpoints)
+        except (TypeError, ValueError):
+            pairs = None
+        if pairs is None or not all(isinstance(k, str) and isinstance(v, str) and k and v for k, v in pairs):
+            raise ValueError(f"profile {self.name!r}: model_checkpoints must be (scenario, checkpoint name) pairs of "
+                             f"non-empty strings, got {self.model_checkpoints!r}")
+        if len({k for k, _ in pairs}) != len(pairs):
+            raise ValueError(f"profile {self.name!r}: model_checkpoints names a scenario twice: {self.model_checkpoints!r}")
+        object.__setattr__(self, "model_checkpoints", pairs)
         # tuples of pairs, whatever JSON or the caller gave
         object.__setattr__(self, "mle", tuple((str(k), v) for k, v in self.mle))
         object.__setattr__(self, "mle_solver", tuple((str(k), v) for k, v in self.mle_solver))
@@ -137,6 +148,9 @@ class EvalProfile:
 
     def model_name(self, scenario: Scenario) -> str:
         """The name of the shipped checkpoint the agents load for the evaluated ``scenario``."""
+        own = dict(self.model_checkpoints).get(scenario.name)
+        if own is not None:
+            return own
         return scenario.name if self.model_checkpoint is None else self.model_checkpoint.format(scenario=scenario.name)
 
     def env_kwargs(self) -> dict:
@@ -272,14 +286,21 @@ CLOSED_LOOP_EB = EvalProfile(
     "by the scenario's own receding-horizon play, a mixture prior fitted to them, a forward-KL encoder)",
     scenarios=("highway", "intersection", "intersection4"),
     model_checkpoint="{scenario}_eb_closed_loop",
+    model_checkpoints=(("intersection", "intersection_eb_closed_loop_from_box"),),
 )
 """The ``closed-loop-eb`` profile: the ``default`` evaluation, except that every agent that
-loads the shipped VAE loads ``<scenario>_eb_closed_loop``: its observation model replays the
-scenario's re-planning over the window (``VAEConfig.prediction = "closed_loop"``, the 4-player
-one's ``"closed_loop_braking"``), its prior is fitted by ``empirical_prior --prediction ...`` and its encoder by the sleep phase of
-``forward_kl`` (the highway's also sees each window's start state, ``VAEConfig.encoder_context``).
-The 2-player ones meet the prior targets of the inference report; ``BENCHMARKS.md``, "The
-open-loop prediction's bias, and a closed-loop observation model". The 4-player one
+loads the shipped VAE loads the scenario's closed-loop empirical-Bayes model:
+``highway_eb_closed_loop``, ``intersection_eb_closed_loop_from_box`` and
+``intersection4_eb_closed_loop``. Its observation model replays the scenario's re-planning over
+the window (``VAEConfig.prediction = "closed_loop"``, the 4-player one's
+``"closed_loop_braking"``), its prior is fitted by ``empirical_prior --prediction ...`` and its
+encoder by the sleep phase of ``forward_kl`` (the highway's also sees each window's start
+state, ``VAEConfig.encoder_context``). The highway's meets every target of the inference report;
+``BENCHMARKS.md``, "The open-loop prediction's bias, and a closed-loop observation model". The
+2-player intersection's is made from its dataset alone in about an hour
+(``examples/closed_loop_model_from_scratch.sh``, two rounds; ``BENCHMARKS.md``, "Round 2 from the
+box"); until 2026-12-24 the profile loaded ``intersection_eb_closed_loop``, the end of a chain
+of fits that took hours (it is still shipped). The 4-player one
 (``intersection4_eb_closed_loop``, a robust likelihood, a prior tied over the players, 8
 posterior components; round 7 of its closed-loop chain, 75,000 sleep simulations) meets its
 centre targets and misses its weight target by 0.003 (the training episodes' share); ``BENCHMARKS.md``,

@@ -37,6 +37,18 @@ def test_registry_and_json_round_trip():
     for bad in ("{road}", 3, "{scenario"):
         with pytest.raises(ValueError, match="model_checkpoint"):
             EvalProfile("bad", model_checkpoint=bad)
+    for bad in ("intersection", (("intersection", 3),), (("intersection", ""),), (("a", "x"), ("a", "y"))):
+        with pytest.raises(ValueError, match="model_checkpoints"):
+            EvalProfile("bad", model_checkpoints=bad)
+
+
+def test_a_scenarios_own_checkpoint_overrides_the_profiles_pattern():
+    prof = EvalProfile("p", model_checkpoint="{scenario}_eb", model_checkpoints=[["intersection", "intersection_x"]])
+    assert prof.model_checkpoints == (("intersection", "intersection_x"),)
+    assert prof.model_name(make_scenario("intersection")) == "intersection_x"
+    assert prof.model_name(make_scenario("highway")) == "highway_eb"
+    assert EvalProfile.from_dict(json.loads(prof.to_json())) == prof
+    assert not prof.is_default and EvalProfile("q", model_checkpoints=()).is_default
 
 
 def test_bounded_vae_profile_loads_its_checkpoint_for_every_vae_agent():
@@ -58,17 +70,19 @@ def test_bounded_vae_profile_loads_its_checkpoint_for_every_vae_agent():
         prof.scenario("highway")
 
 
-@pytest.mark.parametrize("profile,suffix,scenario", [
-    *((p, s, sc) for p, s in (("empirical-bayes", "_eb"), ("closed-loop-eb", "_eb_closed_loop")) for sc in ("highway", "intersection")),
-    ("closed-loop-eb", "_eb_closed_loop", "intersection4")])
-def test_empirical_bayes_profiles_load_their_checkpoint(scenario, profile, suffix):
+@pytest.mark.parametrize("profile,scenario,checkpoint", [
+    ("empirical-bayes", "highway", "highway_eb"), ("empirical-bayes", "intersection", "intersection_eb"),
+    ("closed-loop-eb", "highway", "highway_eb_closed_loop"),
+    ("closed-loop-eb", "intersection", "intersection_eb_closed_loop_from_box"),
+    ("closed-loop-eb", "intersection4", "intersection4_eb_closed_loop")])
+def test_empirical_bayes_profiles_load_their_checkpoint(scenario, profile, checkpoint):
     from bayes_inverse.agents import make
     from bayes_inverse.inference import load_pretrained
 
     prof = get_profile(profile)
     sc = prof.scenario(scenario)
-    assert prof.model_name(sc) == f"{scenario}{suffix}"
-    eb = load_pretrained(f"{scenario}{suffix}")
+    assert prof.model_name(sc) == checkpoint
+    eb = load_pretrained(checkpoint)
     assert eb.config.latent_prior == "mixture" and load_pretrained(scenario).config.latent_prior == "normal"
     for name in ("B-PinE", "St-BP"):
         model = make(name, sc, **prof.agent_kwargs()).belief.model
@@ -105,6 +119,24 @@ def test_default_profile_gives_the_records_of_a_run_without_one(cli, tmp_path, c
     for agent in ("GT", "St-BP"):
         a, b = load_records(tmp_path / "plain" / agent), load_records(tmp_path / "default" / agent)
         assert len(a) == 2 and strip(a) == strip(b)
+
+
+def test_a_run_folder_records_its_agents_model_and_refuses_another(tmp_path):
+    from bayes_inverse.inference.checkpoints import SHIPPED, file_sha256
+
+    cfg = study.EvalConfig("highway", ("GT",), trials=2, seed=1, chunk_size=2, figures=False, profile="closed-loop-eb")
+    study.run_study(cfg, tmp_path / "run", progress=False)
+    model = json.loads((tmp_path / "run" / "model.json").read_text())
+    assert model == {"checkpoint": "highway_eb_closed_loop", "sha256": file_sha256(SHIPPED / "highway_eb_closed_loop.pt")}
+    study.run_study(cfg, tmp_path / "run", progress=False)  # resumed with the same model
+    # a run whose agents loaded another build of the checkpoint (as after a shipped model changed)
+    (tmp_path / "run" / "model.json").write_text(json.dumps({**model, "sha256": "0" * 64}))
+    before = {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()}
+    with pytest.raises(ValueError, match="agents loaded the model"):
+        study.run_study(cfg, tmp_path / "run", progress=False)
+    assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()} == before
+    assert study.agents_model(study.EvalConfig("intersection", ("GT",), profile="closed-loop-eb"))["checkpoint"] \
+        == "intersection_eb_closed_loop_from_box"
 
 
 def test_original_scenario_is_the_045_road_with_the_model_of_the_06_one():
