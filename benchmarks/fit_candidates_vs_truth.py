@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
+from bayes_inverse.inference.empirical_prior import fit_windows
 from bayes_inverse.inference.prior_candidates import load_candidates
 from bayes_inverse.inference.prior_em import candidate_log_weights
 from bayes_inverse.inference.prior_proposals import box_uniform_log_density
@@ -93,9 +94,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     model = load_model(args.model)
     sc = model.scenario
-    train, _ = WindowDataset.load(args.dataset).split()
-    if args.min_start:
-        train = train.subset(train.start >= args.min_start)
+    train = fit_windows(WindowDataset.load(args.dataset).split()[0], args.min_start)
     units = pooled_units(args.candidates, prior_of(args.prior, model), model.config.prediction)
     if args.units_of:
         only = {tuple(int(r) for r in rows) for rows in load_candidates(args.units_of)["rows"]}

@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import episode_window_rows
+from bayes_inverse.inference.empirical_prior import episode_window_rows, fit_windows
 from bayes_inverse.inference.prior_candidates import save_candidates
 from bayes_inverse.inference.prior_proposals import latents_inside
 from bayes_inverse.inference.prior_starts import init_from_record
@@ -91,9 +91,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     model = load_model(args.model)
     sc, mc = model.scenario, model.config
-    train, _ = WindowDataset.load(args.dataset).split()
-    if args.min_start:
-        train = train.subset(train.start >= args.min_start)
+    train = fit_windows(WindowDataset.load(args.dataset).split()[0], args.min_start)
     groups = episode_window_rows(train, args.episode_windows)
     g = torch.Generator().manual_seed(args.seed)
     order = torch.randperm(len(groups), generator=g).numpy()  # the fit's permutation of its units

@@ -33,6 +33,7 @@ import torch
 from bayes_inverse.envs.core import BatchedSimulation
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
+from bayes_inverse.inference.empirical_prior import fit_windows
 from bayes_inverse.inference.prior_candidates import load_candidates
 from result_output import emit
 
@@ -104,9 +105,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     model = load_model(args.model)
     sc = model.scenario
-    train, _ = WindowDataset.load(args.dataset).split()
-    if args.min_start:
-        train = train.subset(train.start >= args.min_start)
+    train = fit_windows(WindowDataset.load(args.dataset).split()[0], args.min_start)
     rounds = {"first": candidates_by_unit(args.first), "second": candidates_by_unit(args.second)}
     keys = [k for k in rounds["second"] if k in rounds["first"]][: args.units]
     if not keys:

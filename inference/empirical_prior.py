@@ -207,6 +207,18 @@ class EmpiricalPriorConfig:
             raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {self.shard}")
 
 
+def fit_windows(data: WindowDataset, min_start: int = 0) -> WindowDataset:
+    """The windows a fit with ``min_start`` (``EmpiricalPriorConfig.min_start``) scores, whose
+    rows its candidate files index: those of ``data`` starting at step ``min_start`` or later
+    (``data`` itself for 0). ``ValueError`` if none does."""
+    if not min_start:
+        return data
+    late = data.start >= min_start
+    if not late.any():
+        raise ValueError(f"no window starts at step {min_start} or later (latest: {int(data.start.max())})")
+    return data.subset(late)
+
+
 def episode_window_rows(data: WindowDataset, per_episode: int) -> np.ndarray:
     """Rows ``(E, per_episode)`` of ``data``: for each of its episodes (in the order of their
     index) ``per_episode`` of its windows evenly spread over their starts, the first and the last
@@ -256,11 +268,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
                          f"{mc.decoder!r} and {mc.latent_prior!r}")
     g = generator or torch.Generator().manual_seed(0)
     sc, K, h = model.scenario, mc.prior_components, mc.latent_dim
-    if cfg.min_start:
-        late = data.start >= cfg.min_start
-        if not late.any():
-            raise ValueError(f"no window starts at step {cfg.min_start} or later (latest: {int(data.start.max())})")
-        data = data.subset(late)
+    data = fit_windows(data, cfg.min_start)
     P = cfg.episode_windows
     groups = episode_window_rows(data, P) if P else np.arange(len(data))[:, None]  # (units, windows per unit)
     order = torch.randperm(len(groups), generator=g).numpy()

@@ -14,6 +14,7 @@ from bayes_inverse.inference.empirical_prior import (
     box_uniform_log_density,
     em_fit,
     fit_empirical_prior,
+    fit_windows,
     load_candidates,
     mixture_init_from,
     mixture_of_samples,
@@ -84,6 +85,9 @@ def test_a_fit_on_late_windows_uses_those_only(eb_vae, highway_data):
         fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, min_start=int(train.start.max()) + 1))
     with pytest.raises(ValueError, match="min_start"):
         EmpiricalPriorConfig(min_start=-1)
+    kept = fit_windows(train, late)  # the windows whose rows the fit's candidate files index
+    assert fit_windows(train, 0) is train and len(kept) == (train.start >= late).sum() > 0
+    np.testing.assert_array_equal(kept.windows, train.windows[train.start >= late])
 
 
 def test_noisy_windows_carry_the_observation_models_noise(eb_vae, highway_data, monkeypatch):
