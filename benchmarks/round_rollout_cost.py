@@ -6,8 +6,8 @@ An empirical-Bayes round's time is its candidates' closed-loop rollouts (``rollo
 cost per episode although they roll out as many candidates: the candidates lie elsewhere. This
 script takes the kept candidates of two rounds (``empirical_prior --save-candidates``; files of
 one round are pooled, e.g. its two shards), the units (episodes) both hold, and rolls out each
-round's candidates on those units' windows in the fit's batches, alternating the rounds
-``--repeats`` times. Per round it reports:
+round's candidates on those units' windows in the fit's batches, ``--repeats`` times, the
+rounds' order alternating from one repeat to the next. Per round it reports:
 
 - the wall time (median over the repeats) and the ratio of the second round's to the first's;
 - the re-plans' solver iterations per rollout (summed over its ``W`` steps): mean, 90th
@@ -113,8 +113,8 @@ def main() -> None:
     truth = torch.as_tensor(sc.hidden(train.theta[[k[0] for k in keys]]), dtype=torch.float64)  # (U, h)
     z = {name: torch.stack([units[k] for k in keys]) for name, units in rounds.items()}
     runs: dict[str, list[dict]] = {name: [] for name in rounds}
-    for _ in range(args.repeats):
-        for name in rounds:
+    for i in range(args.repeats):  # the rounds' order alternates: first, second; second, first; ...
+        for name in (list(rounds) if i % 2 == 0 else list(rounds)[::-1]):
             runs[name].append(rollout_cost(model, train, keys, z[name], args.batch))
     result = {"dataset": args.dataset, "model": args.model, "first": args.first, "second": args.second,
               "units": len(keys), "candidates": int(z["first"].shape[1]), "windows_per_unit": len(keys[0]),

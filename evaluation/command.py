@@ -60,7 +60,7 @@ from bayes_inverse.envs.scenarios.profiles import PROFILES
 from bayes_inverse.cli import non_negative_int, positive_int
 
 from .harness import BACKENDS, RunFolderInUse
-from .study import EvalConfig, check_config, config_from_json, run_study
+from .study import EvalConfig, RunFolderMismatch, check_config, config_from_json, run_study
 
 QUICK_TRIALS = 24
 FULL_TRIALS, MAX_CHUNK = EvalConfig.trials, EvalConfig.chunk_size  # declared once, in EvalConfig
@@ -209,7 +209,7 @@ def main(argv=None) -> None:
     except KeyboardInterrupt:
         print(f"interrupted; resume with: python evaluate.py --resume {out}", file=sys.stderr, flush=True)
         raise SystemExit(130) from None
-    except RunFolderInUse as e:
+    except (RunFolderInUse, RunFolderMismatch) as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr, flush=True)
         raise SystemExit(1) from None
     print((out / "summary.md").read_text())

@@ -88,6 +88,10 @@ def config_from_json(d: dict) -> EvalConfig:
     return EvalConfig(**d)
 
 
+class RunFolderMismatch(ValueError):
+    """A run folder holds a run of another configuration or model than the one asked for."""
+
+
 def agents_model(cfg: EvalConfig) -> dict:
     """The shipped VAE checkpoint the configuration's agents load: ``{"checkpoint": name,
     "sha256": ...}`` (``sha256`` ``None`` where none is shipped under that name). A run folder
@@ -108,8 +112,9 @@ def run_study(cfg: EvalConfig, out: Path, progress: bool = True, workers: int | 
     The configuration is checked before ``out`` is created; ``out/config.json`` holds it, and a
     folder holding another configuration is refused. The folder is locked for the whole run
     (``harness.RunFolderInUse`` if another process runs into it). ``out/model.json`` records the
-    shipped checkpoint the agents load (``agents_model``); a folder whose run loaded another one
-    is refused too."""
+    shipped checkpoint the agents load (``agents_model``, whether or not an agent of the run
+    loads it); a folder whose run loaded another one is refused too, and so is a folder with
+    trials but no ``model.json`` (``RunFolderMismatch``, a ``ValueError``)."""
     check_config(cfg)
     out = Path(out)
     with run_folder_lock(out):
@@ -123,14 +128,20 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool, workers: int | None =
         # entries added to EvalConfig after the run was started take this run's values
         stored = {**{k: v for k, v in _jsonable(cfg).items() if k not in stored}, **stored}
         if stored != _jsonable(cfg):
-            raise ValueError(f"{out} holds a run with another configuration ({stored}); use a new --out")
+            raise RunFolderMismatch(f"{out} holds a run with another configuration ({stored}); use a new --out")
     model = agents_model(cfg)
     model_path = out / "model.json"
     if model_path.exists():
         stored = json.loads(model_path.read_text())
         if stored != model:
-            raise ValueError(f"{out} holds a run whose agents loaded the model {stored}, where this configuration's "
-                             f"load {model} (a shipped checkpoint or the profile changed); use a new --out")
+            raise RunFolderMismatch(f"{out} holds a run whose agents loaded the model {stored}, where this "
+                                    f"configuration's load {model} (a shipped checkpoint or the profile changed); "
+                                    f"use a new --out")
+    elif any(out.glob("*/chunk_*.jsonl")):
+        raise RunFolderMismatch(
+            f"{out} holds trials of a run that did not record the model its agents loaded (no model.json: started "
+            f"before run folders recorded it), and this configuration's load {model}. If that is the model the run "
+            f"used, write {json.dumps(model)} to {model_path} and resume; otherwise use a new --out")
     for path, value in ((cfg_path, _jsonable(cfg)), (model_path, model)):
         tmp = path.with_name(f".{path.name}.tmp")
         tmp.write_text(json.dumps(value, indent=2))

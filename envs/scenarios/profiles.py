@@ -50,6 +50,10 @@ class EvalProfile:
         model_checkpoint: the shipped checkpoint the agents' VAE is loaded from
             (``inference.load_pretrained``), ``{scenario}`` standing for the evaluated
             scenario's name (``None``: the scenario's own, ``"{scenario}"``).
+        model_checkpoints: per-scenario exceptions to ``model_checkpoint``,
+            ``((scenario, checkpoint name), ...)`` (sorted by scenario): the evaluated scenario
+            named here loads that checkpoint instead. Every scenario named must be one the
+            profile applies to.
         human_on_failure: what the simulated human does when its game solve fails (after the
             solver's cold retries): ``"brake"`` (decelerate toward standstill, no steering) or
             ``"unconverged_plan"`` (the first control of the unconverged plan, clipped to the
@@ -104,21 +108,28 @@ class EvalProfile:
             if not ok:
                 raise ValueError(f"profile {self.name!r}: model_checkpoint must be a checkpoint name in which only "
                                  f"'{{scenario}}' is replaced, got {self.model_checkpoint!r}")
-        try:
-            pairs = tuple((k, v) for k, v in self.model_checkpoints)
-        except (TypeError, ValueError):
-            pairs = None
-        if pairs is None or not all(isinstance(k, str) and isinstance(v, str) and k and v for k, v in pairs):
-            raise ValueError(f"profile {self.name!r}: model_checkpoints must be (scenario, checkpoint name) pairs of "
-                             f"non-empty strings, got {self.model_checkpoints!r}")
-        if len({k for k, _ in pairs}) != len(pairs):
-            raise ValueError(f"profile {self.name!r}: model_checkpoints names a scenario twice: {self.model_checkpoints!r}")
-        object.__setattr__(self, "model_checkpoints", pairs)
+        object.__setattr__(self, "model_checkpoints", self._checkpoint_pairs())
         # tuples of pairs, whatever JSON or the caller gave
         object.__setattr__(self, "mle", tuple((str(k), v) for k, v in self.mle))
         object.__setattr__(self, "mle_solver", tuple((str(k), v) for k, v in self.mle_solver))
         if self.scenarios is not None:
             object.__setattr__(self, "scenarios", tuple(self.scenarios))
+
+    def _checkpoint_pairs(self) -> tuple:
+        """``model_checkpoints`` checked, as a tuple of ``(scenario, name)`` tuples sorted by scenario."""
+        given = self.model_checkpoints
+        pair = lambda p: isinstance(p, (list, tuple)) and len(p) == 2 and all(isinstance(x, str) and x for x in p)  # noqa: E731
+        if isinstance(given, (str, dict)) or not isinstance(given, (list, tuple)) or not all(pair(p) for p in given):
+            raise ValueError(f"profile {self.name!r}: model_checkpoints must be a sequence of (scenario, checkpoint name) "
+                             f"pairs of non-empty strings, got {given!r}")
+        pairs = tuple(sorted((k, v) for k, v in given))
+        if len({k for k, _ in pairs}) != len(pairs):
+            raise ValueError(f"profile {self.name!r}: model_checkpoints names a scenario twice: {given!r}")
+        outside = [k for k, _ in pairs if self.scenarios is not None and k not in self.scenarios]
+        if outside:
+            raise ValueError(f"profile {self.name!r}: model_checkpoints names scenarios {outside} the profile does not "
+                             f"apply to ({list(self.scenarios)})")
+        return pairs
 
     # -- what it configures ----------------------------------------------------------------
     def check_scenario(self, name: str) -> None:

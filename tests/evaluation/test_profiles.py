@@ -37,9 +37,12 @@ def test_registry_and_json_round_trip():
     for bad in ("{road}", 3, "{scenario"):
         with pytest.raises(ValueError, match="model_checkpoint"):
             EvalProfile("bad", model_checkpoint=bad)
-    for bad in ("intersection", (("intersection", 3),), (("intersection", ""),), (("a", "x"), ("a", "y"))):
+    for bad in ("intersection", ["ab"], {"highway": "hw"}, (("intersection", 3),), (("intersection", ""),),
+                (("a", "x"), ("a", "y")), (("a", "x", "y"),)):
         with pytest.raises(ValueError, match="model_checkpoints"):
             EvalProfile("bad", model_checkpoints=bad)
+    with pytest.raises(ValueError, match="does not apply to"):  # a misspelt scenario would never be used
+        EvalProfile("bad", scenarios=("intersection",), model_checkpoints=(("intersecton", "x"),))
 
 
 def test_a_scenarios_own_checkpoint_overrides_the_profiles_pattern():
@@ -49,6 +52,8 @@ def test_a_scenarios_own_checkpoint_overrides_the_profiles_pattern():
     assert prof.model_name(make_scenario("highway")) == "highway_eb"
     assert EvalProfile.from_dict(json.loads(prof.to_json())) == prof
     assert not prof.is_default and EvalProfile("q", model_checkpoints=()).is_default
+    both = [("merge", "m"), ("highway", "h")]
+    assert EvalProfile("r", model_checkpoints=both) == EvalProfile("r", model_checkpoints=both[::-1])
 
 
 def test_bounded_vae_profile_loads_its_checkpoint_for_every_vae_agent():
@@ -137,6 +142,25 @@ def test_a_run_folder_records_its_agents_model_and_refuses_another(tmp_path):
     assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()} == before
     assert study.agents_model(study.EvalConfig("intersection", ("GT",), profile="closed-loop-eb"))["checkpoint"] \
         == "intersection_eb_closed_loop_from_box"
+    # a folder with trials from before run folders recorded their model: refused, and told how to adopt it
+    (tmp_path / "run" / "model.json").unlink()
+    with pytest.raises(study.RunFolderMismatch, match="did not record the model"):
+        study.run_study(cfg, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "model.json").exists()
+    (tmp_path / "run" / "model.json").write_text(json.dumps(model))  # as the error says
+    study.run_study(cfg, tmp_path / "run", progress=False)
+
+
+def test_the_cli_reports_a_run_folder_of_another_model_without_a_traceback(cli, tmp_path, capsys):
+    args = ["--scenario", "highway", "--agents", "GT", "--trials", "2", "--chunk-size", "2", "--profile", "closed-loop-eb",
+            "--no-figures", "--quiet", "--out", str(tmp_path / "run")]
+    cli.main(args)
+    model = json.loads((tmp_path / "run" / "model.json").read_text())
+    (tmp_path / "run" / "model.json").write_text(json.dumps({**model, "checkpoint": "highway_eb"}))
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--resume", str(tmp_path / "run")])
+    assert e.value.code == 1 and "agents loaded the model" in capsys.readouterr().err
 
 
 def test_original_scenario_is_the_045_road_with_the_model_of_the_06_one():
