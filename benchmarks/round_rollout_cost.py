@@ -30,7 +30,6 @@ import time
 
 import numpy as np
 import torch
-from bayes_inverse.envs.core import BatchedSimulation
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.inference.empirical_prior import fit_windows
@@ -53,10 +52,10 @@ def candidates_by_unit(paths) -> dict[tuple, torch.Tensor]:
 
 @torch.no_grad()
 def rollout_cost(model, train: WindowDataset, keys: list[tuple], z: torch.Tensor, batch: int) -> dict:
-    """Roll out candidates ``z (U, S, latent)`` of units ``keys`` on each unit's windows, in calls
-    of about ``batch`` rollouts (as ``refinement.log_likelihood``). Returns the wall time, the
-    per-rollout summed iterations, the passes (per call and step, the batch's largest count) and
-    which rollouts had a failed re-plan."""
+    """Roll out candidates ``z (U, S, latent)`` of units ``keys`` on each unit's windows by the
+    model's game layer (``model.predict``, as the fit's ``refinement.log_likelihood``), in calls
+    of about ``batch`` rollouts. Returns the wall time, the per-rollout summed iterations, the
+    passes (per call and step, the batch's largest count) and which rollouts had a failed re-plan."""
     sc = model.scenario
     U, S, _ = z.shape
     rows = np.array(keys)  # (U, Pw)
@@ -72,16 +71,11 @@ def rollout_cost(model, train: WindowDataset, keys: list[tuple], z: torch.Tensor
     for lo in range(0, U * Pw, step):
         sl = slice(lo, lo + step)
         n = theta_w[sl].shape[0]
-        th = sc.with_hidden(known[sl].repeat_interleave(S, 0), theta_w[sl].reshape(n * S, -1))
-        sim = BatchedSimulation(sc, n * S, external=())
-        sim.reset(None, x0=before[sl].repeat_interleave(S, 0), theta=th)
-        its = torch.zeros(n * S, dtype=torch.long)
-        for _ in range(sc.window):
-            k = sim.step({}).solver_iterations
-            its += k
-            passes += int(k.max())
-        iterations.append(its)
-        failed.append(sim.fallbacks > 0)
+        _, report = model.predict(theta_w[sl].reshape(n * S, -1), before[sl].repeat_interleave(S, 0),
+                                  known[sl].repeat_interleave(S, 0))
+        passes += int(report.step_iterations.max(0).values.sum())
+        iterations.append(report.iterations)
+        failed.append(report.fallback_steps > 0)
     seconds = time.perf_counter() - t0
     return {"seconds": seconds, "iterations": torch.cat(iterations).numpy(), "failed": torch.cat(failed).numpy(),
             "passes": passes}
@@ -104,6 +98,9 @@ def main() -> None:
         raise SystemExit(f"--units, --repeats and --batch must be >= 1, got {args.units}, {args.repeats}, {args.batch}")
     torch.set_num_threads(args.threads)
     model = load_model(args.model)
+    if model.config.prediction not in ("closed_loop", "closed_loop_braking"):
+        raise SystemExit(f"--model {args.model}: a closed-loop fit's model is needed, this one's prediction is "
+                         f"{model.config.prediction!r}")
     sc = model.scenario
     train = fit_windows(WindowDataset.load(args.dataset).split()[0], args.min_start)
     rounds = {"first": candidates_by_unit(args.first), "second": candidates_by_unit(args.second)}

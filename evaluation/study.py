@@ -96,13 +96,11 @@ def agents_model(cfg: EvalConfig) -> dict:
     """The shipped VAE checkpoint the configuration's agents load: ``{"checkpoint": name,
     "sha256": ...}`` (``sha256`` ``None`` where none is shipped under that name). A run folder
     keeps it in ``model.json``, so that a run is not resumed with another model."""
-    from bayes_inverse.inference.checkpoints import SHIPPED
+    from bayes_inverse.inference.checkpoints import shipped_sha256
 
     profile = get_profile(cfg.profile)
     name = profile.model_name(profile.scenario(cfg.scenario))
-    side = SHIPPED / f"{name}.json"
-    sha = json.loads(side.read_text()).get("sha256") if side.exists() else None
-    return {"checkpoint": name, "sha256": sha}
+    return {"checkpoint": name, "sha256": shipped_sha256(name)}
 
 
 def run_study(cfg: EvalConfig, out: Path, progress: bool = True, workers: int | None = None) -> dict:

@@ -107,6 +107,13 @@ def load_model(path: str | Path, scenario: Scenario | None = None) -> Structured
     return model
 
 
+def shipped_sha256(name: str) -> str | None:
+    """The recorded ``sha256`` of the shipped checkpoint ``name`` (the one ``load_pretrained``
+    checks the file against), ``None`` where none is shipped under that name."""
+    side = (SHIPPED / f"{name}.pt").with_suffix(".json")
+    return json.loads(side.read_text()).get("sha256") if side.exists() else None
+
+
 def load_pretrained(name: str, scenario: Scenario | None = None) -> StructuredVAE:
     """The shipped checkpoint of scenario ``name``."""
     path = SHIPPED / f"{name}.pt"

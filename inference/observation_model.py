@@ -112,7 +112,12 @@ class Rollout(NamedTuple):
 
     converged: Tensor  #: bool: every re-plan's solve converged
     fallback_steps: Tensor  #: steps on which a failed solve made the players brake
-    iterations: Tensor  #: the re-plans' solver iterations, summed
+    step_iterations: Tensor  #: ``(B, W)``: each re-plan's solver iterations
+
+    @property
+    def iterations(self) -> Tensor:
+        """The re-plans' solver iterations, summed ``(B,)``."""
+        return self.step_iterations.sum(-1)
 
 
 def rollout_window(scenario, theta_hidden: Tensor, before: Tensor, theta_known: Tensor,
@@ -133,8 +138,6 @@ def rollout_window(scenario, theta_hidden: Tensor, before: Tensor, theta_known: 
         theta = scenario.with_hidden(theta_known.to(torch.float64), theta_hidden.to(torch.float64))
         sim = BatchedSimulation(scenario, before.shape[0], external=(), solver_options=solver_options, device=before.device)
         sim.reset(None, x0=before, theta=theta)
-        iterations = torch.zeros(before.shape[0], dtype=torch.long, device=before.device)
-        for _ in range(W):
-            iterations += sim.step({}).solver_iterations
+        iterations = torch.stack([sim.step({}).solver_iterations for _ in range(W)], -1)
         report = Rollout(sim.fallbacks == 0, sim.fallbacks.clone(), iterations)
         return (features or scenario.observe)(sim.states[:, 1 : W + 1]), report

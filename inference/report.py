@@ -172,9 +172,7 @@ def build_report(model_path: str, dataset: str, windows: int = 500, samples: int
     if training_dataset is None:
         train, _ = data.split()
     else:  # checked before anything is solved
-        train_data = WindowDataset.load(training_dataset)
-        sc.check_config(train_data.config, what=f"training dataset {training_dataset}")
-        train, _ = train_data.split()
+        train, _ = WindowDataset.load(training_dataset, sc).split()
         if len(train) == 0:
             raise ValueError(f"training dataset {training_dataset} has no training episodes (train_episodes = 0)")
     rng, sub = report_windows(data, windows, seed)

@@ -41,6 +41,8 @@ def test_rollout_at_the_truth_reproduces_the_episodes_windows(intersection, epis
     hidden, before, known = _inputs(sc, episodes, rows)
     pred, info = rollout_window(sc, hidden, before, known)
     assert pred.shape == episodes.windows[rows].shape
+    assert info.step_iterations.shape == (len(rows), sc.window) and (info.step_iterations >= 1).all()
+    torch.testing.assert_close(info.iterations, info.step_iterations.sum(-1), rtol=0, atol=0)
     ok = (info.fallback_steps == 0).numpy()
     assert ok.sum() >= len(rows) - 1
     err = np.abs(pred.numpy() - episodes.windows[rows])[ok]
