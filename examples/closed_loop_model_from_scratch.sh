@@ -9,8 +9,10 @@
 #    starts round 1 and its proposals: from the box a few candidates per episode carry its weight
 #    (median ESS about 4 of 60), which widens the modes EM fits to them.
 # 2. A quick sleep encoder of that prior (`PROPOSAL_SIMULATIONS` simulations).
-# 3. Round 1: every training episode, proposed by that encoder's posteriors; the round's prior is
-#    EM on these candidates alone (OUT/round1/prior.pt).
+# 3. Round 1: `FIRST_EPISODES` training episodes per shard (default 140, half of the 2-player
+#    intersection's; `all`: every one), proposed by that encoder's posteriors; the round's prior
+#    is EM on these candidates alone (OUT/round1/prior.pt). Every episode in round 1 took about
+#    twice as long, for a model within the same errors (BENCHMARKS, "A cheaper round 1").
 # 4. That prior's sleep encoder (OUT/encoder1): `SIMULATIONS` window simulations made in two
 #    shards (start states of random training windows). With SLEEP_EPISODES=N > 0 it trains
 #    instead on the windows of N closed-loop episodes simulated from the prior (`forward_kl
@@ -18,18 +20,20 @@
 #    data); on the 2-player intersection that calibrated no better (BENCHMARKS, "Whose
 #    miscalibration is it?").
 # 5. Rounds 2, ..., ROUNDS (default 2): `LATER_EPISODES` training episodes per shard (default 140,
-#    half of the 2-player intersection's; at most every one), from the last round's prior and
-#    proposed by its encoder, then that round's prior and encoder as in 3 and 4. On the 2-player
-#    intersection round 2 narrows the modes round 1 leaves wide; scoring every episode in it took
-#    43 min instead of 17 and calibrated no better (BENCHMARKS, "Round 2 from the box").
+#    half of the 2-player intersection's; at most every one; round r's seed SEED + r - 1 picks
+#    them), from the last round's prior and proposed by its encoder, then that round's prior and
+#    encoder as in 3 and 4. On the 2-player intersection round 2 narrows the modes round 1 leaves
+#    wide; scoring every episode in it took 43 min instead of 17 and calibrated no better
+#    (BENCHMARKS, "Round 2 from the box").
 # Run it from the repository root. The model is OUT/model.pt, the last round's encoder (load it
 # with `inference.checkpoints.load_model`), and its prior OUT/prior.pt. Each stage's wall time,
 # counted from the start, goes to OUT/timings.txt. With RESUME=1 the script continues a run in OUT
 # (interrupted, or with fewer ROUNDS): the stages listed there are skipped and the clock goes on
 # from the last one's time (the settings are not checked: give the run's own). Settings by
-# environment variables: START_EPISODES (round 0, per shard), LATER_EPISODES (rounds 2 and later,
-# per shard), CANDIDATES, COMPONENTS, POSTERIOR_COMPONENTS, VARIANCE, PROPOSAL_SIMULATIONS,
-# SLEEP_EPISODES, SIMULATIONS, ROUNDS, SEED, RESUME and ENCODER_FLAGS (e.g. --encoder-context).
+# environment variables: START_EPISODES (round 0, per shard), FIRST_EPISODES (round 1, per shard,
+# or `all`), LATER_EPISODES (rounds 2 and later, per shard), CANDIDATES, COMPONENTS,
+# POSTERIOR_COMPONENTS, VARIANCE, PROPOSAL_SIMULATIONS, SLEEP_EPISODES, SIMULATIONS, ROUNDS, SEED,
+# RESUME and ENCODER_FLAGS (e.g. --encoder-context).
 set -euo pipefail
 DATASET=${1:?usage: $0 DATASET OUT}
 OUT=${2:?usage: $0 DATASET OUT}
@@ -41,6 +45,7 @@ VARIANCE=${VARIANCE:-0.1}
 PROPOSAL_SIMULATIONS=${PROPOSAL_SIMULATIONS:-3000}
 SLEEP_EPISODES=${SLEEP_EPISODES:-0}
 SIMULATIONS=${SIMULATIONS:-20000}
+FIRST_EPISODES=${FIRST_EPISODES:-140}
 LATER_EPISODES=${LATER_EPISODES:-140}
 ROUNDS=${ROUNDS:-2}
 SEED=${SEED:-0}
@@ -48,11 +53,14 @@ ENCODER_FLAGS=${ENCODER_FLAGS:-}
 PY=${PY:-.venv/bin/python}
 export OMP_NUM_THREADS=1
 [ "$ROUNDS" -ge 1 ] 2>/dev/null || { echo "ROUNDS must be a whole number >= 1, got '$ROUNDS'" >&2; exit 2; }
+[ "$FIRST_EPISODES" = all ] || [ "$FIRST_EPISODES" -ge 1 ] 2>/dev/null || { echo "FIRST_EPISODES must be 'all' or a whole number >= 1, got '$FIRST_EPISODES'" >&2; exit 2; }
 [ "$LATER_EPISODES" -ge 1 ] 2>/dev/null || { echo "LATER_EPISODES must be a whole number >= 1, got '$LATER_EPISODES'" >&2; exit 2; }
 mkdir -p "$OUT"
 source "$(dirname "$0")/workers.sh"
 TRAIN=$(training_episodes "$DATASET")
-EPISODES=$(( (TRAIN + 1) / 2 ))  # round 1: every training episode, half in each shard
+EPISODES=$(( (TRAIN + 1) / 2 ))  # every training episode, half in each shard
+FIRST=$EPISODES
+[ "$FIRST_EPISODES" = all ] || FIRST=$(( FIRST_EPISODES < EPISODES ? FIRST_EPISODES : EPISODES ))
 LATER=$(( LATER_EPISODES < EPISODES ? LATER_EPISODES : EPISODES ))
 FIT="$PY -m bayes_inverse.inference.empirical_prior --dataset $DATASET --components $COMPONENTS
      --likelihood-variance $VARIANCE --prediction closed_loop --episode-windows 5 --noisy-windows
@@ -99,7 +107,7 @@ if ! finished proposal_encoder; then
 fi
 
 for r in $(seq 1 "$ROUNDS"); do
-  if [ "$r" = 1 ]; then init="$OUT/round0/prior.pt" proposal="$OUT/proposal/model.pt" seed=$SEED episodes=$EPISODES
+  if [ "$r" = 1 ]; then init="$OUT/round0/prior.pt" proposal="$OUT/proposal/model.pt" seed=$SEED episodes=$FIRST
   else init="$OUT/round$((r - 1))/prior.pt" proposal="$OUT/encoder$((r - 1))/model.pt" seed=$((SEED + r - 1)) episodes=$LATER
   fi
   for f in "$init" "$proposal"; do  # e.g. a RESUME of a folder of another layout

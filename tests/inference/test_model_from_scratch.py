@@ -82,10 +82,13 @@ def test_a_resumed_run_skips_the_finished_stages_and_ends_where_one_run_does(tmp
     assert all(torch.equal(a, b) for a, b in zip(resumed.state_dict().values(), contiguous.state_dict().values()))
 
 
-def test_the_scripts_window_simulations_encoder(tmp_path, dataset):
+def test_the_scripts_window_simulations_encoder_and_a_round_1_of_fewer_episodes(tmp_path, dataset):
     out = tmp_path / "run"
-    r = run_script(dataset, out, SLEEP_EPISODES="0", ROUNDS="1")
+    r = run_script(dataset, out, SLEEP_EPISODES="0", ROUNDS="1", FIRST_EPISODES="3")
     assert r.returncode == 0, r.stdout + r.stderr + "".join(p.read_text() for p in out.glob("*.log"))
+    for i in (0, 1):  # 3 of each shard's 4 training episodes
+        assert json.loads((out / f"round1_s{i}" / "prior.fit.json").read_text())["config"]["windows"] == 3
+    assert json.loads((out / "round1" / "prior.fit.json").read_text())["episodes"] == 6
     record = json.loads((out / "encoder1" / "record.json").read_text())
     assert "episodes" not in record["sleep"] and len(record["sleep"]["from_simulations"]) == 2
     assert (out / "model.pt").read_bytes() == (out / "encoder1" / "model.pt").read_bytes()
@@ -100,9 +103,11 @@ def test_a_resume_without_the_last_rounds_files_stops_with_a_clear_error(tmp_pat
     assert r.returncode == 2 and f"no {out / 'round1' / 'prior.pt'}, which round 2 starts from" in r.stderr
 
 
-def test_rounds_must_be_a_whole_number(tmp_path, dataset):
+def test_rounds_and_episodes_must_be_whole_numbers(tmp_path, dataset):
     r = run_script(dataset, tmp_path / "run", ROUNDS="0")
     assert r.returncode == 2 and "ROUNDS must be a whole number >= 1, got '0'" in r.stderr
+    r = run_script(dataset, tmp_path / "run", FIRST_EPISODES="half")
+    assert r.returncode == 2 and "FIRST_EPISODES must be 'all' or a whole number >= 1, got 'half'" in r.stderr
 
 
 def test_a_failed_worker_stops_the_script_before_the_next_stage(tmp_path, dataset):
