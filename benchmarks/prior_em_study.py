@@ -16,10 +16,14 @@ and measures, per number of EM iterations from the round's start:
 - the same with half the candidates per episode (how the spread moves with the Monte Carlo
   size: a spread the data set does not move, one the noise sets shrinks with fewer);
 - the estimate under the true prior (fitted to its draws in the latent space) and under the
-  converged fit with one mode's spread scaled (how flat the estimate is in that spread). ::
+  converged fit with one mode's spread scaled (how flat the estimate is in that spread); with
+  ``--scale-coordinates`` only those latent coordinates' spread (e.g. the straight goal's y). ::
 
     python benchmarks/prior_em_study.py --model inference/checkpoints/intersection_eb_episodes.pt \\
         --candidates runs/eb_cands_wide/round0.npz --out results/inference_empirical_prior/em_study.json
+
+Several ``--candidates`` files are the shards of one round (``--shard``): their episodes are
+pooled, and EM starts from the first file's start, as ``empirical_prior --from-candidates`` does.
 """
 from __future__ import annotations
 
@@ -40,6 +44,21 @@ def estimate(c: dict, fit) -> float:
     lw = torch.where(ok, c["log_lik"] - c["log_r"] + shared_mixture_log_density(c["z"], *fit), torch.full_like(c["log_r"], -math.inf))
     keep = ok.any(-1)
     return float((torch.logsumexp(lw[keep], -1) - math.log(c["z"].shape[1])).mean())
+
+
+def pooled(paths: list[str]) -> dict:
+    """The candidates of a round's shards, their episodes pooled (the first file's start)."""
+    files = [load_candidates(p) for p in paths]
+    first = files[0]
+    for p, f in zip(paths[1:], files[1:]):
+        if f["z"].shape[1:] != first["z"].shape[1:]:
+            raise ValueError(f"{p}: {tuple(f['z'].shape[1:])} candidates per episode, {paths[0]} has {tuple(first['z'].shape[1:])}")
+    rows = [tuple(r) for f in files for r in f["rows"].tolist()]
+    if len(set(rows)) != len(rows):
+        raise ValueError(f"{paths}: an episode is in more than one file (shards of one round hold disjoint episodes)")
+    out = {k: torch.cat([f[k] for f in files]) for k in ("z", "log_r", "log_lik")}
+    out.update({k: first[k] for k in ("start_log_weights", "start_means", "start_stds")})
+    return out
 
 
 def take(c: dict, units=None, cands=None) -> dict:
@@ -94,9 +113,12 @@ def true_prior(model, n: int, seed: int) -> tuple[dict, tuple]:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", required=True, help="a model of the scenario with the fit's latent space (identity decoder)")
-    ap.add_argument("--candidates", required=True, help="a round's candidates (empirical_prior --save-candidates)")
+    ap.add_argument("--candidates", required=True, nargs="+",
+                    help="a round's candidates (empirical_prior --save-candidates); several: its shards, pooled")
     ap.add_argument("--iterations", type=int, nargs="+", default=[0, 1, 2, 3, 5, 10, 20, 50, 100])
     ap.add_argument("--scales", type=float, nargs="+", default=[0.5, 1.0, 1.5, 2.0, 3.0, 4.0])
+    ap.add_argument("--scale-coordinates", type=int, nargs="+", default=None,
+                    help="the spread profile scales these latent coordinates' stds only (default: every one)")
     ap.add_argument("--samples", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--std-floor", type=float, default=1e-3)
@@ -104,7 +126,11 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     model = load_model(args.model)
-    c = load_candidates(args.candidates)
+    c = pooled(args.candidates)
+    h = c["z"].shape[-1]
+    coords = list(range(h)) if args.scale_coordinates is None else args.scale_coordinates
+    if not coords or any(not 0 <= j < h for j in coords) or len(set(coords)) != len(coords):
+        raise SystemExit(f"--scale-coordinates: distinct latent coordinates in 0..{h - 1}, got {args.scale_coordinates}")
     start = (c["start_log_weights"], c["start_means"], c["start_stds"])
     n, s, _ = c["z"].shape
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed))
@@ -134,9 +160,10 @@ def main(argv=None) -> None:
 
     def scaled(fit, k, factor):
         std = fit[2].clone()
-        std[k] = std[k] * factor
+        std[k, coords] = std[k, coords] * factor
         return fit[0], fit[1], std
 
+    out["scale_coordinates"] = coords
     out["spread_profile"] = [
         {"component": k, "mode": mode_of_component(model, conv, k), "scale": f, "estimate": estimate(c, scaled(conv, k, f)),
          "held_out_estimate": float(np.mean([estimate(take(c, folds[1 - i]), scaled(fold_fits[i], k, f)) for i in (0, 1)]))}
