@@ -33,8 +33,9 @@ import math
 import numpy as np
 import torch
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import em_fit, latents_inside, load_candidates, mixture_of_samples
+from bayes_inverse.inference.empirical_prior import em_fit, latents_inside, mixture_of_samples
 from bayes_inverse.inference.latent_prior import shared_mixture_log_density
+from bayes_inverse.inference.prior_candidates import pool_candidates
 from result_output import emit
 
 
@@ -46,19 +47,14 @@ def estimate(c: dict, fit) -> float:
     return float((torch.logsumexp(lw[keep], -1) - math.log(c["z"].shape[1])).mean())
 
 
-def pooled(paths: list[str]) -> dict:
-    """The candidates of a round's shards, their episodes pooled (the first file's start)."""
-    files = [load_candidates(p) for p in paths]
-    first = files[0]
-    for p, f in zip(paths[1:], files[1:]):
-        if f["z"].shape[1:] != first["z"].shape[1:]:
-            raise ValueError(f"{p}: {tuple(f['z'].shape[1:])} candidates per episode, {paths[0]} has {tuple(first['z'].shape[1:])}")
-    rows = [tuple(r) for f in files for r in f["rows"].tolist()]
-    if len(set(rows)) != len(rows):
-        raise ValueError(f"{paths}: an episode is in more than one file (shards of one round hold disjoint episodes)")
-    out = {k: torch.cat([f[k] for f in files]) for k in ("z", "log_r", "log_lik")}
-    out.update({k: first[k] for k in ("start_log_weights", "start_means", "start_stds")})
-    return out
+def pooled(model, paths: list[str]) -> dict:
+    """The candidates of a round's shards, their episodes pooled (``pool_candidates``; the first
+    file's start); an episode in two files is refused, not dropped."""
+    c = pool_candidates(model, paths)
+    if c["duplicate_units_dropped"]:
+        raise ValueError(f"{paths}: {c['duplicate_units_dropped']} episodes are in more than one file "
+                         "(shards of one round hold disjoint episodes)")
+    return c
 
 
 def take(c: dict, units=None, cands=None) -> dict:
@@ -126,12 +122,12 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     model = load_model(args.model)
-    c = pooled(args.candidates)
+    c = pooled(model, args.candidates)
     h = c["z"].shape[-1]
     coords = list(range(h)) if args.scale_coordinates is None else args.scale_coordinates
     if not coords or any(not 0 <= j < h for j in coords) or len(set(coords)) != len(coords):
         raise SystemExit(f"--scale-coordinates: distinct latent coordinates in 0..{h - 1}, got {args.scale_coordinates}")
-    start = (c["start_log_weights"], c["start_means"], c["start_stds"])
+    start = c["start"]
     n, s, _ = c["z"].shape
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed))
     folds = (perm[: n // 2], perm[n // 2:])

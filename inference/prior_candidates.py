@@ -3,8 +3,8 @@
 ``empirical_prior.fit_empirical_prior`` (``candidates_out``) keeps each round's candidate
 latents, their proposal and observation log densities, the dataset rows of each unit's windows
 and the fit EM started from (``save_candidates``; numbers and one string, loaded without
-pickle). ``refit_from_candidates`` runs EM again on one or several such files, e.g. shards of a
-round run as separate processes, pooled.
+pickle). ``pool_candidates`` pools one or several such files, e.g. shards of a round run as separate
+processes, and ``refit_from_candidates`` runs EM again on them.
 """
 from __future__ import annotations
 
@@ -68,20 +68,12 @@ def load_candidates(path: str | Path) -> dict:
     return out
 
 
-def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floor: float = 1e-3,
-                          merge_repeated: bool = False, factors: Factors | None = None) -> dict:
-    """Set ``model``'s mixture prior to EM's fit (``iterations`` from the first file's start) on
-    kept rounds' candidates (``save_candidates``; one path or several, e.g. shards of a round run
-    as separate processes: their units pooled); no solve. A unit whose windows an earlier file
-    already holds is dropped, or with ``merge_repeated`` (e.g. two rounds over the same
-    episodes) its candidates join that unit's: the unit's estimate is then the candidate-count
-    weighted mean of the files' estimates, each under its own proposal (units with fewer
-    candidates are padded with weight-0 ones). Each candidate's importance weight uses its own
-    proposal density ``log_r`` only, so files proposed from different fits (or whose EM started
-    from different fits) pool as they are; the start is where EM begins. Returns the record of
-    the refit, with the units' median effective sample size under the fit (padding excluded).
-    ``factors``: a prior factored over blocks of coordinates (``prior_factors``; EM from the
-    tied start, keeping the ties)."""
+def pool_candidates(model: StructuredVAE, paths, merge_repeated: bool = False) -> dict:
+    """The candidates of one or several ``save_candidates`` files for ``model``'s latent space,
+    their units pooled: ``z (N, S, h)``, ``log_r`` and ``log_lik (N, S)``, EM's ``start`` (the
+    first file's) and the counts of the pooling. A unit whose windows an earlier file already
+    holds is dropped, or with ``merge_repeated`` its candidates join that unit's (units with fewer
+    candidates are then padded with weight-0 ones: ``log_lik`` ``-inf``)."""
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
     K, h = len(model.prior_log_weights), model.config.latent_dim
     units: dict[tuple, list] = {}  # unit (its windows' rows) -> [(z, log_r, log_lik) per file holding it]
@@ -126,18 +118,38 @@ def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floo
         pad = S - len(x)
         return torch.cat([x, torch.full((pad, *x.shape[1:]), fill, dtype=x.dtype)]) if pad else x
 
-    z = torch.stack([padded(p, 0, 0.0) for p in units.values()])
-    log_r = torch.stack([padded(p, 1, 0.0) for p in units.values()])
-    ll = torch.stack([padded(p, 2, -math.inf) for p in units.values()])
-    start = (files[0]["start_log_weights"], files[0]["start_means"], files[0]["start_stds"])
+    keys = ("start_log_weights", "start_means", "start_stds")
+    return {"z": torch.stack([padded(p, 0, 0.0) for p in units.values()]),
+            "log_r": torch.stack([padded(p, 1, 0.0) for p in units.values()]),
+            "log_lik": torch.stack([padded(p, 2, -math.inf) for p in units.values()]),
+            "start": tuple(files[0][k] for k in keys),
+            "files_with_another_start": sum(not all(torch.equal(c[k], files[0][k]) for k in keys) for c in files[1:]),
+            "duplicate_units_dropped": dropped, "repeated_units_merged": merged,
+            "repeated_units_merged_unchecked": unchecked}
+
+
+def refit_from_candidates(model: StructuredVAE, paths, iterations: int, std_floor: float = 1e-3,
+                          merge_repeated: bool = False, factors: Factors | None = None) -> dict:
+    """Set ``model``'s mixture prior to EM's fit (``iterations`` from the first file's start) on
+    kept rounds' candidates (``save_candidates``; one path or several, e.g. shards of a round run
+    as separate processes: their units pooled by ``pool_candidates``). A unit whose windows an
+    earlier file already holds is dropped, or with ``merge_repeated`` (e.g. two rounds over the
+    same episodes) its candidates join that unit's: the unit's estimate is then the
+    candidate-count weighted mean of the files' estimates, each under its own proposal. Each
+    candidate's importance weight uses its own proposal density ``log_r`` only, so files proposed
+    from different fits (or whose EM started from different fits) pool as they are; the start is
+    where EM begins. Returns the record of the refit, with the units' median effective sample
+    size under the fit (padding excluded). ``factors``: a prior factored over blocks of
+    coordinates (``prior_factors``; EM from the tied start, keeping the ties)."""
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    c = pool_candidates(model, paths, merge_repeated)
+    z, log_r, ll, start = c["z"], c["log_r"], c["log_lik"], c["start"]
     fit, trace = em_fit(z, log_r, ll, start, iterations, std_floor, factors)
     ess = median_effective_sample_size(z, log_r, ll, fit)
     model.set_latent_prior(*fit)
-    starts = sum(not all(torch.equal(c[k], files[0][k]) for k in ("start_log_weights", "start_means", "start_stds"))
-                 for c in files[1:])
-    return {"from_candidates": [str(p) for p in paths], "iterations": iterations, "files_with_another_start": starts,
-            "episodes": int(z.shape[0]), "duplicate_units_dropped": dropped, "repeated_units_merged": merged,
-            "repeated_units_merged_unchecked": unchecked,
+    return {"from_candidates": [str(p) for p in paths], "iterations": iterations,
+            "files_with_another_start": c["files_with_another_start"], "episodes": int(z.shape[0]),
+            **{k: c[k] for k in ("duplicate_units_dropped", "repeated_units_merged", "repeated_units_merged_unchecked")},
             "candidates": int(z.shape[1]), "median_effective_sample_size": ess,
             "factors": None if factors is None else [list(b) for b in factors.blocks],
             "em_trace": trace[:: max(1, len(trace) // 10)],
