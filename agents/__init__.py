@@ -21,6 +21,7 @@ from .planners import (
     StaticPrior,
 )
 from .registry import available, make, register, register_policy, unregister
+from .settings import PlannerSettings
 
 __all__ = [
     "PAPER_AGENTS",
@@ -32,6 +33,7 @@ __all__ = [
     "GamePlanner",
     "GroundTruth",
     "LearnedPolicy",
+    "PlannerSettings",
     "PriorMLE",
     "RandomMLE",
     "StaticPrior",

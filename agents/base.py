@@ -28,7 +28,8 @@ import abc
 from collections.abc import Callable
 
 import numpy as np
-from bayes_inverse.inference.streams import episode_seed
+
+from bayes_inverse.seeding import episode_seed
 
 
 class Agent(abc.ABC):

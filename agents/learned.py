@@ -97,8 +97,8 @@ def load_policy(path: str | Path, scenario) -> tuple[MLPPolicy, dict]:
 class LearnedPolicy(Agent):
     """A trained policy network as a batched agent (deterministic actions); see the module docstring."""
 
-    def __init__(self, scenario, path: str | Path | None = None, seed: int = 0, profile=None):
-        """``profile`` (an evaluation profile, passed by the harness) changes nothing: a trained
+    def __init__(self, scenario, path: str | Path | None = None, seed: int = 0, settings=None):
+        """``settings`` (the planners' ``PlannerSettings``, passed by the harness under a profile) changes nothing: a trained
         policy has no planner settings."""
         super().__init__(scenario)
         self.seed = seed

@@ -27,13 +27,13 @@ residual). Randomness (posterior samples, k-means seeding, initial guesses) come
 per episode (``EpisodeStreams``), seeded at every ``reset`` from the episode's seed, so an
 episode plays the same alone and in any batch.
 
-Evaluation profiles (``envs/scenarios/profiles.py``): every planner takes ``profile=`` (default:
-the project's own settings) and reads from it the robot's fallbacks (``robot_on_failure``;
-``gt_on_failure`` while it follows the GT plan, and for B-PinE's first window), the warm
-starts (``warm_start_shift``), the scenario its VAE checkpoint was trained for
-(``model_scenario``: the model is loaded for that one, so a model trained at road width 0.6
-plans in a scenario of width 0.45) and, for the MLE agents, the MLE variant (``mle``,
-``mle_solver``, ``mle_prediction_horizon``). ``last_step["fallback"]`` marks every step whose
+Settings (``settings.PlannerSettings``; an evaluation profile makes them): every planner takes
+``settings=`` (default: the project's own) and reads from it the robot's fallbacks
+(``robot_on_failure``; ``gt_on_failure`` while it follows the GT plan, and for B-PinE's first
+window), the warm starts (``warm_start_shift``), the VAE checkpoint and the scenario it was
+trained for (``model``, ``model_scenario``: the model is loaded for that one, so a model trained
+at road width 0.6 plans in a scenario of width 0.45) and, for the MLE agents, the MLE variant
+(``mle``, ``mle_solver``, ``mle_prediction_horizon``). ``last_step["fallback"]`` marks every step whose
 solve failed, whatever the robot then applied.
 """
 from __future__ import annotations
@@ -43,17 +43,16 @@ import abc
 import numpy as np
 import torch
 from bayes_inverse.envs.observation import ObservationLayout
-from bayes_inverse.envs.scenarios.profiles import DEFAULT as DEFAULT_PROFILE
-from bayes_inverse.envs.scenarios.profiles import EvalProfile, get_profile
-from bayes_inverse.inference import load_pretrained
 from bayes_inverse.inference.belief import Belief, kmeans
 from bayes_inverse.inference.mle import DEFAULT_SOLVER as MLE_SOLVER
 from bayes_inverse.inference.mle import MLEConfig, MLEstimator
-from bayes_inverse.inference.streams import EpisodeStreams
 from bayes_inverse.solver import SolverOptions, multi_hypothesis_game, shift_warm_start, solve
+
+from bayes_inverse.seeding import EpisodeStreams
 
 from .base import Agent
 from .registry import register
+from .settings import PlannerSettings
 
 Tensor = torch.Tensor
 
@@ -71,12 +70,14 @@ class GamePlanner(Agent):
     first_window_as_gt = False
 
     def __init__(self, scenario, seed: int = 0, solver_options: SolverOptions | None = None,
-                 profile: EvalProfile | str | None = None):
+                 settings: PlannerSettings | None = None):
         super().__init__(scenario)
         self.layout = ObservationLayout.of(scenario)
         self.seed = seed
         self.solver_options = solver_options
-        self.profile = DEFAULT_PROFILE if profile is None else get_profile(profile)
+        if settings is not None and not isinstance(settings, PlannerSettings):
+            raise ValueError(f"settings must be a PlannerSettings, got {type(settings).__name__}")
+        self.settings = PlannerSettings() if settings is None else settings
         self._warm = None
         self.last_solution = None  #: the latest step's batched solve (``GameSolution``)
         self._generator: EpisodeStreams | None = None
@@ -90,9 +91,9 @@ class GamePlanner(Agent):
         return self._generator
 
     def pretrained(self):
-        """The shipped VAE the profile names (``model_name``), for the scenario it names for the
-        model (``model_scenario``)."""
-        return load_pretrained(self.profile.model_name(self.scenario), self.profile.model_scenario(self.scenario))
+        """The shipped VAE the settings name (``model``), for the scenario it was trained for
+        (``model_scenario``)."""
+        return self.settings.pretrained(self.scenario)
 
     # -- helpers --------------------------------------------------------------------------
     def parse(self, obs: np.ndarray) -> dict:
@@ -131,13 +132,13 @@ class GamePlanner(Agent):
         game = self.planning_game(False) if game is None else game
         sol = solve(game, self.game_states(game, x), theta, warm_start=self._warm, options=self.solver_options)
         self.last_solution = sol
-        self._warm = shift_warm_start(game, sol, steps=self.profile.warm_start_shift)
+        self._warm = shift_warm_start(game, sol, steps=self.settings.warm_start_shift)
         return self._apply(x, self.robot_controls(game, sol), sol.converged, on_failure)
 
     def _apply(self, x: Tensor, u: Tensor, ok: Tensor, on_failure: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """``u`` where the solve converged; elsewhere the robot's brake (``profile.robot_on_failure``),
+        """``u`` where the solve converged; elsewhere the robot's brake (``settings.robot_on_failure``),
         or with ``on_failure="unconverged_plan"`` the unconverged ``u`` where it is finite."""
-        if self.profile.robot_on_failure == "max_deceleration":
+        if self.settings.robot_on_failure == "max_deceleration":
             safe = self.scenario.max_deceleration_controls(x)[:, self._rs]
         else:
             safe = self.scenario.safe_controls(x)[:, self._rs]
@@ -152,7 +153,7 @@ class GamePlanner(Agent):
         warmup = self.uses_gt_warmup and first_window
         theta = self.truth(info) if warmup else self.estimate(p, info)
         as_gt = warmup or self.follows_gt or (first_window and self.first_window_as_gt)
-        u, fb = self.plan(p["state"], theta, self.profile.gt_on_failure if as_gt else None, self.planning_game(warmup))
+        u, fb = self.plan(p["state"], theta, self.settings.gt_on_failure if as_gt else None, self.planning_game(warmup))
         self.last_step = {"fallback": fb, "gt_warmup": np.full(len(fb), warmup)}
         return u
 
@@ -250,7 +251,7 @@ class _MLE(GamePlanner):
         super().__init__(scenario, **kw)
         self.model = model
         if prediction_horizon is None:
-            prediction_horizon = self.profile.mle_prediction_horizon
+            prediction_horizon = self.settings.mle_prediction_horizon
         if prediction_horizon is None:  # the same observation model as the VAE's
             if model is None:
                 try:
@@ -258,8 +259,8 @@ class _MLE(GamePlanner):
                 except FileNotFoundError:
                     model = None
             prediction_horizon = model.config.prediction_horizon if model is not None else 0
-        if self.profile.mle or self.profile.mle_solver:
-            self.mle = MLEstimator(scenario, MLEConfig(**dict(self.profile.mle)), MLE_SOLVER.replace(**dict(self.profile.mle_solver)),
+        if self.settings.mle or self.settings.mle_solver:
+            self.mle = MLEstimator(scenario, MLEConfig(**dict(self.settings.mle)), MLE_SOLVER.replace(**dict(self.settings.mle_solver)),
                                    prediction_horizon=prediction_horizon)
         else:
             self.mle = MLEstimator(scenario, prediction_horizon=prediction_horizon)
@@ -289,8 +290,8 @@ class _MLE(GamePlanner):
         known = self.known(p)
         if self._est is None:
             self._est = self.initial_guess(len(known))
-        # the window moved by one step since the last call: so does the warm start (unless the profile reuses it as it is)
-        warm = None if self._mle_warm is None else shift_warm_start(self.mle.game, self._mle_warm, steps=self.profile.warm_start_shift)
+        # the window moved by one step since the last call: so does the warm start (unless the settings reuse it as it is)
+        warm = None if self._mle_warm is None else shift_warm_start(self.mle.game, self._mle_warm, steps=self.settings.warm_start_shift)
         window, before = p["window"], p["before"]
         if self._own_window:
             W = self.scenario.window
@@ -312,8 +313,8 @@ class RandomMLE(_MLE):
 class PriorMLE(_MLE):
     def __init__(self, scenario, model=None, **kw):
         if model is None:
-            profile = DEFAULT_PROFILE if kw.get("profile") is None else get_profile(kw["profile"])
-            model = load_pretrained(profile.model_name(scenario), profile.model_scenario(scenario))
+            settings = kw.get("settings")  # checked by GamePlanner
+            model = (settings if isinstance(settings, PlannerSettings) else PlannerSettings()).pretrained(scenario)
         super().__init__(scenario, model=model, **kw)
         self.belief = Belief(model)
 

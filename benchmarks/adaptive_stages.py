@@ -22,8 +22,8 @@ import statistics
 import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
-from bayes_inverse.inference.empirical_prior import EmpiricalPriorConfig, fit_empirical_prior
-from bayes_inverse.inference.train import feature_statistics
+from bayes_inverse.inference.empirical_bayes.empirical_prior import EmpiricalPriorConfig, fit_empirical_prior
+from bayes_inverse.inference.training.train import feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
 from result_output import emit
 

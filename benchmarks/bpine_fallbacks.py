@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from bayes_inverse.agents.planners import BayesPinE
-from bayes_inverse.envs.scenarios.profiles import get_profile
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 from bayes_inverse.evaluation.harness import TrialSpec, load_records
+from bayes_inverse.evaluation.profiles import get_profile
 from bayes_inverse.inference.checkpoints import load_model
 from bayes_inverse.solver.result import Status
 from result_output import emit
@@ -45,7 +45,7 @@ def replay(spec: TrialSpec, model_path: str, trials: list[int]) -> dict:
     profile = get_profile(spec.profile)
     env = BayesInverseVectorEnv(num_envs=len(trials), scenario=profile.scenario(spec.scenario), **profile.env_kwargs())
     sc = env.scenario
-    agent = BayesPinE(sc, model=load_model(model_path, sc), seed=spec.seed, **profile.agent_kwargs())
+    agent = BayesPinE(sc, model=load_model(model_path, sc), seed=spec.seed, **profile.agent_kwargs(spec.scenario))
     draws = [spec.episodes(sc, t, 1) for t in trials]  # each trial's own draw, as the study's
     x0, theta, modes = (np.concatenate([d[j] for d in draws]) for j in range(3))
     obs, info = env.reset(seed=spec.trial_seed(trials[0]), options={"x0": x0, "theta": theta, "modes": modes})

@@ -48,12 +48,12 @@ import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.forward_kl import _noisy_windows, sleep_validation_rows
-from bayes_inverse.inference.posterior_metrics import mode_mass
-from bayes_inverse.inference.reference_posterior import importance_posterior, reference_windows, report_windows
+from bayes_inverse.inference.quality.posterior_metrics import mode_mass
+from bayes_inverse.inference.quality.reference_posterior import importance_posterior, reference_windows, report_windows
+from bayes_inverse.inference.quality.report import informativeness
 from bayes_inverse.inference.refinement import RefinementConfig, refine_posterior
-from bayes_inverse.inference.report import informativeness
-from bayes_inverse.inference.sleep_simulations import load_simulations
+from bayes_inverse.inference.training.forward_kl import _noisy_windows, sleep_validation_rows
+from bayes_inverse.inference.training.sleep_simulations import load_simulations
 from calibration_noisy_windows import rate_samples
 from result_output import emit
 

@@ -25,8 +25,8 @@ import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.posterior_metrics import coverage, coverage_standard_error, hdr_rank
-from bayes_inverse.inference.report import informativeness, report_windows
+from bayes_inverse.inference.quality.posterior_metrics import coverage, coverage_standard_error, hdr_rank
+from bayes_inverse.inference.quality.report import informativeness, report_windows
 from result_output import emit
 
 

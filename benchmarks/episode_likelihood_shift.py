@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import episode_window_rows
-from bayes_inverse.inference.prior_summaries import human_dim, own_modes
+from bayes_inverse.inference.empirical_bayes.empirical_prior import episode_window_rows
+from bayes_inverse.inference.quality.prior_summaries import human_dim, own_modes
 from bayes_inverse.inference.refinement import log_likelihood
 from result_output import emit
 

@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset, generate_episodes, slice_windows
 from bayes_inverse.inference.checkpoints import load_model, save_model
-from bayes_inverse.inference.forward_kl import ForwardKLConfig, train_encoder, with_encoder
-from bayes_inverse.inference.sleep_simulations import (
+from bayes_inverse.inference.training.forward_kl import ForwardKLConfig, train_encoder, with_encoder
+from bayes_inverse.inference.training.sleep_simulations import (
     load_episode_simulations,
     load_simulations,
     save_episode_simulations,

@@ -30,10 +30,10 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import em_fit, latents_inside, load_candidates
+from bayes_inverse.inference.empirical_bayes.empirical_prior import em_fit, latents_inside, load_candidates
 from bayes_inverse.inference.latent_prior import shared_mixture_log_density
-from bayes_inverse.inference.posterior_metrics import energy_distance, hdr_rank
-from bayes_inverse.inference.report import reference_windows, report_windows
+from bayes_inverse.inference.quality.posterior_metrics import energy_distance, hdr_rank
+from bayes_inverse.inference.quality.report import reference_windows, report_windows
 from result_output import emit
 
 

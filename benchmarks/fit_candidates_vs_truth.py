@@ -30,12 +30,12 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import fit_windows
-from bayes_inverse.inference.prior_candidates import load_candidates
-from bayes_inverse.inference.prior_em import candidate_log_weights
-from bayes_inverse.inference.prior_proposals import box_uniform_log_density
-from bayes_inverse.inference.prior_starts import init_from_record
-from bayes_inverse.inference.prior_summaries import human_dim, own_modes
+from bayes_inverse.inference.empirical_bayes.empirical_prior import fit_windows
+from bayes_inverse.inference.empirical_bayes.prior_candidates import load_candidates
+from bayes_inverse.inference.empirical_bayes.prior_em import candidate_log_weights
+from bayes_inverse.inference.empirical_bayes.prior_proposals import box_uniform_log_density
+from bayes_inverse.inference.empirical_bayes.prior_starts import init_from_record
+from bayes_inverse.inference.quality.prior_summaries import human_dim, own_modes
 from bayes_inverse.inference.refinement import log_likelihood
 from result_output import emit
 

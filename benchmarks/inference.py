@@ -32,7 +32,7 @@ from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.mle import MLEstimator
 from bayes_inverse.inference.observation_model import prediction_game
 from bayes_inverse.inference.refinement import RefinementConfig, refine_posterior
-from bayes_inverse.inference.train import WarmStartCache, dataset_tensors, feature_statistics
+from bayes_inverse.inference.training.train import WarmStartCache, dataset_tensors, feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE
 from timing import median_time
 

@@ -45,8 +45,8 @@ from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference import streams
 from bayes_inverse.inference.belief import kmeans, q_latents
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.posterior_metrics import energy_distance, hdr_rank, mode_mass
-from bayes_inverse.inference.report import importance_posterior, prior_summary
+from bayes_inverse.inference.quality.posterior_metrics import energy_distance, hdr_rank, mode_mass
+from bayes_inverse.inference.quality.report import importance_posterior, prior_summary
 from bayes_inverse.inference.vae import StructuredVAE
 
 Tensor = torch.Tensor

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import load_candidates
+from bayes_inverse.inference.empirical_bayes.empirical_prior import load_candidates
 from bayes_inverse.inference.refinement import log_likelihood
 from bayes_inverse.inference.vae import StructuredVAE
 from exact_posterior_by_reweighting import identity_log_jacobian

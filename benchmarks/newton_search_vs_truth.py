@@ -22,10 +22,10 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.prior_candidates import load_candidates
-from bayes_inverse.inference.prior_em import candidate_log_weights
-from bayes_inverse.inference.prior_newton import DIFFERENCES, episode_residuals, model_newton_adapter
-from bayes_inverse.inference.prior_proposals import latents_inside
+from bayes_inverse.inference.empirical_bayes.prior_candidates import load_candidates
+from bayes_inverse.inference.empirical_bayes.prior_em import candidate_log_weights
+from bayes_inverse.inference.empirical_bayes.prior_newton import DIFFERENCES, episode_residuals, model_newton_adapter
+from bayes_inverse.inference.empirical_bayes.prior_proposals import latents_inside
 from fit_candidates_vs_truth import prior_of
 from result_output import emit
 

@@ -45,11 +45,17 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import em_fit
+from bayes_inverse.inference.empirical_bayes.empirical_prior import em_fit
 from bayes_inverse.inference.latent_prior import shared_mixture_log_density
-from bayes_inverse.inference.posterior_metrics import CALIBRATION_LEVELS, coverage, energy_distance, hdr_rank, mode_mass
+from bayes_inverse.inference.quality.posterior_metrics import (
+    CALIBRATION_LEVELS,
+    coverage,
+    energy_distance,
+    hdr_rank,
+    mode_mass,
+)
+from bayes_inverse.inference.quality.report import importance_posterior
 from bayes_inverse.inference.refinement import log_likelihood
-from bayes_inverse.inference.report import importance_posterior
 
 Tensor = torch.Tensor
 

@@ -54,7 +54,7 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import em_fit as fit_prior
+from bayes_inverse.inference.empirical_bayes.empirical_prior import em_fit as fit_prior
 from bayes_inverse.inference.latent_prior import shared_mixture_log_density
 from bayes_inverse.inference.refinement import log_likelihood
 

@@ -42,10 +42,10 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import episode_window_rows, fit_windows
-from bayes_inverse.inference.prior_candidates import save_candidates
-from bayes_inverse.inference.prior_proposals import latents_inside
-from bayes_inverse.inference.prior_starts import init_from_record
+from bayes_inverse.inference.empirical_bayes.empirical_prior import episode_window_rows, fit_windows
+from bayes_inverse.inference.empirical_bayes.prior_candidates import save_candidates
+from bayes_inverse.inference.empirical_bayes.prior_proposals import latents_inside
+from bayes_inverse.inference.empirical_bayes.prior_starts import init_from_record
 from bayes_inverse.inference.refinement import log_likelihood
 from result_output import emit
 

@@ -33,9 +33,9 @@ import math
 import numpy as np
 import torch
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import em_fit, latents_inside, mixture_of_samples
+from bayes_inverse.inference.empirical_bayes.empirical_prior import em_fit, latents_inside, mixture_of_samples
+from bayes_inverse.inference.empirical_bayes.prior_candidates import pool_candidates
 from bayes_inverse.inference.latent_prior import shared_mixture_log_density
-from bayes_inverse.inference.prior_candidates import pool_candidates
 from result_output import emit
 
 

@@ -16,7 +16,7 @@ import argparse
 
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.prior_summaries import largest_errors, per_human_summary
+from bayes_inverse.inference.quality.prior_summaries import largest_errors, per_human_summary
 from result_output import emit
 
 

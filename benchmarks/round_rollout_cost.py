@@ -32,8 +32,8 @@ import numpy as np
 import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.empirical_prior import fit_windows
-from bayes_inverse.inference.prior_candidates import load_candidates
+from bayes_inverse.inference.empirical_bayes.empirical_prior import fit_windows
+from bayes_inverse.inference.empirical_bayes.prior_candidates import load_candidates
 from result_output import emit
 
 

@@ -25,9 +25,9 @@ import torch
 from bayes_inverse.envs.datasets import WindowDataset
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.checkpoints import load_model
-from bayes_inverse.inference.forward_kl import _known, _noisy_windows, sleep_validation_rows
-from bayes_inverse.inference.posterior_metrics import CALIBRATION_LEVELS, coverage, hdr_rank
-from bayes_inverse.inference.sleep_simulations import load_simulations
+from bayes_inverse.inference.quality.posterior_metrics import CALIBRATION_LEVELS, coverage, hdr_rank
+from bayes_inverse.inference.training.forward_kl import _known, _noisy_windows, sleep_validation_rows
+from bayes_inverse.inference.training.sleep_simulations import load_simulations
 from result_output import emit
 
 

@@ -36,7 +36,9 @@ import torch
 from bayes_inverse.solver import SolverOptions, shift_warm_start, solve, stage_costs
 
 from .scenarios.base import Scenario
-from .scenarios.profiles import HUMAN_ON_FAILURE
+
+#: what a simulated human does when its game solve fails (``BatchedSimulation(human_on_failure=...)``)
+HUMAN_ON_FAILURE = ("brake", "unconverged_plan")
 
 Tensor = torch.Tensor
 

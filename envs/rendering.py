@@ -14,10 +14,12 @@ predicted trajectories ``(T+1, 2)`` (intersection) drawn as lines, with optional
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .scenarios.base import Scenario
+if TYPE_CHECKING:  # the scenarios draw themselves through this module (Scenario.renderer)
+    from .scenarios.base import Scenario
 
 COLORS = {"robot": "#d62728", "human": "#2ca02c"}
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bayes_inverse.envs.scenarios.profiles import get_profile
+from bayes_inverse.evaluation.profiles import get_profile
 
 from . import analysis
 from .harness import load_arrays

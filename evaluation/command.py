@@ -55,7 +55,7 @@ from pathlib import Path
 import torch
 from bayes_inverse.agents import PAPER_AGENTS, available
 from bayes_inverse.envs import SCENARIOS
-from bayes_inverse.envs.scenarios.profiles import PROFILES
+from bayes_inverse.evaluation.profiles import PROFILES
 
 from bayes_inverse.cli import non_negative_int, positive_int
 

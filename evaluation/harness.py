@@ -39,10 +39,11 @@ from pathlib import Path
 import bayes_inverse.agents  # noqa: F401  (registers the paper's agents)
 import numpy as np
 from bayes_inverse.agents import make
-from bayes_inverse.envs.scenarios.profiles import get_profile
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
-from bayes_inverse.inference.streams import episode_seed
+from bayes_inverse.evaluation.profiles import get_profile
 from bayes_inverse.solver import compiled_solves
+
+from bayes_inverse.seeding import episode_seed
 
 try:
     import fcntl
@@ -141,7 +142,7 @@ def _run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict],
     profile = get_profile(spec.profile)
     env = BayesInverseVectorEnv(num_envs=n, scenario=profile.scenario(spec.scenario), **profile.env_kwargs())
     sc = env.scenario
-    agent = make(spec.agent, sc, seed=spec.seed, **{**profile.agent_kwargs(), **dict(spec.agent_kwargs)})
+    agent = make(spec.agent, sc, seed=spec.seed, **{**profile.agent_kwargs(spec.scenario), **dict(spec.agent_kwargs)})
     t0 = time.perf_counter()
     x0, theta, modes = spec.episodes(sc, first, n)
     obs, info = env.reset(seed=spec.trial_seed(first), options={"x0": x0, "theta": theta, "modes": modes})
@@ -387,11 +388,11 @@ def run_trials(spec: TrialSpec, out_dir: Path, backend: str = "local", progress:
             elif backend == "processes":
                 from .process_backend import run_chunks_in_processes
 
-                finished = run_chunks_in_processes(spec, todo, workers)
+                finished = run_chunks_in_processes(run_chunk_task, spec, todo, workers)
             else:
                 from .ray_backend import run_chunks_on_ray
 
-                finished = run_chunks_on_ray(spec, todo)
+                finished = run_chunks_on_ray(run_chunk_task, spec, todo)
             for k, records, arrays in finished:
                 _write(agent_dir, k, records, arrays)
                 if bar is not None:

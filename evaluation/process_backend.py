@@ -1,9 +1,10 @@
 """Spread trial chunks over worker processes on this machine (``--backend processes``).
 
-Each chunk runs ``harness.run_chunk`` in a worker with the chunk's own seeds, so the records
-are the ones a local run writes; the parent writes each chunk's files as it arrives. Workers
-are started with ``spawn`` (a forked copy of a process whose torch thread pool already runs is
-unsafe) and run ``harness.run_chunk_task``: one torch thread each (``harness.TASK_THREADS``).
+Each chunk runs the harness's task (``harness.run_chunk_task``, passed in by ``harness.run_trials``)
+in a worker with the chunk's own seeds, so the records are the ones a local run writes; the
+parent writes each chunk's files as it arrives. Workers are started with ``spawn`` (a forked
+copy of a process whose torch thread pool already runs is unsafe); the task uses one torch
+thread each (``harness.TASK_THREADS``).
 The default number of workers is the number of cores this process may use.
 Nothing beyond the standard library is needed (the ``ray`` backend does the same on a
 cluster). As with Ray, a worker knows the registry's agents and those of the spec's plugin
@@ -17,8 +18,6 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
-
-from .harness import run_chunk_task
 
 
 def default_workers() -> int:
@@ -38,9 +37,10 @@ def check_workers(workers) -> int:
     return workers
 
 
-def run_chunks_in_processes(spec, chunks, workers: int | None = None):
+def run_chunks_in_processes(task, spec, chunks, workers: int | None = None):
     """Yield ``(k, records, arrays)`` for every chunk ``(k, first, n)`` of ``chunks``, in the
-    order they finish, computed by up to ``workers`` processes. An error in a chunk is raised
+    order they finish, ``task(spec, k, first, n)`` (a module-level function, so that it pickles)
+    computed by up to ``workers`` processes. An error in a chunk is raised
     here (the chunks still queued are cancelled; the finished ones have been yielded)."""
     chunks = list(chunks)
     if not chunks:
@@ -48,7 +48,7 @@ def run_chunks_in_processes(spec, chunks, workers: int | None = None):
     workers = min(check_workers(workers), len(chunks))
     pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
     try:
-        futures = {pool.submit(run_chunk_task, spec, k, first, n): k for k, first, n in chunks}
+        futures = {pool.submit(task, spec, k, first, n): k for k, first, n in chunks}
         for f in cf.as_completed(futures):
             records, arrays = f.result()
             yield futures[f], records, arrays

@@ -1,7 +1,7 @@
 """Spread trial chunks over a Ray cluster (extra ``ray``).
 
-Each chunk becomes one Ray task running ``harness.run_chunk`` with the chunk's own seed, so
-the records are the ones a local run writes. A task uses one torch thread
+Each chunk becomes one Ray task running the harness's task (``harness.run_chunk_task``, passed in
+by ``harness.run_trials``) with the chunk's own seed, so the records are the ones a local run writes. A task uses one torch thread
 (``torch.set_num_threads(1)`` at its start): Ray runs one task per CPU, and several tasks
 each with torch's default of one thread per core oversubscribe the cores (on 2 cores, several
 such processes ran 12x slower instead of about 3x). Connect to a cluster with
@@ -9,8 +9,6 @@ such processes ran 12x slower instead of about 3x). Connect to a cluster with
 plugin modules are imported in the workers before the agent is made.
 """
 from __future__ import annotations
-
-from .harness import TASK_THREADS, run_chunk_task  # noqa: F401  (the task each chunk runs)
 
 
 def _ray():
@@ -28,12 +26,13 @@ def connect(address: str) -> None:
     _ray().init(address=address, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
 
 
-def run_chunks_on_ray(spec, chunks):
+def run_chunks_on_ray(task, spec, chunks):
+    """As ``process_backend.run_chunks_in_processes``, each chunk ``task(spec, k, first, n)`` a Ray task."""
     ray = _ray()
 
     if not ray.is_initialized():
         ray.init(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(run_chunk_task)
+    remote = ray.remote(num_cpus=1)(task)
     futures = {remote.remote(spec, k, first, n): k for k, first, n in chunks}
     pending = list(futures)
     try:

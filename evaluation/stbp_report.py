@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from bayes_inverse.agents import make
-from bayes_inverse.envs.scenarios.profiles import get_profile
+from bayes_inverse.evaluation.profiles import get_profile
 
 from . import analysis
 from .harness import TrialSpec, load_arrays, load_records
@@ -50,7 +50,7 @@ def prior_sample_split(run: Path, thresholds=()) -> dict:
     setting_of = dict(zip(np.asarray(ga["trials"])[order].tolist(), settings_all.tolist()))
     threshold = analysis.collision_threshold(list(gt.values()))["threshold"]
     spec = TrialSpec(cfg["scenario"], "St-BP", cfg["trials"], cfg["seed"], cfg["chunk_size"], profile=profile.name)
-    agent = make("St-BP", sc, seed=cfg["seed"], **profile.agent_kwargs())
+    agent = make("St-BP", sc, seed=cfg["seed"], **profile.agent_kwargs(cfg["scenario"]))
     samples = agent.samples_for([spec.agent_seed(t) for t in trials])
     # the mode depends on the hidden entries only: the known ones are left at zero
     theta = sc.with_hidden(torch.zeros(len(trials), sc.game.param_dim, dtype=torch.float64), samples).numpy()

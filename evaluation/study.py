@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from bayes_inverse.agents import PAPER_AGENTS, available
 from bayes_inverse.envs import SCENARIOS
-from bayes_inverse.envs.scenarios.profiles import PROFILES, get_profile
+from bayes_inverse.evaluation.profiles import PROFILES, get_profile
 
 from . import analysis, figures, tables
 from .harness import BACKENDS, TrialSpec, import_plugins, load_arrays, run_folder_lock, run_trials

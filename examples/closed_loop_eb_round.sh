@@ -42,8 +42,8 @@ mkdir -p "$OUT"
 source "$(dirname "$0")/workers.sh"
 TRAIN=$(training_episodes "$DATASET")
 EPISODES=$(( (TRAIN + 1) / 2 ))  # every training episode, half in each shard
-EB="$PY -m bayes_inverse.inference.empirical_prior --dataset $DATASET $MODEL_FLAGS --threads 1"
-KL="$PY -m bayes_inverse.inference.forward_kl --dataset $DATASET --model $OUT/prior.pt"
+EB="$PY -m bayes_inverse.inference.empirical_bayes --dataset $DATASET $MODEL_FLAGS --threads 1"
+KL="$PY -m bayes_inverse.inference.training.forward_kl --dataset $DATASET --model $OUT/prior.pt"
 
 for i in 0 1; do
   $EB $ROUND_FLAGS --windows $EPISODES --candidates $CANDIDATES --rounds 1 --init-prior "$PRIOR" \

@@ -62,10 +62,10 @@ EPISODES=$(( (TRAIN + 1) / 2 ))  # every training episode, half in each shard
 FIRST=$EPISODES
 [ "$FIRST_EPISODES" = all ] || FIRST=$(( FIRST_EPISODES < EPISODES ? FIRST_EPISODES : EPISODES ))
 LATER=$(( LATER_EPISODES < EPISODES ? LATER_EPISODES : EPISODES ))
-FIT="$PY -m bayes_inverse.inference.empirical_prior --dataset $DATASET --components $COMPONENTS
+FIT="$PY -m bayes_inverse.inference.empirical_bayes --dataset $DATASET --components $COMPONENTS
      --likelihood-variance $VARIANCE --prediction closed_loop --episode-windows 5 --noisy-windows
      --candidates $CANDIDATES --rounds 1 --widen 3 --proposal-widen 2.0 --threads 1"
-KL="$PY -m bayes_inverse.inference.forward_kl --dataset $DATASET --threads 1 --quiet"
+KL="$PY -m bayes_inverse.inference.training.forward_kl --dataset $DATASET --threads 1 --quiet"
 sleep_encoder() {  # PRIOR SIMULATIONS FIRST_SEED SIMS_NAME RUN: simulations in two shards, then the encoder in OUT/RUN
   local prior=$1 half=$(( $2 / 2 )) seed=$3 sims=$4 run=$5 i
   for i in 0 1; do
@@ -77,7 +77,7 @@ sleep_encoder() {  # PRIOR SIMULATIONS FIRST_SEED SIMS_NAME RUN: simulations in 
     --posterior-components $POSTERIOR_COMPONENTS $ENCODER_FLAGS --out "$OUT/$run" > "$OUT/$run.log" 2>&1
 }
 pool() {  # ROUND: EM on both shards' kept candidates, the round's prior OUT/ROUND/prior.pt
-  $PY -m bayes_inverse.inference.empirical_prior --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
+  $PY -m bayes_inverse.inference.empirical_bayes --dataset "$DATASET" --components $COMPONENTS --likelihood-variance $VARIANCE \
     --prediction closed_loop --from-candidates "$OUT/$1_s0/round0.npz" "$OUT/$1_s1/round0.npz" \
     --out "$OUT/$1/prior.pt" > "$OUT/$1.log" 2>&1
 }

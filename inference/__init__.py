@@ -2,7 +2,7 @@
 
 - ``vae.StructuredVAE``: encoder, decoder and the game solver as the decoder's last layer;
 - ``vae_config.VAEConfig``: its configuration (sizes, losses, decoder, prior, prediction, encoder inputs);
-- ``train``: training from unlabeled windows (CLI: ``python -m bayes_inverse.inference.train``);
+- ``train``: training from unlabeled windows (CLI: ``python -m bayes_inverse.inference.training.train``);
 - ``belief.Belief``: prior and posterior samples, k-means clusters, MAP;
 - ``mle.MLEstimator``: the MLE inverse-game baselines (R-MLE, BP-MLE);
 - ``checkpoints``: saving, loading and the shipped models.

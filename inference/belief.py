@@ -11,7 +11,7 @@
 
 Randomness comes from an explicit ``torch.Generator`` (same generator state, same samples) or
 from ``EpisodeStreams`` (one generator per window, so a window's samples do not depend on the
-other windows of the batch; ``streams.py``).
+other windows of the batch; ``bayes_inverse.seeding``).
 """
 from __future__ import annotations
 
@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from . import streams
+from bayes_inverse import seeding
+
 from .vae import StructuredVAE
 
 Tensor = torch.Tensor
@@ -51,7 +52,7 @@ class Belief:
         """``(n, h)`` samples of the learned prior, or ``(batch, n, h)`` (with ``EpisodeStreams``
         as ``generator``, ``batch`` defaults to the number of streams)."""
         n = n or self.num_samples
-        if batch is None and isinstance(generator, streams.EpisodeStreams):
+        if batch is None and isinstance(generator, seeding.EpisodeStreams):
             batch = len(generator)
         z = self.model.draw_prior_latents(generator, 1 if batch is None else batch, n)
         return self.model.decode(z[0] if batch is None else z)
@@ -72,7 +73,7 @@ class Belief:
             if short.shape[0] != B:
                 raise ValueError(f"valid must hold one count per window ({B}), got {short.shape[0]}")
             if short.any():  # the prior's latents, from the same draws (a mixture's component by a second draw)
-                u = streams.rand(generator, B, n) if self.model.config.latent_prior != "normal" else None
+                u = seeding.rand(generator, B, n) if self.model.config.latent_prior != "normal" else None
                 z = torch.where(short[:, None, None], self.model.prior_latents(eps, u), z)
         return self.model.decode(z)
 
@@ -92,10 +93,10 @@ def q_latents(model: StructuredVAE, windows: Tensor, n: int, generator=None, bef
     (``generator``: ``torch.Generator``, ``EpisodeStreams`` or ``None``)."""
     log_w, mu, std = model.encode_mixture(torch.as_tensor(windows, dtype=torch.float32), before, theta_known)  # (B, K), (B, K, L)
     B, K, L = mu.shape
-    eps = streams.randn(generator, B, n, L)
+    eps = seeding.randn(generator, B, n, L)
     if K == 1:
         return mu[:, :1] + std[:, :1] * eps, eps
-    u = streams.rand(generator, B, n)  # the component of each sample, then its Gaussian
+    u = seeding.rand(generator, B, n)  # the component of each sample, then its Gaussian
     comp = (u[..., None] > log_w.exp().cumsum(-1)[:, None, :-1]).sum(-1)  # (B, n) in [0, K)
     pick = lambda t: t.gather(1, comp[..., None].expand(B, n, L))  # noqa: E731
     return pick(mu) + pick(std) * eps, eps
@@ -114,13 +115,13 @@ def kmeans(x: Tensor, k: int, generator=None, iterations: int = 20) -> Clusters:
     if not 1 <= k <= S:
         raise ValueError(f"k must be in [1, {S}], got {k}")
     ar = torch.arange(B)
-    first = streams.randint(generator, B, S)
+    first = seeding.randint(generator, B, S)
     centers = [x[ar, first]]
     d2 = ((x - centers[0][:, None]) ** 2).sum(-1)
     for _ in range(1, k):
         p = d2 / d2.sum(-1, keepdim=True).clamp(min=1e-30)
         p = torch.where(torch.isfinite(p) & (p.sum(-1, keepdim=True) > 0), p, torch.full_like(p, 1.0 / S))
-        nxt = streams.multinomial(generator, p)
+        nxt = seeding.multinomial(generator, p)
         centers.append(x[ar, nxt])
         d2 = torch.minimum(d2, ((x - centers[-1][:, None]) ** 2).sum(-1))
     C = torch.stack(centers, 1)  # (B, k, h)

@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from . import streams
+from bayes_inverse import seeding
 
 Tensor = torch.Tensor
 
@@ -49,12 +49,12 @@ class LatentPrior:
         return self.prior_means.to(eps)[comp] + self.prior_stds.to(eps)[comp] * eps
 
     def draw_prior_latents(self, generator, batch: int, n: int) -> Tensor:
-        """``(batch, n, latent)`` latents of the prior: standard-normal draws ``streams.randn``, then
+        """``(batch, n, latent)`` latents of the prior: standard-normal draws ``seeding.randn``, then
         (a mixture prior only) one uniform draw per latent for its component (``prior_latents``);
         ``generator``: a ``torch.Generator``, ``EpisodeStreams`` or ``None``. A normal prior draws
         exactly ``randn(batch, n, latent)``."""
-        eps = streams.randn(generator, batch, n, self.config.latent_dim)
-        u = streams.rand(generator, batch, n) if self.config.latent_prior == "mixture" else None
+        eps = seeding.randn(generator, batch, n, self.config.latent_dim)
+        u = seeding.rand(generator, batch, n) if self.config.latent_prior == "mixture" else None
         return self.prior_latents(eps, u)
 
     def set_latent_prior(self, log_weights: Tensor, means: Tensor, stds: Tensor) -> None:

@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import torch
 from bayes_inverse.solver import GameSolution, SolverOptions
 
-from . import streams
+from bayes_inverse import seeding
+
 from .observation_model import OBSERVATIONS, observation_features, predict_window, prediction_game
 
 Tensor = torch.Tensor
@@ -111,7 +112,7 @@ class MLEstimator:
     def uniform_guess(self, batch: int, generator=None) -> Tensor:
         """R-MLE initial guesses ``(B, h)``: uniform in the box (``generator``: a
         ``torch.Generator`` or ``EpisodeStreams``)."""
-        u = streams.rand(generator, batch, len(self.low), dtype=torch.float64)
+        u = seeding.rand(generator, batch, len(self.low), dtype=torch.float64)
         return self.low + (self.high - self.low) * u
 
     def clamp(self, est: Tensor) -> Tensor:

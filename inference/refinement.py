@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import torch
 from bayes_inverse.solver import SolverOptions
 
-from . import streams
+from bayes_inverse import seeding
+
 from .vae import StructuredVAE, mixture_log_density
 
 Tensor = torch.Tensor
@@ -87,7 +88,7 @@ class WeightedPosterior:
 
     def resample(self, n: int, generator=None) -> Tensor:
         """``(B, n, h)`` equal-weight samples, drawn with replacement by the weights."""
-        idx = streams.multinomial(generator, self.weights, n)  # (B, n)
+        idx = seeding.multinomial(generator, self.weights, n)  # (B, n)
         return self.samples.gather(1, idx[..., None].expand(-1, -1, self.samples.shape[-1]))
 
 
@@ -127,8 +128,8 @@ def refine_posterior(model: StructuredVAE, windows: Tensor, before: Tensor, thet
     log_w, mu, std = log_w.double(), mu.double(), cfg.widen * std.double()
     _, K, L = mu.shape
     S = cfg.proposals
-    eps = streams.randn(generator, B, S, L, dtype=torch.float64)
-    u = streams.rand(generator, B, S, dtype=torch.float64)
+    eps = seeding.randn(generator, B, S, L, dtype=torch.float64)
+    u = seeding.rand(generator, B, S, dtype=torch.float64)
     from_prior = u < cfg.prior_share
     # the component of each q-proposal: a second uniform split of [prior_share, 1) by q's weights
     v = ((u - cfg.prior_share) / max(1 - cfg.prior_share, 1e-300)).clamp(0, 1)

@@ -23,34 +23,14 @@ window)::
     l = sum_k pi_k [ ||y_n - yhat_nk||^2 / (2 sigma^2) + beta * (log q(z_k | y_n) - log N(z_k; 0, I)) ]
 
 with ``log q`` the mixture's density (a one-sample estimate of the KL, which has no closed
-form). With ``importance_samples = k > 1`` (single component) the loss is the negative
-importance-weighted bound (IWAE; Burda et al., 2016), ``k`` reparameterized samples ``z_j`` and
-``k`` game solves per window::
-
-    l = -log (1/k) sum_j exp( -||y_n - yhat_nj||^2 / (2 sigma^2) + beta * (log N(z_j; 0, I) - log q(z_j | y_n)) )
-
-(with ``encoder_bound = "elbo"`` that loss trains the decoder only, and the encoder's gradient is
-that of the ELBO of the same samples, ``-(1/k) sum_j log w_j``: one solve and one backward per sample;
-with ``encoder_bound = "dreg"`` the encoder's gradient is the doubly reparameterized estimator of the
-same bound's, ``-sum_j wbar_j^2 d log w_j / d z_j * d z_j / d phi`` with ``log q``'s parameters held
-fixed in ``log w_j`` and ``wbar`` the normalized weights (Tucker et al., 2019): unbiased, and its
-signal-to-noise ratio grows with ``k``, where the plain estimator's falls as ``1 / sqrt(k)``, Rainforth
-et al., 2018; the decoder's gradient is unchanged).
-It is a tighter bound on ``log p(y)`` than the ELBO (equal at ``k = 1``), so it penalizes a
-generative model less for posteriors that a Gaussian ``q`` cannot fit (e.g. a window that two
-modes explain), which is what biases the ELBO's learned prior toward shapes easy to invert. With ``free_bits = lambda > 0`` (single component) the training loss replaces the batch
-mean of ``beta * KL`` by ``beta * sum_j max(mean_n KL_nj, lambda)``: a latent dimension whose
-average KL is below ``lambda`` costs nothing, which counters the collapse of all but one
-dimension onto the prior. ``y_n`` and ``yhat_n`` are z-scored with
+form). ``y_n`` and ``yhat_n`` are z-scored with
 the training set's per-feature statistics; ``sigma^2 = 0.5`` reproduces the reference's plain
 squared error. The reference computed the KL as if ``s`` were a variance; this is the correct
 Gaussian KL. Samples whose game solve did not converge are excluded from the loss (and
 counted), never trained on.
 
 Sizes default to the paper's: window features ``W * F`` -> 128 -> 128 -> ``2 * 16`` and
-16 -> 80 -> 80 -> ``h`` (ReLU). The highway uses a 1-d latent. With ``decoder = "flow"`` the
-decoder is a bijection from an ``h``-dimensional latent (``flow_decoder``): the learned prior
-then has a density on the whole box instead of on the image of a lower-dimensional map.
+16 -> 80 -> 80 -> ``h`` (ReLU). The highway uses a 1-d latent.
 
 With ``latent_prior = "mixture"`` the latent prior ``N(0, I)`` is replaced by a diagonal Gaussian
 mixture ``p(z)`` held in the model's buffers (``set_latent_prior``; gradient training leaves it
@@ -71,14 +51,12 @@ from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart
 from torch import nn
 from torch.nn import functional as F
 
-from .flow_decoder import CouplingFlow
 from .latent_prior import LatentPrior, mixture_log_density
 from .networks import mlp
 from .observation_model import Rollout, predict_window, robust_log_components, rollout_window
 from .vae_config import (  # noqa: F401 (the configuration, re-exported: ``from .vae import VAEConfig``)
     DECODERS,
     DEFAULT_CONFIGS,
-    ENCODER_BOUNDS,
     LATENT_PRIORS,
     PREDICTIONS,
     VAEConfig,
@@ -115,21 +93,9 @@ class StructuredVAE(LatentPrior, nn.Module):
         K = self.config.posterior_components
         if not isinstance(K, int) or K < 1:
             raise ValueError(f"posterior_components must be an integer >= 1, got {K!r}")
-        if not self.config.free_bits >= 0:
-            raise ValueError(f"free_bits must be >= 0, got {self.config.free_bits!r}")
-        if self.config.free_bits and K > 1:
-            raise ValueError(f"free_bits needs a single-component posterior, got posterior_components={K}")
-        k = self.config.importance_samples
-        if not isinstance(k, int) or k < 1:
-            raise ValueError(f"importance_samples must be an integer >= 1, got {k!r}")
-        if k > 1 and (K > 1 or self.config.free_bits):
-            raise ValueError(f"importance_samples > 1 needs a single-component posterior without free bits, got "
-                             f"posterior_components={K}, free_bits={self.config.free_bits}")
-        if self.config.encoder_bound not in ENCODER_BOUNDS:
-            raise ValueError(f"encoder_bound must be one of {ENCODER_BOUNDS}, got {self.config.encoder_bound!r}")
         if self.config.decoder not in DECODERS:
             raise ValueError(f"decoder must be one of {DECODERS}, got {self.config.decoder!r}")
-        if self.config.decoder in ("flow", "identity") and self.config.latent_dim != h:
+        if self.config.decoder == "identity" and self.config.latent_dim != h:
             raise ValueError(f"a {self.config.decoder} decoder maps the latent one to one onto the {h} hidden parameters: "
                              f"latent_dim must be {h}, got {self.config.latent_dim}")
         if self.config.prediction not in PREDICTIONS:
@@ -139,8 +105,6 @@ class StructuredVAE(LatentPrior, nn.Module):
         P = self.config.prior_components
         if not isinstance(P, int) or P < 1:
             raise ValueError(f"prior_components must be an integer >= 1, got {P!r}")
-        if self.config.latent_prior == "mixture" and self.config.free_bits:
-            raise ValueError("free_bits charges the closed-form KL to N(0, I) per dimension: it needs latent_prior 'normal'")
         if not 0 <= self.config.outlier_share < 1:
             raise ValueError(f"outlier_share must be in [0, 1), got {self.config.outlier_share!r}")
         if self.config.outlier_share and not self.config.outlier_variance > self.config.likelihood_variance:
@@ -150,9 +114,7 @@ class StructuredVAE(LatentPrior, nn.Module):
             raise ValueError(f"encoder_context must be True or False, got {self.config.encoder_context!r}")
         C = self.context_dim
         self.encoder = mlp([W * Fd + C, *self.config.encoder_hidden, K * 2 * self.config.latent_dim + (K if K > 1 else 0)])
-        if self.config.decoder == "flow":
-            self.decoder = CouplingFlow(h, self.config.flow_layers, self.config.decoder_hidden)
-        elif self.config.decoder == "identity":
+        if self.config.decoder == "identity":
             self.decoder = nn.Identity()
         else:
             self.decoder = mlp([self.config.latent_dim, *self.config.decoder_hidden, h])
@@ -267,15 +229,14 @@ class StructuredVAE(LatentPrior, nn.Module):
         return self.squash(self.decoder(z))
 
     def latent_of(self, theta_hidden: Tensor) -> Tensor:
-        """The latent whose decoding is ``theta_hidden (..., h)``, strictly inside the box (a flow
-        or identity decoder only: an MLP decoder is not one to one). No gradient."""
-        if self.config.decoder not in ("flow", "identity"):
-            raise ValueError(f"latent_of needs a one-to-one decoder (flow, identity), this model's is {self.config.decoder!r}")
+        """The latent whose decoding is ``theta_hidden (..., h)``, strictly inside the box (an
+        identity decoder only: an MLP decoder is not one to one). No gradient."""
+        if self.config.decoder != "identity":
+            raise ValueError(f"latent_of needs a one-to-one decoder (identity), this model's is {self.config.decoder!r}")
         u = 2 * (theta_hidden - self.box_low) / (self.box_high - self.box_low) - 1
         if not ((u > -1) & (u < 1)).all():
             raise ValueError("theta_hidden must lie strictly inside the box of hidden parameters")
-        a = torch.atanh(u)
-        return a if self.config.decoder == "identity" else self.decoder.inverse(a)
+        return torch.atanh(u)
 
     def squash(self, a: Tensor) -> Tensor:
         """The decoder's pre-activations ``a`` onto the box: ``low + (high - low) (tanh(a) + 1) / 2``."""
@@ -313,39 +274,22 @@ class StructuredVAE(LatentPrior, nn.Module):
         return predict_window(self.scenario, theta_hidden, before, theta_known, warm_start, solver_options,
                               self.config.prediction_horizon)
 
-    def games_per_window(self, importance_samples: int | None = None) -> int:
-        """Game solves per window of one ``elbo`` call: the posterior's components times the
-        importance samples (``importance_samples``: as passed to ``elbo``)."""
-        k = self.config.importance_samples if importance_samples is None else importance_samples
-        return self.config.posterior_components * k
+    def games_per_window(self) -> int:
+        """Game solves per window of one ``elbo`` call: one per posterior component."""
+        return self.config.posterior_components
 
     def elbo(self, windows: Tensor, before: Tensor, theta_known: Tensor, eps: Tensor | None = None,
              generator: torch.Generator | None = None, warm_start: WarmStart | None = None,
-             solver_options: SolverOptions | None = None, kl_scale: float = 1.0,
-             importance_samples: int | None = None) -> ELBOTerms:
-        """The loss of a batch (see the module docstring); ``kl_scale`` multiplies ``beta`` in the
-        loss (KL annealing during training; the returned ``kl`` is unscaled). With ``K > 1`` posterior components
+             solver_options: SolverOptions | None = None) -> ELBOTerms:
+        """The loss of a batch (see the module docstring). With ``K > 1`` posterior components
         the games of the batch are ``B * K`` (window-major): ``warm_start`` and the returned
         solution have that many rows, ``eps`` may be ``(B, latent)`` (shared by the components)
-        or ``(B, K, latent)``, and ``theta_hidden`` is ``(B, K, h)``. ``importance_samples``
-        overrides the configuration's ``k`` (1: the plain ELBO, e.g. for a validation loss
-        comparable across models); with ``k > 1`` the games are ``B * k`` (window-major), ``eps``
-        is ``(B, k, latent)``, ``theta_hidden`` ``(B, k, h)``, ``reconstruction`` the mean over the
-        samples and ``kl`` the closed-form KL of ``q`` (a normal prior) or the samples' mean of
-        ``log q - log p`` (a mixture prior)."""
+        or ``(B, K, latent)``, and ``theta_hidden`` is ``(B, K, h)``."""
         if self.config.prediction != "open_loop":
             raise ValueError(f"the ELBO differentiates through the game layer; this model's prediction is "
                              f"{self.config.prediction!r} (forward only): fit its encoder with forward_kl")
-        k = self.config.importance_samples if importance_samples is None else importance_samples
-        if not isinstance(k, int) or k < 1:
-            raise ValueError(f"importance_samples must be an integer >= 1, got {k!r}")
-        if k > 1:
-            if self.config.posterior_components > 1 or self.config.free_bits:
-                raise ValueError("importance_samples > 1 needs a single-component posterior without free bits")
-            return self._importance_weighted_elbo(windows, before, theta_known, k, eps, generator, warm_start,
-                                                  solver_options, kl_scale)
         if self.config.posterior_components > 1:
-            return self._mixture_elbo(windows, before, theta_known, eps, generator, warm_start, solver_options, kl_scale)
+            return self._mixture_elbo(windows, before, theta_known, eps, generator, warm_start, solver_options)
         mu, std = self.encode(windows, before, theta_known)
         z = self.sample_latent(mu, std, eps, generator)
         a = self.decoder(z)
@@ -354,94 +298,30 @@ class StructuredVAE(LatentPrior, nn.Module):
         err = self.normalize(pred) - self.normalize(windows.to(pred.dtype))
         recon = self.negative_log_likelihood(err)
         if self.config.latent_prior == "normal":
-            kl_dims = gaussian_kl(mu, std)  # (B, latent)
-            kl = kl_dims.sum(-1)
+            kl = gaussian_kl(mu, std).sum(-1)
         else:  # no closed form: the one-sample estimate log q(z | y) - log p(z)
             log_q = (-0.5 * ((z - mu) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
             kl = log_q - self.log_prior(z)
         ok = sol.converged & torch.isfinite(recon)
         n = ok.sum().clamp(min=1)
-        fb, beta = self.config.free_bits, kl_scale * self.config.kl_weight
-        kl_charged = torch.zeros_like(kl) if fb else beta * kl  # with free bits: per dimension, below
-        per = torch.where(ok, recon.to(kl.dtype) + kl_charged + self.saturation_penalty(a), torch.zeros_like(kl))
+        per = torch.where(ok, recon.to(kl.dtype) + self.config.kl_weight * kl + self.saturation_penalty(a), torch.zeros_like(kl))
         loss = per.sum() / n
-        if fb:  # each dimension's batch-mean KL, charged above the floor only
-            kl_mean = torch.where(ok[:, None], kl_dims, torch.zeros_like(kl_dims)).sum(0) / n
-            loss = loss + beta * kl_mean.clamp(min=fb).sum()
         return ELBOTerms(loss, recon.detach(), kl.detach(), ok, theta_h.detach(), sol)
 
-    def _reconstruct(self, z: Tensor, windows, before, theta_known, warm_start, solver_options,
-                     decoder_scale: dict | None = None):
+    def _reconstruct(self, z: Tensor, windows, before, theta_known, warm_start, solver_options):
         """Decode latents ``z (B, R, latent)`` (``R`` per window) and solve the ``B * R`` games
         (window-major): the pre-activations ``a`` and parameters ``theta_h (B, R, h)``, the
-        reconstruction term ``(B, R)`` and the solution.
-
-        ``decoder_scale``: a dict whose ``"c"`` entry, a ``(B, R)`` tensor set after this call and
-        before the backward pass, multiplies the reconstruction's gradient that reaches the
-        decoder's weights (the gradient reaching ``z`` is unchanged): the games' parameters are
-        ``d(z) + (c - 1) (d(sg(z)) - sg(d(sg(z))))``, equal to ``d(z)`` in value (``sg``: stop
-        gradient). One solve and one backward give the two networks different sample weights."""
+        reconstruction term ``(B, R)`` and the solution."""
         B, R = z.shape[:2]
         a = self.decoder(z)
-        a_game = a
-        if decoder_scale is not None:
-            a_w = self.decoder(z.detach())
-            branch = a_w - a_w.detach()  # zero; carries the decoder weights' extra gradient
-            if branch.requires_grad:  # none flows under no_grad or with a frozen decoder
-                branch.register_hook(lambda g: g * (decoder_scale["c"] - 1)[..., None].to(g))
-                a_game = a + branch
-        theta_h = self.squash(a_game)
+        theta_h = self.squash(a)
         rep = lambda t: t.repeat_interleave(R, 0)  # noqa: E731
         pred, sol = self.predict(theta_h.reshape(B * R, -1), rep(before), rep(theta_known), warm_start, solver_options)
         err = self.normalize(pred) - self.normalize(rep(windows).to(pred.dtype))
         recon = self.negative_log_likelihood(err).view(B, R)
         return a, theta_h, recon, sol
 
-    def _importance_weighted_elbo(self, windows, before, theta_known, k: int, eps, generator, warm_start, solver_options,
-                                  kl_scale: float = 1.0) -> ELBOTerms:
-        mu, std = self.encode(windows, before, theta_known)
-        B, L = mu.shape
-        if eps is None:
-            eps = torch.randn(B, k, L, generator=generator, dtype=mu.dtype, device=mu.device)
-        if eps.shape != (B, k, L):
-            raise ValueError(f"eps must have shape ({B}, {k}, {L}) for {k} importance samples, got {tuple(eps.shape)}")
-        eps = eps.to(mu)
-        z = mu[:, None] + std[:, None] * eps
-        elbo_encoder = self.config.encoder_bound == "elbo"
-        dreg = self.config.encoder_bound == "dreg" and z.requires_grad
-        scale = {} if elbo_encoder else None
-        z_w = z.clone() if dreg else z  # DReG: the gradient reaching the encoder through z_w is reweighted (below)
-        a, theta_h, recon, sol = self._reconstruct(z_w, windows, before, theta_known, warm_start, solver_options, scale)
-        half_log_2pi = 0.5 * math.log(2 * math.pi)
-        if dreg:  # log q with its parameters held fixed: log w depends on the encoder through z only
-            log_q = (-0.5 * ((z_w - mu.detach()[:, None]) / std.detach()[:, None])**2
-                     - torch.log(std.detach())[:, None] - half_log_2pi).sum(-1)
-        else:
-            log_q = (-0.5 * eps**2 - torch.log(std)[:, None] - half_log_2pi).sum(-1)  # (B, k)
-        log_p = self.log_prior(z_w)
-        ok_k = sol.converged.view(B, k) & torch.isfinite(recon)
-        ok = ok_k.all(-1)  # a window counts only with all its samples (as the mixture's)
-        beta = kl_scale * self.config.kl_weight
-        log_iw = torch.where(ok_k, -recon.to(log_q.dtype) + beta * (log_p - log_q), torch.zeros_like(log_q))
-        bound = torch.logsumexp(log_iw, -1) - math.log(k)
-        weights = torch.softmax(log_iw.detach(), -1)  # wbar_j: each sample's weight in the IW bound's gradient
-        if dreg:  # the bound's gradient at z_j is wbar_j d log w_j / d z_j; the estimator wants wbar_j^2
-            z_w.register_hook(lambda g: g * weights[..., None].to(g))
-            # the penalty's gradient reaches the encoder unweighted: a second (cheap) pass of the decoder
-            penalty = self.saturation_penalty(self.decoder(z)).mean(-1) if self.config.preactivation_bound else 0.0
-        else:
-            penalty = self.saturation_penalty(a).mean(-1)
-        n = ok.sum().clamp(min=1)
-        loss = torch.where(ok, -bound + penalty, torch.zeros_like(bound)).sum() / n
-        if elbo_encoder:  # the value of the IW bound, the gradient of the ELBO but for the decoder's IW weights
-            scale["c"] = k * weights  # the ELBO weighs each sample 1/k: the decoder gets k w_j times that
-            surrogate = torch.where(ok, -log_iw.mean(-1) + penalty, torch.zeros_like(bound)).sum() / n
-            loss = loss.detach() + surrogate - surrogate.detach()
-        kl = gaussian_kl(mu, std).sum(-1) if self.config.latent_prior == "normal" else (log_q - log_p).mean(-1)
-        return ELBOTerms(loss, recon.detach().mean(-1), kl.detach(), ok, theta_h.detach(), sol)
-
-    def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options,
-                      kl_scale: float = 1.0) -> ELBOTerms:
+    def _mixture_elbo(self, windows, before, theta_known, eps, generator, warm_start, solver_options) -> ELBOTerms:
         log_w, mu, std = self.encode_mixture(windows, before, theta_known)
         B, K, L = mu.shape
         if eps is None:
@@ -453,7 +333,7 @@ class StructuredVAE(LatentPrior, nn.Module):
         kl = mixture_log_density(z, log_w, mu, std) - self.log_prior(z)  # (B, K)
         ok = (sol.converged.view(B, K) & torch.isfinite(recon)).all(-1)
         w = log_w.exp()
-        per = (w * (torch.where(ok[:, None], recon, torch.zeros_like(recon)).to(kl.dtype) + kl_scale * self.config.kl_weight * kl
+        per = (w * (torch.where(ok[:, None], recon, torch.zeros_like(recon)).to(kl.dtype) + self.config.kl_weight * kl
                     + self.saturation_penalty(a))).sum(-1)
         per = torch.where(ok, per, torch.zeros_like(per))
         loss = per.sum() / ok.sum().clamp(min=1)

@@ -4,15 +4,14 @@ scenario's default (``default_config``, from the scenario's ``vae_defaults``). T
 is ``vae.StructuredVAE``."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass
 from types import MappingProxyType
 
 from bayes_inverse.envs.scenarios import SCENARIOS
 
-#: the bounds that may train the encoder of an importance-weighted model (``VAEConfig.encoder_bound``)
-ENCODER_BOUNDS = ("iwae", "elbo", "dreg")
 #: the decoders (``VAEConfig.decoder``)
-DECODERS = ("mlp", "flow", "identity")
+DECODERS = ("mlp", "identity")
 #: the latent priors (``VAEConfig.latent_prior``)
 LATENT_PRIORS = ("normal", "mixture")
 #: the observation model's prediction of a window (``VAEConfig.prediction``)
@@ -35,30 +34,11 @@ class VAEConfig:
     #: sample's loss gains ``sum relu(|a| - bound)^2``, which keeps decoded parameters off the
     #: saturated box edges, where ``tanh`` passes almost no gradient back (module docstring)
     preactivation_bound: float = 0.0
-    #: free bits (Kingma et al., 2016) in nats per latent dimension (0: none, the paper's): the
-    #: training loss charges each dimension's KL averaged over the batch only above this
-    #: floor, so the encoder may use a dimension up to that much information for free
-    #: (single-component posteriors; the validation loss stays the plain negative ELBO)
-    free_bits: float = 0.0
-    #: importance samples ``k`` of the training bound (1: the ELBO, the paper's; ``k > 1``: the
-    #: importance-weighted bound of Burda et al., 2016, ``k`` game solves per window; single-
-    #: component posteriors; see the module docstring)
-    importance_samples: int = 1
-    #: the bound that trains the encoder when ``importance_samples > 1``: ``"iwae"`` (the
-    #: importance-weighted bound, as the decoder; the encoder becomes a wide proposal) or
-    #: ``"elbo"`` (the ELBO of the same ``k`` samples, so the encoder stays an approximation of
-    #: the posterior while the decoder trains on the tighter bound; PIWAE, Rainforth et al.,
-    #: 2018, with the encoder on the ELBO) or ``"dreg"`` (the importance-weighted bound, as
-    #: ``"iwae"``, with the doubly reparameterized gradient estimator of Tucker et al., 2019,
-    #: whose signal-to-noise ratio grows with ``k`` where the plain estimator's falls). The same
-    #: ``k`` solves per window in each case.
-    encoder_bound: str = "iwae"
     #: the decoder from the latent to the pre-activations: ``"mlp"`` (the paper's, sizes
-    #: ``decoder_hidden``) or ``"flow"`` (``flow_decoder.CouplingFlow``: a bijection, so the learned
-    #: prior has a density on the whole box; needs ``latent_dim`` = the hidden parameters' number;
-    #: ``flow_layers`` coupling layers whose networks have sizes ``decoder_hidden``)
+    #: ``decoder_hidden``) or ``"identity"`` (the latent is the pre-activations, one to one:
+    #: ``latent_dim`` = the hidden parameters' number; for a mixture prior fitted by
+    #: ``empirical_bayes``)
     decoder: str = "mlp"
-    flow_layers: int = 4
     #: the latent prior: ``"normal"`` (``N(0, I)``, the paper's) or ``"mixture"`` (a diagonal
     #: Gaussian mixture of ``prior_components`` components, held in the model's buffers and set by
     #: ``set_latent_prior``, e.g. fitted by ``empirical_prior``; training by gradient leaves it
@@ -103,10 +83,33 @@ class VAEConfig:
 
     @staticmethod
     def from_dict(d: dict) -> VAEConfig:
+        """The configuration of a saved model. The entries of variants removed from the library
+        (``REMOVED``) are accepted at the value that turned them off, which every shipped model
+        has, and refused otherwise; any other unknown entry is refused."""
         d = dict(d)
+        for k, off in REMOVED.items():
+            if k in d:
+                v = d.pop(k)
+                if v != off:
+                    raise ValueError(f"this model uses {k}={v!r}, a variant removed from the library (the last "
+                                     f"commit that had it: {REMOVED_IN}; see the docs' research log)")
+        fields = {f.name for f in dataclasses.fields(VAEConfig)}
+        unknown = sorted(set(d) - fields)
+        if unknown:
+            raise ValueError(f"unknown VAEConfig entries {unknown}; known: {sorted(fields)}")
         for k in ("encoder_hidden", "decoder_hidden"):
-            d[k] = tuple(d[k])
+            if k in d:
+                d[k] = tuple(d[k])
+        if d.get("decoder") == "flow":
+            raise ValueError(f"this model uses decoder='flow', a variant removed from the library (the last commit "
+                             f"that had it: {REMOVED_IN}; see the docs' research log)")
         return VAEConfig(**d)
+
+
+#: configuration entries of variants that did not pay and were removed, with the value that
+#: turned each off (free bits, the importance-weighted / PIWAE / DReG bounds, the flow decoder)
+REMOVED = MappingProxyType({"free_bits": 0.0, "importance_samples": 1, "encoder_bound": "iwae", "flow_layers": 4})
+REMOVED_IN = "868717d"
 
 
 def default_config(scenario) -> VAEConfig:

@@ -1,7 +1,7 @@
 #!/bin/bash
 # round 7: from round 6's tied prior, round 6's shipped sleep encoder (75,000 simulations) as the product proposal
 i=$1
-OMP_NUM_THREADS=1 exec .venv/bin/python -m bayes_inverse.inference.empirical_prior --dataset data/intersection4.npz --components 8 \
+OMP_NUM_THREADS=1 exec .venv/bin/python -m bayes_inverse.inference.empirical_bayes --dataset data/intersection4.npz --components 8 \
   --likelihood-variance 0.1 --prediction closed_loop_braking --outlier-share 0.05 --outlier-variance 1.0 \
   --windows 60 --candidates 40 --rounds 1 --episode-windows 5 --noisy-windows --widen 3 --threads 1 \
   --init-prior runs/eb4_r6/r6_tied.fit.json --prior-factors players \

@@ -6,7 +6,8 @@ import torch
 from bayes_inverse.agents import make
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 from bayes_inverse.inference.belief import kmeans
-from bayes_inverse.inference.streams import EpisodeStreams, episode_seed
+
+from bayes_inverse.seeding import EpisodeStreams, episode_seed
 
 
 def _episodes(scenario: str, agent: str, x0, theta, modes, seeds, steps: int | None = None):

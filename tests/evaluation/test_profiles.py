@@ -9,10 +9,10 @@ import pytest
 import torch
 from bayes_inverse.agents import make
 from bayes_inverse.envs import BatchedSimulation, make_scenario
-from bayes_inverse.envs.scenarios import PROFILES, EvalProfile, get_profile
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 from bayes_inverse.evaluation import study
 from bayes_inverse.evaluation.harness import TrialSpec, load_records, run_trials
+from bayes_inverse.evaluation.profiles import PROFILES, EvalProfile, get_profile
 from bayes_inverse.inference.mle import DEFAULT_SOLVER, MLEConfig, MLEstimator
 from bayes_inverse.inference.observation_model import predict_window
 from bayes_inverse.solver import SolverOptions
@@ -28,8 +28,13 @@ def test_registry_and_json_round_trip():
     assert sorted(PROFILES) == ["bounded-vae", "closed-loop-eb", "default", "empirical-bayes", "original"]
     for p in PROFILES.values():
         assert EvalProfile.from_dict(json.loads(p.to_json())) == p
-    assert get_profile("default").is_default and get_profile("default").agent_kwargs() == {}
-    assert ORIGINAL.agent_kwargs() == {"profile": ORIGINAL}
+    assert get_profile("default").is_default and get_profile("default").agent_kwargs("intersection") == {}
+    from bayes_inverse.agents import PlannerSettings
+
+    assert ORIGINAL.agent_kwargs("intersection") == {"settings": PlannerSettings(
+        model="intersection", model_scenario=(("road_width", 0.6),), gt_on_failure="unconverged_plan",
+        robot_on_failure="max_deceleration", warm_start_shift=0, mle=ORIGINAL.mle, mle_solver=ORIGINAL.mle_solver,
+        mle_prediction_horizon=0)}
     with pytest.raises(ValueError, match="unknown profile"):
         get_profile("nope")
     with pytest.raises(ValueError, match="human_on_failure"):
@@ -67,7 +72,7 @@ def test_bounded_vae_profile_loads_its_checkpoint_for_every_vae_agent():
     plain = load_pretrained("intersection").decoder[-1].bias
     assert not torch.equal(want, plain)
     for name in ("B-PinE", "B-MAP", "St-BP", "BP-MLE"):
-        agent = make(name, sc, **prof.agent_kwargs())
+        agent = make(name, sc, **prof.agent_kwargs(sc.name))
         torch.testing.assert_close(agent.belief.model.decoder[-1].bias, want, atol=0, rtol=0)
         default = make(name, sc)
         torch.testing.assert_close(default.belief.model.decoder[-1].bias, plain, atol=0, rtol=0)
@@ -90,7 +95,7 @@ def test_empirical_bayes_profiles_load_their_checkpoint(scenario, profile, check
     eb = load_pretrained(checkpoint)
     assert eb.config.latent_prior == "mixture" and load_pretrained(scenario).config.latent_prior == "normal"
     for name in ("B-PinE", "St-BP"):
-        model = make(name, sc, **prof.agent_kwargs()).belief.model
+        model = make(name, sc, **prof.agent_kwargs(sc.name)).belief.model
         assert model.config == eb.config
         for (k, a), b in zip(model.state_dict().items(), eb.state_dict().values()):
             torch.testing.assert_close(a, b, atol=0, rtol=0, msg=k)
@@ -174,7 +179,7 @@ def test_original_scenario_is_the_045_road_with_the_model_of_the_06_one():
     mean_left = sc.sample_goals(np.random.default_rng(0), 4000, modes=np.zeros(4000, dtype=np.int64))[0].mean(0)
     np.testing.assert_allclose(mean_left, [1.5 * 0.225, -0.5 * 0.225], atol=2e-3)
     assert ORIGINAL.model_scenario(sc).settings.game.geometry.road_width == 0.6
-    agent = make("B-MAP", sc, profile=ORIGINAL)  # loading the 0.6 checkpoint for the 0.45 scenario
+    agent = make("B-MAP", sc, **ORIGINAL.agent_kwargs(sc.name))  # loading the 0.6 checkpoint for the 0.45 scenario
     assert agent.scenario is sc and agent.model.scenario.settings.game.geometry.road_width == 0.6
     with pytest.raises(ValueError, match="different configuration"):
         make("B-MAP", sc)  # without the profile the 0.45 scenario has no checkpoint of its own
@@ -187,7 +192,7 @@ def test_original_scenario_is_the_045_road_with_the_model_of_the_06_one():
 def test_original_mle_observes_both_players_in_the_bare_game():
     sc = ORIGINAL.scenario("intersection")
     for name in ("R-MLE", "BP-MLE"):
-        agent = make(name, sc, profile=ORIGINAL)
+        agent = make(name, sc, **ORIGINAL.agent_kwargs(sc.name))
         mle = agent.mle
         assert mle.prediction_horizon == 0 and mle.game is sc.game and mle.game.horizon == 15
         assert mle.config.observe == "positions_headings" and mle.config.start_state_lr == 1e-3
@@ -272,7 +277,7 @@ def test_robot_brakes_fully_or_follows_the_gt_plan_under_the_original_profile():
     sc = ORIGINAL.scenario("intersection")
     x = torch.zeros(2, 8, dtype=torch.float64)
     x[:, 2] = torch.tensor([0.005, 0.0])
-    agent = make("R-MLE", sc, profile=ORIGINAL)
+    agent = make("R-MLE", sc, **ORIGINAL.agent_kwargs(sc.name))
     u = torch.tensor([[0.5, 0.1], [0.01, 0.02]], dtype=torch.float64)
     ok = torch.tensor([False, False])
     braked, fb = agent._apply(x, u, ok)

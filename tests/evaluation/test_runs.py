@@ -269,7 +269,7 @@ def test_a_ray_task_uses_one_torch_thread(monkeypatch):
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        assert ray_backend.run_chunk_task(None, 0, 0, 1) == 1
+        assert harness.run_chunk_task(None, 0, 0, 1) == 1
     finally:
         torch.set_num_threads(before)
 

@@ -2,7 +2,7 @@ import pytest
 import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
-from bayes_inverse.inference.train import feature_statistics
+from bayes_inverse.inference.training.train import feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
 
 

@@ -8,7 +8,7 @@ import torch
 from bayes_inverse.envs.scenarios import SCENARIOS
 from bayes_inverse.inference import load_model, load_pretrained, save_model
 from bayes_inverse.inference.checkpoints import SHIPPED, file_sha256, load_checkpoint
-from bayes_inverse.inference.train import TrainConfig, train
+from bayes_inverse.inference.training.train import TrainConfig, train
 
 torch.set_num_threads(1)
 

@@ -8,9 +8,9 @@ import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.datasets import generate_dataset
 from bayes_inverse.inference.observation_model import rollout_window
+from bayes_inverse.inference.quality.report import reference_key
 from bayes_inverse.inference.refinement import log_likelihood
-from bayes_inverse.inference.report import reference_key
-from bayes_inverse.inference.train import feature_statistics
+from bayes_inverse.inference.training.train import feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
 from bayes_inverse.solver import SolverOptions
 

@@ -30,7 +30,7 @@ def start(tmp_path_factory):
     data, _ = generate_dataset(make_scenario("highway"), episodes=8, train_episodes=8, seed=0, progress=False)
     dataset = data.save(d / "tiny.npz")
     prior = d / "prior0.pt"
-    subprocess.run([sys.executable, "-m", "bayes_inverse.inference.empirical_prior", "--dataset", str(dataset),
+    subprocess.run([sys.executable, "-m", "bayes_inverse.inference.empirical_bayes.empirical_prior", "--dataset", str(dataset),
                     *HIGHWAY["MODEL_FLAGS"].split(), "--windows", "2", "--candidates", "6", "--rounds", "1",
                     "--episode-windows", "5", "--threads", "1", "--out", str(prior)],
                    cwd=ROOT, check=True, capture_output=True, timeout=300)

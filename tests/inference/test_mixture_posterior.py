@@ -6,7 +6,7 @@ import pytest
 import torch
 from bayes_inverse.inference import load_model, save_model
 from bayes_inverse.inference.belief import Belief
-from bayes_inverse.inference.train import TrainConfig, feature_statistics, train
+from bayes_inverse.inference.training.train import TrainConfig, feature_statistics, train
 from bayes_inverse.inference.vae import StructuredVAE, VAEConfig, mixture_log_density
 
 
@@ -93,7 +93,7 @@ def test_mixture_model_round_trips_and_trains(tmp_path, mixture_vae, highway_dat
     with pytest.raises(ValueError, match="posterior_components"):
         StructuredVAE(mixture_vae.scenario, dataclasses.replace(mixture_vae.config, posterior_components=0))
     path = highway_data.save(tmp_path / "h.npz")
-    out = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=64, posterior_components=2), tmp_path / "run",
+    out = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=64, vae={"posterior_components": 2}), tmp_path / "run",
                 progress=False)
     assert load_model(out["model_path"]).config.posterior_components == 2
     assert out["history"][0]["val_unconverged"] == 0

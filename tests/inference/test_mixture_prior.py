@@ -7,7 +7,7 @@ import torch
 from bayes_inverse.inference.belief import Belief
 from bayes_inverse.inference.checkpoints import load_model, save_model
 from bayes_inverse.inference.refinement import RefinementConfig, refine_posterior
-from bayes_inverse.inference.train import feature_statistics
+from bayes_inverse.inference.training.train import feature_statistics
 from bayes_inverse.inference.vae import StructuredVAE, VAEConfig
 
 
@@ -56,8 +56,6 @@ def test_set_latent_prior_rejects_bad_components(eb_vae, highway_vae, eb_prior):
     torch.testing.assert_close(eb_vae.prior_means, eb_prior[1])  # a refused call changed nothing
     with pytest.raises(ValueError, match="latent_dim must be 1"):
         StructuredVAE(eb_vae.scenario, VAEConfig(latent_dim=3, decoder="identity"))
-    with pytest.raises(ValueError, match="free_bits"):
-        StructuredVAE(eb_vae.scenario, VAEConfig(latent_dim=1, latent_prior="mixture", free_bits=0.1))
 
 
 def test_the_elbo_charges_the_mixture_prior(eb_vae, highway_data, batch):
@@ -71,27 +69,22 @@ def test_the_elbo_charges_the_mixture_prior(eb_vae, highway_data, batch):
     torch.testing.assert_close(t.theta_hidden, eb_vae.squash(z).detach())
 
 
-def test_the_importance_weighted_bound_and_the_mixture_posterior_charge_the_mixture_prior(highway, highway_data, batch, eb_prior):
-    """Both bounds' values, written out with the mixture prior's density, from their own samples."""
+def test_the_mixture_posterior_charges_the_mixture_prior(highway, highway_data, batch, eb_prior):
+    """The bound's value, written out with the mixture prior's density, from its own samples."""
+    from bayes_inverse.inference.vae import mixture_log_density as q_density
+
     w, before, known = batch(highway_data, [3, 40])
     stats = feature_statistics(highway_data.windows)
-    for cfg in (VAEConfig(latent_dim=1, decoder="identity", latent_prior="mixture", importance_samples=3),
-                VAEConfig(latent_dim=1, decoder="identity", latent_prior="mixture", posterior_components=2)):
-        torch.manual_seed(0)
-        model = StructuredVAE(highway, cfg, *stats)
-        model.set_latent_prior(*eb_prior)
-        t = model.elbo(w, before, known, generator=torch.Generator().manual_seed(5))
-        z = model.latent_of(t.theta_hidden.clamp(model.box_low + 1e-6, model.box_high - 1e-6))  # the samples, (2, 3 or 2, 1)
-        log_w, mu, std = model.encode_mixture(w)
-        if cfg.importance_samples > 1:
-            log_q = (-0.5 * ((z - mu) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-            torch.testing.assert_close(t.kl, (log_q - model.log_prior(z)).mean(-1).detach(), atol=1e-4, rtol=1e-4)
-        else:
-            from bayes_inverse.inference.vae import mixture_log_density as q_density
-
-            kl = q_density(z, log_w, mu, std) - model.log_prior(z)
-            torch.testing.assert_close(t.kl, (log_w.exp() * kl).sum(-1).detach(), atol=1e-4, rtol=1e-4)
-        assert torch.isfinite(t.loss)
+    torch.manual_seed(0)
+    model = StructuredVAE(highway, VAEConfig(latent_dim=1, decoder="identity", latent_prior="mixture", posterior_components=2),
+                          *stats)
+    model.set_latent_prior(*eb_prior)
+    t = model.elbo(w, before, known, generator=torch.Generator().manual_seed(5))
+    z = model.latent_of(t.theta_hidden.clamp(model.box_low + 1e-6, model.box_high - 1e-6))  # the samples, (2, 2, 1)
+    log_w, mu, std = model.encode_mixture(w)
+    kl = q_density(z, log_w, mu, std) - model.log_prior(z)
+    torch.testing.assert_close(t.kl, (log_w.exp() * kl).sum(-1).detach(), atol=1e-4, rtol=1e-4)
+    assert torch.isfinite(t.loss)
 
 
 def test_saved_and_loaded_the_prior_is_the_same(eb_vae, tmp_path):

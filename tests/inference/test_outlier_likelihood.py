@@ -5,9 +5,9 @@ import math
 
 import pytest
 import torch
-from bayes_inverse.inference.forward_kl import _noisy_windows
+from bayes_inverse.inference.quality.report import reference_key
 from bayes_inverse.inference.refinement import log_likelihood
-from bayes_inverse.inference.report import reference_key
+from bayes_inverse.inference.training.forward_kl import _noisy_windows
 from bayes_inverse.inference.vae import StructuredVAE
 
 

@@ -9,8 +9,9 @@ from bayes_inverse.inference.refinement import (
     proposal_log_density,
     refine_posterior,
 )
-from bayes_inverse.inference.streams import EpisodeStreams
 from bayes_inverse.solver import SolverOptions
+
+from bayes_inverse.seeding import EpisodeStreams
 
 
 def _exact_posterior_mean(model, windows, before, known, points: int = 801, half_width: float = 6.0):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from bayes_inverse.inference import load_model, save_model
-from bayes_inverse.inference.train import TrainConfig, train
+from bayes_inverse.inference.training.train import TrainConfig, train
 from bayes_inverse.inference.vae import StructuredVAE
 
 
@@ -52,10 +52,10 @@ def test_bound_round_trips_and_trains(tmp_path, highway_vae, highway_data):
                             highway_vae.feature_mean, highway_vae.feature_std)
     assert load_model(save_model(bounded, tmp_path / "m.pt")).config.preactivation_bound == 1.5
     path = highway_data.save(tmp_path / "h.npz")
-    out = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=64, preactivation_bound=1.5), tmp_path / "run",
+    out = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=64, vae={"preactivation_bound": 1.5}), tmp_path / "run",
                 progress=False)
     assert load_model(out["model_path"]).config.preactivation_bound == 1.5
     with pytest.raises(SystemExit):
-        from bayes_inverse.inference.train import main
+        from bayes_inverse.inference.training.train import main
 
         main(["--dataset", str(path), "--preactivation-bound", "-1"])

@@ -1,7 +1,7 @@
 #!/bin/bash
 # round 6: from round 5's tied prior, its sleep encoder as the product proposal, forward differences
 i=$1
-OMP_NUM_THREADS=1 exec .venv/bin/python -m bayes_inverse.inference.empirical_prior --dataset data/intersection4.npz --components 8 \
+OMP_NUM_THREADS=1 exec .venv/bin/python -m bayes_inverse.inference.empirical_bayes --dataset data/intersection4.npz --components 8 \
   --likelihood-variance 0.1 --prediction closed_loop_braking --outlier-share 0.05 --outlier-variance 1.0 \
   --windows 60 --candidates 40 --rounds 1 --episode-windows 5 --noisy-windows --widen 3 --threads 1 \
   --init-prior runs/eb4_r5/r5all_tied.fit.json --prior-factors players \
