@@ -6,13 +6,13 @@ PY := $(VENV)/bin/python
 # with e.g. `make TORCH_SPEC=torch test` where a GPU build is wanted.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: setup run test test-all bench clean
+.PHONY: setup run test test-all lint docs bench clean
 
 $(VENV)/.installed: pyproject.toml Makefile
 	python3 -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q "$(TORCH_SPEC)"
-	$(VENV)/bin/pip install -q -e ".[dev,render,ray,highway,rl]"
+	$(VENV)/bin/pip install -q -e ".[dev,docs,render,ray,highway,rl]"
 	touch $@
 
 setup: $(VENV)/.installed
@@ -20,11 +20,19 @@ setup: $(VENV)/.installed
 run: setup
 	$(PY) evaluate.py --quick
 
-test: setup
-	$(PY) -m pytest -q
+# What CI runs: lint, the docs build (warnings are errors), then the tests, the layer rules
+# (tests/test_layers.py) and every Python block of README.md and docs/ (Sybil).
+test: setup lint docs
+	$(PY) -m pytest -q -rs --durations=15
 
 test-all: setup
-	$(PY) -m pytest -q -m "slow or not slow"
+	$(PY) -m pytest -q -rs --durations=15 -m "slow or not slow"
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+docs: setup
+	$(VENV)/bin/sphinx-build -W --keep-going -q -b html docs docs/_build/html
 
 bench: setup
 	$(PY) benchmarks/solver.py
@@ -33,4 +41,4 @@ bench: setup
 	$(PY) benchmarks/evaluate.py
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info docs/_build

@@ -4,7 +4,7 @@
 the running statistics that training kept (``VecNormalize``), clipped, passed through the
 network, and its deterministic action (the Gaussian's mean, clipped to ``[-1, 1]``) is mapped
 onto the robot's control bounds. It needs torch only; stable-baselines3 is needed to *train*
-one (``examples/train_ppo.py``, the ``rl`` extra), not to use it.
+one (``recipes/train_ppo.py``, the ``rl`` extra), not to use it.
 
 A policy file is plain data: ``<name>.pt`` holds the network's tensors (read with
 ``torch.load(weights_only=True)``: loading never runs code from it) and ``<name>.json`` the

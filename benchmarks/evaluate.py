@@ -3,7 +3,7 @@
 Runs the study of ``evaluate.py`` into a temporary folder (or ``--out``) and reports the
 total wall time and the seconds per agent; ``--full`` runs the paper's 1500 trials x six
 agents (53 min here with ``--backend processes --workers 2``, about twice that in one process;
-BENCHMARKS.md), the default is the quick run (24 trials); ``--trials`` and
+docs/benchmarks.md), the default is the quick run (24 trials); ``--trials`` and
 ``--agents`` pick another size, ``--profile`` a profile and ``--compile`` the solver's compiled
 kernels (``evaluate.py --compile``), ``--backend processes [--workers N]`` worker processes
 on this machine (``evaluate.py --backend processes``). The last line is one JSON object.

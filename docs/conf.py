@@ -29,6 +29,10 @@ myst_heading_anchors = 3
 
 autodoc_member_order = "bysource"
 autodoc_typehints = "description"
+autodoc_inherit_docstrings = False  # a Gymnasium method without a docstring of its own is not documented with Gymnasium's
+# type hints name classes that several modules re-export (``bayes_inverse.solver.SolverOptions`` and
+# ``bayes_inverse.solver.result.SolverOptions``): the ambiguity is harmless, the warning noise
+suppress_warnings = ["ref.python"]
 autodoc_default_options = {"members": True, "show-inheritance": False}
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False

@@ -8,7 +8,7 @@ intersection's +-0.12 bounds); observations are the environment's (``envs/observ
 as float32. All episodes have the scenario's fixed length and end together by truncation: the
 returned observation is then the next episode's first, the last one is in
 ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` is True, as SB3
-expects. Needs the ``rl`` extra (``pip install -e ".[rl]"``); ``examples/train_ppo.py`` trains
+expects. Needs the ``rl`` extra (``pip install -e ".[rl]"``); ``recipes/train_ppo.py`` trains
 PPO with it.
 """
 from __future__ import annotations

@@ -25,7 +25,7 @@ can be evaluated the same way.
 
 ``--compile`` runs every game solve with the solver's compiled kernels (``torch.compile``,
 ``SolverOptions.compile``; a C++ compiler is needed): the same results to rounding, faster per
-step at the study's batch sizes by the factor in ``BENCHMARKS.md``, after a compile of a few
+step at the study's batch sizes by the factor in ``docs/benchmarks.md``, after a compile of a few
 seconds to a minute per game in each process. It is stored in ``config.json``.
 
 ``--backend processes`` runs the chunks in worker processes on this machine (``--workers N``,

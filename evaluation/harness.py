@@ -125,7 +125,7 @@ def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], 
 
 #: torch threads of a chunk run by a worker process (``processes`` and ``ray`` backends): a
 #: second thread buys nothing for one solver process, and more busy threads than cores slow
-#: every process down many times (``BENCHMARKS.md``, "Threads")
+#: every process down many times (``docs/benchmarks.md``)
 TASK_THREADS = 1
 
 

@@ -279,10 +279,10 @@ BOUNDED_VAE = EvalProfile(
     model_checkpoint="{scenario}_bounded",
 )
 """The ``bounded-vae`` profile: the ``default`` evaluation, except that B-PinE, B-MAP, St-BP,
-BP-MLE (and every agent that loads the shipped VAE) load ``intersection_bounded``, trained by
-the README's command with ``--preactivation-bound 2``. Its posteriors are measurably closer to
-the reference posterior (``BENCHMARKS.md``, "The saturated decoder"); the paper's agents keep
-the plain checkpoint unless this profile is asked for."""
+BP-MLE (and every agent that loads the shipped VAE) load ``intersection_bounded``, trained with
+``--preactivation-bound 2``; its posteriors are closer to the reference posterior (the models
+table of ``docs/inference.md``). The paper's agents keep the plain checkpoint unless this
+profile is asked for."""
 
 EMPIRICAL_BAYES = EvalProfile(
     "empirical-bayes",
@@ -292,14 +292,11 @@ EMPIRICAL_BAYES = EvalProfile(
     model_checkpoint="{scenario}_eb",
 )
 """The ``empirical-bayes`` profile: the ``default`` evaluation, except that every agent that
-loads the shipped VAE loads ``<scenario>_eb`` (``inference/empirical_prior.py``, then the encoder
-trained against that fixed prior; the README's commands): ``highway_eb``, the first highway model
-to meet the posterior targets against the open-loop reference (``BENCHMARKS.md``, "The posterior
-ceiling, and an empirical-Bayes prior"; the closed-loop models of ``closed-loop-eb`` fit the
-data better), and ``intersection_eb``, whose prior meets the left
-mode's targets and whose posteriors do not (the straight goal's y is not identified by the
-windows; ``BENCHMARKS.md``, "Sharper observation models and forward-KL encoders"). The paper's
-agents keep the plain checkpoints unless this profile is asked for."""
+loads the shipped VAE loads ``<scenario>_eb``: a mixture prior fitted by the empirical-Bayes fit
+(``inference/empirical_bayes``) with the encoder trained against it, open-loop observation model
+(``highway_eb``, ``intersection_eb``; the models table of ``docs/inference.md``; the closed-loop
+models of ``closed-loop-eb`` fit the data better). The paper's agents keep the plain checkpoints
+unless this profile is asked for."""
 
 CLOSED_LOOP_EB = EvalProfile(
     "closed-loop-eb",
@@ -314,19 +311,13 @@ loads the shipped VAE loads the scenario's closed-loop empirical-Bayes model:
 ``highway_eb_closed_loop``, ``intersection_eb_closed_loop_from_box`` and
 ``intersection4_eb_closed_loop``. Its observation model replays the scenario's re-planning over
 the window (``VAEConfig.prediction = "closed_loop"``, the 4-player one's
-``"closed_loop_braking"``), its prior is fitted by ``empirical_prior --prediction ...`` and its
-encoder by the sleep phase of ``forward_kl`` (the highway's also sees each window's start
-state, ``VAEConfig.encoder_context``). The highway's meets every target of the inference report;
-``BENCHMARKS.md``, "The open-loop prediction's bias, and a closed-loop observation model". The
-2-player intersection's is made from its dataset alone in about an hour
-(``examples/closed_loop_model_from_scratch.sh``, two rounds; ``BENCHMARKS.md``, "Round 2 from the
-box"); until 2026-12-24 the profile loaded ``intersection_eb_closed_loop``, the end of a chain
-of fits that took hours (it is still shipped). The 4-player one
-(``intersection4_eb_closed_loop``, a robust likelihood, a prior tied over the players, 8
-posterior components; round 7 of its closed-loop chain, 75,000 sleep simulations) meets its
-centre targets and misses its weight target by 0.003 (the training episodes' share); ``BENCHMARKS.md``,
-"Round 7: a third converged round". The agents' run time
-is that of any VAE: the closed loop is only in training."""
+``"closed_loop_braking"``), its prior is fitted by the empirical-Bayes fit and its encoder by the
+sleep phase of ``forward_kl`` (the highway's also sees each window's start state,
+``VAEConfig.encoder_context``). The 2-player intersection's is made from its dataset alone in
+about an hour (``recipes/closed_loop_model_from_scratch.sh``); the 4-player one is round 7 of a
+closed-loop chain (``recipes/closed_loop_eb_round.sh``). How close each comes to the inference
+targets: the models table of ``docs/inference.md``. The agents' run time is that of any VAE: the
+closed loop is only in training."""
 
 PROFILES: dict[str, EvalProfile] = {p.name: p for p in (DEFAULT, ORIGINAL, BOUNDED_VAE, EMPIRICAL_BAYES, CLOSED_LOOP_EB)}
 

@@ -37,7 +37,7 @@ class EvalConfig:
         compile: every game solve runs the solver's compiled kernels (``SolverOptions.compile``,
             ``solver.compiled_solves``): same results to rounding, a compile (or a trace, with
             inductor's disk cache warm) per game in each process; at chunks of 64 trials it was
-            measured slower, not faster (``BENCHMARKS.md``, "Performance round 3").
+            measured slower, not faster (``docs/benchmarks.md``).
     """
 
     scenario: str = "intersection"

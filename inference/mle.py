@@ -164,7 +164,7 @@ class MLEstimator:
         per instance, batched: instances that stop keep their estimate, loss and solution, and
         leave the batch (the later steps solve the games of the active instances only; an
         instance's solve does not depend on its batch-mates, so the estimates are those of the
-        masked loop up to rounding, which the stop threshold can amplify: see BENCHMARKS.md)."""
+        masked loop up to rounding, which the stop threshold can amplify: see ``docs/benchmarks.md``)."""
         cfg = self.config
         est = torch.as_tensor(est, dtype=torch.float64).detach()
         if cfg.clamp == "after_step":

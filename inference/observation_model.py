@@ -21,7 +21,7 @@ window's steps: every player re-plans the scenario's game each step from the sta
 warm-started by the last plan shifted, and brakes where its solve failed. At the true
 parameters it reproduces the data's windows up to the solver's tolerance, where one open-loop
 plan does not: its best fit of a parameter is then off the truth
-(``benchmarks/likelihood_bias.py``). ``W`` solves of the scenario's horizon per window, forward
+(``research/likelihood_bias.py``). ``W`` solves of the scenario's horizon per window, forward
 only (no gradients through the re-plans).
 """
 from __future__ import annotations

@@ -72,7 +72,7 @@ class VAEConfig:
     #: (``StructuredVAE.negative_log_likelihood``). Where a window can come from another
     #: equilibrium of the same game than the one the prediction reaches (the 4-player closed loop
     #: replayed at the true parameters reproduces 94 % of its windows:
-    #: ``benchmarks/closed_loop_fallbacks.py``), the Gaussian alone gives the true parameters a
+    #: ``research/closed_loop_fallbacks.py``), the Gaussian alone gives the true parameters a
     #: likelihood near 0 on such a window, and an episode's pooled windows pull the fit to
     #: whatever parameters come closest to it; the broad component bounds what one window can say
     outlier_share: float = 0.0

@@ -27,7 +27,7 @@ term. The functions must be written with torch operations that ``torch.func.vmap
 control flow).
 
 Cost of the automatic path (2-player intersection, bicycle dynamics and collision cost made
-automatic): see ``BENCHMARKS.md``.
+automatic): see ``docs/benchmarks.md``.
 """
 from __future__ import annotations
 
@@ -216,7 +216,7 @@ def automatic_game(game: TrajectoryGame) -> TrajectoryGame:
 class DerivativeCheck:
     """Largest absolute differences between provided and ``torch.func`` derivatives.
 
-    ``errors``: name -> max |provided - autodiff|; ``scales``: name -> max |autodiff| (so a
+    ``errors``: name -> ``max |provided - autodiff|``; ``scales``: name -> ``max |autodiff|`` (so a
     relative error is ``errors[k] / scales[k]``); ``ok``: every error within
     ``atol + rtol * scale``."""
 

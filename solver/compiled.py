@@ -5,7 +5,7 @@
 predictor-corrector direction from its factorization (``interior_point._newton_step``: the
 constraint products, the two triangular solves, the step to the boundary) into a few
 generated loops. That pays where a pass is bound by the overhead of launching operations,
-i.e. small batches: on the 2-core CPU of ``BENCHMARKS.md`` (``benchmarks/compile_pass.py``,
+i.e. small batches: on the 2-core CPU of ``docs/benchmarks.md`` (``research/compile_pass.py``,
 T = 15, one thread) the evaluation runs 6.0x faster at B = 1 and 6.9x at B = 16, and still
 1.3-1.7x at B = 256 (T = 20). The Newton matrix runs 4.1x faster at B = 1 but 0.63x at B = 16
 and 0.73-0.79x at B = 256: beyond a few instances its batched products are BLAS calls that

@@ -11,7 +11,7 @@ leading dimensions,
 The solver needs these second derivatives for the curvature of the shooting formulation; they
 are written out by hand because generic nested autodiff over a rollout is orders of magnitude
 slower (``solver/autodiff.py`` offers that path for new models: ``AutoDynamics``, 5-15x
-slower in the solver, see ``BENCHMARKS.md``). The simulator in ``envs/`` uses the same
+slower in the solver, see ``docs/benchmarks.md``). The simulator in ``envs/`` uses the same
 ``step`` function, so there is one model of the world.
 
 Bounds: ``state_lower/upper`` and ``control_lower/upper`` are tuples whose lengths must match

@@ -1,7 +1,7 @@
 """The condensed Newton matrix ``K = dG/dU + A_own^T diag(lam / s) A`` from the per-stage
 pieces of ``assembly.evaluate``, batched over the B games.
 
-Rows of player p's own body b, columns of body b' (``Block``s of the player's structure):
+Rows of player p's own body b, columns of body b' (the player's structure's ``Block`` objects):
 
 - a *diagonal* block (``b' = b``) is ``sum_t W_t^T Qc_t W_t`` with one stage matrix
   ``W_t = [S_{t+1}[xr]; S_t[hx]; E_t[u]] (d, T m)``: the sensitivity rows of the states the
@@ -117,7 +117,7 @@ def block_product(Sr: Tensor | None, ur, Sc: Tensor | None, uc, Q: Tensor, mr: i
 def stage_products(Q: Tensor, S: Tensor) -> Tensor:
     """``Q_t S_t`` for every batch entry and stage: ``(B, T, i, j) x (B, T, j, k)``. For inner
     sizes up to 2 as broadcast products (the batched matmul of such tiny matrices is slower on
-    CPU, measured in ``BENCHMARKS.md``)."""
+    CPU, measured in ``docs/benchmarks.md``)."""
     j = Q.shape[-1]
     if j > 2:
         return Q @ S

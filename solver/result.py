@@ -42,7 +42,7 @@ class Attempt:
 
 
 #: measured on 4-player closed-loop failures, B-PinE's failed multi-hypothesis solves and cold
-#: 4-player / multi-hypothesis pools (BENCHMARKS.md, "Solver reliability"): a damped
+#: 4-player / multi-hypothesis pools (``docs/solver.md``, reliability): a damped
 #: predictor-corrector from a more centred start solves most instances the first attempt
 #: leaves, the monotone rule with a more cautious step to the boundary most of the rest
 DEFAULT_RETRIES = (Attempt("mehrotra", mu_init=3.0, max_iter=25, damping=True),
@@ -54,7 +54,7 @@ class SolverOptions:
     """Interior-point options. Residuals are infinity norms of the KKT conditions.
 
     Attributes:
-        tol: convergence tolerance on max(|G|, |c - s|, s * lam) per instance.
+        tol: convergence tolerance on ``max(|G|, |c - s|, s * lam)`` per instance.
         max_iter: iteration limit of the first attempt (the predictor-corrector converges in
             6-9 iterations on the intersection; an instance still going at 25 has usually stalled).
         mu_init: initial barrier parameter of a cold start.

@@ -66,7 +66,7 @@ class Intersection4Scenario(Scenario):
     env_name = "Intersection4"  #: Gymnasium id ``BayesInverse/Intersection4-v<version>``
     #: dataset episodes (all, for training) of ``generate_dataset`` and the dataset CLI
     dataset_episodes = (150, 120)
-    #: ``VAEConfig`` entries other than its defaults (20-step 4-player games are much harder to solve cold (BENCHMARKS.md): the 15-step default)
+    #: ``VAEConfig`` entries other than its defaults (20-step 4-player games are much harder to solve cold (``docs/benchmarks.md``): the 15-step default)
     vae_defaults = {}
 
     study_figures = ("belief_evolution",)

@@ -62,9 +62,9 @@ class IntersectionGameConfig:
     geometry: IntersectionGeometry = IntersectionGeometry()
     horizon: int = 15
     wheelbase: float = 0.1
-    speed_limit: float = 0.2  #: |v| bound [units/s]
-    accel_limit: float = 0.12  #: |a| bound [units/s^2]
-    steer_limit: float = math.pi / 4  #: |phi| bound [rad]
+    speed_limit: float = 0.2  #: bound on ``|v|`` [units/s]
+    accel_limit: float = 0.12  #: bound on ``|a|`` [units/s^2]
+    steer_limit: float = math.pi / 4  #: bound on ``|phi|`` [rad]
     goal_weight: float = 1.0
     control_weight: float = 0.1
     collision_weight: float = 400.0

@@ -2,7 +2,7 @@
 
 The paper's VAE learns its prior through the ELBO, a bound that is loose where a Gaussian
 ``q`` cannot follow the model's posterior, and whose optimum trades marginal likelihood for
-posteriors easy to fit (``BENCHMARKS.md``: the intersection's learned prior explains held-out
+posteriors easy to fit (``docs/inference.md``: the intersection's learned prior explains held-out
 windows 0.16 nats per window worse than the true prior; the observation model's best two-mode
 prior is close to the truth). This module fits the prior of a VAE with ``decoder = "identity"``
 and ``latent_prior = "mixture"`` (``theta_h = squash(z)``, ``z ~ sum_k w_k N(m_k, diag s_k^2)``)
@@ -106,7 +106,7 @@ class EmpiricalPriorConfig:
     min_start: int = 0
     #: fit to the windows with the observation model's own noise added (fresh draws each round,
     #: Gaussian of variance ``likelihood_variance`` in z-scored feature units). The real windows
-    #: are nearly noiseless (``benchmarks/residual_at_truth.py``); against a noisy observation
+    #: are nearly noiseless (``research/residual_at_truth.py``); against a noisy observation
     #: model the marginal likelihood of noiseless windows is maximized by a prior that puts its
     #: mass where the windows are least sensitive to the parameters, not by the true prior. With
     #: the noise added, the windows are what the model says they are and the true prior is again
@@ -369,3 +369,7 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
     model.set_latent_prior(*fit)
     return {"config": dataclasses.asdict(cfg), "rounds": rounds,
             "prior": {"weights": fit[0].exp().tolist(), "means": fit[1].tolist(), "stds": fit[2].tolist()}}
+
+
+if __name__ == "__main__":
+    raise SystemExit("the empirical-Bayes fit's command line is `python -m bayes_inverse.inference.empirical_bayes` (see --help)")

@@ -5,7 +5,7 @@ The adapted stages of ``prior_proposals`` move each unit's Gaussian to the weigh
 its candidates so far. Where the posterior is far narrower than the proposal (the 4-player
 scenario: six hidden goals, each pinned to 0.01-0.03 by an episode's windows), those moments sit
 on one or two candidates, and the stages narrow by ``adapt_shrink`` at most, so 40 candidates
-per episode never reach the likelihood's peak (``BENCHMARKS.md``, "Why the 4-player centres stay
+per episode never reach the likelihood's peak (the docs' research log, "Why the 4-player centres stay
 off"). A Gauss-Newton step uses the residuals instead of the scalar likelihood:
 
 - at each unit's best candidate so far ``z0`` (the largest ``log pi(z) + log p(y | z)``), the

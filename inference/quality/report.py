@@ -94,7 +94,7 @@ def _finite(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
 
-SATURATED = 2.5  #: |pre-tanh output| beyond which the report counts the decoder as saturated (tanh' < 0.027)
+SATURATED = 2.5  #: ``|pre-tanh output|`` beyond which the report counts the decoder as saturated (tanh' < 0.027)
 WORST_WINDOWS = 10  #: how many of its windows of largest posterior-mean error the report lists
 OUTSIDE = "start state or window outside the training range"  #: the group of windows that ``window_support`` flags
 MISFIT = "the model misfits the window at the truth"  #: the group of windows that ``truth_fit`` flags

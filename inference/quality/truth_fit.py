@@ -16,7 +16,7 @@ so most have ``m`` near 0 under a closed-loop model and a misfit is a window the
 not reproduce. On the 4-player intersection that is the rollout's cold start: replayed warm from
 its episode's start, as the data were made, every misfitted window of the report's 300 is
 reproduced (``m < 1e-15``), while the rollout that starts cold at the window finds another
-equilibrium (``benchmarks/warm_replay_misfits.py``; ``BENCHMARKS.md``, "The observation model's
+equilibrium (``research/warm_replay_misfits.py``; ``docs/inference.md``, "The observation model's
 misfit at the truth").
 """
 from __future__ import annotations

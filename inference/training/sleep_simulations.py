@@ -170,7 +170,7 @@ def simulate_episodes(model: StructuredVAE, episodes: int, seed: int,
     a random training window, so their start states say nothing about the hidden parameters. Here
     each window's start state is where its episode's own play brought the players, as in the data,
     where it says much about them: an encoder trained on these windows learns the posterior given
-    the window and what its start state implies under the model's prior. Measured (``BENCHMARKS.md``,
+    the window and what its start state implies under the model's prior. Measured (the docs' research log,
     "Whose miscalibration is it?" and "Thirty held-out episodes"): with 1000-1230 episodes such an
     encoder covers the truth no better than the window simulations' on the 2-player intersection,
     and worse on the 4-player one, where it overfits the episodes' few distinct parameter draws

@@ -31,13 +31,13 @@ OMP_NUM_THREADS=1 .venv/bin/python -m bayes_inverse.inference.quality.report --m
   --windows 300 --is-windows 200 --is-samples 64 --reference-proposal modes --no-learned-prior-exact --mle-calls 1 \
   --seed 0 --out $M/report_ref > $M/report_ref.log 2>&1 &
 R=$!
-OMP_NUM_THREADS=1 .venv/bin/python benchmarks/calibration_noisy_windows.py --dataset data/intersection4.npz \
+OMP_NUM_THREADS=1 .venv/bin/python research/calibration_noisy_windows.py --dataset data/intersection4.npz \
   --models runs/eb4_r6_sleep/k8_75k/model.pt $M/model.pt --windows 300 --out $M/calibration_noisy_windows.json > $M/cal.log 2>&1
 log "noisy calibration rc=$?"
-OMP_NUM_THREADS=1 .venv/bin/python benchmarks/sleep_calibration.py --dataset data/intersection4.npz \
+OMP_NUM_THREADS=1 .venv/bin/python research/sleep_calibration.py --dataset data/intersection4.npz \
   --simulations runs/eb4_r7_sleep/sims_s1.npz --models $M/model.pt --draws 600 --seed 7 --out $M/sleep_calibration.json > $M/sleepcal.log 2>&1
 log "sleep calibration rc=$?"
-OMP_NUM_THREADS=1 .venv/bin/python benchmarks/prior_per_human.py --models runs/eb4_r6/r6_tied.pt runs/eb4_r7/r7_tied.pt \
+OMP_NUM_THREADS=1 .venv/bin/python research/prior_per_human.py --models runs/eb4_r6/r6_tied.pt runs/eb4_r7/r7_tied.pt \
   --out runs/eb4_r7/prior_per_human.json > runs/eb4_r7/pph.log 2>&1
 log "prior per human rc=$?"
 wait $R; log "report rc=$?"

@@ -71,7 +71,7 @@ def test_sb3_trains_on_the_native_vector_env_and_the_export_matches_it(tmp_path)
     assert (env.env.layout.split(obs)["valid"] == 0).all()  # the next episode has begun
     np.testing.assert_allclose(env.controls(np.array([[-1.0], [1.0], [0.0]])).ravel(), [-8.0, 8.0, 0.0])
 
-    script = Path(__file__).resolve().parents[2] / "examples" / "train_ppo.py"
+    script = Path(__file__).resolve().parents[2] / "recipes" / "train_ppo.py"
     spec = importlib.util.spec_from_file_location("train_ppo", script)
     train_ppo = importlib.util.module_from_spec(spec)
     sys.modules["train_ppo"] = train_ppo

@@ -56,6 +56,6 @@ def test_a_fit_writes_its_prior_and_its_candidates_refit_to_it(tmp_path, capsys,
 
 
 def test_the_module_runs_as_the_command():
-    r = subprocess.run([sys.executable, "-m", "bayes_inverse.inference.empirical_bayes.empirical_prior", "--help"],
+    r = subprocess.run([sys.executable, "-m", "bayes_inverse.inference.empirical_bayes", "--help"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "--newton-differences" in r.stdout and "--prior-factors" in r.stdout, r.stderr

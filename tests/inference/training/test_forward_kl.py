@@ -4,9 +4,9 @@ import math
 
 import pytest
 import torch
-from bayes_inverse.inference import forward_kl
 from bayes_inverse.inference.checkpoints import load_model, save_model
 from bayes_inverse.inference.refinement import log_likelihood
+from bayes_inverse.inference.training import forward_kl
 from bayes_inverse.inference.training.forward_kl import (
     ForwardKLConfig,
     _noisy_windows,

@@ -47,7 +47,7 @@ def test_init_starts_from_a_trained_models_weights(tmp_path, highway_data):
     for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
         torch.testing.assert_close(x, y, atol=1e-8, rtol=0, msg=name)
     with pytest.raises(ValueError, match=r"init model .* has latent_dim=1, this run 2"):
-        train(dataclasses.replace(cfg, latent_dim=2), tmp_path / "c", progress=False)
+        train(dataclasses.replace(cfg, vae={"latent_dim": 2}), tmp_path / "c", progress=False)
 
 
 def test_freeze_decoder_trains_the_encoder_only(tmp_path, highway_data):
