@@ -190,12 +190,15 @@ def dataset_tensors(d: WindowDataset) -> dict:
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: str | Path | None = None, progress: bool = True,
-          vae_config: VAEConfig | None = None) -> dict:
-    """Train a VAE; returns the history. See the module docstring for the run folder."""
+          vae_config: VAEConfig | None = None, scenario=None) -> dict:
+    """Train a VAE; returns the history. See the module docstring for the run folder.
+
+    ``scenario``: the scenario the dataset was made for, where it is not its name's default
+    configuration (``make_scenario(name)``); the dataset's configuration must be its."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     raw = WindowDataset.load(cfg.dataset)
-    scenario = make_scenario(raw.config["scenario"])
+    scenario = make_scenario(raw.config["scenario"]) if scenario is None else scenario
     scenario.check_config(raw.config, what=f"dataset {cfg.dataset}")
     train_set, val_set = raw.split()
     if len(train_set) == 0:

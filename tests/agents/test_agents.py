@@ -7,27 +7,72 @@ from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 AGENTS = ["GT", "B-PinE", "B-MAP", "R-MLE", "BP-MLE", "St-BP", "B-Cont", "R-MLE-ref", "BP-MLE-ref"]
 
 
+def planned_first_control(agent, sol):
+    """The robot's first control in the plan ``sol`` of ``agent``'s planning game, read here from
+    the solution's layout (not by the agent's own code): hypothesis 0's ego block of a
+    multi-hypothesis game (B-PinE, B-Cont), else the robot's block of the scenario's game."""
+    sc = agent.scenario
+    if hasattr(agent, "mh"):
+        o = sc.game.structure.uoff
+        return agent.mh.hypothesis_controls(sol.controls)[:, 0, 0, o[sc.robot]: o[sc.robot + 1]]
+    return sol.controls[:, 0, sc.control_slice(sc.robot)]
+
+
 @pytest.mark.parametrize("scenario", sorted(SCENARIOS))
 @pytest.mark.parametrize("agent", AGENTS)
-def test_every_agent_runs_on_every_scenario(scenario, agent):
+def test_every_agent_acts_on_its_plan_inside_the_action_box(scenario, agent):
+    """Each step: the action lies in the robot's control box (the env clips nothing), equals the
+    first control of the step's plan where its solve converged and the robot's brake where it
+    did not (the fallback flag)."""
+    import torch
+
     env = BayesInverseVectorEnv(num_envs=2, scenario=scenario)
-    a = make(agent, env.scenario, seed=0)
+    sc = env.scenario
+    a = make(agent, sc, seed=0)
     obs, info = env.reset(seed=1)
     a.reset(obs, info)
-    steps = env.scenario.window + 2 if scenario != "intersection4" else env.scenario.window + 1  # past the first full window
+    dyn = sc.game.dynamics.subsystems[sc.robot]
+    low, high = np.asarray(dyn.control_lower, dtype=np.float32), np.asarray(dyn.control_upper, dtype=np.float32)
+    steps = sc.window + 2 if scenario != "intersection4" else sc.window + 1  # past the first full window
     for _ in range(steps):
         u = a.act(obs, info)
         assert u.shape == env.action_space.shape and np.isfinite(u).all()
-        assert a.last_step["fallback"].shape == (2,)
-        # every agent here is a game planner: its fallbacks are the unconverged instances of its step's solve
-        np.testing.assert_array_equal(a.last_step["fallback"], ~a.last_solution.converged.numpy())
+        assert (u >= low).all() and (u <= high).all()
+        ok = a.last_solution.converged.numpy()
+        np.testing.assert_array_equal(a.last_step["fallback"], ~ok)
+        plan = planned_first_control(a, a.last_solution).numpy().astype(np.float32)
+        np.testing.assert_array_equal(u[ok], plan[ok])
+        brake = sc.safe_controls(torch.as_tensor(a.parse(obs)["state"]))[:, sc.control_slice(sc.robot)].numpy()
+        np.testing.assert_array_equal(u[~ok], brake[~ok].astype(np.float32))
         obs, rew, term, trunc, info = env.step(u)
-    assert np.isfinite(rew).all()
+    assert np.isfinite(rew).all() and int(env.sim.clipped.sum()) == 0
     if agent in ("St-BP", "R-MLE", "BP-MLE"):  # the estimate it planned with, for the study's mode statistics
         est = a.last_step["prior_sample" if agent == "St-BP" else "estimates"]
-        assert est.shape == (2, len(env.scenario.hidden_indices)) and np.isfinite(est).all()
+        assert est.shape == (2, len(sc.hidden_indices)) and np.isfinite(est).all()
         if agent == "St-BP":  # its sample, which the episode seeds alone determine
             np.testing.assert_array_equal(est, a.samples_for(a.episode_seeds(2)).numpy())
+
+
+@pytest.mark.parametrize("agent", ["GT", "B-PinE", "B-MAP", "R-MLE", "BP-MLE", "St-BP"])
+def test_a_planner_whose_solve_fails_brakes_and_says_so(agent):
+    """A solve forced to fail (one iteration, no retry) is flagged as a fallback step and the
+    robot applies its brake, whatever the plan said."""
+    import torch
+    from bayes_inverse.solver import SolverOptions
+
+    env = BayesInverseVectorEnv(num_envs=2, scenario="intersection")
+    sc = env.scenario
+    obs, info = env.reset(seed=2)
+    for _ in range(sc.window + 1):  # past the GT warm-up, moving
+        obs, *_, info = env.step(np.full(env.action_space.shape, [0.05, 0.0], dtype=np.float32))
+    a = make(agent, sc, seed=0, solver_options=SolverOptions(max_iter=1, retry=False))
+    a.reset(obs, info)
+    u = a.act(obs, info)
+    assert not a.last_solution.converged.any()
+    assert a.last_step["fallback"].all()
+    brake = sc.safe_controls(torch.as_tensor(a.parse(obs)["state"]))[:, sc.control_slice(sc.robot)].numpy()
+    np.testing.assert_array_equal(u, brake.astype(np.float32))
+    assert (u[:, 0] < 0).all()  # a moving robot decelerates
 
 
 @pytest.mark.parametrize("agent", ["B-PinE", "B-MAP"])
@@ -60,9 +105,17 @@ def test_belief_agents_give_a_context_encoder_its_windows_start_state(agent):
         moved[:, 0] += 10.0  # another gap behind the robot: another posterior
         other = model.encode_mixture(p["window"].float(), moved, known)
     assert not torch.allclose(want[1], other[1])
-    samples = a.samples(a.parse(last))  # the agent's draws for that observation
-    mean = (want[0].exp()[..., None] * model.decode(want[1]).double()).sum(1)
-    assert (samples.mean(1) - mean).abs().max() < 0.5  # m/s: the same posterior (1000 draws)
+    samples = a.samples(a.parse(last))  # the agent's draws for that observation, (2, 1000, 1)
+    se = samples.std(1) / samples.shape[1] ** 0.5  # the standard error of their mean
+
+    def exact_mean(log_w, mu, std):  # E[decode(z)] under the mixture, by Gauss-Hermite quadrature (1-D latent)
+        nodes, weights = np.polynomial.hermite_e.hermegauss(60)
+        z = mu[..., None] + std[..., None] * torch.as_tensor(nodes, dtype=mu.dtype)  # (B, K, 1, Q)
+        vals = model.decode(z.unsqueeze(-1)).squeeze(-1).double()  # (B, K, 1, Q)
+        per = (vals * torch.as_tensor(weights / weights.sum())).sum(-1)  # (B, K, 1)
+        return (log_w.exp()[..., None].double() * per).sum(1)  # (B, 1)
+
+    assert ((samples.mean(1) - exact_mean(*want)).abs() < 4 * se).all()
     with pytest.raises(ValueError, match="encoder_context"):
         Belief(model, 10).posterior_samples(p["window"])
 

@@ -55,13 +55,22 @@ def test_bad_actions(intersection):
 
 
 def test_human_with_a_known_goal_reaches_it(intersection):
-    sim = BatchedSimulation(intersection, 2, external=())  # both play the game: ground truth
+    """Each human ends within 0.03 of its own goal (a left turn and a straight one, and the same
+    two with goals moved by 0.04 per coordinate, two per-mode standard deviations), and nearer
+    its own goal than its twin's: the end point tracks the goal, not the mode."""
     theta, modes = intersection.sample_parameters(np.random.default_rng(5), 2, modes=np.array([0, 1]))
-    sim.reset(np.random.default_rng(5), theta=theta, modes=modes)
+    x0 = intersection.sample_initial_states(np.random.default_rng(5), 2, theta)
+    moved = theta.copy()
+    moved[:, 2:] += [[0.04, -0.04], [0.04, 0.04]]
+    sim = BatchedSimulation(intersection, 4, external=())  # both play the game: ground truth
+    sim.reset(np.random.default_rng(5), x0=np.concatenate([x0, x0]), theta=np.concatenate([theta, moved]),
+              modes=np.concatenate([modes, modes]))
     while not sim.done:
         sim.step({})
-    final = sim.state[:, 4:6].numpy()
-    np.testing.assert_allclose(final, theta[:, 2:], atol=0.05)
+    final, goals = sim.state[:, 4:6].numpy(), np.concatenate([theta, moved])[:, 2:]
+    np.testing.assert_allclose(final, goals, atol=0.03)
+    twin = np.roll(goals, 2, axis=0)
+    assert (np.linalg.norm(final - goals, axis=1) < np.linalg.norm(final - twin, axis=1)).all()
     assert sim.fallbacks.sum() == 0
 
 

@@ -35,7 +35,10 @@ def test_exact_mcnemar():
     assert compare_runs.mcnemar_p(0, 0) == 1.0
     assert compare_runs.mcnemar_p(5, 0) == pytest.approx(2 / 32)  # two-sided: 2 * (1/2)^5
     assert compare_runs.mcnemar_p(3, 7) == compare_runs.mcnemar_p(7, 3) == pytest.approx(2 * 176 / 1024)
-    assert compare_runs.mcnemar_p(76, 43) == pytest.approx(0.00318, abs=1e-5)  # the intersection study's St-BP
+    from scipy.stats import binomtest
+
+    for a, b in ((76, 43), (1, 9), (12, 12), (30, 0)):  # the intersection study's St-BP first
+        assert compare_runs.mcnemar_p(a, b) == pytest.approx(binomtest(a, a + b, 0.5).pvalue, rel=1e-9, abs=1e-15)
 
 
 def test_runs_of_other_trials_are_refused(tmp_path):

@@ -5,6 +5,8 @@ from bayes_inverse.envs import make_scenario
 from bayes_inverse.inference import load_model, save_model
 from bayes_inverse.inference.belief import Belief, kmeans
 
+from bayes_inverse import seeding
+
 
 def test_elbo_gradients_reach_encoder_and_decoder_through_the_solver(highway_vae, highway_data, batch):
     w, before, theta = batch(highway_data, np.arange(0, 300, 20))
@@ -50,10 +52,13 @@ def test_posterior_sampling_is_deterministic_under_a_seed(highway_vae, highway_d
     d = b.posterior_samples(w, generator=torch.Generator().manual_seed(4))
     torch.testing.assert_close(a, c, atol=0, rtol=0)
     assert a.shape == (4, 100, 1) and (a - d).abs().max() > 0
-    # too few observations: the prior
+    # too few observations: the prior's latents from the same standard-normal draws (a normal
+    # prior's latents are the draws themselves), the full windows' samples unchanged
     short = b.posterior_samples(w, generator=torch.Generator().manual_seed(3), valid=torch.tensor([15, 3, 15, 0]))
-    prior = b.prior_samples(100, generator=torch.Generator().manual_seed(5), batch=4)
-    assert abs(short[1].mean() - prior.mean()) < 3 * prior.std() and (short[0] == a[0]).all()
+    eps = seeding.randn(torch.Generator().manual_seed(3), 4, 100, 1)
+    torch.testing.assert_close(short[[1, 3]], highway_vae.decode(eps[[1, 3]]), atol=0, rtol=0)
+    torch.testing.assert_close(short[[0, 2]], a[[0, 2]], atol=0, rtol=0)
+    assert (short[1] - a[1]).abs().max() > 0  # the window's posterior is not the prior
     # counts as the Gymnasium env's observation gives them (0-d float arrays) work the same
     as_arrays = b.posterior_samples(w, generator=torch.Generator().manual_seed(3),
                                     valid=[np.array(15.0), np.array(3.0), np.array(15.0), np.array(0.0)])

@@ -51,16 +51,25 @@ def test_em_recovers_a_known_prior():
                                (lw.exp() * torch.exp(-0.5 * ((zz[:3] - m[:, 0]) / s[:, 0]) ** 2) / (s[:, 0] * math.sqrt(2 * math.pi))).sum(-1))
 
 
-def test_fit_empirical_prior_sets_a_prior_from_windows(eb_vae, highway_data):
+def test_fit_empirical_prior_sets_a_prior_from_windows(eb_vae, highway_data, same_modes):
     train, _ = highway_data.split()
     cfg = EmpiricalPriorConfig(windows=24, candidates=24, rounds=2, iterations=20)
     record = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0))
     assert len(record["rounds"]) == 2 and all(r["converged_percent"] > 95 for r in record["rounds"])
     torch.testing.assert_close(eb_vae.prior_log_weights.exp().sum(), torch.tensor(1.0))
     torch.testing.assert_close(eb_vae.prior_means.double(), torch.tensor(record["prior"]["means"], dtype=torch.float64))
-    # the windows' speeds lie in the box's middle: the fit moves the components there from the uniform start
-    speeds = eb_vae.decode(eb_vae.prior_means).flatten()
-    assert ((speeds > 2) & (speeds < 18)).all(), speeds
+    # from the box's uniform start the fit finds both modes of the training episodes' humans:
+    # each weight within two standard errors of a share over the fit's windows of the episodes'
+    # own share, each centre within three standard errors of a mode's mean (the scenario's
+    # spread 1 m/s over its episodes) of the scenario's centre (6 and 14 m/s)
+    w, c = same_modes.modes(eb_vae, record)
+    ep = np.unique(train.episode, return_index=True)[1]
+    n = np.bincount(train.modes[ep], minlength=2)  # training episodes per mode (0: slow, 1: fast)
+    share = torch.tensor(n / n.sum(), dtype=torch.float64)
+    assert ((w - share).abs() <= 2 * torch.sqrt(share * (1 - share) / cfg.windows)).all(), (w, share)
+    cfg_hw = eb_vae.scenario.settings
+    centres = torch.tensor([cfg_hw.slow_mode, cfg_hw.fast_mode], dtype=torch.float64) * cfg_hw.max_speed
+    assert ((c - centres).abs() <= 3 * cfg_hw.mode_std / torch.sqrt(torch.tensor(n, dtype=torch.float64))).all(), (c, centres)
     # continuing from a given prior: round 0 proposes from it (no uniform start)
     again = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, rounds=1), torch.Generator().manual_seed(1),
                                 init=(eb_vae.prior_log_weights, eb_vae.prior_means, eb_vae.prior_stds))

@@ -147,7 +147,7 @@ def test_newton_stages_keep_the_marginal_likelihood_and_raise_the_effective_samp
         staged_candidates(2, sizes, 1, cfg, g, None, None, log_lik, blocks=[[0]], newton=newton)
 
 
-def test_a_fit_adapts_by_gauss_newton_steps(eb_vae, highway_data):
+def test_a_fit_adapts_by_gauss_newton_steps(eb_vae, highway_data, same_modes):
     """On highway episodes (sharp posteriors of the desired speed), Gauss-Newton stages through
     the model's own prediction give a larger median effective sample size than moment-adapted
     stages of as many candidates, the record counts the step's predictions (``2 h + 1`` per
@@ -162,15 +162,14 @@ def test_a_fit_adapts_by_gauss_newton_steps(eb_vae, highway_data):
     r_m, r_n = moments["rounds"][0], newton["rounds"][0]
     assert r_m["newton_solves"] == 0 and r_n["newton_solves"] == 8 * 3 * 3 * 2 and r_n["adapt_method"] == "gauss_newton"
     assert r_n["median_effective_sample_size"] > 1.3 * r_m["median_effective_sample_size"], (r_m, r_n)
-    speed = lambda rec: float((torch.tensor(rec["prior"]["weights"]) * eb_vae.decode(torch.tensor(rec["prior"]["means"]).float()).flatten()).sum())  # noqa: E731
-    assert abs(speed(newton) - speed(moments)) < 1.5
+    same_modes(eb_vae, newton, moments, cfg.windows)
     eb_vae.set_latent_prior(*start)
     forward = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, adapt_method="gauss_newton", newton_differences="forward"),
                                   torch.Generator().manual_seed(0))
     r_f = forward["rounds"][0]
     assert r_f["newton_solves"] == 8 * 3 * 2 * 2  # h + 1 = 2 predictions per window and later stage
     assert r_f["median_effective_sample_size"] > 1.3 * r_m["median_effective_sample_size"], (r_m, r_f)
-    assert abs(speed(forward) - speed(moments)) < 1.5
+    same_modes(eb_vae, forward, moments, cfg.windows)
     with pytest.raises(ValueError, match="adapt_blocks 'joint'"):
         EmpiricalPriorConfig(adapt_method="gauss_newton", adapt_blocks="players")
     with pytest.raises(ValueError, match="adapt_method must be one of"):

@@ -38,7 +38,7 @@ def test_candidate_densities_are_the_proposals_sampled():
         EmpiricalPriorConfig(proposal_share=1.0)
 
 
-def test_a_proposal_model_concentrates_the_candidates(eb_vae, highway_data):
+def test_a_proposal_model_concentrates_the_candidates(eb_vae, highway_data, same_modes):
     """With the shipped highway VAE proposing most candidates, the first round's effective
     sample size is larger than from the box's uniform proposal, and the fit lands on the same
     speeds."""
@@ -51,8 +51,7 @@ def test_a_proposal_model_concentrates_the_candidates(eb_vae, highway_data):
     eb_vae.set_latent_prior(*start)
     guided = fit_empirical_prior(eb_vae, train, cfg, torch.Generator().manual_seed(0), proposal=load_pretrained("highway"))
     assert guided["rounds"][0]["median_effective_sample_size"] > 2 * plain["rounds"][0]["median_effective_sample_size"]
-    speed = lambda rec: float((torch.tensor(rec["prior"]["weights"]) * eb_vae.decode(torch.tensor(rec["prior"]["means"]).float()).flatten()).sum())  # noqa: E731
-    assert abs(speed(guided) - speed(plain)) < 1.5
+    same_modes(eb_vae, guided, plain, cfg.windows)
 
 
 def test_the_stages_mixture_is_the_density_their_candidates_were_drawn_from():
@@ -106,7 +105,7 @@ def test_adapted_moments_follow_the_weights_and_shrink_step_by_step():
     torch.testing.assert_close(std[:, 0], torch.tensor([0.2, 1.5 * math.sqrt(2 / 3), 0.3], dtype=torch.float64), atol=1e-3, rtol=0)
 
 
-def test_adaptive_stages_raise_the_effective_sample_size(eb_vae, highway_data):
+def test_adaptive_stages_raise_the_effective_sample_size(eb_vae, highway_data, same_modes):
     """From the box's uniform proposal on highway windows (sharp posteriors of the desired
     speed), the same number of candidates in three adapted stages gives a larger median
     effective sample size than in one, and a fit that lands on the same speeds; one stage is
@@ -120,8 +119,7 @@ def test_adaptive_stages_raise_the_effective_sample_size(eb_vae, highway_data):
     assert plain["rounds"][0]["stages"] == [24] and staged["rounds"][0]["stages"] == [8, 8, 8]
     ess = lambda rec: rec["rounds"][0]["median_effective_sample_size"]  # noqa: E731
     assert ess(staged) > 1.3 * ess(plain), (ess(plain), ess(staged))
-    speed = lambda rec: float((torch.tensor(rec["prior"]["weights"]) * eb_vae.decode(torch.tensor(rec["prior"]["means"]).float()).flatten()).sum())  # noqa: E731
-    assert abs(speed(staged) - speed(plain)) < 1.5
+    same_modes(eb_vae, staged, plain, cfg.windows)
 
 
 def test_a_pilot_places_the_proposal_and_stays_out_of_em(eb_vae, highway_data, tmp_path, monkeypatch):
@@ -280,7 +278,7 @@ def test_likelihood_parts_of_blocks_add_up_to_the_gaussian_likelihood(highway_va
     torch.testing.assert_close(parts.sum(-1), plain)
 
 
-def test_a_fit_adapts_by_player_blocks(eb_vae, highway_data):
+def test_a_fit_adapts_by_player_blocks(eb_vae, highway_data, same_modes):
     """``adapt_blocks = "players"`` on the highway (one human, its speed from its own features):
     a staged fit runs, records the setting and lands on the speeds of the joint adaptation; an
     unknown setting is refused."""
@@ -291,8 +289,7 @@ def test_a_fit_adapts_by_player_blocks(eb_vae, highway_data):
     eb_vae.set_latent_prior(*start)
     players = fit_empirical_prior(eb_vae, train, dataclasses.replace(cfg, adapt_blocks="players"), torch.Generator().manual_seed(0))
     assert players["config"]["adapt_blocks"] == "players" and joint["config"]["adapt_blocks"] == "joint"
-    speed = lambda rec: float((torch.tensor(rec["prior"]["weights"]) * eb_vae.decode(torch.tensor(rec["prior"]["means"]).float()).flatten()).sum())  # noqa: E731
-    assert abs(speed(players) - speed(joint)) < 1.5
+    same_modes(eb_vae, players, joint, cfg.windows)
     assert players["rounds"][0]["median_effective_sample_size"] > 0.5 * joint["rounds"][0]["median_effective_sample_size"]
     with pytest.raises(ValueError, match="adapt_blocks must be one of"):
         EmpiricalPriorConfig(adapt_blocks="humans")

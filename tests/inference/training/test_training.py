@@ -22,17 +22,27 @@ def test_short_training_lowers_the_loss_and_resumes(tmp_path, highway_data):
     assert resumed["history"][:2] == h
 
 
-@pytest.mark.slow
 def test_learned_prior_recovers_a_known_unimodal_prior(tmp_path):
-    """A highway whose humans all want about 10 m/s: the learned prior is unimodal there."""
-    sc = HighwayScenario(HighwayConfig(slow_mode=0.5, fast_mode=0.5, mode_std=1.0))
-    data, _ = generate_dataset(sc, episodes=120, train_episodes=110, seed=1, progress=False)
+    """A highway whose humans all want about 7 m/s (one mode, spread 1 m/s, away from the box's
+    middle at 10, where an untrained decoder puts its prior): the learned prior's mean and
+    spread are the training episodes' own within three standard errors (of a mean,
+    ``sigma / sqrt(n)``, and of a spread, ``sigma / sqrt(2 n)``, over ``n`` episodes)."""
+    import numpy as np
+
+    sc = HighwayScenario(HighwayConfig(slow_mode=0.35, fast_mode=0.35, mode_std=1.0))
+    data, _ = generate_dataset(sc, episodes=60, train_episodes=50, seed=1, progress=False)
     path = data.save(tmp_path / "toy.npz")
-    out = train(TrainConfig(str(path), epochs=12, batch_size=128, lr=3e-3, val_windows=256), tmp_path / "run", progress=False)
+    out = train(TrainConfig(str(path), epochs=8, batch_size=128, lr=3e-3, val_windows=256), tmp_path / "run",
+                progress=False, scenario=sc)
     model = load_model(out["model_path"], sc)
-    prior = Belief(model).prior_samples(5000, torch.Generator().manual_seed(0))[:, 0]
-    assert abs(prior.mean().item() - 10.0) < 0.5
-    assert prior.std().item() < 2.0
+    prior = Belief(model).prior_samples(5000, torch.Generator().manual_seed(0))[:, 0].double()
+    tr, _ = data.split()
+    truth = tr.theta[np.unique(tr.episode, return_index=True)[1]][:, sc.hidden_indices].reshape(-1)
+    n, sigma = len(truth), truth.std()
+    assert abs(prior.mean().item() - truth.mean()) < 3 * sigma / np.sqrt(n), (prior.mean(), truth.mean())
+    assert abs(prior.std().item() - sigma) < 3 * sigma / np.sqrt(2 * n), (prior.std(), sigma)
+    with pytest.raises(ValueError, match="different configuration"):  # the default highway is another scenario
+        train(TrainConfig(str(path), epochs=1), tmp_path / "bad", progress=False)
 
 
 def test_init_starts_from_a_trained_models_weights(tmp_path, highway_data):
