@@ -63,6 +63,55 @@ def test_hdr_rank_is_uniform_for_a_calibrated_posterior_and_not_for_an_overconfi
     assert coverage(torch.zeros(3), np.zeros(3, dtype=bool)) is None
 
 
+def _check_table_against_its_building_blocks(rep, sc, data):
+    """The report's columns recomputed from its inputs with its building blocks, drawn in the
+    report's order from its seed (0): the posterior samples, k-means, the two MLE starts; each
+    group's row is the mean over that group's windows. Then the posterior-mean error against an
+    independent value: the encoder's Gaussian (a 1-D latent) integrated by Gauss-Hermite
+    quadrature, which the 200 samples' mean must meet within 4 standard errors."""
+    from bayes_inverse.inference import load_model
+    from bayes_inverse.inference.belief import Belief, kmeans
+    from bayes_inverse.inference.mle import MLEstimator
+    from bayes_inverse.inference.quality.reference_posterior import report_windows
+
+    model = load_model(SHIPPED / "highway.pt")
+    _, sub = report_windows(data, 12, 0)
+    g = torch.Generator().manual_seed(0)
+    w = torch.as_tensor(sub.windows, dtype=torch.float32)
+    truth = torch.as_tensor(sc.hidden(sub.theta))
+    before, known = torch.as_tensor(sub.before), sc.known_parameters(torch.as_tensor(sub.theta))
+    belief = Belief(model, 200)
+    post = belief.posterior_samples(w, generator=g, before=before, theta_known=known).double()
+    mean_err = (post.mean(1) - truth).norm(dim=-1)
+    map_err = (kmeans(post, 2, generator=g).heaviest() - truth).norm(dim=-1)
+    mle = MLEstimator(sc)
+    mle_err = {}
+    for name, est in (("R-MLE", mle.uniform_guess(12, g)), ("BP-MLE", belief.prior_samples(1, g, batch=12)[:, 0].double())):
+        est, _, _ = mle.update(est, w.double(), before, known)
+        mle_err[name] = (est - truth).norm(dim=-1)
+    groups = {"all": np.ones(12, dtype=bool), **{f"mode {m}": sub.modes == k for k, m in enumerate(sc.mode_names)}}
+    for gname, mask in groups.items():
+        if not mask.any():
+            continue
+        m = torch.as_tensor(mask)
+        row = rep["table"][gname]
+        assert row["windows"] == int(mask.sum())
+        assert row["VAE posterior mean"] == pytest.approx(float(mean_err[m].mean()), rel=1e-12)
+        assert row["VAE MAP"] == pytest.approx(float(map_err[m].mean()), rel=1e-12)
+        assert row["VAE NLL of truth"] == pytest.approx(float(kde_nll(post, truth)[m].mean()), rel=1e-9)
+        for name, err in mle_err.items():
+            assert row[name] == pytest.approx(float(err[m].mean()), rel=1e-9)
+        assert rep["calibration"]["coverage"][gname] == pytest.approx(coverage(hdr_rank(post, truth), mask))
+    with torch.no_grad():
+        mu, std = model.encode(w)  # (12, 1): q(z | y) is one Gaussian
+        nodes, weights = np.polynomial.hermite_e.hermegauss(80)
+        z = mu + std * torch.as_tensor(nodes, dtype=mu.dtype)  # (12, Q)
+        exact = (model.decode(z[..., None]).double()[..., 0] * torch.as_tensor(weights / weights.sum())).sum(-1)
+    exact_err = (exact - truth[:, 0]).abs()
+    se = post[..., 0].std(1) / math.sqrt(post.shape[1])
+    assert ((mean_err - exact_err).abs() <= 4 * se).all(), (mean_err, exact_err, se)
+
+
 def test_report_on_a_few_held_out_windows(tmp_path):
     sc = make_scenario("highway")
     data, _ = generate_dataset(sc, episodes=4, train_episodes=2, seed=5, progress=False)
@@ -71,6 +120,7 @@ def test_report_on_a_few_held_out_windows(tmp_path):
                        refine=16)
     row = rep["table"]["all"]
     assert row["windows"] == 12 and all(row[k] is not None for k in ("VAE posterior mean", "VAE MAP", "R-MLE", "BP-MLE"))
+    _check_table_against_its_building_blocks(rep, sc, data)
     assert row["refined posterior mean"] >= 0 and 1 <= row["refined median ESS"] <= 16
     rf = rep["refinement"]
     assert rf["proposals"] == 16 and 0 <= rf["coverage"]["all"]["0.50"] <= rf["coverage"]["all"]["0.90"] <= 100
