@@ -93,7 +93,8 @@ def test_mixture_model_round_trips_and_trains(tmp_path, mixture_vae, highway_dat
     with pytest.raises(ValueError, match="posterior_components"):
         StructuredVAE(mixture_vae.scenario, dataclasses.replace(mixture_vae.config, posterior_components=0))
     path = highway_data.save(tmp_path / "h.npz")
-    out = train(TrainConfig(str(path), epochs=1, batch_size=64, val_windows=64, vae={"posterior_components": 2}), tmp_path / "run",
-                progress=False)
+    out = train(TrainConfig(str(path), epochs=2, batch_size=64, lr=3e-3, val_windows=64, vae={"posterior_components": 2}),
+                tmp_path / "run", progress=False)
     assert load_model(out["model_path"]).config.posterior_components == 2
-    assert out["history"][0]["val_unconverged"] == 0
+    h = out["history"]
+    assert h[0]["val_unconverged"] == 0 and h[-1]["val_loss"] < h[0]["val_loss"]  # the mixture's ELBO trains

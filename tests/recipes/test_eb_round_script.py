@@ -44,6 +44,7 @@ def run_round(start, out, **settings):
                           capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow  # a run of the recipe (make test-all)
 def test_a_round_refits_the_prior_on_every_episode_and_trains_its_encoder_on_every_shard(tmp_path, start):
     out = tmp_path / "r"
     r = run_round(start, out)

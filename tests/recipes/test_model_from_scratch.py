@@ -42,6 +42,7 @@ def stages(out):
     return [line.split()[0] for line in (out / "timings.txt").read_text().splitlines()]
 
 
+@pytest.mark.slow  # a run of the recipe (make test-all)
 def test_the_script_makes_a_closed_loop_model_from_every_training_episode(two_rounds):
     out = two_rounds
     assert stages(out) == ["round0", "proposal_encoder", "round1", "encoder1", "round2", "encoder2"]
@@ -65,6 +66,7 @@ def test_the_script_makes_a_closed_loop_model_from_every_training_episode(two_ro
     assert record["sleep"]["episodes"]["episodes"] == 2 and record["init"] == str(out / "round2" / "prior.pt")
 
 
+@pytest.mark.slow  # a run of the recipe (make test-all)
 def test_a_resumed_run_skips_the_finished_stages_and_ends_where_one_run_does(tmp_path, dataset, two_rounds):
     out = tmp_path / "run"
     r = run_script(dataset, out, ROUNDS="1")
@@ -82,6 +84,7 @@ def test_a_resumed_run_skips_the_finished_stages_and_ends_where_one_run_does(tmp
     assert all(torch.equal(a, b) for a, b in zip(resumed.state_dict().values(), contiguous.state_dict().values()))
 
 
+@pytest.mark.slow  # a run of the recipe (make test-all)
 def test_the_scripts_window_simulations_encoder_and_a_round_1_of_fewer_episodes(tmp_path, dataset):
     out = tmp_path / "run"
     r = run_script(dataset, out, SLEEP_EPISODES="0", ROUNDS="1", FIRST_EPISODES="3")
@@ -94,6 +97,7 @@ def test_the_scripts_window_simulations_encoder_and_a_round_1_of_fewer_episodes(
     assert (out / "model.pt").read_bytes() == (out / "encoder1" / "model.pt").read_bytes()
 
 
+@pytest.mark.slow  # a run of the recipe (make test-all)
 def test_a_resume_without_the_last_rounds_files_stops_with_a_clear_error(tmp_path, dataset):
     out = tmp_path / "run"
     r = run_script(dataset, out, ROUNDS="1")

@@ -11,26 +11,40 @@ from bayes_inverse.solver import SolverOptions, compiled, compiled_solves, solve
 HAS_COMPILER = any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "clang++") if c)
 
 
-@pytest.mark.skipif(not HAS_COMPILER, reason="torch.compile's CPU backend needs a C++ compiler")
-def test_compiled_kernels_solve_as_the_eager_ones():
+def _instances(n):
     sc = make_scenario("intersection")
     rng = np.random.default_rng(0)
-    theta, _ = sc.sample_parameters(rng, 6)
-    x0 = torch.as_tensor(sc.sample_initial_states(rng, 6))
-    theta = torch.as_tensor(theta)
-    fast = SolverOptions(compile=True)
-    # one instance, then a batch whose instances finish at different iterations (the active set
-    # shrinks, so the kernels see several batch sizes, and the Newton matrix both of its paths)
-    for sl in (slice(0, 1), slice(0, 6)):
-        a = solve(sc.game, x0[sl], theta[sl])
-        b = solve(sc.game, x0[sl], theta[sl], options=fast)
-        assert (a.status == b.status).all() and (a.iterations == b.iterations).all()
-        torch.testing.assert_close(b.unknowns, a.unknowns, rtol=0, atol=1e-10)
-        torch.testing.assert_close(b.multipliers, a.multipliers, rtol=0, atol=1e-10)
+    theta, _ = sc.sample_parameters(rng, n)
+    return sc, torch.as_tensor(sc.sample_initial_states(rng, n)), torch.as_tensor(theta)
+
+
+def _same_solve(sc, x0, theta):
+    a = solve(sc.game, x0, theta)
+    b = solve(sc.game, x0, theta, options=SolverOptions(compile=True))
+    assert (a.status == b.status).all() and (a.iterations == b.iterations).all()
+    torch.testing.assert_close(b.unknowns, a.unknowns, rtol=0, atol=1e-10)
+    torch.testing.assert_close(b.multipliers, a.multipliers, rtol=0, atol=1e-10)
+
+
+@pytest.mark.skipif(not HAS_COMPILER, reason="torch.compile's CPU backend needs a C++ compiler")
+def test_compiled_kernels_solve_an_instance_as_the_eager_ones():
+    """One instance (about 40 s of compiling here); the batch and the gradients: the slow test below."""
+    sc, x0, theta = _instances(1)
+    _same_solve(sc, x0, theta)
     st = sc.game.structure  # compiled once per structure: the same kernel objects on every solve
     assert compiled.pass_kernels(st)[0] is compiled.pass_kernels(st)[0] is st._device_cache[("compiled-kernel", "evaluate")]
     assert ("compiled-kernel", "newton_step") in st._device_cache
+
+
+@pytest.mark.slow  # about 100 s of compiling for the batch's shapes (make test-all)
+@pytest.mark.skipif(not HAS_COMPILER, reason="torch.compile's CPU backend needs a C++ compiler")
+def test_compiled_kernels_solve_a_batch_as_the_eager_ones_and_keep_the_gradients():
+    # a batch whose instances finish at different iterations (the active set shrinks, so the
+    # kernels see several batch sizes, and the Newton matrix both of its paths)
+    sc, x0, theta = _instances(6)
+    _same_solve(sc, x0, theta)
     # gradients still come from the (eager) implicit backward
+    fast = SolverOptions(compile=True)
     th = theta[:2].clone().requires_grad_()
     (g,) = torch.autograd.grad(solve(sc.game, x0[:2], th, options=fast).states.sum(), th)
     th2 = theta[:2].clone().requires_grad_()

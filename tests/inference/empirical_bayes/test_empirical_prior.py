@@ -160,7 +160,7 @@ def test_the_encoder_trains_against_the_fixed_prior(eb_vae, highway_data, tmp_pa
 
     data = highway_data.save(tmp_path / "hw.npz")
     init = save_model(eb_vae, tmp_path / "eb.pt")
-    cfg = TrainConfig(str(data), epochs=1, batch_size=64, val_windows=32, lr=3e-3, init=str(init),
+    cfg = TrainConfig(str(data), epochs=2, batch_size=64, val_windows=32, lr=3e-3, init=str(init),
                       vae={"decoder": "identity", "latent_prior": "mixture"}, freeze_decoder=True)
     out = train(cfg, tmp_path / "run", progress=False)
     after = load_model(out["model_path"])
@@ -168,7 +168,8 @@ def test_the_encoder_trains_against_the_fixed_prior(eb_vae, highway_data, tmp_pa
     torch.testing.assert_close(after.prior_stds, eb_vae.prior_stds)
     moved = [not torch.equal(a, b) for a, b in zip(after.encoder.parameters(), eb_vae.encoder.parameters())]
     assert any(moved)
-    assert math.isfinite(out["history"][-1]["val_loss"])
+    h = out["history"]
+    assert h[-1]["val_loss"] < h[0]["val_loss"] and h[-1]["val_unconverged"] == 0  # the encoder learns
     with pytest.raises(ValueError, match="latent_prior"):
         train(TrainConfig(str(data), epochs=1, val_windows=8, init=str(init), vae={"decoder": "identity"}), tmp_path / "bad", progress=False)
 
