@@ -31,7 +31,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 
-from bayes_inverse.agents.settings import GT_ON_FAILURE, ROBOT_ON_FAILURE, PlannerSettings
+from bayes_inverse.agents.settings import PlannerSettings
 from bayes_inverse.envs.core import HUMAN_ON_FAILURE
 from bayes_inverse.envs.scenarios import make_scenario
 from bayes_inverse.envs.scenarios.base import Scenario, jsonable
@@ -93,12 +93,14 @@ class EvalProfile:
     model_checkpoints: tuple = ()
 
     def __post_init__(self):
-        for field, allowed in (("human_on_failure", HUMAN_ON_FAILURE), ("gt_on_failure", GT_ON_FAILURE),
-                               ("robot_on_failure", ROBOT_ON_FAILURE)):
-            if getattr(self, field) not in allowed:
-                raise ValueError(f"profile {self.name!r}: {field} must be one of {allowed}, got {getattr(self, field)!r}")
-        if self.warm_start_shift not in (0, 1):
-            raise ValueError(f"profile {self.name!r}: warm_start_shift must be 0 or 1, got {self.warm_start_shift!r}")
+        if self.human_on_failure not in HUMAN_ON_FAILURE:
+            raise ValueError(f"profile {self.name!r}: human_on_failure must be one of {HUMAN_ON_FAILURE}, "
+                             f"got {self.human_on_failure!r}")
+        try:  # the planners' part is checked (and its pairs normalized) where it is defined
+            planner = PlannerSettings(gt_on_failure=self.gt_on_failure, robot_on_failure=self.robot_on_failure,
+                                      warm_start_shift=self.warm_start_shift, mle=self.mle, mle_solver=self.mle_solver)
+        except ValueError as e:
+            raise ValueError(f"profile {self.name!r}: {e}") from None
         for field in ("road_width", "model_road_width"):
             v = getattr(self, field)
             if v is not None and not v > 0:
@@ -113,8 +115,8 @@ class EvalProfile:
                                  f"'{{scenario}}' is replaced, got {self.model_checkpoint!r}")
         object.__setattr__(self, "model_checkpoints", self._checkpoint_pairs())
         # tuples of pairs, whatever JSON or the caller gave
-        object.__setattr__(self, "mle", tuple((str(k), v) for k, v in self.mle))
-        object.__setattr__(self, "mle_solver", tuple((str(k), v) for k, v in self.mle_solver))
+        object.__setattr__(self, "mle", planner.mle)
+        object.__setattr__(self, "mle_solver", planner.mle_solver)
         if self.scenarios is not None:
             object.__setattr__(self, "scenarios", tuple(self.scenarios))
 
