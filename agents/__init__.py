@@ -20,7 +20,7 @@ from .planners import (
     RandomMLE,
     StaticPrior,
 )
-from .registry import available, make, register, register_policy, unregister
+from .registry import available, make, oracle_use, register, register_policy, unregister
 from .settings import PlannerSettings
 
 __all__ = [
@@ -39,6 +39,7 @@ __all__ = [
     "StaticPrior",
     "available",
     "make",
+    "oracle_use",
     "register",
     "register_policy",
     "unregister",

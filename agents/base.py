@@ -8,9 +8,12 @@ harness passes one per trial); without it episode ``i`` gets ``episode_seed(agen
 ``act(obs, info)`` is called once per step. Everything a policy may use is in the observation
 (the exact current state, the inference window, the robot's own known parameters; named
 fields via ``ObservationLayout.get``). ``info`` is the vector environment's info dict of
-diagnostics and privileged truth: its oracle channel ``true_parameters`` is read only by the
-oracle (GT) and by the planners' GT warm-up of the first window, which the reference
-prescribes (``GamePlanner.uses_gt_warmup``).
+diagnostics; the truth is in it only where the environment was made with ``oracle=True``
+(``info["oracle"]``), and an agent that reads it says so in ``oracle_use``: ``"always"`` (GT),
+``"first window"`` (the planners' GT warm-up of the first window, which the reference
+prescribes, ``GamePlanner.uses_gt_warmup``) or ``None`` (the default: the agent never reads
+it). The evaluation harness makes the environment with the oracle channel only for agents
+that declare it, and the study's tables mark them.
 
 After every ``act`` an agent exposes ``last_step``: a dict of per-episode arrays, at least
 ``fallback (B,)`` (the agent's own planning failed and it applied the safe control: brake,
@@ -37,6 +40,9 @@ class Agent(abc.ABC):
 
     #: registry name, set by ``register``
     name: str = "agent"
+    #: when the agent reads the truth in ``info["oracle"]``: ``"always"``, ``"first window"`` or
+    #: ``None`` (never; the environment then need not carry it)
+    oracle_use: str | None = None
 
     def __init__(self, scenario):
         self.scenario = scenario
@@ -79,7 +85,7 @@ class CallableAgent(Agent):
         B, m = len(obs), self.action_dim()
         out = np.zeros((B, m), dtype=np.float32)
         for i in range(B):
-            row = {k: v[i] for k, v in info.items() if not k.startswith("_")} if self.pass_info else None
+            row = _info_row(info, i) if self.pass_info else None
             a = self.policy(obs[i], row) if self.pass_info else self.policy(obs[i])
             a = np.asarray(a, dtype=np.float32).reshape(-1)
             if a.shape != (m,):
@@ -87,3 +93,8 @@ class CallableAgent(Agent):
             out[i] = a
         self.last_step = {"fallback": np.zeros(B, dtype=bool)}
         return out
+
+
+def _info_row(info: dict, i: int) -> dict:
+    """Episode ``i``'s entries of a vector environment's info (nested dicts likewise, the ``_key`` masks left out)."""
+    return {k: _info_row(v, i) if isinstance(v, dict) else v[i] for k, v in info.items() if not k.startswith("_")}

@@ -65,6 +65,7 @@ class GamePlanner(Agent):
     multi-hypothesis game) override ``planning_game``, ``game_states`` and ``robot_controls``."""
 
     uses_gt_warmup = True
+    oracle_use = "first window"  #: the GT warm-up reads the truth (``Agent.oracle_use``)
     follows_gt = False  #: plans with the true parameters at every step (GT)
     #: in the first window (no full observation yet) a failed solve is handled like one of the GT plan
     first_window_as_gt = False
@@ -106,9 +107,14 @@ class GamePlanner(Agent):
         return self.layout.known_parameters(p["obs"], self.scenario.game.param_dim)
 
     def truth(self, info: dict) -> Tensor:
-        """The oracle channel (``info["true_parameters"]``): read only by GT and by the GT
-        warm-up of the first window that the reference prescribes for every planner."""
-        return torch.as_tensor(np.asarray(info["true_parameters"]), dtype=torch.float64)
+        """The oracle channel (``info["oracle"]["true_parameters"]``, of an environment made with
+        ``oracle=True``): read only by GT and by the GT warm-up of the first window that the
+        reference prescribes for every planner but B-PinE (``oracle_use``)."""
+        oracle = info.get("oracle") if isinstance(info, dict) else None
+        if oracle is None:
+            raise ValueError(f"{type(self).__name__} reads the true parameters ({self.oracle_use}): make the environment "
+                             f"with oracle=True (the study's harness does so for agents that declare oracle_use)")
+        return torch.as_tensor(np.asarray(oracle["true_parameters"]), dtype=torch.float64)
 
     def reset(self, obs: np.ndarray, info: dict, seeds=None) -> None:
         self._generator = EpisodeStreams(self.episode_seeds(len(obs), seeds))
@@ -164,6 +170,7 @@ class GamePlanner(Agent):
 
 class GroundTruth(GamePlanner):
     follows_gt = True
+    oracle_use = "always"
 
     def estimate(self, p, info):
         return self.truth(info)
@@ -210,6 +217,7 @@ class BayesPinE(_Bayesian):
     """Planning in expectation over the clustered posterior (a multi-hypothesis game)."""
 
     uses_gt_warmup = False
+    oracle_use = None  # the first window plans against the prior belief: no truth
     first_window_as_gt = True  # the first window plans against the prior belief
     branching_time: int | None = None  # None: the whole horizon
 
@@ -361,5 +369,5 @@ register("St-BP", StaticPrior)
 register("B-Cont", BayesContingency)
 # the reference's observation model for the MLE baselines: the window predicted by the bare
 # game (no prediction horizon beyond it), for ablations against the VAE's longer one
-register("R-MLE-ref", lambda scenario, **kw: RandomMLE(scenario, prediction_horizon=0, **kw))
-register("BP-MLE-ref", lambda scenario, **kw: PriorMLE(scenario, prediction_horizon=0, **kw))
+register("R-MLE-ref", lambda scenario, **kw: RandomMLE(scenario, prediction_horizon=0, **kw), oracle_use=RandomMLE.oracle_use)
+register("BP-MLE-ref", lambda scenario, **kw: PriorMLE(scenario, prediction_horizon=0, **kw), oracle_use=PriorMLE.oracle_use)

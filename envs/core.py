@@ -91,25 +91,35 @@ class BatchedSimulation:
         self.states: Tensor | None = None
 
     # -- episode -----------------------------------------------------------------------------
-    def reset(self, rng: np.random.Generator, x0: np.ndarray | None = None, theta: np.ndarray | None = None,
+    def reset(self, rng, x0: np.ndarray | None = None, theta: np.ndarray | None = None,
               modes: np.ndarray | None = None) -> None:
         """Start B new episodes; initial states and parameters from the scenario unless given.
 
-        ``modes (B,)`` (integers in ``0..len(scenario.mode_names) - 1``) fixes the prior mode
-        each episode's parameters are drawn from; ``theta`` given without ``modes`` gets the
-        modes the scenario assigns to it (``scenario.mode_of``). Given both, ``modes`` is taken
-        as the label of ``theta`` as it is. Invalid options raise ``ValueError``.
+        ``rng``: one ``numpy.random.Generator`` that draws the whole batch, or a sequence of B
+        generators, episode ``i`` drawn from the ``i``-th alone as a batch of one would be (so it
+        is what a single environment seeded like it gives). ``modes (B,)`` (integers in
+        ``0..len(scenario.mode_names) - 1``) fixes the prior mode each episode's parameters are
+        drawn from; ``theta`` given without ``modes`` gets the modes the scenario assigns to it
+        (``scenario.mode_of``). Given both, ``modes`` is taken as the label of ``theta`` as it
+        is. Invalid options raise ``ValueError``.
         """
         sc, B = self.scenario, self.B
         if modes is not None:
             modes = _checked_modes(modes, B, sc.mode_names)
-        if theta is None:
-            theta, modes = sc.sample_parameters(rng, B, modes=modes)
-        theta = _checked(theta, (B, self.game.param_dim), "theta")
-        modes = sc.mode_of(theta) if modes is None else _checked_modes(modes, B, sc.mode_names)
-        if x0 is None:
-            x0 = sc.sample_initial_states(rng, B, theta)
-        x0 = _checked(x0, (B, self.game.state_dim), "x0")
+        if theta is not None:
+            theta = _checked(theta, (B, self.game.param_dim), "theta")
+        if x0 is not None:
+            x0 = _checked(x0, (B, self.game.state_dim), "x0")
+        if rng is None or isinstance(rng, np.random.Generator):  # None: everything is given, nothing drawn
+            x0, theta, modes = self._draw(rng, B, x0, theta, modes)
+        else:
+            rngs = list(rng)
+            if len(rngs) != B or not all(isinstance(g, np.random.Generator) for g in rngs):
+                raise ValueError(f"rng must be a numpy Generator or a sequence of {B} of them (one per episode), "
+                                 f"got {type(rng).__name__} of {len(rngs)}")
+            rows = [self._draw(g, 1, *(None if v is None else v[i : i + 1] for v in (x0, theta, modes)))
+                    for i, g in enumerate(rngs)]
+            x0, theta, modes = (np.concatenate([r[j] for r in rows]) for j in range(3))
         self.theta = torch.as_tensor(theta, dtype=torch.float64, device=self.device)
         self.modes = torch.as_tensor(modes, dtype=torch.long, device=self.device)
         steps = sc.episode_steps
@@ -122,6 +132,17 @@ class BatchedSimulation:
         self.clipped = torch.zeros(B, dtype=torch.long, device=self.device)
         self.last_solution = None
         self.min_distance = self.pair_distances(self.states[:, 0])
+
+    def _draw(self, rng: np.random.Generator, n: int, x0, theta, modes):
+        """``(x0, theta, modes)`` of ``n`` episodes, the ones not given drawn from ``rng``."""
+        sc = self.scenario
+        if theta is None:
+            theta, modes = sc.sample_parameters(rng, n, modes=modes)
+        theta = _checked(theta, (n, self.game.param_dim), "theta")
+        modes = sc.mode_of(theta) if modes is None else _checked_modes(modes, n, sc.mode_names)
+        if x0 is None:
+            x0 = sc.sample_initial_states(rng, n, theta)
+        return _checked(x0, (n, self.game.state_dim), "x0"), theta, modes
 
     @property
     def state(self) -> Tensor:

@@ -57,16 +57,18 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
     intersections, 40 for the highway).
 
     ## Info
-    ``known_parameters``: the observation's ``known`` field as a full parameter vector, the
-    hidden entries zeroed (a diagnostic copy). Privileged truth (the oracle channel: GT and the
-    reference's first-window warm-up read it, nothing else): ``true_parameters``, ``hidden_parameters``, ``mode``/``mode_name``,
-    ``min_distance`` (robot to the nearest other vehicle, over the episode so far),
-    ``min_pair_distance``, ``human_solver_converged``, ``human_solver_iterations``,
-    ``human_fallbacks`` (steps on which the humans' solve failed and they braked),
-    ``clipped_actions``.
+    Diagnostics that reveal no hidden parameter: ``t``, ``known_parameters`` (the observation's
+    ``known`` field as a full parameter vector, the hidden entries zeroed), ``min_distance``
+    (robot to the nearest other vehicle, over the episode so far), ``min_pair_distance``,
+    ``human_solver_converged``, ``human_solver_iterations``, ``human_fallbacks`` (steps on which
+    the humans' solve failed and they braked), ``clipped_actions``. The truth only with
+    ``oracle=True``, under ``info["oracle"]``: ``true_parameters``, ``hidden_parameters``,
+    ``mode``, ``mode_name`` (for an oracle agent such as GT, or the reference's first-window GT
+    warm-up; a policy that learns from it learns what no robot can observe).
 
     ## Arguments
-    ``scenario`` (name), ``render_mode`` (``"human"`` or ``"rgb_array"``),
+    ``scenario`` (name), ``oracle`` (put the truth in ``info["oracle"]``; default off),
+    ``render_mode`` (``"human"`` or ``"rgb_array"``),
     ``solver_options`` (``SolverOptions`` of the humans' solves), ``scenario_kwargs``,
     ``renderer`` (one of the scenario's ``renderers``: ``"matplotlib"``, and for the highway
     ``"highway-env"``, its own graphics).
@@ -79,12 +81,13 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
 
     def __init__(self, scenario: str = "intersection", render_mode: str | None = None,
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
-                 renderer: str = "matplotlib"):
+                 renderer: str = "matplotlib", oracle: bool = False):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.scenario = make_scenario(scenario, **(scenario_kwargs or {}))
         check_renderer(self.scenario, renderer)
         self.renderer = renderer
+        self.oracle = bool(oracle)
         self.sim = BatchedSimulation(self.scenario, 1, solver_options=solver_options)
         self.layout = ObservationLayout.of(self.scenario)
         self.observation_space, self.action_space = robot_spaces(self.scenario)
@@ -102,7 +105,7 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
             self._renderer.clear()
         if self.render_mode == "human":
             self.render()
-        return self._obs(), episode_info(self.sim, 0)
+        return self._obs(), episode_info(self.sim, 0, oracle=self.oracle)
 
     def step(self, action):
         a = as_real_array(action, "action", self.action_space.shape)
@@ -110,7 +113,7 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
             raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
         res = self.sim.step({self.scenario.robot: a[None]})
         reward = float(res.rewards[0, self.scenario.robot])
-        info = episode_info(self.sim, 0, res.solver_converged, res.solver_iterations)
+        info = episode_info(self.sim, 0, res.solver_converged, res.solver_iterations, oracle=self.oracle)
         if self.render_mode == "human":
             self.render()
         return self._obs(), reward, False, bool(res.truncated), info

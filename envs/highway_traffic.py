@@ -265,6 +265,22 @@ class GameVehicle(IDMVehicle):
     INTERACTION_RANGE: float = 100.0  #: [m]
     LANE_CHANGE: bool = True
     SOLVER_OPTIONS: SolverOptions | None = None
+    #: the colour (RGB) highway-env's viewer draws game vehicles in, so that they stand out from
+    #: its IDM traffic (blue); a crashed one is drawn red as any vehicle, and a colour set from
+    #: outside (``vehicle.color = ...``, as highway-env's regulated roads do) wins
+    COLOR: tuple[int, int, int] = (150, 80, 200)
+    _color_override = None
+
+    @property
+    def color(self):
+        """What highway-env's ``VehicleGraphics.get_color`` draws (``None``: its own rule, red once crashed)."""
+        if self._color_override is not None:
+            return self._color_override
+        return None if self.crashed else self.COLOR
+
+    @color.setter
+    def color(self, value):
+        self._color_override = value
 
     def __init__(self, road, position, heading: float = 0, speed: float = 0, target_lane_index=None,
                  target_speed: float | None = None, route=None, enable_lane_change: bool | None = None,

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +59,11 @@ class ObservationLayout:
             out += [f"known/{key}[{j}]" for j in range(b - a)]
         return tuple(out)
 
+    @functools.cached_property
+    def _entry_index(self) -> dict[str, int]:
+        """``names`` -> position in the observation vector."""
+        return {n: i for i, n in enumerate(self.names)}
+
     def build(self, state: torch.Tensor, window: torch.Tensor, before: torch.Tensor, valid: torch.Tensor,
               theta: torch.Tensor) -> np.ndarray:
         """``(B, dim)`` float64 observations from the simulation's current state, window and parameters ``theta (B, p)``."""
@@ -83,8 +89,9 @@ class ObservationLayout:
 
     def get(self, obs, name: str):
         """One named field of observations ``(..., dim)``: a part of ``split``, a component of
-        the current state (``"robot.v"``: ``(...,)``) or a known parameter block
-        (``"robot.goal"``: ``(..., size)``)."""
+        the current state (``"robot.v"``: ``(...,)``), a known parameter block
+        (``"robot.goal"``: ``(..., size)``) or any single entry by its name in ``names``
+        (``"state/robot.v"``, ``"window[3]/human.v"``, ``"known/robot.goal[0]"``: ``(...,)``)."""
         if name in self.slices:
             return self.split(obs)[name]
         if obs.shape[-1] != self.dim:
@@ -95,8 +102,12 @@ class ObservationLayout:
             if key == name:
                 k0 = self.slices["known"].start
                 return obs[..., k0 + a : k0 + b]
+        entry = self._entry_index.get(name)
+        if entry is not None:
+            return obs[..., entry]
         raise KeyError(f"no observation field {name!r}; fields: {list(self.slices)}, state components "
-                       f"{list(self.state_names)}, known parameters {[k for k, _, _ in self.known_blocks]}")
+                       f"{list(self.state_names)}, known parameters {[k for k, _, _ in self.known_blocks]}, or "
+                       f"one entry of names (e.g. {self.names[0]!r})")
 
     def known_parameters(self, obs, param_dim: int):
         """Full parameter vectors ``(..., p)`` from observations: the known entries in place, the others 0

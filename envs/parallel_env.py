@@ -31,12 +31,13 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
 
     def __init__(self, scenario: str = "intersection", external_humans: bool = False, render_mode: str | None = None,
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
-                 renderer: str = "matplotlib"):
+                 renderer: str = "matplotlib", oracle: bool = False):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.scenario = sc = make_scenario(scenario, **(scenario_kwargs or {}))
         check_renderer(sc, renderer)
         self.renderer = renderer
+        self.oracle = bool(oracle)
         self.metadata = dict(self.metadata, name=f"{sc.name}_v{sc.version}")
         external = tuple(range(sc.num_players)) if external_humans else (sc.robot,)
         self.possible_agents = [sc.player_names[p] for p in external]
@@ -72,7 +73,7 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
             warnings.warn(f"ignoring unknown reset options {opts['unknown']}; accepted: x0, theta, modes", stacklevel=2)
         self.sim.reset(self._rng, x0=opts["x0"], theta=opts["theta"], modes=opts["modes"])
         self.agents = list(self.possible_agents)
-        info = episode_info(self.sim, 0)
+        info = episode_info(self.sim, 0, oracle=self.oracle)
         if self.render_mode == "human":
             self.render()
         return self._observations(), {a: dict(info) for a in self.agents}
@@ -91,7 +92,7 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
                 raise ValueError(f"action of {a!r} must have shape {shape}, got {act.shape}")
             controls[self._player[a]] = act[None]
         res = self.sim.step(controls)
-        info = episode_info(self.sim, 0, res.solver_converged, res.solver_iterations)
+        info = episode_info(self.sim, 0, res.solver_converged, res.solver_iterations, oracle=self.oracle)
         rewards = {a: float(res.rewards[0, self._player[a]]) for a in self.agents}
         truncated = bool(res.truncated)
         obs = self._observations()

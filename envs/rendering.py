@@ -100,6 +100,8 @@ def draw_intersection(ax, scenario, states, theta, overlays):
         corners = [(px + c * dx - s * dy, py + s * dx + c * dy) for dx, dy in
                    ((length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2), (length / 2, -width / 2))]
         ax.add_patch(Polygon(corners, closed=True, color=col, zorder=4))
+        ax.text(px, py + 2.4 * r, f"{scenario.player_names[i]} {x[2]:+.2f}", color="white", ha="center",
+                va="bottom", fontsize=7, zorder=7)  # the player and its speed [units/s]
         goal = scenario.param(theta, f"{scenario.player_names[i]}.goal")
         ax.plot(*goal, marker="x" if i == scenario.robot else "*", color=col, ms=9, alpha=1.0 if i == scenario.robot else 0.5, zorder=3)
     belief = overlays.get("belief")
@@ -120,7 +122,9 @@ def draw_intersection(ax, scenario, states, theta, overlays):
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.text(-L + 0.05, L - 0.12, f"t = {len(states) - 1}", color="white", fontsize=10, zorder=7)
+    mode = scenario.mode_names[int(scenario.mode_of(np.asarray(theta, dtype=np.float64)[None])[0])]
+    ax.text(-L + 0.05, L - 0.12, f"t = {len(states) - 1}   true goals: {mode}   x: robot goal, *: human goal (hidden)",
+            color="white", fontsize=7, zorder=7)
 
 
 def draw_highway(ax, scenario, states, theta, overlays):

@@ -2,6 +2,7 @@
 spaces, the info record, reset options, and rendering of one episode."""
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -23,17 +24,19 @@ def robot_spaces(scenario, player: int | None = None) -> tuple[spaces.Box, space
     return obs, act
 
 
-def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None) -> dict[str, Any]:
-    """Privileged truth of episode ``i``, under explicit names."""
+#: the entries of the oracle channel (``info["oracle"]`` of an environment made with ``oracle=True``)
+ORACLE_KEYS = ("true_parameters", "hidden_parameters", "mode", "mode_name")
+
+
+def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None, oracle: bool = False) -> dict[str, Any]:
+    """The info of episode ``i``: diagnostics that reveal no hidden parameter (the robot's own
+    known parameters, distances, the humans' solver status, clipped actions) and, with
+    ``oracle``, the truth under ``info["oracle"]`` (``ORACLE_KEYS``)."""
     sc = sim.scenario
     r = sc.robot
     info = {
         "t": sim.t,
-        "true_parameters": sim.theta[i].cpu().numpy().copy(),
         "known_parameters": sc.known_parameters(sim.theta[i].cpu().numpy()),
-        "hidden_parameters": sc.hidden(sim.theta[i]).cpu().numpy().copy(),
-        "mode": int(sim.modes[i]),
-        "mode_name": sc.mode_names[int(sim.modes[i])],
         "min_distance": float(sim.min_distance[i, r].min()),
         "min_pair_distance": sim.min_distance[i].cpu().numpy().copy(),
         "human_fallbacks": int(sim.fallbacks[i]),
@@ -42,6 +45,13 @@ def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None
     if converged is not None:
         info["human_solver_converged"] = bool(converged[i])
         info["human_solver_iterations"] = int(iterations[i])
+    if oracle:
+        info["oracle"] = {
+            "true_parameters": sim.theta[i].cpu().numpy().copy(),
+            "hidden_parameters": sc.hidden(sim.theta[i]).cpu().numpy().copy(),
+            "mode": int(sim.modes[i]),
+            "mode_name": sc.mode_names[int(sim.modes[i])],
+        }
     return info
 
 
@@ -52,7 +62,11 @@ def reset_options(options: dict | None, single: bool, strict: bool = True) -> di
     ``modes`` fixes the prior mode the parameters are drawn from; ``theta`` without ``modes``
     is labelled with its own mode (``BatchedSimulation.reset`` checks both and raises
     ``ValueError`` for labels outside ``0..len(mode_names) - 1``). Unknown keys raise
-    ``ValueError`` (``strict``) or are returned under ``"unknown"``."""
+    ``ValueError`` (``strict``) or are returned under ``"unknown"``. ``options`` must be a
+    mapping or ``None``: anything else (a number, a string, a list of pairs) is a
+    ``ValueError`` naming its type."""
+    if options is not None and not isinstance(options, Mapping):
+        raise ValueError(f"reset options must be a dict (or None), got {type(options).__name__}: {options!r}")
     options = dict(options or {})
     unknown = sorted(set(options) - set(RESET_OPTIONS))
     if unknown and strict:

@@ -13,12 +13,15 @@ ignores the actions and returns the first observations with zero rewards.
 
 ``scenario`` is a name (configured by ``scenario_kwargs``) or a configured ``Scenario``
 (e.g. ``get_profile("original").scenario("intersection")``); ``human_on_failure`` and
-``warm_start_shift`` go to the simulation (``core.BatchedSimulation``).
+``warm_start_shift`` go to the simulation (``core.BatchedSimulation``). ``oracle=True`` puts
+each episode's truth in ``info["oracle"]`` (``shell.ORACLE_KEYS``); by default the info holds
+diagnostics only.
 """
 from __future__ import annotations
 
 import numpy as np
 from bayes_inverse.solver import SolverOptions
+from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
@@ -35,7 +38,7 @@ class BayesInverseVectorEnv(VectorEnv):
     def __init__(self, num_envs: int = 1, scenario: str | Scenario = "intersection", render_mode: str | None = None,
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
                  device: str = "cpu", max_episode_steps: int | None = None, human_on_failure: str = "brake",
-                 warm_start_shift: int = 1, renderer: str = "matplotlib"):
+                 warm_start_shift: int = 1, renderer: str = "matplotlib", oracle: bool = False):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"the vector environment renders 'rgb_array' only, got {render_mode!r}")
         if isinstance(scenario, Scenario):  # a configured scenario (e.g. an evaluation profile's)
@@ -46,6 +49,7 @@ class BayesInverseVectorEnv(VectorEnv):
             self.scenario = make_scenario(scenario, **(scenario_kwargs or {}))
         check_renderer(self.scenario, renderer)
         self.renderer = renderer
+        self.oracle = bool(oracle)
         if max_episode_steps is not None and max_episode_steps != self.scenario.episode_steps:
             raise ValueError(f"episodes of {self.scenario.name!r} have {self.scenario.episode_steps} steps; got max_episode_steps={max_episode_steps}")
         self.num_envs = num_envs
@@ -58,23 +62,36 @@ class BayesInverseVectorEnv(VectorEnv):
         self.render_mode = render_mode
         self._needs_reset = False
         self._renderer = None
+        self._episode_rngs: list[np.random.Generator] | None = None  #: per-episode generators (seeded by a list)
 
     def _obs(self) -> np.ndarray:
         feats, before, valid = self.sim.window()
         return self.layout.build(self.sim.state, feats, before, valid, self.sim.theta)
 
     def _infos(self, converged=None, iterations=None) -> dict:
-        per = [episode_info(self.sim, i, converged, iterations) for i in range(self.num_envs)]
-        out = {}
-        for k in per[0]:
-            out[k] = np.stack([np.asarray(p[k]) for p in per])
-            out["_" + k] = np.ones(self.num_envs, dtype=bool)
-        return out
+        per = [episode_info(self.sim, i, converged, iterations, oracle=self.oracle) for i in range(self.num_envs)]
+        return _batched(per, self.num_envs)
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+        """Start ``num_envs`` new episodes. ``seed``: an int seeds the batch's one generator (all
+        episodes drawn from it together, as before); a list of ``num_envs`` seeds (ints or
+        ``None``) gives each episode a generator of its own, so that episode ``i`` is the one a
+        single environment reset with ``seeds[i]`` starts (as with ``gymnasium.vector.SyncVectorEnv``),
+        and later resets without a seed go on drawing each episode from its own generator."""
         opts = reset_options(options, single=False)
-        self.sim.reset(self.np_random, x0=opts["x0"], theta=opts["theta"], modes=opts["modes"])
+        if isinstance(seed, (list, tuple)):
+            if len(seed) != self.num_envs or not all(s is None or (isinstance(s, (int, np.integer)) and not isinstance(s, bool))
+                                                      for s in seed):
+                raise ValueError(f"seed must be an int or a list of {self.num_envs} ints or None (one per episode), "
+                                 f"got {seed!r}")
+            super().reset(seed=None)
+            self._episode_rngs = [seeding.np_random(None if s is None else int(s))[0] for s in seed]
+        else:
+            super().reset(seed=seed)
+            if seed is not None:
+                self._episode_rngs = None
+        rng = self.np_random if self._episode_rngs is None else self._episode_rngs
+        self.sim.reset(rng, x0=opts["x0"], theta=opts["theta"], modes=opts["modes"])
         self._needs_reset = False
         return self._obs(), self._infos()
 
@@ -105,3 +122,16 @@ class BayesInverseVectorEnv(VectorEnv):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+def _batched(per: list[dict], n: int) -> dict:
+    """Per-episode info dicts as one dict of arrays of length ``n`` with Gymnasium's ``_key``
+    masks (nested dicts, the oracle channel's, likewise)."""
+    out = {}
+    for k in per[0]:
+        if isinstance(per[0][k], dict):
+            out[k] = _batched([p[k] for p in per], n)
+        else:
+            out[k] = np.stack([np.asarray(p[k]) for p in per])
+        out["_" + k] = np.ones(n, dtype=bool)
+    return out

@@ -140,9 +140,10 @@ def run_chunk_task(spec: TrialSpec, k: int, first: int, n: int, threads: int = T
 def _run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], dict]:
     import_plugins(spec.plugins)
     profile = get_profile(spec.profile)
-    env = BayesInverseVectorEnv(num_envs=n, scenario=profile.scenario(spec.scenario), **profile.env_kwargs())
-    sc = env.scenario
+    sc = profile.scenario(spec.scenario)
     agent = make(spec.agent, sc, seed=spec.seed, **{**profile.agent_kwargs(spec.scenario), **dict(spec.agent_kwargs)})
+    # the truth reaches the agent only if it declares that it reads it (GT, the first-window GT warm-up)
+    env = BayesInverseVectorEnv(num_envs=n, scenario=sc, oracle=agent.oracle_use is not None, **profile.env_kwargs())
     t0 = time.perf_counter()
     x0, theta, modes = spec.episodes(sc, first, n)
     obs, info = env.reset(seed=spec.trial_seed(first), options={"x0": x0, "theta": theta, "modes": modes})

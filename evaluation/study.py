@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bayes_inverse.agents import PAPER_AGENTS, available
+from bayes_inverse.agents import PAPER_AGENTS, available, oracle_use
 from bayes_inverse.envs import SCENARIOS
 from bayes_inverse.evaluation.profiles import PROFILES, get_profile
 
@@ -165,7 +165,9 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool, workers: int | None =
     summary = analysis.summarize(records, settings, threshold, contact=contact, settle=settle)
     curves = (analysis.collision_curves(records, settings, analysis.curve_thresholds(records, threshold, contact, 101))
               if settings is not None else None)
-    tables.write_tables(out, summary, threshold, cfg.scenario, thr, contact=contact, threshold_vs_n=by_n, curves=curves)
+    oracle = {a: oracle_use(a) for a in agents}
+    tables.write_tables(out, summary, threshold, cfg.scenario, thr, contact=contact, threshold_vs_n=by_n, curves=curves,
+                        oracle=oracle)
     result = {"summary": summary, "collision_threshold": threshold, "seconds_this_session": timing}
     if thr is not None:
         result["collision_threshold_detail"] = thr

@@ -52,8 +52,20 @@ def _groups(summary: dict) -> list[str]:
     return sorted({g for a in summary.values() for g in a}, key=lambda g: (g != "all", g))
 
 
+def oracle_note(oracle: dict[str, str | None]) -> str | None:
+    """The sentence that marks the agents that read the truth (``agents.oracle_use``)."""
+    always = [a for a, u in oracle.items() if u == "always"]
+    first = [a for a, u in oracle.items() if u == "first window"]
+    if not always and not first:
+        return None
+    parts = ([f"{', '.join(always)} at every step"] if always else []) + (
+        [f"{', '.join(first)} in the first window only (the reference's GT warm-up)"] if first else [])
+    return "Agents that read the true parameters (the oracle channel): " + "; ".join(parts) + "."
+
+
 def table_markdown(summary: dict, threshold: float | None, scenario: str, detail: dict | None = None,
-                   contact: dict | None = None, threshold_vs_n: list[dict] | None = None) -> str:
+                   contact: dict | None = None, threshold_vs_n: list[dict] | None = None,
+                   oracle: dict[str, str | None] | None = None) -> str:
     groups = _groups(summary)
     lines = [f"# Monte Carlo study, {scenario}", ""]
     notes = []
@@ -67,6 +79,8 @@ def table_markdown(summary: dict, threshold: float | None, scenario: str, detail
     notes.append("Δd: an agent's min distance minus GT's in the same trial (same initial state and human goal); "
                  "cost - GT likewise for the robot's cost. Brackets: 95 % intervals (Wilson score for rates, "
                  "order statistics for medians and percentiles; '-': too few trials). Rates in %.")
+    if oracle and oracle_note(oracle):
+        notes.append(oracle_note(oracle))
     lines += [" ".join(notes), ""]
     has_paper = any(PAPER_COLLISION_RATES.get(g) for g in groups)
     for g in groups:
@@ -197,10 +211,11 @@ def curves_csv(rows: list[dict]) -> str:
 
 def write_tables(out: Path, summary: dict, threshold: float | None, scenario: str, detail: dict | None = None,
                  contact: dict | None = None, threshold_vs_n: list[dict] | None = None,
-                 curves: list[dict] | None = None) -> None:
+                 curves: list[dict] | None = None, oracle: dict[str, str | None] | None = None) -> None:
     """``summary.md`` and ``summary.csv``; with them ``threshold_vs_gt_trials.csv`` and
-    ``collision_curves.csv`` when those tables are given (the data of the figures of the same names)."""
-    (out / "summary.md").write_text(table_markdown(summary, threshold, scenario, detail, contact, threshold_vs_n))
+    ``collision_curves.csv`` when those tables are given (the data of the figures of the same names).
+    ``oracle``: each agent's ``oracle_use``, noted in ``summary.md``."""
+    (out / "summary.md").write_text(table_markdown(summary, threshold, scenario, detail, contact, threshold_vs_n, oracle))
     (out / "summary.csv").write_text(table_csv(summary))
     if threshold_vs_n:
         (out / "threshold_vs_gt_trials.csv").write_text(threshold_vs_n_csv(threshold_vs_n))

@@ -3,8 +3,12 @@
 # sleep encoder to the next round's prior and sleep encoder. Two worker processes (one per core)
 # run each stage.
 #
+#   git show d7d9a6e:inference/checkpoints/intersection4_eb_closed_loop.pt > runs/round6_encoder.pt  # round 6's model
+#   git show d7d9a6e:inference/checkpoints/intersection4_eb_closed_loop.json > runs/round6_encoder.json
 #   recipes/closed_loop_eb_round.sh data/intersection4.npz runs/eb4_r6/r6_tied.fit.json \
-#       inference/checkpoints/intersection4_eb_closed_loop.pt runs/eb4_r7      # the 4-player round 7
+#       runs/round6_encoder.pt runs/eb4_r7      # the 4-player round 7 (the shipped model)
+#
+# (the shipped intersection4_eb_closed_loop is round 7 itself: given as PROPOSAL it runs a round 8)
 #
 # 1. The round: every training episode, half in each of two shards. The candidates are proposed by
 #    PROPOSAL's amortized posteriors (a trained model of the scenario) and searched (ROUND_FLAGS);

@@ -26,7 +26,7 @@ def test_every_agent_acts_on_its_plan_inside_the_action_box(scenario, agent):
     did not (the fallback flag)."""
     import torch
 
-    env = BayesInverseVectorEnv(num_envs=2, scenario=scenario)
+    env = BayesInverseVectorEnv(num_envs=2, scenario=scenario, oracle=True)
     sc = env.scenario
     a = make(agent, sc, seed=0)
     obs, info = env.reset(seed=1)
@@ -60,7 +60,7 @@ def test_a_planner_whose_solve_fails_brakes_and_says_so(agent):
     import torch
     from bayes_inverse.solver import SolverOptions
 
-    env = BayesInverseVectorEnv(num_envs=2, scenario="intersection")
+    env = BayesInverseVectorEnv(num_envs=2, scenario="intersection", oracle=True)
     sc = env.scenario
     obs, info = env.reset(seed=2)
     for _ in range(sc.window + 1):  # past the GT warm-up, moving
@@ -87,7 +87,7 @@ def test_belief_agents_give_a_context_encoder_its_windows_start_state(agent):
 
     model = load_pretrained("highway_eb_closed_loop")
     assert model.config.encoder_context
-    env = BayesInverseVectorEnv(num_envs=2, scenario="highway")
+    env = BayesInverseVectorEnv(num_envs=2, scenario="highway", oracle=True)
     a = make(agent, env.scenario, model=model, seed=0)
     obs, info = env.reset(seed=1)
     a.reset(obs, info)
@@ -149,7 +149,7 @@ def test_gt_agent_reproduces_the_ground_truth_episode():
     """The oracle plays the humans' game with the true parameters: its trajectory is the GT one."""
     from bayes_inverse.envs import BatchedSimulation
 
-    env = BayesInverseVectorEnv(num_envs=2, scenario="intersection")
+    env = BayesInverseVectorEnv(num_envs=2, scenario="intersection", oracle=True)
     obs, info = env.reset(seed=4)
     agent = make("GT", env.scenario)
     agent.reset(obs, info)
@@ -167,7 +167,7 @@ def test_a_planner_used_before_reset_says_so_and_the_bases_are_abstract():
     from bayes_inverse.agents.base import Agent
     from bayes_inverse.agents.planners import GamePlanner
 
-    env = BayesInverseVectorEnv(num_envs=2, scenario="intersection")
+    env = BayesInverseVectorEnv(num_envs=2, scenario="intersection", oracle=True)
     obs, info = env.reset(seed=0)
     for _ in range(env.scenario.window):  # past the GT warm-up, where the prior sample is drawn
         obs, *_, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
@@ -185,7 +185,7 @@ def test_the_vae_agents_take_the_empirical_bayes_model(agent):
     """``highway_eb`` (mixture prior, identity decoder) plugs into every agent that samples a VAE."""
     from bayes_inverse.inference import load_pretrained
 
-    env = BayesInverseVectorEnv(num_envs=2, scenario="highway")
+    env = BayesInverseVectorEnv(num_envs=2, scenario="highway", oracle=True)
     model = load_pretrained("highway_eb", env.scenario)
     assert model.config.latent_prior == "mixture"
     a = make(agent, env.scenario, seed=0, model=model)
@@ -195,3 +195,32 @@ def test_the_vae_agents_take_the_empirical_bayes_model(agent):
         u = a.act(obs, info)
         assert u.shape == env.action_space.shape and np.isfinite(u).all()
         obs, rew, term, trunc, info = env.step(u)
+
+
+def test_agents_read_the_truth_only_where_they_say_so():
+    """GT (always) and the planners with the GT warm-up (first window) need the oracle channel
+    and say so when it is missing; B-PinE and plain policies never read it."""
+    from bayes_inverse.agents import oracle_use
+
+    assert oracle_use("GT") == "always" and oracle_use("B-PinE") is None and oracle_use("B-Cont") is None
+    assert {oracle_use(a) for a in ("B-MAP", "R-MLE", "BP-MLE", "St-BP", "R-MLE-ref", "BP-MLE-ref")} == {"first window"}
+    assert oracle_use("PPO") is None
+    env = BayesInverseVectorEnv(num_envs=2, scenario="highway")  # no oracle channel
+    obs, info = env.reset(seed=0)
+    gt = make("GT", env.scenario)
+    gt.reset(obs, info)
+    with pytest.raises(ValueError, match="oracle=True"):
+        gt.act(obs, info)
+    pine = make("B-PinE", env.scenario, seed=0)
+    pine.reset(obs, info)
+    for _ in range(3):
+        obs, *_, info = env.step(pine.act(obs, info))
+    register_policy("peek-test", lambda o, i: np.zeros(1), pass_info=True)
+    try:
+        assert oracle_use("peek-test") is None
+    finally:
+        unregister("peek-test")
+    from bayes_inverse.agents import register
+
+    with pytest.raises(ValueError, match="oracle_use"):
+        register("bad-test", lambda sc, **kw: None, oracle_use="sometimes")

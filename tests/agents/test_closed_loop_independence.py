@@ -11,7 +11,7 @@ from bayes_inverse.seeding import EpisodeStreams, episode_seed
 
 
 def _episodes(scenario: str, agent: str, x0, theta, modes, seeds, steps: int | None = None):
-    env = BayesInverseVectorEnv(num_envs=len(x0), scenario=scenario)
+    env = BayesInverseVectorEnv(num_envs=len(x0), scenario=scenario, oracle=True)
     a = make(agent, env.scenario, seed=3)
     obs, info = env.reset(seed=0, options={"x0": x0, "theta": theta, "modes": modes})
     a.reset(obs, info, seeds=seeds)
@@ -29,7 +29,7 @@ def _episodes(scenario: str, agent: str, x0, theta, modes, seeds, steps: int | N
     pytest.param("intersection4", "GT", 4, None, marks=pytest.mark.slow),
 ])
 def test_an_episode_plays_the_same_alone_and_batched(scenario, agent, batch, steps):
-    env = BayesInverseVectorEnv(num_envs=1, scenario=scenario)
+    env = BayesInverseVectorEnv(num_envs=1, scenario=scenario, oracle=True)
     sc = env.scenario
     rng = np.random.default_rng(1)
     modes = np.zeros(batch, dtype=np.int64)  # the hard mode of the intersection: left turns

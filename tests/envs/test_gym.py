@@ -22,24 +22,23 @@ def test_gymnasium_env_checker(env_id):
 def test_module_prefixed_id_and_native_vector_env():
     env = gym.make("bayes_inverse:BayesInverse/Intersection-v0")
     assert env.unwrapped.scenario.name == "intersection"
-    venv = gym.make_vec("BayesInverse/Intersection-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    venv = gym.make_vec("BayesInverse/Intersection-v0", num_envs=4, vectorization_mode="vector_entry_point", oracle=True)
     assert isinstance(venv.unwrapped, BayesInverseVectorEnv)
     obs, info = venv.reset(seed=0)
     assert obs.shape == (4, env.observation_space.shape[0]) and obs.dtype == np.float64
     obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
     assert rew.shape == (4,) and term.shape == (4,) and not term.any() and not trunc.any()
-    assert info["hidden_parameters"].shape == (4, 2) and info["_hidden_parameters"].all()
+    assert info["oracle"]["hidden_parameters"].shape == (4, 2) and info["_oracle"].all() and info["oracle"]["_hidden_parameters"].all()
     assert info["human_solver_converged"].all()
 
 
 def test_single_env_matches_the_vector_env_for_the_same_initial_conditions():
     env = gym.make("BayesInverse/Highway-v0")
-    venv = gym.make_vec("BayesInverse/Highway-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    venv = gym.make_vec("BayesInverse/Highway-v0", num_envs=2, vectorization_mode="vector_entry_point", oracle=True)
     obs_v, info_v = venv.reset(seed=3)
-    _x0, _theta = info_v["true_parameters"], None
     layout = venv.unwrapped.layout
     state0 = layout.split(obs_v)["state"]
-    obs, info = env.reset(options={"x0": state0[1], "theta": info_v["true_parameters"][1]})
+    obs, info = env.reset(options={"x0": state0[1], "theta": info_v["oracle"]["true_parameters"][1]})
     np.testing.assert_allclose(obs, obs_v[1], atol=1e-6)
     for _ in range(5):
         a = np.array([[0.5], [1.0]], dtype=np.float32)
@@ -88,3 +87,26 @@ def test_bad_actions_and_reset_options():
         env.reset(options={"goal": 1})
     _, _, _, _, info = env.step(np.array([1.0, 0.0]))  # out of bounds: clipped
     assert info["clipped_actions"] == 1
+
+
+def test_the_vector_env_takes_one_seed_per_episode_as_sync_vector_env_does():
+    """``reset(seed=[s0, s1, s2])``: episode i is what the single environment reset with
+    ``seeds[i]`` starts, and so are the next resets without a seed (each episode's generator goes
+    on); an int keeps the batch's one generator; a list of the wrong length is refused."""
+    seeds = [1, 2, 3]
+    venv = BayesInverseVectorEnv(num_envs=3, scenario="highway", oracle=True)
+    obs, info = venv.reset(seed=seeds)
+    again, _ = venv.reset()
+    for i, s in enumerate(seeds):
+        single = gym.make("BayesInverse/Highway-v0", oracle=True)
+        o, inf = single.reset(seed=s)
+        np.testing.assert_array_equal(obs[i], o)
+        np.testing.assert_array_equal(info["oracle"]["true_parameters"][i], inf["oracle"]["true_parameters"])
+        np.testing.assert_array_equal(again[i], single.reset()[0])
+    batch, _ = venv.reset(seed=1)
+    np.testing.assert_array_equal(batch, BayesInverseVectorEnv(num_envs=3, scenario="highway").reset(seed=1)[0])
+    assert not np.array_equal(batch[1], obs[1])  # one generator for the batch, not per episode
+    with pytest.raises(ValueError, match="list of 3 ints or None"):
+        venv.reset(seed=[1, 2])
+    with pytest.raises(ValueError, match="list of 3 ints or None"):
+        venv.reset(seed=[1, 2, "x"])

@@ -138,3 +138,24 @@ def test_highway_renders_through_highway_env_graphics():
 def test_unknown_renderer_is_a_clear_error():
     with pytest.raises(ValueError, match="renderer must be one of"):
         gym.make("BayesInverse/Intersection-v0", renderer="highway-env")
+
+
+def test_game_vehicles_are_drawn_in_their_own_colour():
+    """highway-env's viewer takes a vehicle's colour from ``VehicleGraphics.get_color``: game
+    vehicles get theirs, IDM ones keep highway-env's blue, a crashed game vehicle turns red and
+    a colour set from outside wins."""
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.graphics import VehicleGraphics
+
+    env = gym.make("highway-v0", config=dict(CONFIG, other_vehicles_type=PATH))
+    env.reset(seed=0)
+    road = env.unwrapped.road
+    game = [v for v in road.vehicles if isinstance(v, ht.GameVehicle)]
+    assert game and all(VehicleGraphics.get_color(v) == ht.GameVehicle.COLOR for v in game)
+    idm = IDMVehicle(road, game[0].position + np.array([50.0, 0.0]))
+    assert VehicleGraphics.get_color(idm) == VehicleGraphics.BLUE != ht.GameVehicle.COLOR
+    game[0].crashed = True
+    assert VehicleGraphics.get_color(game[0]) == VehicleGraphics.RED
+    game[1].color = (1, 2, 3)
+    assert VehicleGraphics.get_color(game[1]) == (1, 2, 3)
+    env.close()

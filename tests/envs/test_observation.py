@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from bayes_inverse.envs import ObservationLayout, make_scenario
 from bayes_inverse.envs.intersection_v0 import parallel_env
+from bayes_inverse.envs.scenarios import SCENARIOS
 from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import FlattenObservation, RescaleAction
 
@@ -44,13 +45,13 @@ def test_the_highway_reward_depends_on_the_observed_reference_speed():
 
 
 def test_human_agents_observe_all_parameters():
-    env = parallel_env(external_humans=True)
+    env = parallel_env(external_humans=True, oracle=True)
     obs, infos = env.reset(seed=1)
     sc = env.scenario
     robot, human = sc.player_names[sc.robot], sc.player_names[sc.humans[0]]
     assert env.observation_space(human).shape[0] == env.observation_space(robot).shape[0] + sc.hidden_dim
     human_layout = ObservationLayout.of(sc, sc.humans[0])
-    np.testing.assert_array_equal(human_layout.split(obs[human])["known"], infos[human]["true_parameters"])
+    np.testing.assert_array_equal(human_layout.split(obs[human])["known"], infos[human]["oracle"]["true_parameters"])
 
 
 def test_rescaled_and_flattened_wrappers_pass_the_checker():
@@ -69,3 +70,42 @@ def test_layout_names_unknown_fields_clearly():
     layout = ObservationLayout.of(make_scenario("intersection"))
     with pytest.raises(KeyError, match=r"state components .*robot.px"):
         layout.get(np.zeros(layout.dim), "robot.speed")
+
+
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+def test_every_name_of_the_layout_is_a_key_of_get(scenario):
+    """``layout.names`` names each entry of the observation; ``layout.get`` takes each of them
+    and returns that entry."""
+    env = gym.make(f"BayesInverse/{SCENARIOS[scenario].env_name}-v0")
+    obs, _ = env.reset(seed=1)
+    layout = env.unwrapped.layout
+    assert len(set(layout.names)) == layout.dim
+    for i, name in enumerate(layout.names):
+        assert layout.get(obs, name) == obs[i], name
+    batch = np.stack([obs, 2 * obs])
+    np.testing.assert_array_equal(layout.get(batch, layout.names[3]), batch[:, 3])
+
+
+def test_the_truth_is_in_info_only_under_the_oracle_channel():
+    """By default no shell's info holds a hidden parameter or the mode; made with
+    ``oracle=True`` they are under ``info["oracle"]`` and equal the simulation's own."""
+    from bayes_inverse.envs.shell import ORACLE_KEYS
+    from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
+
+    def infos(oracle):
+        env = gym.make("BayesInverse/Intersection-v0", oracle=oracle)
+        _, a = env.reset(seed=0)
+        _, _, _, _, b = env.step(np.zeros(2, dtype=np.float32))
+        venv = BayesInverseVectorEnv(num_envs=2, oracle=oracle)
+        _, c = venv.reset(seed=0)
+        par = parallel_env(external_humans=True, oracle=oracle)
+        _, d = par.reset(seed=0)
+        return (a, env.unwrapped.sim, 0), (b, env.unwrapped.sim, 0), (c, venv.sim, slice(None)), (d["human"], par.sim, 0)
+
+    for info, _, _ in infos(False):
+        assert "oracle" not in info and not set(ORACLE_KEYS) & set(info), sorted(info)
+    for info, sim, i in infos(True):
+        o = info["oracle"]
+        np.testing.assert_array_equal(o["true_parameters"], sim.theta.numpy()[i])
+        np.testing.assert_array_equal(o["hidden_parameters"], sim.scenario.hidden(sim.theta.numpy())[i])
+        np.testing.assert_array_equal(o["mode"], sim.modes.numpy()[i])

@@ -35,3 +35,21 @@ def test_gif_export(tmp_path):
         assert im.n_frames == 5
     with pytest.raises(ValueError, match="unsupported animation format"):
         save_animation(frames, str(tmp_path / "ep.avi"))
+
+
+@pytest.mark.parametrize("name", ["intersection", "intersection4"])
+def test_intersection_frames_label_each_vehicle_and_the_true_goals(name):
+    """Like the highway and merge frames, the intersections' label each vehicle with its player
+    and speed, and say the episode's true mode."""
+    from matplotlib.figure import Figure
+
+    sc = make_scenario(name)
+    sim = BatchedSimulation(sc, 1)
+    sim.reset(np.random.default_rng(3))
+    sim.step({0: np.zeros((1, 2))})
+    ax = Figure().add_subplot()
+    sc.draw(ax, sim.states[0, :2].numpy(), sim.theta[0].numpy(), {})
+    texts = [t.get_text() for t in ax.texts]
+    for i, who in enumerate(sc.player_names):
+        assert any(t.startswith(f"{who} {sim.states[0, 1, sc.state_slice(i)][2].item():+.2f}") for t in texts), (who, texts)
+    assert any(sc.mode_names[int(sim.modes[0])] in t for t in texts)

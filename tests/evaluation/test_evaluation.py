@@ -121,3 +121,26 @@ def test_process_backend_gives_the_records_of_a_local_run(tmp_path):
         run_trials(spec, tmp_path / "bad", backend="processes", progress=False, workers=0)
     with pytest.raises(ValueError, match="backend must be one of"):
         run_trials(spec, tmp_path / "bad", backend="threads", progress=False)
+
+
+def test_the_harness_gives_the_truth_only_to_agents_that_declare_it(tmp_path):
+    """A policy that is passed the info never sees the oracle channel; GT, which declares it,
+    runs; the summary names the agents that read it."""
+    seen = []
+
+    def peek(obs, info):
+        seen.append(set(info))
+        return np.zeros(1)
+
+    register_policy("peek-test", peek, pass_info=True)
+    try:
+        run_trials(TrialSpec("highway", "peek-test", trials=2, seed=1, chunk_size=2), tmp_path / "a", progress=False)
+        run_trials(TrialSpec("highway", "GT", trials=2, seed=1, chunk_size=2), tmp_path / "a", progress=False)
+    finally:
+        unregister("peek-test")
+    assert seen and not any("oracle" in keys or "true_parameters" in keys for keys in seen)
+    from bayes_inverse.evaluation.tables import oracle_note
+
+    note = oracle_note({"GT": "always", "R-MLE": "first window", "B-PinE": None})
+    assert "GT at every step" in note and "R-MLE in the first window" in note and "B-PinE" not in note
+    assert oracle_note({"B-PinE": None}) is None

@@ -183,7 +183,7 @@ def test_original_scenario_is_the_045_road_with_the_model_of_the_06_one():
     assert agent.scenario is sc and agent.model.scenario.settings.game.geometry.road_width == 0.6
     with pytest.raises(ValueError, match="different configuration"):
         make("B-MAP", sc)  # without the profile the 0.45 scenario has no checkpoint of its own
-    env = BayesInverseVectorEnv(2, scenario=sc, **ORIGINAL.env_kwargs())
+    env = BayesInverseVectorEnv(2, scenario=sc, oracle=True, **ORIGINAL.env_kwargs())
     assert env.scenario is sc and env.sim.human_on_failure == "unconverged_plan" and env.sim.warm_start_shift == 0
     with pytest.raises(ValueError, match="applies to the scenarios"):
         TrialSpec("highway", "GT", 1, profile="original")
