@@ -6,7 +6,7 @@
 - ``gym_env.BayesInverseEnv`` / ``vector_env.BayesInverseVectorEnv``: Gymnasium single-agent
   and native vector environments (registered as ``BayesInverse/Intersection-v0`` & co.).
 - ``parallel_env.BayesInverseParallelEnv``: PettingZoo parallel environments
-  (``intersection_v0``, ``highway_v0``, ``intersection4_v0``).
+  (``intersection_v0``, ``highway_v0``, ``intersection4_v0``, ``merge_v0``).
 - ``datasets``: closed-loop ground-truth episodes sliced into observation windows.
 - ``rendering``: frames, overlays, GIF/MP4 export (matplotlib, imported when used).
 """

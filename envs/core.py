@@ -39,6 +39,9 @@ from .scenarios.base import Scenario
 
 #: what a simulated human does when its game solve fails (``BatchedSimulation(human_on_failure=...)``)
 HUMAN_ON_FAILURE = ("brake", "unconverged_plan")
+#: violations of a state bound smaller than this (state units) are left alone: equilibrium plans
+#: meet their bounds to the solver's tolerance (about 1e-9 here) and are applied as they are
+BOUND_TOLERANCE = 1e-6
 
 Tensor = torch.Tensor
 
@@ -130,6 +133,7 @@ class BatchedSimulation:
         self.warm = None
         self.fallbacks = torch.zeros(B, dtype=torch.long, device=self.device)
         self.clipped = torch.zeros(B, dtype=torch.long, device=self.device)
+        self.limited = torch.zeros(B, dtype=torch.long, device=self.device)
         self.last_solution = None
         self.min_distance = self.pair_distances(self.states[:, 0])
 
@@ -142,7 +146,23 @@ class BatchedSimulation:
         modes = sc.mode_of(theta) if modes is None else _checked_modes(modes, n, sc.mode_names)
         if x0 is None:
             x0 = sc.sample_initial_states(rng, n, theta)
-        return _checked(x0, (n, self.game.state_dim), "x0"), theta, modes
+        x0 = _checked(x0, (n, self.game.state_dim), "x0")
+        lo, hi = self.state_bounds
+        bad = (x0 < lo - BOUND_TOLERANCE) | (x0 > hi + BOUND_TOLERANCE)
+        if bad.any():
+            e, c = np.argwhere(bad)[0]
+            names = [f"{sc.player_names[i]}.{c_}" for i, d in enumerate(self.game.dynamics.subsystems)
+                     for c_ in (d.state_names or [str(k) for k in range(d.state_dim)])]
+            raise ValueError(f"x0 of episode {e} is outside the state bounds of {sc.name!r}: "
+                             f"{names[c]} = {float(x0[e, c])!r}, bounds [{lo[c]}, {hi[c]}]")
+        return x0, theta, modes
+
+    @property
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joint state's bounds ``(lo (n,), hi (n,))``: the players' models' (``inf`` where unbounded)."""
+        subs = self.game.dynamics.subsystems
+        return (np.concatenate([np.asarray(d.state_lower, dtype=np.float64) for d in subs]),
+                np.concatenate([np.asarray(d.state_upper, dtype=np.float64) for d in subs]))
 
     @property
     def state(self) -> Tensor:
@@ -199,10 +219,8 @@ class BatchedSimulation:
         for p, a in external_controls.items():
             sl = slice(self._uoff[p], self._uoff[p + 1])
             a = _checked(a, (self.B, sl.stop - sl.start), f"controls of player {p} ({self.scenario.player_names[p]})")
-            a = torch.as_tensor(a, dtype=torch.float64, device=self.device)
-            clipped = self.game.dynamics.subsystems[p].clip_control(a)
-            self.clipped += (clipped != a).any(-1).long()
-            u[:, sl] = clipped
+            u[:, sl] = torch.as_tensor(a, dtype=torch.float64, device=self.device)
+        u = self.limit_controls(u)
         x_next = self.game.dynamics.step(self.state, u)
         rewards = -stage_costs(self.game, x_next, u, self.theta)
         self.fallbacks += (~ok).long()
@@ -211,6 +229,25 @@ class BatchedSimulation:
         self.states[:, self.t] = x_next
         self.min_distance = torch.minimum(self.min_distance, self.pair_distances(x_next))
         return StepResult(rewards, self.done, ok, iters)
+
+    def limit_controls(self, u: Tensor) -> Tensor:
+        """Every player's controls ``(B, m)`` limited to what its state allows: its control box,
+        and the state bounds of its model (``Dynamics.limit_control``: a speed stays within its
+        limits, no reversing where the model has none), acting only on violations larger than
+        ``BOUND_TOLERANCE``. One model of the world: the simulation obeys the bounds the game's
+        players plan within. The external players' limited steps are counted in ``clipped``, the
+        internal ones' (a human following an unconverged plan) in ``limited``."""
+        x = self.state
+        out = u.clone()
+        for p, dyn in enumerate(self.game.dynamics.subsystems):
+            su, sx = slice(self._uoff[p], self._uoff[p + 1]), self.scenario.state_slice(p)
+            lim, changed = dyn.limit_control(x[:, sx], u[:, su], BOUND_TOLERANCE)
+            out[:, su] = lim
+            if p in self.external:
+                self.clipped += changed.long()
+            else:
+                self.limited += changed.long()
+        return out
 
     # -- observations ----------------------------------------------------------------------------
     def window(self) -> tuple[Tensor, Tensor, Tensor]:

@@ -14,7 +14,7 @@ from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import make_scenario
 from .scenarios.base import check_renderer
-from .shell import EpisodeRendering, episode_info, reset_options, robot_spaces
+from .shell import EpisodeRendering, check_reset_bounds, episode_info, reset_options, robot_spaces
 
 
 class BayesInverseEnv(EpisodeRendering, gym.Env):
@@ -100,6 +100,7 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         opts = reset_options(options, single=True)
+        check_reset_bounds(self.scenario, opts)
         self.sim.reset(self.np_random, x0=opts["x0"], theta=opts["theta"], modes=opts["modes"])
         if self._renderer is not None:
             self._renderer.clear()

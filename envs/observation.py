@@ -59,6 +59,20 @@ class ObservationLayout:
             out += [f"known/{key}[{j}]" for j in range(b - a)]
         return tuple(out)
 
+    def bounds(self, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+        """Finite bounds ``(low (dim,), high (dim,))`` of every entry: the states and the window's
+        features within what an episode can reach from a reset's ``x0`` (``scenario.state_box``
+        of its ``state_box()``: the road's extent and the speed and turn limits over the episode),
+        ``valid`` within ``[0, W]`` and the known parameters within the prior's
+        (``scenario.parameter_box``)."""
+        slo, shi = scenario.state_box(scenario.state_box())
+        feat = [scenario.game.structure.xoff[c.player] + c.component for c in scenario.observed]
+        plo, phi = scenario.parameter_box()
+        known = list(self.known_indices)
+        lo = np.concatenate([slo, np.tile(slo[feat], self.window), slo, [0.0], plo[known]])
+        hi = np.concatenate([shi, np.tile(shi[feat], self.window), shi, [float(self.window)], phi[known]])
+        return lo, hi
+
     @functools.cached_property
     def _entry_index(self) -> dict[str, int]:
         """``names`` -> position in the observation vector."""

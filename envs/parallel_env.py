@@ -23,7 +23,7 @@ from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import make_scenario
 from .scenarios.base import check_renderer
-from .shell import EpisodeRendering, episode_info, reset_options, robot_spaces
+from .shell import EpisodeRendering, check_reset_bounds, episode_info, reset_options, robot_spaces
 
 
 class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
@@ -69,6 +69,7 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
         if seed is not None or self._rng is None:
             self._rng, _ = seeding.np_random(seed)
         opts = reset_options(options, single=True, strict=False)
+        check_reset_bounds(self.scenario, opts)
         if opts["unknown"]:  # PettingZoo's API test passes arbitrary options: ignore them, loudly
             warnings.warn(f"ignoring unknown reset options {opts['unknown']}; accepted: x0, theta, modes", stacklevel=2)
         self.sim.reset(self._rng, x0=opts["x0"], theta=opts["theta"], modes=opts["modes"])

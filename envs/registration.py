@@ -28,6 +28,8 @@ def register_environments() -> None:
                 entry_point="bayes_inverse.envs.gym_env:BayesInverseEnv",
                 vector_entry_point="bayes_inverse.envs.vector_env:BayesInverseVectorEnv",
                 kwargs={"scenario": scenario},
+                # the episode's length, in the spec as Gymnasium users expect (the env truncates there itself too)
+                max_episode_steps=SCENARIOS[scenario]().episode_steps,
             )
     try:
         import pettingzoo

@@ -19,7 +19,8 @@ def robot_spaces(scenario, player: int | None = None) -> tuple[spaces.Box, space
     p = scenario.robot if player is None else player
     layout = ObservationLayout.of(scenario, p)
     dyn = scenario.game.dynamics.subsystems[p]
-    obs = spaces.Box(-np.inf, np.inf, shape=(layout.dim,), dtype=np.float64)
+    lo, hi = layout.bounds(scenario)
+    obs = spaces.Box(lo, hi, dtype=np.float64)
     act = spaces.Box(np.array(dyn.control_lower, dtype=np.float32), np.array(dyn.control_upper, dtype=np.float32), dtype=np.float32)
     return obs, act
 
@@ -82,6 +83,26 @@ def reset_options(options: dict | None, single: bool, strict: bool = True) -> di
             out[k] = np.asarray(v)[None] if single else np.asarray(v)
     out["unknown"] = unknown
     return out
+
+
+def check_reset_bounds(scenario, opts: dict) -> None:
+    """``ValueError`` unless a reset's ``x0`` lies within ``scenario.state_box()`` (what the
+    scenario's own episodes reach) and its ``theta`` within ``scenario.parameter_box()``: the
+    observation space is bounded by them."""
+    for key, (lo, hi) in (("x0", scenario.state_box()), ("theta", scenario.parameter_box())):
+        v = opts.get(key)
+        if v is None:
+            continue
+        v = np.asarray(v, dtype=np.float64)
+        if v.shape[-1:] != lo.shape:
+            continue  # the simulation's own shape check says what was expected
+        rows = v.reshape(-1, lo.size)
+        bad = (rows < lo - 1e-9) | (rows > hi + 1e-9)
+        if bad.any():
+            i, j = (int(k) for k in np.argwhere(bad)[0])
+            what = "the states the scenario's episodes reach" if key == "x0" else "the prior's range"
+            raise ValueError(f"reset option {key}: entry {j} = {float(rows[i, j])!r} is outside [{lo[j]:.6g}, {hi[j]:.6g}] "
+                             f"({what}, which bounds the observation space)")
 
 
 class EpisodeRendering:

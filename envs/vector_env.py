@@ -29,7 +29,7 @@ from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import Scenario, make_scenario
 from .scenarios.base import check_renderer
-from .shell import episode_info, reset_options, robot_spaces
+from .shell import check_reset_bounds, episode_info, reset_options, robot_spaces
 
 
 class BayesInverseVectorEnv(VectorEnv):
@@ -79,6 +79,7 @@ class BayesInverseVectorEnv(VectorEnv):
         single environment reset with ``seeds[i]`` starts (as with ``gymnasium.vector.SyncVectorEnv``),
         and later resets without a seed go on drawing each episode from its own generator."""
         opts = reset_options(options, single=False)
+        check_reset_bounds(self.scenario, opts)
         if isinstance(seed, (list, tuple)):
             if len(seed) != self.num_envs or not all(s is None or (isinstance(s, (int, np.integer)) and not isinstance(s, bool))
                                                       for s in seed):

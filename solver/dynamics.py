@@ -93,6 +93,45 @@ class Dynamics(abc.ABC):
         hi = u.new_tensor(self.control_upper)
         return torch.maximum(torch.minimum(u, hi), lo)
 
+    def reachable(self, lo, hi, steps: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """Bounds ``(lo, hi)`` of the states ``steps`` steps can reach from the box ``[lo, hi]``
+        under any admissible control (the state bounds held, as the simulation holds them). By
+        default the state bounds where finite and the box itself where not: a model that knows
+        its rates (the bicycle, the double integrator) says more: the default is the state bounds
+        (infinite where the model has none)."""
+        return tuple(self.state_lower), tuple(self.state_upper)
+
+    def integrator_rows(self) -> tuple[tuple[int, int, float], ...]:
+        """``(i, j, b)`` for each state component ``i`` with a finite bound whose next value is
+        affine in one control ``j`` with the constant coefficient ``b`` (``x'_i = g(x) + b u_j``,
+        e.g. a speed driven by an acceleration): the components ``limit_control`` keeps within
+        their bounds. None by default (a model without them is only clipped to its control box)."""
+        return ()
+
+    def limit_control(self, x: Tensor, u: Tensor, tol: float = 1e-6) -> tuple[Tensor, Tensor]:
+        """``u (..., m)`` clipped to the control box and limited so that the next state respects
+        the state bounds of ``integrator_rows``, and a mask ``(...)`` of the controls changed.
+
+        Only violations larger than ``tol`` (in state units) are acted on: equilibrium plans
+        meet their bounds to the solver's tolerance, and are applied unchanged. A bounded
+        component that its control box cannot bring back within bounds gets the box's nearest
+        control."""
+        boxed = self.clip_control(u)
+        changed = (boxed != u).any(-1)
+        rows = self.integrator_rows()
+        if not rows:
+            return boxed, changed
+        x1 = self.step(x, boxed)
+        out = boxed.clone()
+        for i, j, b in rows:
+            lo, hi = self.state_lower[i], self.state_upper[i]
+            xi = x1[..., i]
+            fix = torch.where(xi > hi + tol, (hi - xi) / b, torch.where(xi < lo - tol, (lo - xi) / b, torch.zeros_like(xi)))
+            moved = fix != 0
+            out[..., j] = torch.where(moved, out[..., j] + fix, out[..., j])
+            changed = changed | moved
+        return self.clip_control(out), changed
+
     def rollout(self, x0: Tensor, us: Tensor) -> Tensor:
         """States ``(..., T+1, n)`` from ``x0: (..., n)`` under controls ``us: (..., T, m)``."""
         xs = [x0]
@@ -207,6 +246,21 @@ class KinematicBicycle(Dynamics):
         th1 = th + (v / l) * torch.tan(phi) * dt
         return torch.stack((px + torch.cos(th1) * v1 * dt, py + torch.sin(th1) * v1 * dt, v1, th1), -1)
 
+    def reachable(self, lo, hi, steps: int):
+        """Speed within its bounds; position within ``steps dt`` times the largest speed; heading
+        within ``steps dt`` times the largest turn rate ``v_max tan(phi_max) / l``."""
+        lo, hi = list(lo), list(hi)
+        vlo, vhi = max(self.state_lower[2], lo[2] - abs(self.control_lower[0]) * self.dt * steps), \
+            min(self.state_upper[2], hi[2] + abs(self.control_upper[0]) * self.dt * steps)
+        vmax = max(abs(vlo), abs(vhi))
+        phi = min(max(abs(self.control_lower[1]), abs(self.control_upper[1])), math.pi / 2 - 1e-3)
+        d, turn = vmax * self.dt * steps, vmax * math.tan(phi) / self.wheelbase * self.dt * steps
+        return (lo[0] - d, lo[1] - d, vlo, lo[3] - turn), (hi[0] + d, hi[1] + d, vhi, hi[3] + turn)
+
+    def integrator_rows(self):
+        """The speed: ``v' = v + a dt`` (where ``v`` is bounded)."""
+        return ((2, 0, self.dt),) if math.isfinite(self.state_lower[2]) or math.isfinite(self.state_upper[2]) else ()
+
     #: (v, th, a, phi): px and py enter the update linearly
     hessian_support = (2, 3, 4, 5)
     #: v' needs v; th' needs th, v; px', py' need themselves, v, th
@@ -318,6 +372,17 @@ class LinearDynamics(Dynamics):
         shape = x.shape[:-1]
         return A.expand(shape + A.shape), B.expand(shape + B.shape)
 
+    def integrator_rows(self):
+        """Each bounded state component driven by one control (one nonzero entry in its row of ``B``)."""
+        rows = []
+        for i in range(self.state_dim):
+            if not (math.isfinite(self.state_lower[i]) or math.isfinite(self.state_upper[i])):
+                continue
+            nz = torch.nonzero(self.B[i]).flatten().tolist()
+            if len(nz) == 1:
+                rows.append((i, nz[0], float(self.B[i, nz[0]])))
+        return tuple(rows)
+
 
 class DoubleIntegrator(LinearDynamics):
     """Double integrator in ``dim`` (1 or 2) spatial dimensions, exact zero-order-hold update.
@@ -340,6 +405,21 @@ class DoubleIntegrator(LinearDynamics):
         self.triangular_order = tuple(range(dim, 2 * dim)) + tuple(range(dim))  # velocities, then positions
         self.state_names = ("p", "v") if dim == 1 else ("px", "py", "vx", "vy")
         self.control_names = ("a",) if dim == 1 else ("ax", "ay")
+
+    def reachable(self, lo, hi, steps: int):
+        """Velocity within its bounds; position moved by at most the extreme velocity plus half the
+        largest acceleration's ``dt`` per step."""
+        k, dt = self.dim, self.dt
+        lo, hi = list(lo), list(hi)
+        out_lo, out_hi = list(lo), list(hi)
+        for j in range(k):
+            amax = max(abs(self.control_lower[j]), abs(self.control_upper[j]))
+            vlo = max(self.state_lower[k + j], lo[k + j] - amax * dt * steps)
+            vhi = min(self.state_upper[k + j], hi[k + j] + amax * dt * steps)
+            out_lo[k + j], out_hi[k + j] = vlo, vhi
+            out_lo[j] = lo[j] + (min(vlo, 0.0) - 0.5 * amax * dt) * dt * steps
+            out_hi[j] = hi[j] + (max(vhi, 0.0) + 0.5 * amax * dt) * dt * steps
+        return tuple(out_lo), tuple(out_hi)
 
 
 @dataclass(frozen=True)

@@ -137,6 +137,31 @@ class Scenario(abc.ABC):
     def sample_initial_states(self, rng: np.random.Generator, batch: int, theta: np.ndarray | None = None) -> np.ndarray:
         """Joint initial states ``(B, n)`` (some scenarios make them depend on ``theta``)."""
 
+    def initial_state_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds ``(lo (n,), hi (n,))`` of the initial states ``sample_initial_states`` draws."""
+        raise NotImplementedError(f"scenario {self.name!r} declares no initial_state_box: its observation space "
+                                  f"and reset options cannot be bounded")
+
+    def parameter_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds ``(lo (p,), hi (p,))`` of every parameter the prior draws (the hidden ones within
+        ``hidden_low`` / ``hidden_high``)."""
+        raise NotImplementedError(f"scenario {self.name!r} declares no parameter_box")
+
+    def state_box(self, start: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds ``(lo (n,), hi (n,))`` of every state an episode reaches from the initial states
+        in ``start`` (default: ``initial_state_box``), each player held to its model's bounds
+        (``Dynamics.reachable`` over ``episode_steps``). A reset's ``x0`` must lie in it; the
+        observation space is ``state_box(state_box())``, what an episode from such an ``x0`` reaches."""
+        lo0, hi0 = self.initial_state_box() if start is None else start
+        lo, hi = [], []
+        for i, d in enumerate(self.game.dynamics.subsystems):
+            sl = self.state_slice(i)
+            a, b = d.reachable(tuple(np.asarray(lo0, dtype=np.float64)[sl]), tuple(np.asarray(hi0, dtype=np.float64)[sl]),
+                               self.episode_steps)
+            lo.append(a)
+            hi.append(b)
+        return np.concatenate(lo).astype(np.float64), np.concatenate(hi).astype(np.float64)
+
     def sample_episodes(self, rng: np.random.Generator, batch: int, hidden: np.ndarray | None = None):
         """``(x0 (B, n), theta (B, p), modes (B,))``: parameters first, then initial states.
         ``hidden (B, h)``: the hidden entries to use in place of the prior's draws (e.g. another

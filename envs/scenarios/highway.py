@@ -137,6 +137,14 @@ class HighwayScenario(Scenario):
         v_ref = rng.uniform(0.0, cfg.max_speed, batch)
         return np.stack((v_ref, v_des), 1), modes
 
+    def initial_state_box(self):
+        cfg = self.settings
+        return np.array([cfg.initial_gap[0], 0.0, 0.0, 0.0]), np.array([cfg.initial_gap[1], cfg.max_speed, 0.0, cfg.max_speed])
+
+    def parameter_box(self):
+        v = self.settings.max_speed
+        return np.array([0.0, 0.0]), np.array([v, v])
+
     def sample_initial_states(self, rng: np.random.Generator, batch: int, theta: np.ndarray | None = None) -> np.ndarray:
         """Initial states ``(B, 4)``; their speeds follow ``theta`` (sampled if not given)."""
         cfg = self.settings

@@ -144,6 +144,16 @@ class MergeScenario(Scenario):
         speeds = rng.uniform(*cfg.speed_range, (batch, 2))
         return np.concatenate((speeds, lead[:, None]), 1), modes
 
+    def initial_state_box(self):
+        cfg = self.settings
+        (r0, r1), (h0, h1) = cfg.robot_start, cfg.human_offset
+        return np.array([r0, 0.0, r0 + h0, 0.0]), np.array([r1, cfg.max_speed, r1 + h1, cfg.max_speed])
+
+    def parameter_box(self):
+        cfg = self.settings
+        (v0, v1), lead = cfg.speed_range, cfg.lead_box
+        return np.array([v0, v0, -lead]), np.array([v1, v1, lead])
+
     def sample_initial_states(self, rng: np.random.Generator, batch: int, theta: np.ndarray | None = None) -> np.ndarray:
         cfg = self.settings
         if theta is None:

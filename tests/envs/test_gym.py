@@ -110,3 +110,23 @@ def test_the_vector_env_takes_one_seed_per_episode_as_sync_vector_env_does():
         venv.reset(seed=[1, 2])
     with pytest.raises(ValueError, match="list of 3 ints or None"):
         venv.reset(seed=[1, 2, "x"])
+
+
+@pytest.mark.parametrize("env_id, scenario", sorted(ENVIRONMENTS.items()))
+def test_the_registered_spec_has_the_episode_length(env_id, scenario):
+    """``env.spec.max_episode_steps`` is the scenario's episode length, and the episode truncates
+    there (once, by the env and Gymnasium's time limit together); the native vector env accepts
+    the same limit and refuses another."""
+    from bayes_inverse.envs.scenarios import make_scenario
+
+    steps = make_scenario(scenario).episode_steps
+    env = gym.make(env_id)
+    assert env.spec.max_episode_steps == steps
+    env.reset(seed=0)
+    a = np.zeros(env.action_space.shape, dtype=np.float32)
+    truncs = [env.step(a)[3] for _ in range(steps)]
+    assert truncs[-1] and not any(truncs[:-1])
+    venv = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point")
+    assert venv.unwrapped.scenario.episode_steps == steps
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        BayesInverseVectorEnv(num_envs=2, scenario=scenario, max_episode_steps=steps + 1)

@@ -55,7 +55,7 @@ def test_human_agents_observe_all_parameters():
 
 
 def test_rescaled_and_flattened_wrappers_pass_the_checker():
-    env = RescaleAction(gym.make("BayesInverse/Intersection-v0"), -1.0, 1.0)
+    env = RescaleAction(gym.make("BayesInverse/Intersection-v0"), np.float32(-1.0), np.float32(1.0))
     assert (env.action_space.low == -1).all() and (env.action_space.high == 1).all()
     check_env(env.unwrapped)
     obs, _ = env.reset(seed=0)
