@@ -126,4 +126,26 @@ def _register() -> None:
     register("PPO", lambda scenario, **kw: LearnedPolicy(scenario, **kw))
 
 
+_POLICY_FILES: dict[str, Path] = {}  #: agent name -> policy file registered by register_policy_file
+
+
+def register_policy_file(name: str, path: str | Path) -> None:
+    """Register the policy file ``path`` (``.pt`` with its ``.json``, as ``recipes/train_ppo.py``
+    writes) as agent ``name`` (``evaluate.py --policy NAME=PATH``): a ``LearnedPolicy`` of that
+    file, for the scenario it was trained on. Registering the same name and file again is a
+    no-op; another file under a registered name, or a name the registry holds already, is a
+    ``ValueError``. The file is read when an agent is made (``make``), not here."""
+    from .registry import available, register
+
+    path = Path(path).with_suffix(".pt").resolve()
+    if _POLICY_FILES.get(name) == path:
+        return
+    if name in _POLICY_FILES or name in available():
+        raise ValueError(f"an agent named {name!r} is registered already; give the policy file {path} another name")
+    if not path.is_file() or not path.with_suffix(".json").is_file():
+        raise ValueError(f"policy {name!r}: no policy file {path} with its {path.with_suffix('.json').name} beside it")
+    register(name, lambda scenario, **kw: LearnedPolicy(scenario, path=path, **kw))
+    _POLICY_FILES[name] = path
+
+
 _register()

@@ -1,6 +1,7 @@
 """Registry of robot agents: ``register(name, factory)``, ``make(name, scenario, **kwargs)``,
 ``available()``. A factory is any callable ``factory(scenario, **kwargs) -> Agent``; a plain
-per-instance policy can be registered with ``register_policy(name, policy)``. Each name also
+per-instance policy can be registered with ``register_policy(name, policy)`` (or
+``register_policy(name, make=lambda scenario: policy)`` for one that depends on the scenario). Each name also
 records when its agent reads the oracle channel (``oracle_use(name)``; ``Agent.oracle_use``)."""
 from __future__ import annotations
 
@@ -32,12 +33,31 @@ def register(name: str, factory: Callable[..., Agent], overwrite: bool = False, 
     _ORACLE_USE[name] = oracle_use
 
 
-def register_policy(name: str, policy: Callable, pass_info: bool = False, overwrite: bool = False) -> None:
-    """Register a per-instance policy ``policy(obs_row) -> action`` as agent ``name``; with
-    ``pass_info`` it is called as ``policy(obs_row, info_row)`` with the episode's info (its
-    diagnostics: distances, the humans' solver status; never the truth, which the evaluation
-    harness gives only to agents that declare ``oracle_use``)."""
-    register(name, lambda scenario, **kw: CallableAgent(scenario, policy, pass_info=pass_info, name=name), overwrite)
+def register_policy(name: str, policy: Callable | None = None, pass_info: bool = False, overwrite: bool = False, *,
+                    make: Callable | None = None) -> None:
+    """Register a per-instance policy ``policy(obs_row) -> action`` as agent ``name``.
+
+    ``make``: in place of ``policy``, ``make(scenario) -> policy``, called with the scenario of
+    each run, so that one plugin serves every scenario (its observation layout and action
+    bounds are ``ObservationLayout.of(scenario)`` and the robot's dynamics). With
+    ``pass_info`` the policy is called as ``policy(obs_row, info_row)`` with the episode's info:
+    its diagnostics (distances, contact, the humans' solver status; the keys of the docs'
+    "what is in info"), never the truth, which the evaluation harness gives only to agents that
+    declare ``oracle_use``."""
+    if (policy is None) == (make is None):
+        raise ValueError(f"register_policy({name!r}): give exactly one of policy= and make=")
+    if make is None:
+        if not callable(policy):
+            raise ValueError(f"policy of agent {name!r} must be callable, got {type(policy).__name__}")
+        register(name, lambda scenario, **kw: CallableAgent(scenario, policy, pass_info=pass_info, name=name), overwrite)
+        return
+    if not callable(make):
+        raise ValueError(f"make of agent {name!r} must be callable (make(scenario) -> policy), got {type(make).__name__}")
+
+    def factory(scenario, **kw):
+        return CallableAgent(scenario, make(scenario), pass_info=pass_info, name=name)
+
+    register(name, factory, overwrite)
 
 
 def make(name: str, scenario, **kwargs) -> Agent:
@@ -50,6 +70,13 @@ def make(name: str, scenario, **kwargs) -> Agent:
         raise ValueError(f"factory of agent {name!r} returned {type(agent).__name__}, not an Agent")
     agent.name = name
     return agent
+
+
+def factory(name: str) -> Callable[..., Agent]:
+    """The factory registered as ``name``."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown agent {name!r}; registered agents: {available()}")
+    return _REGISTRY[name]
 
 
 def available() -> list[str]:

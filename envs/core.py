@@ -21,8 +21,14 @@ External controls are validated: a wrong shape, NaN/inf or a dtype that is not a
 the scenario's modes. The joint state follows the
 same dynamics the solver uses (``game.dynamics.step``). Rewards are minus each player's stage
 cost of the applied controls and the reached state. Episodes end by truncation after
-``scenario.episode_steps`` transitions; there are no terminal states (a collision is a fact in
-the record, ``min_distance``, not the end of the episode).
+``scenario.episode_steps`` transitions. The core has no terminal states of its own: contact
+(``scenario.contact``) is recorded each step (``in_contact``, ``contact_steps``) and an
+environment made with ``terminate_on_contact`` ends an episode there.
+
+Each episode has its own time index (``times``): ``reset_episodes`` restarts some episodes
+while the others go on (vector environments' autoreset), and every step is still one batched
+solve over all B episodes. Episodes started together stay in lockstep, and ``t`` is then
+their common time index.
 
 Histories: ``states`` keeps every joint state of the episode ``(B, steps + 1, n)``, which
 observation windows and datasets are cut from.
@@ -49,7 +55,7 @@ Tensor = torch.Tensor
 @dataclass
 class StepResult:
     rewards: Tensor  # (B, N): minus each player's stage cost
-    truncated: bool
+    truncated: Tensor  # (B,) bool: the episode reached scenario.episode_steps transitions
     solver_converged: Tensor  # (B,) bool: the internal players' solve of this step converged
     solver_iterations: Tensor  # (B,)
 
@@ -90,7 +96,7 @@ class BatchedSimulation:
         self.device = torch.device(device)
         st = self.game.structure
         self._uoff = st.uoff
-        self.t = 0
+        self.times = torch.zeros(batch_size, dtype=torch.long, device=self.device)
         self.states: Tensor | None = None
 
     # -- episode -----------------------------------------------------------------------------
@@ -106,36 +112,70 @@ class BatchedSimulation:
         (``scenario.mode_of``). Given both, ``modes`` is taken as the label of ``theta`` as it
         is. Invalid options raise ``ValueError``.
         """
-        sc, B = self.scenario, self.B
-        if modes is not None:
-            modes = _checked_modes(modes, B, sc.mode_names)
-        if theta is not None:
-            theta = _checked(theta, (B, self.game.param_dim), "theta")
-        if x0 is not None:
-            x0 = _checked(x0, (B, self.game.state_dim), "x0")
-        if rng is None or isinstance(rng, np.random.Generator):  # None: everything is given, nothing drawn
-            x0, theta, modes = self._draw(rng, B, x0, theta, modes)
-        else:
-            rngs = list(rng)
-            if len(rngs) != B or not all(isinstance(g, np.random.Generator) for g in rngs):
-                raise ValueError(f"rng must be a numpy Generator or a sequence of {B} of them (one per episode), "
-                                 f"got {type(rng).__name__} of {len(rngs)}")
-            rows = [self._draw(g, 1, *(None if v is None else v[i : i + 1] for v in (x0, theta, modes)))
-                    for i, g in enumerate(rngs)]
-            x0, theta, modes = (np.concatenate([r[j] for r in rows]) for j in range(3))
+        B = self.B
+        x0, theta, modes = self._episodes(rng, B, x0, theta, modes)
         self.theta = torch.as_tensor(theta, dtype=torch.float64, device=self.device)
         self.modes = torch.as_tensor(modes, dtype=torch.long, device=self.device)
-        steps = sc.episode_steps
+        steps = self.scenario.episode_steps
         self.states = torch.zeros(B, steps + 1, self.game.state_dim, dtype=torch.float64, device=self.device)
         self.controls = torch.zeros(B, steps, self.game.control_dim, dtype=torch.float64, device=self.device)
         self.states[:, 0] = torch.as_tensor(x0, dtype=torch.float64, device=self.device)
-        self.t = 0
+        self.times = torch.zeros(B, dtype=torch.long, device=self.device)
         self.warm = None
         self.fallbacks = torch.zeros(B, dtype=torch.long, device=self.device)
         self.clipped = torch.zeros(B, dtype=torch.long, device=self.device)
         self.limited = torch.zeros(B, dtype=torch.long, device=self.device)
         self.last_solution = None
         self.min_distance = self.pair_distances(self.states[:, 0])
+        self.in_contact = self.scenario.contact(self.states[:, 0])
+        self.contact_steps = torch.zeros(B, dtype=torch.long, device=self.device)
+
+    def reset_episodes(self, episodes, rng, x0: np.ndarray | None = None, theta: np.ndarray | None = None,
+                       modes: np.ndarray | None = None) -> None:
+        """Restart the episodes ``episodes`` (indices or a boolean mask ``(B,)``) while the others
+        go on: new initial states and parameters (from ``rng`` as in ``reset``, one generator or
+        one per restarted episode; ``x0``, ``theta``, ``modes`` one row per restarted episode),
+        time index 0, counters cleared, and their next solve cold."""
+        if self.states is None:
+            raise RuntimeError("call reset() before reset_episodes()")
+        idx = _episode_indices(episodes, self.B)
+        if not len(idx):
+            return
+        x0, theta, modes = self._episodes(rng, len(idx), x0, theta, modes)
+        dev, i = self.device, torch.as_tensor(idx, dtype=torch.long, device=self.device)
+        self.theta[i] = torch.as_tensor(theta, dtype=torch.float64, device=dev)
+        self.modes[i] = torch.as_tensor(modes, dtype=torch.long, device=dev)
+        self.states[i] = 0.0
+        self.controls[i] = 0.0
+        self.states[i, 0] = torch.as_tensor(x0, dtype=torch.float64, device=dev)
+        self.times[i] = 0
+        for counter in (self.fallbacks, self.clipped, self.limited, self.contact_steps):
+            counter[i] = 0
+        self.min_distance[i] = self.pair_distances(self.states[i, 0])
+        self.in_contact[i] = self.scenario.contact(self.states[i, 0])
+        if self.warm is not None:  # the restarted episodes' next solve starts cold
+            valid = torch.ones(self.B, dtype=torch.bool, device=dev) if self.warm.valid is None else self.warm.valid.clone().bool()
+            valid[i] = False
+            self.warm = type(self.warm)(self.warm.U, self.warm.slacks, self.warm.multipliers, valid)
+
+    def _episodes(self, rng, n: int, x0, theta, modes):
+        """``(x0, theta, modes)`` of ``n`` episodes, validated, drawn where not given (see ``reset``)."""
+        sc = self.scenario
+        if modes is not None:
+            modes = _checked_modes(modes, n, sc.mode_names)
+        if theta is not None:
+            theta = _checked(theta, (n, self.game.param_dim), "theta")
+        if x0 is not None:
+            x0 = _checked(x0, (n, self.game.state_dim), "x0")
+        if rng is None or isinstance(rng, np.random.Generator):  # None: everything is given, nothing drawn
+            return self._draw(rng, n, x0, theta, modes)
+        rngs = list(rng)
+        if len(rngs) != n or not all(isinstance(g, np.random.Generator) for g in rngs):
+            raise ValueError(f"rng must be a numpy Generator or a sequence of {n} of them (one per episode), "
+                             f"got {type(rng).__name__} of {len(rngs)}")
+        rows = [self._draw(g, 1, *(None if v is None else v[i : i + 1] for v in (x0, theta, modes)))
+                for i, g in enumerate(rngs)]
+        return tuple(np.concatenate([r[j] for r in rows]) for j in range(3))
 
     def _draw(self, rng: np.random.Generator, n: int, x0, theta, modes):
         """``(x0, theta, modes)`` of ``n`` episodes, the ones not given drawn from ``rng``."""
@@ -165,12 +205,27 @@ class BatchedSimulation:
                 np.concatenate([np.asarray(d.state_upper, dtype=np.float64) for d in subs]))
 
     @property
+    def t(self) -> int:
+        """The common time index of episodes in lockstep (``times`` when they differ)."""
+        t = self.times[0]
+        if not bool((self.times == t).all()):
+            raise RuntimeError("the episodes are at different times (some were restarted); read sim.times")
+        return int(t)
+
+    @property
     def state(self) -> Tensor:
-        return self.states[:, self.t]
+        """The current joint states ``(B, n)``, each episode's at its own time index."""
+        return self.states[torch.arange(self.B, device=self.device), self.times]
+
+    @property
+    def truncated(self) -> Tensor:
+        """``(B,)`` bool: the episode has had its ``scenario.episode_steps`` transitions."""
+        return self.times >= self.scenario.episode_steps
 
     @property
     def done(self) -> bool:
-        return self.t >= self.scenario.episode_steps
+        """Every episode has had its ``scenario.episode_steps`` transitions."""
+        return bool(self.truncated.all())
 
     def pair_distances(self, x: Tensor) -> Tensor:
         """Distances ``(B, N, N)`` between the players' positions (``inf`` on the diagonal)."""
@@ -203,12 +258,19 @@ class BatchedSimulation:
         self.warm = shift_warm_start(self.game, sol, steps=self.warm_start_shift)  # unconverged instances start cold
         return u, ok, sol.iterations
 
-    def step(self, external_controls: dict[int, Tensor | np.ndarray] | None = None) -> StepResult:
-        """Advance all B episodes by one step; ``external_controls[p]: (B, m_p)`` for each external player."""
+    def step(self, external_controls: dict[int, Tensor | np.ndarray] | None = None, active=None) -> StepResult:
+        """Advance the B episodes by one step; ``external_controls[p]: (B, m_p)`` for each external
+        player. ``active`` (a boolean mask ``(B,)``, default all): only these episodes advance; the
+        others (just restarted by a vector environment's autoreset) keep their state, time and
+        counters, get zero rewards and ignore their controls, and their next solve starts cold.
+        The humans' solve is one batched solve over all B episodes either way."""
         if self.states is None:
             raise RuntimeError("call reset() before step()")
-        if self.done:
-            raise RuntimeError(f"the episodes are over after {self.scenario.episode_steps} steps; call reset()")
+        act = torch.ones(self.B, dtype=torch.bool, device=self.device) if active is None else _checked_mask(active, self.B, self.device)
+        over = self.truncated & act
+        if over.any():
+            raise RuntimeError(f"episodes {over.nonzero().flatten().tolist()} are over after {self.scenario.episode_steps} "
+                               f"steps; call reset() or reset_episodes()")
         external_controls = external_controls or {}
         missing = set(self.external) - set(external_controls)
         unknown = set(external_controls) - set(self.external)
@@ -220,29 +282,42 @@ class BatchedSimulation:
             sl = slice(self._uoff[p], self._uoff[p + 1])
             a = _checked(a, (self.B, sl.stop - sl.start), f"controls of player {p} ({self.scenario.player_names[p]})")
             u[:, sl] = torch.as_tensor(a, dtype=torch.float64, device=self.device)
-        u = self.limit_controls(u)
+        u = self.limit_controls(u, act)
         x_next = self.game.dynamics.step(self.state, u)
         rewards = -stage_costs(self.game, x_next, u, self.theta)
-        self.fallbacks += (~ok).long()
-        self.controls[:, self.t] = u
-        self.t += 1
-        self.states[:, self.t] = x_next
-        self.min_distance = torch.minimum(self.min_distance, self.pair_distances(x_next))
-        return StepResult(rewards, self.done, ok, iters)
+        if active is None:
+            rows, x_new = torch.arange(self.B, device=self.device), x_next
+        else:  # the inactive episodes stay where they are, their next solve cold
+            rows, x_new = act.nonzero().flatten(), x_next[act]
+            rewards = torch.where(act[:, None], rewards, torch.zeros_like(rewards))
+            if self.warm is not None:
+                valid = act.clone() if self.warm.valid is None else self.warm.valid.bool() & act
+                self.warm = type(self.warm)(self.warm.U, self.warm.slacks, self.warm.multipliers, valid)
+        self.fallbacks[rows] += (~ok[rows]).long()
+        self.controls[rows, self.times[rows]] = u[rows]
+        self.times[rows] += 1
+        self.states[rows, self.times[rows]] = x_new
+        self.min_distance[rows] = torch.minimum(self.min_distance[rows], self.pair_distances(x_new))
+        self.in_contact[rows] = self.scenario.contact(x_new)
+        self.contact_steps[rows] += self.in_contact[rows].long()
+        return StepResult(rewards, self.truncated & act, ok, iters)
 
-    def limit_controls(self, u: Tensor) -> Tensor:
+    def limit_controls(self, u: Tensor, counted: Tensor | None = None) -> Tensor:
         """Every player's controls ``(B, m)`` limited to what its state allows: its control box,
         and the state bounds of its model (``Dynamics.limit_control``: a speed stays within its
         limits, no reversing where the model has none), acting only on violations larger than
         ``BOUND_TOLERANCE``. One model of the world: the simulation obeys the bounds the game's
         players plan within. The external players' limited steps are counted in ``clipped``, the
-        internal ones' (a human following an unconverged plan) in ``limited``."""
+        internal ones' (a human following an unconverged plan) in ``limited``; ``counted`` (a
+        boolean mask ``(B,)``, default all) selects the episodes whose counters grow."""
         x = self.state
         out = u.clone()
         for p, dyn in enumerate(self.game.dynamics.subsystems):
             su, sx = slice(self._uoff[p], self._uoff[p + 1]), self.scenario.state_slice(p)
             lim, changed = dyn.limit_control(x[:, sx], u[:, su], BOUND_TOLERANCE)
             out[:, su] = lim
+            if counted is not None:
+                changed = changed & counted
             if p in self.external:
                 self.clipped += changed.long()
             else:
@@ -258,11 +333,12 @@ class BatchedSimulation:
         (``x_0`` while ``t < W``) and ``valid (B,)`` = ``min(t, W)``, the number of observed
         transitions; the window is complete when ``valid == W``.
         """
-        W, t = self.scenario.window, self.t
-        idx = torch.arange(t - W + 1, t + 1, device=self.device).clamp(min=0)
-        feats = self.scenario.observe(self.states[:, idx])
-        before = self.states[:, max(t - W, 0)]
-        valid = torch.full((self.B,), min(t, W), dtype=torch.long, device=self.device)
+        W, t = self.scenario.window, self.times
+        rows = torch.arange(self.B, device=self.device)
+        idx = (t[:, None] + torch.arange(-W + 1, 1, device=self.device)).clamp(min=0)  # (B, W)
+        feats = self.scenario.observe(self.states[rows[:, None], idx])
+        before = self.states[rows, (t - W).clamp(min=0)]
+        valid = t.clamp(max=W)
         return feats, before, valid
 
 
@@ -297,6 +373,27 @@ def _checked(v, shape: tuple[int, ...], name: str):
     if not np.isfinite(arr).all():
         raise ValueError(f"{name} contains NaN or inf")
     return arr
+
+
+def _checked_mask(mask, B: int, device) -> Tensor:
+    m = torch.as_tensor(mask.cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask), device=device)
+    if m.dtype != torch.bool or m.shape != (B,):
+        raise ValueError(f"active must be a boolean mask of shape ({B},), got {m.dtype} of shape {tuple(m.shape)}")
+    return m
+
+
+def _episode_indices(episodes, B: int) -> np.ndarray:
+    """Episode indices of ``episodes``: integer indices in ``0..B-1`` or a boolean mask ``(B,)``."""
+    e = episodes.cpu().numpy() if isinstance(episodes, torch.Tensor) else np.asarray(episodes)
+    if e.dtype == bool:
+        if e.shape != (B,):
+            raise ValueError(f"an episode mask must have shape ({B},), got {e.shape}")
+        return np.flatnonzero(e)
+    if e.ndim != 1 or (e.size and (not np.issubdtype(e.dtype, np.integer) or e.min() < 0 or e.max() >= B)):
+        raise ValueError(f"episodes must be indices in 0..{B - 1} or a boolean mask of {B}, got {episodes!r}")
+    if len(np.unique(e)) != len(e):
+        raise ValueError(f"episodes are given twice: {episodes!r}")
+    return e.astype(np.int64)
 
 
 def _checked_modes(v, batch: int, mode_names: tuple[str, ...]) -> np.ndarray:

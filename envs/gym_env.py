@@ -14,7 +14,15 @@ from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import make_scenario
 from .scenarios.base import check_renderer
-from .shell import EpisodeRendering, check_reset_bounds, episode_info, reset_options, robot_spaces
+from .shell import (
+    EpisodeRendering,
+    add_success,
+    check_reset_bounds,
+    episode_ends,
+    episode_info,
+    reset_options,
+    robot_spaces,
+)
 
 
 class BayesInverseEnv(EpisodeRendering, gym.Env):
@@ -53,12 +61,18 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
     (``scenario.mode_of``), so ``info["mode"]`` always describes the parameters.
 
     ## Episode End
-    No termination; truncation after the scenario's ``episode_steps`` (75 for the
-    intersections, 40 for the highway).
+    Terminated when the robot touches another vehicle (``scenario.contact``: the scenario's
+    ``contact_definition``) unless the environment was made with ``terminate_on_contact=False``;
+    truncated after the scenario's ``episode_steps`` (75 for the intersections, 40 for the
+    highway and the merge; also the registered spec's ``max_episode_steps``). At the episode's
+    end, scenarios with a goal (the intersections) put ``is_success`` in ``info``: the robot
+    within ``goal_tolerance`` of its goal, with no step in contact. Stepping an ended episode
+    raises ``RuntimeError``.
 
     ## Info
     Diagnostics that reveal no hidden parameter: ``t``, ``known_parameters`` (the observation's
-    ``known`` field as a full parameter vector, the hidden entries zeroed), ``min_distance``
+    ``known`` field as a full parameter vector, the hidden entries zeroed), ``contact`` (the robot
+    touches another vehicle now), ``contact_steps`` (steps in contact so far), ``min_distance``
     (robot to the nearest other vehicle, over the episode so far), ``min_pair_distance``,
     ``human_solver_converged``, ``human_solver_iterations``, ``human_fallbacks`` (steps on which
     the humans' solve failed and they braked), ``clipped_actions``. The truth only with
@@ -68,6 +82,7 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
 
     ## Arguments
     ``scenario`` (name), ``oracle`` (put the truth in ``info["oracle"]``; default off),
+    ``terminate_on_contact`` (default on),
     ``render_mode`` (``"human"`` or ``"rgb_array"``),
     ``solver_options`` (``SolverOptions`` of the humans' solves), ``scenario_kwargs``,
     ``renderer`` (one of the scenario's ``renderers``: ``"matplotlib"``, and for the highway
@@ -81,13 +96,15 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
 
     def __init__(self, scenario: str = "intersection", render_mode: str | None = None,
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
-                 renderer: str = "matplotlib", oracle: bool = False):
+                 renderer: str = "matplotlib", oracle: bool = False, terminate_on_contact: bool = True):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.scenario = make_scenario(scenario, **(scenario_kwargs or {}))
         check_renderer(self.scenario, renderer)
         self.renderer = renderer
         self.oracle = bool(oracle)
+        self.terminate_on_contact = bool(terminate_on_contact)
+        self._over = True
         self.sim = BatchedSimulation(self.scenario, 1, solver_options=solver_options)
         self.layout = ObservationLayout.of(self.scenario)
         self.observation_space, self.action_space = robot_spaces(self.scenario)
@@ -102,6 +119,7 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
         opts = reset_options(options, single=True)
         check_reset_bounds(self.scenario, opts)
         self.sim.reset(self.np_random, x0=opts["x0"], theta=opts["theta"], modes=opts["modes"])
+        self._over = False
         if self._renderer is not None:
             self._renderer.clear()
         if self.render_mode == "human":
@@ -109,15 +127,21 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
         return self._obs(), episode_info(self.sim, 0, oracle=self.oracle)
 
     def step(self, action):
+        if self._over:
+            raise RuntimeError("the episode is over (or was never started); call reset()")
         a = as_real_array(action, "action", self.action_space.shape)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
         res = self.sim.step({self.scenario.robot: a[None]})
         reward = float(res.rewards[0, self.scenario.robot])
         info = episode_info(self.sim, 0, res.solver_converged, res.solver_iterations, oracle=self.oracle)
+        terminated, truncated = (bool(v[0]) for v in episode_ends(self.sim, self.terminate_on_contact))
+        if terminated or truncated:
+            self._over = True
+            add_success(info, self.sim, 0)
         if self.render_mode == "human":
             self.render()
-        return self._obs(), reward, False, bool(res.truncated), info
+        return self._obs(), reward, terminated, truncated, info
 
     def render(self):
         if self.render_mode is None:

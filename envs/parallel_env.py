@@ -7,7 +7,9 @@ driven by the solver. Every agent gets the observation layout of ``observation.p
 all parameters: the humans play the game of complete information) and the reward of its own
 stage cost. Versioned names: ``intersection_v0``, ``highway_v0``,
 ``intersection4_v0`` (modules of the same names expose ``parallel_env`` and ``env``, made by
-``version_module``).
+``version_module``). Episodes end for every agent together: terminated when the robot touches
+another vehicle (``terminate_on_contact``, default on), else truncated at the scenario's
+length; scenarios with a goal put the robot's ``is_success`` in every agent's final info.
 """
 from __future__ import annotations
 
@@ -23,7 +25,15 @@ from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import make_scenario
 from .scenarios.base import check_renderer
-from .shell import EpisodeRendering, check_reset_bounds, episode_info, reset_options, robot_spaces
+from .shell import (
+    EpisodeRendering,
+    add_success,
+    check_reset_bounds,
+    episode_ends,
+    episode_info,
+    reset_options,
+    robot_spaces,
+)
 
 
 class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
@@ -31,13 +41,14 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
 
     def __init__(self, scenario: str = "intersection", external_humans: bool = False, render_mode: str | None = None,
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
-                 renderer: str = "matplotlib", oracle: bool = False):
+                 renderer: str = "matplotlib", oracle: bool = False, terminate_on_contact: bool = True):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.scenario = sc = make_scenario(scenario, **(scenario_kwargs or {}))
         check_renderer(sc, renderer)
         self.renderer = renderer
         self.oracle = bool(oracle)
+        self.terminate_on_contact = bool(terminate_on_contact)
         self.metadata = dict(self.metadata, name=f"{sc.name}_v{sc.version}")
         external = tuple(range(sc.num_players)) if external_humans else (sc.robot,)
         self.possible_agents = [sc.player_names[p] for p in external]
@@ -95,12 +106,14 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
         res = self.sim.step(controls)
         info = episode_info(self.sim, 0, res.solver_converged, res.solver_iterations, oracle=self.oracle)
         rewards = {a: float(res.rewards[0, self._player[a]]) for a in self.agents}
-        truncated = bool(res.truncated)
+        terminated, truncated = (bool(v[0]) for v in episode_ends(self.sim, self.terminate_on_contact))
+        if terminated or truncated:
+            add_success(info, self.sim, 0)
         obs = self._observations()
-        terminations = {a: False for a in self.agents}
+        terminations = {a: terminated for a in self.agents}
         truncations = {a: truncated for a in self.agents}
         infos = {a: dict(info) for a in self.agents}
-        if truncated:
+        if terminated or truncated:
             self.agents = []
         if self.render_mode == "human":
             self.render()

@@ -5,10 +5,11 @@
 humans (not one process or one solve per episode). Actions are normalized to ``[-1, 1]`` and
 mapped onto the robot's control bounds (SB3's Gaussian policies would otherwise saturate the
 intersection's +-0.12 bounds); observations are the environment's (``envs/observation.py``)
-as float32. All episodes have the scenario's fixed length and end together by truncation: the
-returned observation is then the next episode's first, the last one is in
-``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` is True, as SB3
-expects. Needs the ``rl`` extra (``pip install -e ".[rl]"``); ``recipes/train_ppo.py`` trains
+as float32. Each episode ends on its own (terminated on contact, truncated at the scenario's
+length) and restarts alone, as SB3 expects: the returned observation is then the next
+episode's first, the last one is in ``infos[i]["terminal_observation"]``,
+``infos[i]["TimeLimit.truncated"]`` says whether it was truncated rather than terminated, and
+``infos[i]["is_success"]`` is there for scenarios with a goal. Needs the ``rl`` extra (``pip install -e ".[rl]"``); ``recipes/train_ppo.py`` trains
 PPO with it.
 """
 from __future__ import annotations
@@ -28,7 +29,7 @@ class SB3VecEnv(VecEnv):
     """A stable-baselines3 ``VecEnv`` of ``num_envs`` episodes of ``scenario`` (see the module docstring)."""
 
     def __init__(self, num_envs: int, scenario: str = "intersection", seed: int = 0, **env_kwargs):
-        self.env = BayesInverseVectorEnv(num_envs=num_envs, scenario=scenario, **env_kwargs)
+        self.env = BayesInverseVectorEnv(num_envs=num_envs, scenario=scenario, autoreset_mode="SameStep", **env_kwargs)
         self.scenario = self.env.scenario
         single = self.env.single_observation_space
         obs_space = spaces.Box(-np.inf, np.inf, shape=single.shape, dtype=np.float32)
@@ -54,17 +55,18 @@ class SB3VecEnv(VecEnv):
     def step_wait(self):
         if self._actions is None:
             raise RuntimeError("step_wait() without step_async()")
-        obs, rewards, terminated, truncated, _ = self.env.step(self.controls(self._actions))
+        obs, rewards, terminated, truncated, info = self.env.step(self.controls(self._actions))
         self._actions = None
         dones = terminated | truncated
         infos = [{} for _ in range(self.num_envs)]
-        obs = obs.astype(np.float32)
-        if dones.any():
+        if dones.any():  # the env restarted these episodes in this step (SAME_STEP)
+            final = info["final_info"]
             for i in np.flatnonzero(dones):
-                infos[i]["terminal_observation"] = obs[i].copy()
+                infos[i]["terminal_observation"] = np.asarray(info["final_obs"][i], dtype=np.float32)
                 infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-            obs = self.env.reset()[0].astype(np.float32)
-        return obs, rewards.astype(np.float32), dones, infos
+                if "is_success" in final:
+                    infos[i]["is_success"] = bool(final["is_success"][i])
+        return obs.astype(np.float32), rewards.astype(np.float32), dones, infos
 
     def seed(self, seed: int | None = None):
         self._seed = seed

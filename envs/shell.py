@@ -36,12 +36,14 @@ def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None
     sc = sim.scenario
     r = sc.robot
     info = {
-        "t": sim.t,
+        "t": int(sim.times[i]),
         "known_parameters": sc.known_parameters(sim.theta[i].cpu().numpy()),
         "min_distance": float(sim.min_distance[i, r].min()),
         "min_pair_distance": sim.min_distance[i].cpu().numpy().copy(),
         "human_fallbacks": int(sim.fallbacks[i]),
         "clipped_actions": int(sim.clipped[i]),
+        "contact": bool(sim.in_contact[i]),
+        "contact_steps": int(sim.contact_steps[i]),
     }
     if converged is not None:
         info["human_solver_converged"] = bool(converged[i])
@@ -53,6 +55,23 @@ def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None
             "mode": int(sim.modes[i]),
             "mode_name": sc.mode_names[int(sim.modes[i])],
         }
+    return info
+
+
+def episode_ends(sim: BatchedSimulation, terminate_on_contact: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``(terminated, truncated)`` ``(B,)`` of the step just taken: terminated on contact (with
+    ``terminate_on_contact``), else truncated at the scenario's episode length."""
+    terminated = sim.in_contact.cpu().numpy() & bool(terminate_on_contact)
+    return terminated, sim.truncated.cpu().numpy() & ~terminated
+
+
+def add_success(info: dict, sim: BatchedSimulation, i: int) -> dict:
+    """``info["is_success"]`` of episode ``i`` at its end, where the scenario has a goal
+    (stable-baselines3's convention): the robot within ``goal_tolerance`` of its goal at the
+    episode's last state, with no step in contact."""
+    reached = sim.scenario.goal_reached(sim.state[i : i + 1], sim.theta[i : i + 1])
+    if reached is not None:
+        info["is_success"] = bool(reached[0]) and int(sim.contact_steps[i]) == 0
     return info
 
 

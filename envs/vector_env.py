@@ -7,9 +7,17 @@ single-agent environment (``gym_env.py``), batched: observations ``(B, dim)``, a
 ``(B, m)``, rewards/terminations/truncations ``(B,)`` and every info entry an array of length B
 (with the ``_key`` masks Gymnasium vector environments use).
 
-All episodes have the same length, so they end together. Autoreset follows Gymnasium's
-default ``NEXT_STEP`` mode: the step after the one that truncated resets every episode,
-ignores the actions and returns the first observations with zero rewards.
+Each episode ends on its own: terminated on contact (``terminate_on_contact``, default on) or
+truncated at the scenario's length, and restarts alone (``BatchedSimulation.reset_episodes``)
+while the others go on. ``autoreset_mode`` is Gymnasium's (declared in ``metadata``):
+``NEXT_STEP`` (default, Gymnasium's): the step after the one that ended an episode restarts
+it, ignores its action and returns its first observation with zero reward and both flags
+false; ``SAME_STEP``: the step that ends an episode restarts it at once and returns the new
+episode's first observation, the last one in ``info["final_obs"]`` and its info in
+``info["final_info"]`` (with the ``_final_obs`` / ``_final_info`` masks). ``is_success``
+(scenarios with a goal) is in the info of the step that ends an episode (``final_info`` in
+``SAME_STEP`` mode), masked by ``info["_is_success"]``. A restarted episode draws from the
+batch's generator, or from its own generator where ``reset`` was given a list of seeds.
 
 ``scenario`` is a name (configured by ``scenario_kwargs``) or a configured ``Scenario``
 (e.g. ``get_profile("original").scenario("intersection")``); ``human_on_failure`` and
@@ -29,7 +37,7 @@ from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import Scenario, make_scenario
 from .scenarios.base import check_renderer
-from .shell import check_reset_bounds, episode_info, reset_options, robot_spaces
+from .shell import add_success, check_reset_bounds, episode_ends, episode_info, reset_options, robot_spaces
 
 
 class BayesInverseVectorEnv(VectorEnv):
@@ -38,7 +46,8 @@ class BayesInverseVectorEnv(VectorEnv):
     def __init__(self, num_envs: int = 1, scenario: str | Scenario = "intersection", render_mode: str | None = None,
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
                  device: str = "cpu", max_episode_steps: int | None = None, human_on_failure: str = "brake",
-                 warm_start_shift: int = 1, renderer: str = "matplotlib", oracle: bool = False):
+                 warm_start_shift: int = 1, renderer: str = "matplotlib", oracle: bool = False,
+                 terminate_on_contact: bool = True, autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"the vector environment renders 'rgb_array' only, got {render_mode!r}")
         if isinstance(scenario, Scenario):  # a configured scenario (e.g. an evaluation profile's)
@@ -50,6 +59,13 @@ class BayesInverseVectorEnv(VectorEnv):
         check_renderer(self.scenario, renderer)
         self.renderer = renderer
         self.oracle = bool(oracle)
+        self.terminate_on_contact = bool(terminate_on_contact)
+        modes = (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP)
+        mode = AutoresetMode(autoreset_mode) if isinstance(autoreset_mode, str) else autoreset_mode
+        if mode not in modes:
+            raise ValueError(f"autoreset_mode must be one of {[m.value for m in modes]}, got {autoreset_mode!r}")
+        self.autoreset_mode = mode
+        self.metadata = dict(self.metadata, autoreset_mode=mode)
         if max_episode_steps is not None and max_episode_steps != self.scenario.episode_steps:
             raise ValueError(f"episodes of {self.scenario.name!r} have {self.scenario.episode_steps} steps; got max_episode_steps={max_episode_steps}")
         self.num_envs = num_envs
@@ -60,7 +76,7 @@ class BayesInverseVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.render_mode = render_mode
-        self._needs_reset = False
+        self._needs_reset = np.zeros(num_envs, dtype=bool)
         self._renderer = None
         self._episode_rngs: list[np.random.Generator] | None = None  #: per-episode generators (seeded by a list)
 
@@ -68,9 +84,21 @@ class BayesInverseVectorEnv(VectorEnv):
         feats, before, valid = self.sim.window()
         return self.layout.build(self.sim.state, feats, before, valid, self.sim.theta)
 
-    def _infos(self, converged=None, iterations=None) -> dict:
+    def _infos(self, converged=None, iterations=None, ended=None) -> dict:
         per = [episode_info(self.sim, i, converged, iterations, oracle=self.oracle) for i in range(self.num_envs)]
-        return _batched(per, self.num_envs)
+        out = _batched(per, self.num_envs)
+        if ended is not None and ended.any() and self.scenario.goal_tolerance is not None:
+            success = np.zeros(self.num_envs, dtype=bool)
+            for i in np.flatnonzero(ended):
+                success[i] = add_success({}, self.sim, int(i))["is_success"]
+            out["is_success"], out["_is_success"] = success, ended.copy()
+        return out
+
+    def _restart(self, episodes: np.ndarray) -> None:
+        """Restart ``episodes`` alone, each from its own generator if ``reset`` was given seeds."""
+        idx = np.flatnonzero(episodes)
+        rng = self.np_random if self._episode_rngs is None else [self._episode_rngs[i] for i in idx]
+        self.sim.reset_episodes(idx, rng)
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         """Start ``num_envs`` new episodes. ``seed``: an int seeds the batch's one generator (all
@@ -93,30 +121,42 @@ class BayesInverseVectorEnv(VectorEnv):
                 self._episode_rngs = None
         rng = self.np_random if self._episode_rngs is None else self._episode_rngs
         self.sim.reset(rng, x0=opts["x0"], theta=opts["theta"], modes=opts["modes"])
-        self._needs_reset = False
+        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
         return self._obs(), self._infos()
 
     def step(self, actions):
-        B = self.num_envs
-        if self._needs_reset:
-            obs, infos = self.reset()
-            zeros = np.zeros(B)
-            return obs, zeros, np.zeros(B, dtype=bool), np.zeros(B, dtype=bool), infos
         a = as_real_array(actions, "actions", self.action_space.shape)
         if a.shape != self.action_space.shape:
             raise ValueError(f"actions must have shape {self.action_space.shape}, got {a.shape}")
-        res = self.sim.step({self.scenario.robot: a})
+        restarted = self._needs_reset
+        if restarted.any():  # NEXT_STEP: the episodes that ended last step start again, and wait
+            self._restart(restarted)
+        res = self.sim.step({self.scenario.robot: a}, active=None if not restarted.any() else ~restarted)
         rewards = res.rewards[:, self.scenario.robot].cpu().numpy()
-        truncated = np.full(B, bool(res.truncated))
-        self._needs_reset = bool(res.truncated)
-        return self._obs(), rewards, np.zeros(B, dtype=bool), truncated, self._infos(res.solver_converged, res.solver_iterations)
+        terminated, truncated = episode_ends(self.sim, self.terminate_on_contact)
+        terminated, truncated = terminated & ~restarted, truncated & ~restarted
+        ended = terminated | truncated
+        infos = self._infos(res.solver_converged, res.solver_iterations, ended)
+        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            self._needs_reset = ended
+            return self._obs(), rewards, terminated, truncated, infos
+        obs = self._obs()
+        if ended.any():  # SAME_STEP: restart now; the last observation and info go in final_obs / final_info
+            final_obs = np.empty(self.num_envs, dtype=object)
+            for i in np.flatnonzero(ended):
+                final_obs[i] = obs[i].copy()
+            self._restart(ended)
+            obs = self._obs()
+            infos = dict(self._infos(), final_obs=final_obs, _final_obs=ended.copy(), final_info=infos,
+                         _final_info=ended.copy())
+        return obs, rewards, terminated, truncated, infos
 
     def render(self):
         if self.render_mode != "rgb_array":
             return None
         if self._renderer is None:
             self._renderer = self.scenario.make_renderer(self.renderer)
-        return tuple(self._renderer.draw(self.sim.states[i, : self.sim.t + 1].cpu().numpy(), self.sim.theta[i].cpu().numpy())
+        return tuple(self._renderer.draw(self.sim.states[i, : int(self.sim.times[i]) + 1].cpu().numpy(), self.sim.theta[i].cpu().numpy())
                      for i in range(self.num_envs))
 
     def close_extras(self, **kwargs):

@@ -135,7 +135,8 @@ def contact_radius(scenario) -> dict | None:
     Intersections: the vehicle collision radius (``settings.game.geometry.vehicle_radius``;
     the vehicles touch at ``d < 2r``). The 1-D highway has no vehicle size; its human keeps the
     safe gap ``settings.safe_gap``, so ``r`` is half of it (``d < 2r``: closer than the safe
-    gap). Scenarios with neither: ``None`` (no contact shares)."""
+    gap). Scenarios with neither: their ``contact_distance`` (the merge's vehicle length), else
+    ``None`` (no contact shares)."""
     settings = getattr(scenario, "settings", None)
     geometry = getattr(getattr(settings, "game", None), "geometry", None)
     r = getattr(geometry, "vehicle_radius", None)
@@ -144,6 +145,9 @@ def contact_radius(scenario) -> dict | None:
     gap = getattr(settings, "safe_gap", None)
     if gap is not None:
         return {"r": float(gap) / 2, "source": "half the human's safe gap (d < 2r: closer than the safe gap)"}
+    d = getattr(scenario, "contact_distance", None)
+    if d is not None:  # e.g. the merge: a vehicle length
+        return {"r": float(d), "source": "the scenario's contact distance (scenario.contact_distance)"}
     return None
 
 

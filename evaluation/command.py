@@ -17,7 +17,11 @@ the same initial state and human goal under every agent. The run folder
 collision rates with the paper's beside them, costs relative to GT, minimum distances) and
 ``figures/``. Agents are looked up in the registry (``bayes_inverse.agents``), so an agent
 registered by a plugin module (``--plugin my_module``, found in the current directory too)
-can be evaluated the same way.
+can be evaluated the same way, and a learned policy file from its own path
+(``--policy NAME=PATH``: the ``policy.pt`` / ``policy.json`` that ``recipes/train_ppo.py``
+writes, evaluated as agent ``NAME``; stored in ``config.json``). Every agent is made and acts
+once on a first observation before the run folder exists (``study.preflight``): an agent that
+cannot run on the scenario fails there.
 
 ``--profile`` picks the evaluation profile (``default``: the project's own evaluation;
 ``original``: the evaluation script of the paper's public code, see the README section
@@ -38,8 +42,9 @@ without ``--ray-address`` Ray starts a local cluster, with it (``auto``, ``ray:/
 configuration: a run can be resumed on another cluster.
 
 ``--resume`` verifies every chunk and reruns the incomplete ones; flags given with it must
-agree with the stored configuration. A run folder is locked while a run uses it. Ctrl-C ends
-a run with the command that resumes it (exit code 130).
+agree with the stored configuration. A run folder is locked while a run uses it. Ctrl-C, or
+SIGTERM (a job scheduler's stop), ends a run with the command that resumes it (exit code 130);
+the chunks finished so far are kept.
 """
 from __future__ import annotations
 
@@ -48,6 +53,7 @@ import dataclasses
 import importlib
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -59,7 +65,7 @@ from bayes_inverse.evaluation.profiles import PROFILES
 
 from bayes_inverse.cli import non_negative_int, positive_int
 
-from .harness import BACKENDS, RunFolderInUse
+from .harness import BACKENDS, RunFolderInUse, import_plugins, split_policy
 from .study import EvalConfig, RunFolderMismatch, check_config, config_from_json, run_study
 
 QUICK_TRIALS = 24
@@ -90,6 +96,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true", help=f"{QUICK_TRIALS} trials per agent: the README's quick run")
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--plugin", action="append", default=[], help="module to import first (registers agents); found in the current directory too")
+    ap.add_argument("--policy", action="append", default=[], metavar="NAME=PATH",
+                    help="evaluate the learned policy file PATH (.pt with its .json) as agent NAME (added to --agents)")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -106,9 +114,26 @@ def _import_plugins(ap: argparse.ArgumentParser, plugins) -> None:
             ap.error(f"--plugin {mod}: no module named {mod!r} (looked in the current directory and on sys.path)")
 
 
-def _agents(ap: argparse.ArgumentParser, names) -> tuple[str, ...]:
+def _policies(ap: argparse.ArgumentParser, entries) -> tuple[str, ...]:
+    """``--policy`` entries as ``NAME=ABSOLUTE_PATH``, registered as agents."""
+    out = []
+    for entry in entries:
+        try:
+            name, path = split_policy(entry)
+            resolved = f"{name}={Path(path).with_suffix('.pt').resolve()}"
+            import_plugins((), (resolved,))
+        except ValueError as e:
+            ap.error(f"--policy {entry}: {e}")
+        out.append(resolved)
+    return tuple(out)
+
+
+def _agents(ap: argparse.ArgumentParser, names, policies=()) -> tuple[str, ...]:
+    extra = tuple(split_policy(p)[0] for p in policies)
     if names is None:
-        return PAPER_AGENTS
+        return tuple(dict.fromkeys(PAPER_AGENTS + extra))
+    if names != ["all"]:
+        names = list(names) + [n for n in extra if n not in names]
     agents = tuple(available()) if names == ["all"] else tuple(dict.fromkeys(names))
     unknown = [a for a in agents if a not in available()]
     if unknown:
@@ -126,6 +151,7 @@ def _resume_config(ap: argparse.ArgumentParser, args) -> tuple[EvalConfig, Path]
         if "plugins" not in stored:  # a run started before plugins were stored: take the ones given
             stored["plugins"] = list(args.plugin)
         _import_plugins(ap, stored["plugins"])
+        _policies(ap, stored.get("policies", []))
         cfg = config_from_json(stored)
     except (ValueError, TypeError) as e:
         ap.error(f"--resume {out}: unreadable config.json ({e})")
@@ -136,13 +162,14 @@ def _resume_config(ap: argparse.ArgumentParser, args) -> tuple[EvalConfig, Path]
     given = {
         "--out": (args.out, str(out)) if args.out is not None and Path(args.out).resolve() != out.resolve() else None,
         "--scenario": (args.scenario, cfg.scenario),
-        "--agents": (_agents(ap, args.agents) if args.agents is not None else None, cfg.agents),
+        "--agents": (_agents(ap, args.agents, cfg.policies) if args.agents is not None else None, cfg.agents),
         "--trials": (args.trials if args.trials is not None else (QUICK_TRIALS if args.quick else None), cfg.trials),
         "--seed": (args.seed, cfg.seed),
         "--chunk-size": (args.chunk_size, cfg.chunk_size),
         "--backend": (args.backend, cfg.backend),
         "--no-figures": (False if args.no_figures else None, cfg.figures),
         "--plugin": (tuple(args.plugin) if args.plugin else None, cfg.plugins),
+        "--policy": (_policies(ap, args.policy) if args.policy else None, cfg.policies),
         "--profile": (args.profile, cfg.profile),
         "--compile": (args.compile, cfg.compile),
     }
@@ -168,14 +195,15 @@ def main(argv=None) -> None:
         cfg, out = _resume_config(ap, args)
     else:
         _import_plugins(ap, args.plugin)
-        agents = _agents(ap, args.agents)
+        policies = _policies(ap, args.policy)
+        agents = _agents(ap, args.agents, policies)
         trials = args.trials if args.trials is not None else (QUICK_TRIALS if args.quick else FULL_TRIALS)
         chunk = args.chunk_size if args.chunk_size is not None else min(trials, MAX_CHUNK)
         d = {f.name: f.default for f in dataclasses.fields(EvalConfig)}  # the defaults are declared once, there
         seed = d["seed"] if args.seed is None else args.seed
         given = {k: getattr(args, k) if getattr(args, k) is not None else d[k] for k in ("scenario", "backend", "profile")}
         cfg = EvalConfig(given["scenario"], agents, trials, seed, chunk, given["backend"], not args.no_figures,
-                         tuple(args.plugin), given["profile"], bool(args.compile))
+                         tuple(args.plugin), given["profile"], bool(args.compile), policies)
         out = Path(args.out) if args.out else Path("runs") / (
             f"{cfg.scenario}__{'-'.join(a.lower() for a in agents) if len(agents) <= 2 else 'agents'}__{cfg.seed}__"
             f"{'' if cfg.profile == 'default' else cfg.profile + '__'}{time.strftime('%Y%m%d-%H%M%S')}")
@@ -204,6 +232,7 @@ def main(argv=None) -> None:
     print(f"run folder: {out}", flush=True)
     torch.manual_seed(cfg.seed)
     t = time.perf_counter()
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # a scheduler's stop behaves as Ctrl-C
     try:
         result = run_study(cfg, out, progress=not args.quiet, workers=args.workers)
     except KeyboardInterrupt:
@@ -212,9 +241,15 @@ def main(argv=None) -> None:
     except (RunFolderInUse, RunFolderMismatch) as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr, flush=True)
         raise SystemExit(1) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print((out / "summary.md").read_text())
     print(json.dumps({"run": str(out), "seconds": time.perf_counter() - t, "collision_threshold": result["collision_threshold"],
                       "settings": result.get("settings_counts")}))
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 if __name__ == "__main__":

@@ -74,6 +74,7 @@ class TrialSpec:
     plugins: tuple = ()
     profile: str = "default"
     compile: bool = False
+    policies: tuple = ()  # ("NAME=PATH", ...): policy files registered as agents (``register_policy_file``)
 
     def __post_init__(self):
         if not isinstance(self.compile, bool):
@@ -112,9 +113,25 @@ class RunFolderInUse(RuntimeError):
     """Another process holds the lock of a run folder."""
 
 
-def import_plugins(plugins) -> None:
+def import_plugins(plugins, policies=()) -> None:
+    """Import the plugin modules ``plugins`` and register the policy files ``policies``
+    (``"NAME=PATH"`` entries, ``agents.learned.register_policy_file``)."""
     for mod in plugins:
         importlib.import_module(mod)
+    if policies:
+        from bayes_inverse.agents.learned import register_policy_file
+
+        for entry in policies:
+            name, path = split_policy(entry)
+            register_policy_file(name, path)
+
+
+def split_policy(entry: str) -> tuple[str, str]:
+    """``(NAME, PATH)`` of a ``"NAME=PATH"`` policy entry; ``ValueError`` for another form."""
+    name, sep, path = str(entry).partition("=")
+    if not sep or not name or not path:
+        raise ValueError(f"a policy is given as NAME=PATH (e.g. mine=runs/ppo/policy.pt), got {entry!r}")
+    return name, path
 
 
 def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], dict]:
@@ -138,12 +155,14 @@ def run_chunk_task(spec: TrialSpec, k: int, first: int, n: int, threads: int = T
 
 
 def _run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], dict]:
-    import_plugins(spec.plugins)
+    import_plugins(spec.plugins, spec.policies)
     profile = get_profile(spec.profile)
     sc = profile.scenario(spec.scenario)
     agent = make(spec.agent, sc, seed=spec.seed, **{**profile.agent_kwargs(spec.scenario), **dict(spec.agent_kwargs)})
-    # the truth reaches the agent only if it declares that it reads it (GT, the first-window GT warm-up)
-    env = BayesInverseVectorEnv(num_envs=n, scenario=sc, oracle=agent.oracle_use is not None, **profile.env_kwargs())
+    # the truth reaches the agent only if it declares that it reads it (GT, the first-window GT warm-up);
+    # the paper's protocol: full-length episodes, contact recorded (min_distance) but not the end
+    env = BayesInverseVectorEnv(num_envs=n, scenario=sc, oracle=agent.oracle_use is not None, terminate_on_contact=False,
+                                **profile.env_kwargs())
     t0 = time.perf_counter()
     x0, theta, modes = spec.episodes(sc, first, n)
     obs, info = env.reset(seed=spec.trial_seed(first), options={"x0": x0, "theta": theta, "modes": modes})

@@ -52,5 +52,9 @@ def run_chunks_in_processes(task, spec, chunks, workers: int | None = None):
         for f in cf.as_completed(futures):
             records, arrays = f.result()
             yield futures[f], records, arrays
+    except KeyboardInterrupt:  # Ctrl-C reaches the workers too, SIGTERM only this process: stop them now
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            proc.terminate()
+        raise
     finally:  # finished, failed or interrupted: leave no queued chunk behind
         pool.shutdown(wait=True, cancel_futures=True)

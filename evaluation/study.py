@@ -34,6 +34,8 @@ class EvalConfig:
             project's own evaluation; ``original``, the original code's evaluation script;
             ``bounded-vae``, the default one with the bounded intersection VAE),
             which configures the scenario, the environment and the agents.
+        policies: learned policy files evaluated as agents, ``"NAME=PATH"`` entries (PATH
+            absolute; ``evaluate.py --policy``), registered before the agents are looked up.
         compile: every game solve runs the solver's compiled kernels (``SolverOptions.compile``,
             ``solver.compiled_solves``): same results to rounding, a compile (or a trace, with
             inductor's disk cache warm) per game in each process; at chunks of 64 trials it was
@@ -50,10 +52,13 @@ class EvalConfig:
     plugins: tuple[str, ...] = ()
     profile: str = "default"
     compile: bool = False
+    policies: tuple[str, ...] = ()
 
 
 def check_config(cfg: EvalConfig) -> None:
-    """Raise ``ValueError`` for a configuration that cannot run (imports ``cfg.plugins`` first)."""
+    """Raise ``ValueError`` for a configuration that cannot run (imports ``cfg.plugins`` and
+    registers ``cfg.policies`` first), or with an agent that cannot act in its scenario
+    (``preflight``)."""
     if cfg.scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {cfg.scenario!r}; scenarios are {sorted(SCENARIOS)}")
     for name, lo in (("trials", 1), ("chunk_size", 1), ("seed", 0)):
@@ -69,10 +74,46 @@ def check_config(cfg: EvalConfig) -> None:
     if cfg.profile not in PROFILES:
         raise ValueError(f"unknown profile {cfg.profile!r}; profiles are {sorted(PROFILES)}")
     PROFILES[cfg.profile].check_scenario(cfg.scenario)
-    import_plugins(cfg.plugins)
+    import_plugins(cfg.plugins, cfg.policies)
     unknown = [a for a in cfg.agents if a not in available()]
     if unknown:
         raise ValueError(f"unknown agents {unknown}; registered agents: {available()}")
+    preflight(cfg)
+
+
+def preflight(cfg: EvalConfig) -> None:
+    """Make every agent of ``cfg`` for its scenario (under its profile) and let it act once on a
+    first observation: ``ValueError`` naming the agent if it cannot be made, fails, or returns
+    actions of the wrong shape or not finite. Run before a run folder exists, so that a plugin
+    or policy made for another scenario fails here and not partway through a run."""
+    from bayes_inverse.agents import make
+    from bayes_inverse.agents.registry import factory
+    from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
+
+    profile = get_profile(cfg.profile)
+    sc = profile.scenario(cfg.scenario)
+    for name in dict.fromkeys(("GT",) + tuple(cfg.agents)):
+        key = (name, cfg.scenario, cfg.profile, cfg.seed, factory(name))
+        if key in _PREFLIGHTED:  # checked already in this process (the CLI checks, then run_study)
+            continue
+        try:
+            agent = make(name, sc, seed=cfg.seed, **profile.agent_kwargs(cfg.scenario))
+            env = BayesInverseVectorEnv(num_envs=1, scenario=sc, oracle=agent.oracle_use is not None,
+                                        terminate_on_contact=False, **profile.env_kwargs())
+            obs, info = env.reset(seed=cfg.seed)
+            agent.reset(obs, info, seeds=[cfg.seed])
+            a = np.asarray(agent.act(obs, info))
+        except Exception as e:  # what the agent raised, said before the run starts
+            raise ValueError(f"agent {name!r} cannot run on scenario {cfg.scenario!r} (profile {cfg.profile!r}): "
+                             f"{type(e).__name__}: {e}") from e
+        shape = env.action_space.shape
+        if a.shape != shape or not np.isfinite(a.astype(np.float64)).all():
+            raise ValueError(f"agent {name!r} on scenario {cfg.scenario!r}: its first action has shape {a.shape} "
+                             f"(expected {shape}) or is not finite: {a.tolist()}")
+        _PREFLIGHTED.add(key)
+
+
+_PREFLIGHTED: set = set()
 
 
 def config_from_json(d: dict) -> EvalConfig:
@@ -82,7 +123,7 @@ def config_from_json(d: dict) -> EvalConfig:
     if unknown:
         raise ValueError(f"unknown configuration entries {unknown}")
     d = dict(d)
-    for key in ("agents", "plugins"):
+    for key in ("agents", "plugins", "policies"):
         if key in d:
             d[key] = tuple(d[key])
     return EvalConfig(**d)
@@ -149,7 +190,7 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool, workers: int | None =
     records, timing = {}, {}
     for agent in agents:
         spec = TrialSpec(cfg.scenario, agent, cfg.trials, cfg.seed, cfg.chunk_size, plugins=tuple(cfg.plugins),
-                         profile=cfg.profile, compile=cfg.compile)
+                         profile=cfg.profile, compile=cfg.compile, policies=tuple(cfg.policies))
         t = time.perf_counter()
         records[agent] = run_trials(spec, out, backend=cfg.backend, progress=progress, workers=workers)
         timing[agent] = time.perf_counter() - t
@@ -266,4 +307,5 @@ def _jsonable(cfg: EvalConfig) -> dict:
     d = dataclasses.asdict(cfg)
     d["agents"] = list(cfg.agents)
     d["plugins"] = list(cfg.plugins)
+    d["policies"] = list(cfg.policies)
     return d

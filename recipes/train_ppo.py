@@ -7,7 +7,11 @@ tensors and JSON) is what ``make("PPO", scenario)`` loads once copied to
 ``agents/policies/ppo_<scenario>.pt/.json``; SB3's own ``model.zip`` is kept in ``<out>`` to
 continue training. Needs the ``rl`` extra: ``pip install -e ".[rl]"``.
 
-    python recipes/train_ppo.py --timesteps 300000 --out runs/ppo_intersection
+    python recipes/train_ppo.py --num-envs 128 --timesteps 240000 --out runs/ppo_intersection
+    python recipes/train_ppo.py --scenario highway --n-steps 40 --num-envs 128 --timesteps 204800
+
+Episodes run their full length unless ``--terminate-on-contact``: every reward is minus a cost,
+so ending an episode early on contact would pay off for the policy.
 """
 from __future__ import annotations
 
@@ -74,11 +78,14 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (one per process on shared machines)")
     ap.add_argument("--out", default=None, help="run folder (default runs/ppo_<scenario>)")
+    ap.add_argument("--terminate-on-contact", action="store_true",
+                    help="end episodes on contact (off by default: the rewards are minus costs, so an episode "
+                         "that ends early would pay; full-length episodes are also the study's protocol)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     out = Path(f"runs/ppo_{args.scenario}" if args.out is None else args.out)
     out.mkdir(parents=True, exist_ok=True)
-    base = SB3VecEnv(args.num_envs, args.scenario, seed=args.seed)
+    base = SB3VecEnv(args.num_envs, args.scenario, seed=args.seed, terminate_on_contact=args.terminate_on_contact)
     venv = VecNormalize(VecMonitor(base), norm_obs=True, norm_reward=True, clip_obs=10.0)
     batch = args.num_envs * args.n_steps
     minibatch = batch // 8 if batch % 8 == 0 and batch >= 256 else batch  # 8 minibatches per epoch, if they divide
@@ -91,7 +98,8 @@ def main(argv=None) -> None:
     wall = time.perf_counter() - t
     model.save(out / "model.zip")
     summary = {"scenario": args.scenario, "timesteps": int(model.num_timesteps), "num_envs": args.num_envs,
-               "seed": args.seed, "wall_seconds": wall, "env_steps_per_second": model.num_timesteps / wall,
+               "seed": args.seed, "n_steps": args.n_steps, "terminate_on_contact": args.terminate_on_contact,
+               "wall_seconds": wall, "env_steps_per_second": model.num_timesteps / wall,
                "episodes": len(progress.returns),
                "mean_return_last_64_episodes": float(np.mean(progress.returns[-64:])) if progress.returns else None,
                "mean_return_first_64_episodes": float(np.mean(progress.returns[:64])) if progress.returns else None}

@@ -132,6 +132,42 @@ class Scenario(abc.ABC):
         idx = [self.game.structure.xoff[c.player] + c.component for c in self.observed]
         return states[..., idx]
 
+    # -- episode semantics ---------------------------------------------------------------------
+    #: the robot touches another vehicle when their distance (``positions``) is below this
+    #: (``contact``); ``None``: the scenario declares no contact
+    contact_distance: float | None = None
+    #: what ``contact`` means, in words (the docs' and ``info``'s)
+    contact_definition: str = ""
+    #: the robot has reached its goal when its position is within this of ``goal_position``
+    #: at an episode's end (``info["is_success"]``); ``None``: the scenario has no goal
+    goal_tolerance: float | None = None
+
+    def contact(self, states):
+        """Whether the robot touches another vehicle in joint states ``(..., n)`` (torch): bool
+        ``(...,)``, true where the distance to the nearest other vehicle is below
+        ``contact_distance`` (all false without one)."""
+        if self.contact_distance is None:
+            return torch.zeros(states.shape[:-1], dtype=torch.bool, device=states.device)
+        p = self.positions(states)
+        r = self.robot
+        others = [i for i in range(self.num_players) if i != r]
+        d = (p[..., others, :] - p[..., r : r + 1, :]).norm(dim=-1)
+        return (d < self.contact_distance).any(-1)
+
+    def goal_position(self, theta):
+        """The robot's goal position ``(..., d)`` of parameter vectors ``(..., p)``, or ``None``
+        where the scenario has no goal."""
+        return None
+
+    def goal_reached(self, states, theta):
+        """Whether the robot is within ``goal_tolerance`` of its goal in joint states ``(B, n)``
+        (torch) of parameters ``theta (B, p)``: bool ``(B,)``, or ``None`` without a goal."""
+        goal = self.goal_position(theta)
+        if goal is None or self.goal_tolerance is None:
+            return None
+        pos = self.positions(states)[..., self.robot, :]
+        return (pos - goal.to(pos)).norm(dim=-1) <= self.goal_tolerance
+
     # -- to be provided ------------------------------------------------------------------------
     @abc.abstractmethod
     def sample_initial_states(self, rng: np.random.Generator, batch: int, theta: np.ndarray | None = None) -> np.ndarray:

@@ -108,6 +108,11 @@ class HighwayScenario(Scenario):
         groups["free (v_ref >= v_des)"] = ~blocked
         return groups
     mode_names = ("slow", "fast")
+    #: [m], a vehicle's length (highway-env's): the human's front bumper meets the robot's rear
+    #: one when the gap between their positions falls below it
+    contact_distance = 5.0
+    contact_definition = ("the gap from the human to the robot ahead of it (p_robot - p_human) below a "
+                          "vehicle length (5 m): one lane, so a vehicle cannot pass through the other")
 
     def __init__(self, config: HighwayConfig | None = None):
         self.settings = cfg = config or HighwayConfig()
@@ -119,6 +124,11 @@ class HighwayScenario(Scenario):
         self.episode_steps = cfg.episode_steps
         self.window = cfg.window
         self.observed = (ObservedComponent(0, 1, "robot.v"), ObservedComponent(1, 1, "human.v"))
+
+    def contact(self, states):
+        """The signed gap ``p_robot - p_human`` below a vehicle length (the human at the robot's
+        bumper, or past it: in one lane it cannot be)."""
+        return states[..., 0] - states[..., 2] < self.contact_distance
 
     def mode_means(self) -> np.ndarray:
         cfg = self.settings

@@ -28,6 +28,7 @@ import numpy as np
 from .base import ObservedComponent, Scenario
 from .intersection_game import (
     FROM_NORTH,
+    IntersectionEpisodes,
     IntersectionGameConfig,
     make_intersection_game,
     robot_goal,
@@ -42,7 +43,7 @@ class IntersectionConfig:
     window: int = 15  #: observation window of inference [steps]
 
 
-class IntersectionScenario(Scenario):
+class IntersectionScenario(IntersectionEpisodes, Scenario):
     name = "intersection"
     env_name = "Intersection"  #: Gymnasium id ``BayesInverse/Intersection-v<version>``
     #: dataset episodes (all, for training) of ``generate_dataset`` and the dataset CLI
@@ -92,6 +93,7 @@ class IntersectionScenario(Scenario):
         self.hidden_low, self.hidden_high = np.array(lo), np.array(hi)
         self.episode_steps = self.settings.episode_steps
         self.window = self.settings.window
+        self._set_episodes(g)
         self.observed = (
             ObservedComponent(0, 1, "robot.py"),
             ObservedComponent(1, 0, "human.px"),

@@ -31,6 +31,7 @@ from bayes_inverse.solver import ParameterLayout, PlayerSpec, TrajectoryGame
 from .base import ObservedComponent, Scenario
 from .intersection_game import (
     Approach,
+    IntersectionEpisodes,
     IntersectionGameConfig,
     bicycle,
     player_costs,
@@ -61,7 +62,7 @@ def make_intersection4_game(cfg: IntersectionGameConfig = IntersectionGameConfig
     return TrajectoryGame.from_players(cfg.horizon, tuple(players), layout)
 
 
-class Intersection4Scenario(Scenario):
+class Intersection4Scenario(IntersectionEpisodes, Scenario):
     name = "intersection4"
     env_name = "Intersection4"  #: Gymnasium id ``BayesInverse/Intersection4-v<version>``
     #: dataset episodes (all, for training) of ``generate_dataset`` and the dataset CLI
@@ -91,6 +92,7 @@ class Intersection4Scenario(Scenario):
         self.hidden_high = np.concatenate([b[1] for b in boxes])
         self.episode_steps = self.settings.episode_steps
         self.window = self.settings.window
+        self._set_episodes(g)
         obs = [ObservedComponent(0, 1, "robot.py")]
         for k, a in enumerate(APPROACHES, start=1):
             obs += [ObservedComponent(k, 0, f"{a.name}.px"), ObservedComponent(k, 1, f"{a.name}.py"),

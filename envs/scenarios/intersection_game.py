@@ -177,3 +177,27 @@ def make_intersection_game(cfg: IntersectionGameConfig = IntersectionGameConfig(
     robot = PlayerSpec("robot", bicycle(cfg), player_costs(cfg, 0, (1,), (0, 1)), (robot_lane(g),))
     human = PlayerSpec("human", bicycle(cfg), player_costs(cfg, 1, (0,), (2, 3)), (FROM_NORTH.lane_union(g, 1, cfg.union_sharpness),))
     return TrajectoryGame.from_players(cfg.horizon, (robot, human), PARAMETERS)
+
+
+class IntersectionEpisodes:
+    """Contact and goal of the intersection scenarios (mixed into their ``Scenario`` classes).
+
+    Contact: the robot's centre within one vehicle radius ``r`` of another vehicle's (the
+    study's ``d < r``). Not ``d < 2r``: the collision cost is a soft hinge, and GT's own closed
+    loop passes a left-turning human at a median 0.13 < 2r = 0.16, so disc overlap would flag
+    nearly every left-turn episode. Goal: the robot's position within ``GOAL_TOLERANCE_RADII``
+    vehicle radii of its goal (``robot.goal``) at the episode's end: GT's own closed loop ends
+    a median 0.078 from it and at most 0.198 (200 episodes of the 2-player intersection,
+    ``research/gt_contact.py``), within 3 radii (0.24); the robot starts about 1.3 from it."""
+
+    #: ``goal_tolerance`` in vehicle radii
+    GOAL_TOLERANCE_RADII = 3.0
+
+    def _set_episodes(self, g: IntersectionGeometry) -> None:
+        self.contact_distance = float(g.vehicle_radius)
+        self.contact_definition = (f"the robot's centre within one vehicle radius (r = {g.vehicle_radius:g}) "
+                                   f"of another vehicle's")
+        self.goal_tolerance = self.GOAL_TOLERANCE_RADII * float(g.vehicle_radius)
+
+    def goal_position(self, theta):
+        return self.param(theta, "robot.goal")

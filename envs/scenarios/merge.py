@@ -122,6 +122,11 @@ class MergeScenario(Scenario):
     dataset_episodes = (700, 560)
     vae_defaults = {"latent_dim": 1}  #: the hidden preference is one number
     mode_names = ("behind", "ahead")
+    #: [m], a vehicle's length: contact when the two positions (``positions``: the human on its
+    #: ramp's curve) are closer than it; side by side in the two lanes (8 m apart) is none
+    contact_distance = 5.0
+    contact_definition = ("the robot and the human closer than a vehicle length (5 m) in the plane, the "
+                          "human on the ramp's curve (side by side in the two lanes is no contact)")
 
     def __init__(self, config: MergeConfig | None = None):
         self.settings = cfg = config or MergeConfig()

@@ -24,7 +24,7 @@ def test_extreme_and_random_actions_keep_every_state_within_bounds(scenario, pol
     """Held full braking or throttle, or random actions over the whole box: every state of every
     episode stays within bounds, and the limited steps are counted as clipped."""
     sc = make_scenario(scenario)
-    env = gym.make(f"BayesInverse/{sc.env_name}-v0")
+    env = gym.make(f"BayesInverse/{sc.env_name}-v0", terminate_on_contact=False)  # whole episodes
     space = env.action_space
     rng = np.random.default_rng(0)
     obs, info = env.reset(seed=3)
@@ -44,7 +44,7 @@ def test_extreme_and_random_actions_keep_every_state_within_bounds(scenario, pol
 
 def test_the_highway_robot_no_longer_reverses_through_the_human():
     """The issue's case: held full braking drove the robot to -31 m/s and through the human."""
-    env = gym.make("BayesInverse/Highway-v0")
+    env = gym.make("BayesInverse/Highway-v0", terminate_on_contact=False)
     env.reset(seed=0)
     for _ in range(40):
         *_, info = env.step(np.array([-8.0], dtype=np.float32))
@@ -54,7 +54,7 @@ def test_the_highway_robot_no_longer_reverses_through_the_human():
 
 def test_the_humans_obey_the_bounds_as_external_players_too():
     """PettingZoo with external humans: their pushed-too-far controls are limited as the robot's."""
-    env = intersection_v0.parallel_env(external_humans=True)
+    env = intersection_v0.parallel_env(external_humans=True, terminate_on_contact=False)
     env.reset(seed=1)
     for _ in range(40):
         _, _, _, _, infos = env.step({a: np.array([0.12, 0.0], dtype=np.float32) for a in env.agents})
@@ -109,7 +109,7 @@ def test_every_observation_entry_is_bounded_and_the_checkers_do_not_warn(scenari
     from pettingzoo.test import parallel_api_test
 
     sc = make_scenario(scenario)
-    env = gym.make(f"BayesInverse/{sc.env_name}-v0")
+    env = gym.make(f"BayesInverse/{sc.env_name}-v0", terminate_on_contact=False)  # whole episodes
     space = env.observation_space
     assert np.isfinite(space.low).all() and np.isfinite(space.high).all() and (space.low < space.high).all()
     theta, _ = sc.sample_parameters(np.random.default_rng(0), 2000)
