@@ -19,15 +19,17 @@ def _policy(tmp_path, scenario, seed=0):
     return save_policy(tmp_path / "p", net, scenario, np.zeros(dim), np.ones(dim), clip_obs=10.0, hidden=(64, 64))
 
 
-def test_a_policy_acts_within_the_bounds_and_each_episode_alone():
-    sc = make_scenario("intersection")
-    env = BayesInverseVectorEnv(num_envs=5, scenario="intersection")
+@pytest.mark.parametrize("name", ["intersection", "highway"])
+def test_a_policy_acts_within_the_bounds_and_each_episode_alone(name):
+    sc = make_scenario(name)
+    env = BayesInverseVectorEnv(num_envs=5, scenario=name)
     agent = make("PPO", sc)  # the shipped one
     obs, info = env.reset(seed=0)
     agent.reset(obs, info)
+    m = env.single_action_space.shape[0]
     for _ in range(3):
         u = agent.act(obs, info)
-        assert u.shape == (5, 2) and (u >= env.single_action_space.low).all() and (u <= env.single_action_space.high).all()
+        assert u.shape == (5, m) and (u >= env.single_action_space.low).all() and (u <= env.single_action_space.high).all()
         np.testing.assert_allclose(agent.act(obs[2:3], info)[0], u[2], rtol=0, atol=1e-6)  # alone vs batched
         obs, _, _, _, info = env.step(u)
 
@@ -48,8 +50,8 @@ def test_policy_files_are_checked(tmp_path):
     with pytest.raises(ValueError, match="sha256"):
         load_policy(bad / "p.pt", sc)
     with pytest.raises(FileNotFoundError, match="shipped policies"):
-        make("PPO", make_scenario("highway"))
-    assert (POLICIES / "ppo_intersection.pt").exists()
+        make("PPO", make_scenario("merge"))
+    assert (POLICIES / "ppo_intersection.pt").exists() and (POLICIES / "ppo_highway.pt").exists()
 
 
 def test_sb3_trains_on_the_native_vector_env_and_the_export_matches_it(tmp_path):
