@@ -21,6 +21,7 @@ from .costs import (
 )
 from .dynamics import DoubleIntegrator, Dynamics, KinematicBicycle, LinearDynamics, ProductDynamics
 from .game import Body, Player, PlayerSpec, SharedControls, TrajectoryGame
+from .implicit import Tangents, solution_jacobian, solution_tangents
 from .interior_point import constraint_values, player_costs, shift_warm_start, solve, stage_costs
 from .parameters import ParameterBlock, ParameterLayout
 from .result import Attempt, GameSolution, SolverOptions, Status, WarmStart
@@ -55,6 +56,7 @@ __all__ = [
     "SmoothMax",
     "SolverOptions",
     "Status",
+    "Tangents",
     "Tracking",
     "TrajectoryGame",
     "Var",
@@ -67,6 +69,8 @@ __all__ = [
     "half_plane",
     "player_costs",
     "shift_warm_start",
+    "solution_jacobian",
+    "solution_tangents",
     "solve",
     "speed_tracking",
     "stage_costs",
