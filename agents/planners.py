@@ -9,7 +9,7 @@ robot's first control. They differ in what they plan against:
   hypotheses, planned against in a multi-hypothesis game whose robot plan is shared over the
   whole horizon (planning in expectation). Before a full window exists: the learned prior.
 - ``B-MAP``: the centre of the heaviest cluster, in the ordinary game.
-- ``R-MLE`` / ``BP-MLE``: the MLE inverse game, 10 gradient steps per simulation step warm-
+- ``R-MLE`` / ``BP-MLE``: the MLE inverse game, 2 Gauss-Newton steps (the ``original`` profile: 10 gradient steps) per simulation step warm-
   started from the previous estimate; the first guess uniform in the box or drawn from the
   VAE's learned prior.
 - ``St-BP``: one sample of the learned prior at the first planning step, kept.

@@ -226,6 +226,7 @@ ORIGINAL = EvalProfile(
     robot_on_failure="max_deceleration",
     warm_start_shift=0,
     mle=(
+        ("method", "gradient"),
         ("observe", "positions_headings"),
         ("clamp", "before_step"),
         ("start_state_lr", 1e-3),

@@ -2,11 +2,13 @@
 
 The estimate of the hidden parameters minimizes the unweighted squared error between the
 observed window and the window the game predicts from the state before it
-(``observation_model.predict_window``), by gradient descent through the solver, batched over
-all instances at once. Reference settings: 10 steps per call, step size 2.1e-2, every
-gradient entry clipped to +-50, the estimate clamped to the scenario's box of hidden
-parameters after each step; a call continues from the previous call's estimate (warm start),
-and the game solves inside a call warm-start from the previous step's solution.
+(``observation_model.predict_window``), batched over all instances at once, by
+Gauss-Newton (Levenberg-Marquardt) steps whose Jacobian is the solver's forward-mode
+derivative (the default, ``MLEConfig.method``), or by the paper's gradient descent through
+the solver: 10 steps per call, step size 2.1e-2, every gradient entry clipped to +-50, the
+estimate clamped to the scenario's box of hidden parameters after each step. A call
+continues from the previous call's estimate (warm start), and the game solves inside a call
+warm-start from the previous step's solution.
 
 Initial guesses: uniform in the box (R-MLE) or samples of the VAE's learned prior (BP-MLE).
 Instances whose solve did not converge keep their estimate for that step; the inner solves
@@ -28,7 +30,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import torch
-from bayes_inverse.solver import GameSolution, SolverOptions
+from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart, solution_jacobian
 
 from bayes_inverse import seeding
 
@@ -36,6 +38,8 @@ from .observation_model import OBSERVATIONS, observation_features, predict_windo
 
 Tensor = torch.Tensor
 
+
+METHODS = ("gradient", "gauss-newton")
 
 #: inner solves of the gradient steps: a gradient for descent needs less accuracy than a plan,
 #: so a looser tolerance, capped iterations and no cold retry (a failed instance skips a step)
@@ -68,6 +72,18 @@ class MLEConfig:
             from their true value; ``update(..., with_known=True)`` returns them as the last
             step left them (the reference differentiates its whole parameter vector and plans
             with it, resetting the robot's goal only before each step).
+        method: ``"gauss-newton"`` (the default): ``gn_steps`` Levenberg-Marquardt steps on
+            the misfit, the
+            window's residual differentiated by the solver's forward mode
+            (``solver.solution_jacobian``: one bordered solve per step for all 1-6 hidden
+            parameters), each step projected onto the box and taken only where it lowers the
+            misfit (its damping then divided by 10, else multiplied by 10); each candidate's
+            solve starts from the first-order prediction of its solution, and again from the
+            current solution where that fails. Only with the default variant settings.
+            ``"gradient"``: ``steps`` clipped gradient steps (the paper's and the reference's;
+            the ``original`` profile's), the only method of the other variants.
+        gn_steps, gn_damping: Levenberg-Marquardt steps per call and the initial damping
+            (relative to the diagonal of ``J^T J``).
     """
 
     lr: float = 2.1e-2  #: gradient step size
@@ -81,6 +97,9 @@ class MLEConfig:
     max_failed_solves: int = 0
     unconverged_gradients: bool = False
     step_known: bool = False
+    method: str = "gauss-newton"
+    gn_steps: int = 2
+    gn_damping: float = 1e-3
 
     def __post_init__(self):
         if self.observe not in OBSERVATIONS:
@@ -89,6 +108,13 @@ class MLEConfig:
             raise ValueError(f"MLEConfig.clamp must be 'after_step' or 'before_step', got {self.clamp!r}")
         if self.start_state_lr < 0 or self.stop_below < 0 or self.max_failed_solves < 0:
             raise ValueError("MLEConfig.start_state_lr, stop_below and max_failed_solves must be >= 0")
+        if self.method not in METHODS:
+            raise ValueError(f"MLEConfig.method must be one of {METHODS}, got {self.method!r}")
+        if self.gn_steps < 1 or self.gn_damping <= 0:
+            raise ValueError(f"MLEConfig needs gn_steps >= 1 and gn_damping > 0, got {self.gn_steps}, {self.gn_damping}")
+        if self.method == "gauss-newton" and not _default_variant(self):
+            raise ValueError("MLEConfig.method 'gauss-newton' works with the default variant settings only "
+                             "(clamp='after_step', no start-state estimate, early stop, unconverged gradients or step_known)")
 
 
 class MLEstimator:
@@ -134,6 +160,10 @@ class MLEstimator:
         are features ``self.observe`` of the observed states. ``with_known``: a fourth entry,
         the known parameters ``(B, p)`` to plan with (``theta_known`` unless ``step_known``)."""
         cfg = self.config
+        if cfg.method == "gauss-newton":
+            n = cfg.gn_steps if steps is None else steps
+            est, loss, sol = self._gauss_newton(est, windows, before, theta_known, n, warm_start)
+            return (est, loss, sol, theta_known) if with_known else (est, loss, sol)
         n = cfg.steps if steps is None else steps
         if self._variant_is_default():
             est, loss, sol = self._update(est, windows, before, theta_known, n, warm_start)
@@ -141,9 +171,101 @@ class MLEstimator:
         return self._update_variant(est, windows, before, theta_known, n, warm_start, with_known)
 
     def _variant_is_default(self) -> bool:
-        c = self.config
-        return (c.clamp == "after_step" and not c.start_state_lr and not c.stop_below and not c.max_failed_solves
-                and not c.unconverged_gradients and not c.step_known)
+        return _default_variant(self.config)
+
+    def residual_jacobian(self, est: Tensor, windows: Tensor, before: Tensor, theta_known: Tensor, warm_start=None,
+                          jacobian: bool = True):
+        """The window's residual ``r = predicted - observed`` flattened ``(B, W F)``, its
+        Jacobian with respect to the hidden parameters ``(B, W F, h)`` (forward mode, zero
+        where the solve did not converge; ``None`` without ``jacobian``) and the game
+        solution, at ``est (B, h)``."""
+        r, J, sol, _ = self._residual_jacobian(est, windows, before, theta_known, warm_start, jacobian)
+        return r, J, sol
+
+    def _residual_jacobian(self, est, windows, before, theta_known, warm_start=None, jacobian: bool = True):
+        """``residual_jacobian`` and the solution's tangents ``d U* / d est (B, M, h)`` (or ``None``)."""
+        est = torch.as_tensor(est, dtype=torch.float64).detach()
+        before = torch.as_tensor(before, dtype=torch.float64)
+        known = torch.as_tensor(theta_known, dtype=torch.float64)
+        with torch.no_grad():
+            pred, sol = predict_window(self.scenario, est, before, known, warm_start, self.solver_options,
+                                       self.prediction_horizon, features=self.observe)
+        B, W, F = pred.shape
+        r = (pred - torch.as_tensor(windows, dtype=pred.dtype)).reshape(B, W * F)
+        if not jacobian:
+            return r, None, sol, None
+        theta = self.scenario.with_hidden(known, est)
+        tan = solution_jacobian(self.game, before, theta, sol, columns=self.scenario.hidden_indices)
+        window = sol.states[:, 1:W + 1].detach()
+        cols = [torch.func.jvp(self.observe, (window,), (tan.states[:, 1:W + 1, :, j],))[1].reshape(B, W * F)
+                for j in range(tan.states.shape[-1])]
+        J = torch.stack(cols, -1)
+        J = torch.where(tan.valid[:, None, None], J, torch.zeros_like(J))
+        return r, J, sol, tan.unknowns
+
+    def _retry(self, rows, out, cand, windows, before, theta_known, sol, jacobian):
+        """``out`` (residual, Jacobian, solution, tangents) with the instances ``rows`` re-solved
+        from ``sol`` (their current solution) instead of the predicted start."""
+        idx = rows.nonzero().squeeze(-1)
+        sub = lambda v: torch.as_tensor(v)[idx]  # noqa: E731
+        part = self._residual_jacobian(cand[idx], sub(windows), sub(before), sub(theta_known),
+                                       warm_start=_take(sol.warm_start(), idx), jacobian=jacobian)
+        r, J, full_sol, dU = out
+        r = r.clone()
+        r[idx] = part[0]
+        if jacobian:
+            J, dU = J.clone(), dU.clone()
+            J[idx], dU[idx] = part[1], part[3]
+        return r, J, _put(full_sol, idx, part[2]), dU
+
+    def _gauss_newton(self, est, windows, before, theta_known, steps, warm_start):
+        """Levenberg-Marquardt on the window's misfit (``MLEConfig.method``), batched: every
+        instance takes its own damped, box-projected step, kept only where it lowers the misfit."""
+        cfg = self.config
+        est = self.clamp(torch.as_tensor(est, dtype=torch.float64).detach())
+        r, J, sol, dU = self._residual_jacobian(est, windows, before, theta_known, warm_start)
+        loss = (r ** 2).sum(-1)
+        ok = sol.converged & torch.isfinite(loss)
+        damping = torch.full_like(loss, cfg.gn_damping)
+        h = est.shape[-1]
+        eye = torch.eye(h, dtype=est.dtype)
+        for k in range(steps):
+            JtJ = J.transpose(1, 2) @ J
+            g = (J.transpose(1, 2) @ r[..., None]).squeeze(-1)
+            # parameters at a bound whose descent direction points out of the box stay there
+            # (a projected step would otherwise be cut, fail to descend and only raise the damping)
+            low, high = self.low.to(est), self.high.to(est)
+            free = ~(((est <= low) & (g > 0)) | ((est >= high) & (g < 0)))
+            pair = free[:, :, None] & free[:, None, :]
+            diag = torch.diagonal(JtJ, dim1=-2, dim2=-1).clamp(min=1e-12)
+            A = JtJ + damping[:, None, None] * torch.diag_embed(diag) + 1e-12 * eye
+            A = torch.where(pair, A, torch.zeros_like(A)) + torch.diag_embed((~free).to(A.dtype))
+            delta = torch.linalg.solve(A, -(g * free)[..., None]).squeeze(-1)
+            delta = torch.where(ok[:, None] & torch.isfinite(delta), delta, torch.zeros_like(delta))
+            cand = self.clamp(est + delta)
+            last = k == steps - 1  # the last candidate's Jacobian is not needed
+            # the candidate's solve starts from the first-order prediction of its solution
+            # (the tangents along the step), not from the current one
+            warm = sol.warm_start()
+            warm = WarmStart(warm.U + (dU @ (cand - est)[..., None]).squeeze(-1), warm.slacks, warm.multipliers,
+                             warm.valid)
+            r2, J2, sol2, dU2 = self._residual_jacobian(cand, windows, before, theta_known, warm_start=warm,
+                                                        jacobian=not last)
+            again = ok & ~sol2.converged  # the prediction can start a solve off its path: from the current one then
+            if again.any():
+                r2, J2, sol2, dU2 = self._retry(again, (r2, J2, sol2, dU2), cand, windows, before, theta_known, sol,
+                                                not last)
+            loss2 = (r2 ** 2).sum(-1)
+            better = ok & sol2.converged & torch.isfinite(loss2) & (loss2 < loss)
+            est = torch.where(better[:, None], cand, est)
+            r = torch.where(better[:, None], r2, r)
+            if not last:
+                J = torch.where(better[:, None, None], J2, J)
+                dU = torch.where(better[:, None, None], dU2, dU)
+            loss = torch.where(better, loss2, loss)
+            sol = _where(better, sol2, sol)
+            damping = torch.where(better, damping / 10, damping * 10).clamp(1e-12, 1e12)
+        return est, loss, sol
 
     def _update(self, est, windows, before, theta_known, steps, warm_start):
         """The project's MLE: steps from the clamped estimate, clamped after each."""
@@ -226,6 +348,20 @@ class MLEstimator:
             x0 = torch.where(go, x0 - step_x, x0)
             active = active & ~stop
         return (est, loss, sol, known) if with_known else (est, loss, sol)
+
+
+def _default_variant(c: MLEConfig) -> bool:
+    return (c.clamp == "after_step" and not c.start_state_lr and not c.stop_below and not c.max_failed_solves
+            and not c.unconverged_gradients and not c.step_known)
+
+
+def _where(mask: Tensor, a: GameSolution, b: GameSolution) -> GameSolution:
+    """Per instance ``a`` where ``mask`` else ``b`` (detached)."""
+    out = {}
+    for f in dataclasses.fields(GameSolution):
+        x, y = getattr(a, f.name).detach(), getattr(b, f.name).detach()
+        out[f.name] = torch.where(mask.view(-1, *([1] * (x.ndim - 1))), x, y)
+    return GameSolution(**out)
 
 
 def _take(sol, idx: Tensor):

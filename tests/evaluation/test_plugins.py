@@ -55,9 +55,9 @@ def test_an_agent_that_cannot_run_on_the_scenario_fails_before_the_run_folder(tm
         with pytest.raises(ValueError, match=rf"agent '{name}' cannot run on scenario 'highway'.*expected \(1,\)"):
             study.run_study(cfg, tmp_path / "run", progress=False)
         assert not (tmp_path / "run").exists()
-        # the shipped PPO has no highway policy: said before any folder, too
-        with pytest.raises(ValueError, match=r"agent 'PPO' cannot run on scenario 'highway'.*no policy file"):
-            study.check_config(study.EvalConfig("highway", ("PPO",), trials=2))
+        # the shipped PPO has no merge policy: said before any folder, too
+        with pytest.raises(ValueError, match=r"agent 'PPO' cannot run on scenario 'merge'.*no policy file"):
+            study.check_config(study.EvalConfig("merge", ("PPO",), trials=2))
     finally:
         unregister(name)
 

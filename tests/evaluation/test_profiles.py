@@ -244,7 +244,7 @@ def test_original_mle_clamps_before_each_step_and_returns_the_last_step_unclampe
     sc = ORIGINAL.scenario("intersection")
     big = {"lr": 50.0, "stop_below": 0.0, "start_state_lr": 0.0, "step_known": False}
     before = MLEstimator(sc, MLEConfig(**{**dict(ORIGINAL.mle), **big}), DEFAULT_SOLVER)
-    after = MLEstimator(sc, MLEConfig(**{**big, "observe": "positions_headings"}), DEFAULT_SOLVER)
+    after = MLEstimator(sc, MLEConfig(**{**big, "method": "gradient", "observe": "positions_headings"}), DEFAULT_SOLVER)
     window = _window(sc, before, BEFORE, TRUTH)
     known = sc.known_parameters(TRUTH)
     start = sc.hidden(TRUTH)

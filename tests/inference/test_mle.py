@@ -16,7 +16,7 @@ def test_mle_recovers_the_goal_from_an_informative_window():
     truth = torch.tensor([[0.15, 0.5, 0.45, -0.15], [0.15, 0.5, -0.15, -0.45]])
     with torch.no_grad():
         window, _ = predict_window(sc, sc.hidden(truth), before, truth)
-    mle = MLEstimator(sc, MLEConfig(lr=2.1e-2, steps=10))
+    mle = MLEstimator(sc, MLEConfig(method="gradient", lr=2.1e-2, steps=10))
     est = sc.hidden(truth) + torch.tensor([[-0.1, 0.08], [0.08, 0.1]])
     known = sc.with_hidden(truth, torch.zeros(2, 2))
     sol = None
@@ -27,7 +27,7 @@ def test_mle_recovers_the_goal_from_an_informative_window():
 
 def test_mle_stays_in_the_box_and_clips_gradients():
     sc = make_scenario("highway")
-    mle = MLEstimator(sc, MLEConfig(lr=100.0, steps=2))
+    mle = MLEstimator(sc, MLEConfig(method="gradient", lr=100.0, steps=2))
     before = torch.tensor([[30.0, 5.0, 0.0, 12.0]])
     truth = torch.tensor([[5.0, 12.0]])
     with torch.no_grad():
@@ -51,7 +51,7 @@ def test_stopped_instances_leave_the_batch_and_every_instance_gets_its_estimate_
         window, _ = predict_window(sc, sc.hidden(truth), before, truth)
     known = sc.with_hidden(truth, torch.zeros(4, 2))
     est0 = sc.hidden(truth) + torch.tensor([[0.0, 0.0], [0.1, -0.08], [0.0, 0.0], [-0.05, 0.1]])  # rows 0, 2: exact
-    mle = MLEstimator(sc, MLEConfig(steps=6, stop_below=1e-6, clamp="before_step"))
+    mle = MLEstimator(sc, MLEConfig(method="gradient", steps=6, stop_below=1e-6, clamp="before_step"))
     sizes = []
     real = mle_module.predict_window
 
