@@ -65,13 +65,21 @@ def episode_ends(sim: BatchedSimulation, terminate_on_contact: bool) -> tuple[np
     return terminated, sim.truncated.cpu().numpy() & ~terminated
 
 
+def episode_success(sim: BatchedSimulation) -> np.ndarray | None:
+    """Whether each episode ``(B,)`` succeeds as it stands, where the scenario has a goal (else
+    ``None``): the robot within ``goal_tolerance`` of its goal, with no step in contact."""
+    reached = sim.scenario.goal_reached(sim.state, sim.theta)
+    if reached is None:
+        return None
+    return (reached & (sim.contact_steps == 0)).cpu().numpy()
+
+
 def add_success(info: dict, sim: BatchedSimulation, i: int) -> dict:
     """``info["is_success"]`` of episode ``i`` at its end, where the scenario has a goal
-    (stable-baselines3's convention): the robot within ``goal_tolerance`` of its goal at the
-    episode's last state, with no step in contact."""
-    reached = sim.scenario.goal_reached(sim.state[i : i + 1], sim.theta[i : i + 1])
-    if reached is not None:
-        info["is_success"] = bool(reached[0]) and int(sim.contact_steps[i]) == 0
+    (stable-baselines3's convention; ``episode_success``)."""
+    success = episode_success(sim)
+    if success is not None:
+        info["is_success"] = bool(success[i])
     return info
 
 

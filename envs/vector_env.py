@@ -37,7 +37,7 @@ from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import Scenario, make_scenario
 from .scenarios.base import check_renderer
-from .shell import add_success, check_reset_bounds, episode_ends, episode_info, reset_options, robot_spaces
+from .shell import check_reset_bounds, episode_ends, episode_info, episode_success, reset_options, robot_spaces
 
 
 class BayesInverseVectorEnv(VectorEnv):
@@ -87,11 +87,9 @@ class BayesInverseVectorEnv(VectorEnv):
     def _infos(self, converged=None, iterations=None, ended=None) -> dict:
         per = [episode_info(self.sim, i, converged, iterations, oracle=self.oracle) for i in range(self.num_envs)]
         out = _batched(per, self.num_envs)
-        if ended is not None and ended.any() and self.scenario.goal_tolerance is not None:
-            success = np.zeros(self.num_envs, dtype=bool)
-            for i in np.flatnonzero(ended):
-                success[i] = add_success({}, self.sim, int(i))["is_success"]
-            out["is_success"], out["_is_success"] = success, ended.copy()
+        success = episode_success(self.sim) if ended is not None and ended.any() else None
+        if success is not None:
+            out["is_success"], out["_is_success"] = success & ended, ended.copy()
         return out
 
     def _restart(self, episodes: np.ndarray) -> None:

@@ -46,6 +46,7 @@ class IntersectionConfig:
 class IntersectionScenario(IntersectionEpisodes, Scenario):
     name = "intersection"
     env_name = "Intersection"  #: Gymnasium id ``BayesInverse/Intersection-v<version>``
+    approaches = (FROM_NORTH,)
     #: dataset episodes (all, for training) of ``generate_dataset`` and the dataset CLI
     dataset_episodes = (700, 560)
     #: ``VAEConfig`` entries other than its defaults (see ``inference/vae.py``)
@@ -111,18 +112,6 @@ class IntersectionScenario(IntersectionEpisodes, Scenario):
         x[:, 4:] = FROM_NORTH.initial_state(g)
         return x
 
-    def initial_state_box(self):
-        g = self.settings.game.geometry
-        lo, hi = robot_start_y_range(g)
-        human = np.asarray(FROM_NORTH.initial_state(g), dtype=np.float64)
-        return (np.concatenate([[g.road_width / 4, lo, 0.0, np.pi / 2], human]),
-                np.concatenate([[g.road_width / 4, hi, 0.0, np.pi / 2], human]))
-
-    def parameter_box(self):
-        """The robot's goal anywhere on the road (the scenario's is ``robot_goal``), the humans'
-        within their goal boxes."""
-        half = self.settings.game.geometry.road_length / 2
-        return np.concatenate([[-half, -half], self.hidden_low]), np.concatenate([[half, half], self.hidden_high])
 
     def sample_goals(self, rng: np.random.Generator, batch: int, modes: np.ndarray | None = None):
         """Human goals ``(B, 2)`` from the prior and their modes ``(B,)`` (0 left, 1 straight)."""

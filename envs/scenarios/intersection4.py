@@ -65,6 +65,7 @@ def make_intersection4_game(cfg: IntersectionGameConfig = IntersectionGameConfig
 class Intersection4Scenario(IntersectionEpisodes, Scenario):
     name = "intersection4"
     env_name = "Intersection4"  #: Gymnasium id ``BayesInverse/Intersection4-v<version>``
+    approaches = APPROACHES
     #: dataset episodes (all, for training) of ``generate_dataset`` and the dataset CLI
     dataset_episodes = (150, 120)
     #: ``VAEConfig`` entries other than its defaults (20-step 4-player games are much harder to solve cold (``docs/benchmarks.md``): the 15-step default)
@@ -110,18 +111,6 @@ class Intersection4Scenario(IntersectionEpisodes, Scenario):
             x[:, 4 * k : 4 * k + 4] = a.initial_state(g)
         return x
 
-    def initial_state_box(self):
-        g = self.settings.game.geometry
-        lo, hi = robot_start_y_range(g)
-        humans = np.concatenate([np.asarray(a.initial_state(g), dtype=np.float64) for a in APPROACHES])
-        return (np.concatenate([[g.road_width / 4, lo, 0.0, np.pi / 2], humans]),
-                np.concatenate([[g.road_width / 4, hi, 0.0, np.pi / 2], humans]))
-
-    def parameter_box(self):
-        """The robot's goal anywhere on the road (the scenario's is ``robot_goal``), the humans'
-        within their goal boxes."""
-        half = self.settings.game.geometry.road_length / 2
-        return np.concatenate([[-half, -half], self.hidden_low]), np.concatenate([[half, half], self.hidden_high])
 
     def sample_parameters(self, rng: np.random.Generator, batch: int, modes: np.ndarray | None = None):
         g = self.settings.game.geometry

@@ -180,7 +180,8 @@ def make_intersection_game(cfg: IntersectionGameConfig = IntersectionGameConfig(
 
 
 class IntersectionEpisodes:
-    """Contact and goal of the intersection scenarios (mixed into their ``Scenario`` classes).
+    """Contact, goal and reset boxes of the intersection scenarios (mixed into their
+    ``Scenario`` classes, which name their humans' ``approaches``).
 
     Contact: the robot's centre within one vehicle radius ``r`` of another vehicle's (the
     study's ``d < r``). Not ``d < 2r``: the collision cost is a soft hinge, and GT's own closed
@@ -192,6 +193,22 @@ class IntersectionEpisodes:
 
     #: ``goal_tolerance`` in vehicle radii
     GOAL_TOLERANCE_RADII = 3.0
+    #: the humans' approaches, in player order (set by each scenario)
+    approaches: tuple = ()
+
+    def initial_state_box(self):
+        """The robot anywhere on its start segment, the humans at their approaches' starts."""
+        g = self.settings.game.geometry
+        lo, hi = robot_start_y_range(g)
+        humans = np.concatenate([np.asarray(a.initial_state(g), dtype=np.float64) for a in self.approaches])
+        return (np.concatenate([[g.road_width / 4, lo, 0.0, np.pi / 2], humans]),
+                np.concatenate([[g.road_width / 4, hi, 0.0, np.pi / 2], humans]))
+
+    def parameter_box(self):
+        """The robot's goal anywhere on the road (the scenario's is ``robot_goal``), the humans'
+        within their goal boxes."""
+        half = self.settings.game.geometry.road_length / 2
+        return np.concatenate([[-half, -half], self.hidden_low]), np.concatenate([[half, half], self.hidden_high])
 
     def _set_episodes(self, g: IntersectionGeometry) -> None:
         self.contact_distance = float(g.vehicle_radius)
