@@ -32,6 +32,12 @@ their common time index.
 
 Histories: ``states`` keeps every joint state of the episode ``(B, steps + 1, n)``, which
 observation windows and datasets are cut from.
+
+Observation noise (``observation_noise``, a standard deviation per observed feature; default
+0): each episode draws its noise for the whole episode at its reset from a stream of its own
+(seeded from the episode's generator), and ``observation(observer)`` gives what an observer
+senses, the other players' observed components noisy (``noise.py``). The simulation itself,
+``states``, ``window()``, the humans' solves, rewards and contact use the true states.
 """
 from __future__ import annotations
 
@@ -41,6 +47,7 @@ import numpy as np
 import torch
 from bayes_inverse.solver import SolverOptions, shift_warm_start, solve, stage_costs
 
+from . import noise as obs_noise
 from .scenarios.base import Scenario
 
 #: what a simulated human does when its game solve fails (``BatchedSimulation(human_on_failure=...)``)
@@ -71,11 +78,13 @@ class BatchedSimulation:
         device: torch device of the simulation.
         human_on_failure: ``"brake"`` or ``"unconverged_plan"`` (see the module docstring).
         warm_start_shift: stages the previous solution is advanced by to warm-start the next.
+        observation_noise: standard deviation of the observation noise per observed feature
+            (``scenario.observed``, in its units), or one number for all; 0: exact observations.
     """
 
     def __init__(self, scenario: Scenario, batch_size: int, external: tuple[int, ...] | None = None,
                  solver_options: SolverOptions | None = None, device: str | torch.device = "cpu",
-                 human_on_failure: str = "brake", warm_start_shift: int = 1):
+                 human_on_failure: str = "brake", warm_start_shift: int = 1, observation_noise=0.0):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if human_on_failure not in HUMAN_ON_FAILURE:
@@ -84,6 +93,8 @@ class BatchedSimulation:
             raise ValueError(f"warm_start_shift must be 0 or 1, got {warm_start_shift!r}")
         self.human_on_failure = human_on_failure
         self.warm_start_shift = warm_start_shift
+        self.noise_std = obs_noise.noise_std(scenario, observation_noise)  #: ``(F,)``
+        self.noise: Tensor | None = None  #: ``(B, steps + 1, F)`` this episode's draws (noisy only)
         self.scenario = scenario
         self.game = scenario.game
         self.B = batch_size
@@ -129,6 +140,20 @@ class BatchedSimulation:
         self.min_distance = self.pair_distances(self.states[:, 0])
         self.in_contact = self.scenario.contact(self.states[:, 0])
         self.contact_steps = torch.zeros(B, dtype=torch.long, device=self.device)
+        self.noise = self._draw_noise(rng, B) if self.noisy else None
+
+    @property
+    def noisy(self) -> bool:
+        """Observations are noisy (some ``noise_std`` > 0)."""
+        return bool((self.noise_std > 0).any())
+
+    def _draw_noise(self, rng, n: int) -> Tensor:
+        """Noise ``(n, steps + 1, F)`` of ``n`` episodes, each from a stream seeded from its generator."""
+        if rng is None:
+            raise ValueError("noisy observations need a generator to draw the noise from; got rng=None")
+        seeds = obs_noise.stream_seeds(rng, n)
+        z = obs_noise.draw(seeds, self.scenario.episode_steps + 1, self.noise_std)
+        return torch.as_tensor(z, dtype=torch.float64, device=self.device)
 
     def reset_episodes(self, episodes, rng, x0: np.ndarray | None = None, theta: np.ndarray | None = None,
                        modes: np.ndarray | None = None) -> None:
@@ -153,6 +178,8 @@ class BatchedSimulation:
             counter[i] = 0
         self.min_distance[i] = self.pair_distances(self.states[i, 0])
         self.in_contact[i] = self.scenario.contact(self.states[i, 0])
+        if self.noisy:
+            self.noise[i] = self._draw_noise(rng, len(idx))
         if self.warm is not None:  # the restarted episodes' next solve starts cold
             valid = torch.ones(self.B, dtype=torch.bool, device=dev) if self.warm.valid is None else self.warm.valid.clone().bool()
             valid[i] = False
@@ -325,19 +352,33 @@ class BatchedSimulation:
         return out
 
     # -- observations ----------------------------------------------------------------------------
-    def window(self) -> tuple[Tensor, Tensor, Tensor]:
+    def observation(self, observer: int | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """What ``observer`` (a player; default the robot) senses now: ``(state (B, n), features
+        (B, W, F), before (B, n), valid (B,))`` as in ``state`` and ``window``, with the other
+        players' observed components noisy where the simulation has observation noise (one draw
+        per step and component, the same in all three parts); exact otherwise."""
+        if not self.noisy:
+            return (self.state, *self.window())
+        p = self.scenario.robot if observer is None else observer
+        seen = obs_noise.add_noise(self.scenario, self.states, self.noise, p)
+        rows = torch.arange(self.B, device=self.device)
+        return (seen[rows, self.times], *self.window(seen))
+
+    def window(self, states: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """The fixed-lag buffer of inference at time t.
 
         Returns ``features (B, W, F)`` of the states ``x_{t-W+1} .. x_t`` (front-padded with
         ``x_0`` while ``t < W - 1``), the joint state just before the window ``x_{t-W}``
         (``x_0`` while ``t < W``) and ``valid (B,)`` = ``min(t, W)``, the number of observed
-        transitions; the window is complete when ``valid == W``.
+        transitions; the window is complete when ``valid == W``. ``states``: histories to cut it
+        from in place of the true ``states`` (``observation``'s noisy ones).
         """
+        states = self.states if states is None else states
         W, t = self.scenario.window, self.times
         rows = torch.arange(self.B, device=self.device)
         idx = (t[:, None] + torch.arange(-W + 1, 1, device=self.device)).clamp(min=0)  # (B, W)
-        feats = self.scenario.observe(self.states[rows[:, None], idx])
-        before = self.states[rows, (t - W).clamp(min=0)]
+        feats = self.scenario.observe(states[rows[:, None], idx])
+        before = states[rows, (t - W).clamp(min=0)]
         valid = t.clamp(max=W)
         return feats, before, valid
 

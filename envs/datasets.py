@@ -7,6 +7,14 @@ of ``x_{k+1} .. x_{k+W}`` and remembers the joint state just before it, ``x_k`` 
 state of the game that explains it), the true parameters and the mode. An episode of
 ``S`` transitions gives ``S + 1 - W`` windows (61 for the intersection).
 
+With ``observation_noise`` (``--observation-noise``: a standard deviation per observed
+feature, in the scenario's units, or one for all; default 0) the windows and ``before`` are
+what the robot observes: the humans' observed components plus noise drawn once per episode,
+step and component from the episode's own stream (seeded by ``(seed, episode)``), the same
+draw in a window and in the ``before`` of the windows that start there (``envs/noise.py``).
+The episodes themselves are played on the true states. The file keeps the noise level
+(``observation_noise``; files without it are noise-free).
+
 Files are ``.npz`` with the arrays and the scenario's ``config()`` as JSON; ``load`` checks
 the config against the scenario it is asked for and refuses a mismatch. The first
 ``train_episodes`` episodes are the training split, the rest validation. Same seed and batch
@@ -31,7 +39,9 @@ import torch
 from bayes_inverse.solver import SolverOptions
 
 from bayes_inverse.cli import non_negative_int, positive_int
+from bayes_inverse.seeding import episode_seed
 
+from . import noise as obs_noise
 from .core import BatchedSimulation
 from .scenarios import SCENARIOS, make_scenario
 from .scenarios.base import Scenario
@@ -39,6 +49,8 @@ from .scenarios.base import Scenario
 #: ``(episodes, training episodes)`` per scenario: each scenario's ``dataset_episodes``
 DEFAULT_EPISODES = {name: cls.dataset_episodes for name, cls in SCENARIOS.items()}
 FORMAT_VERSION = 1
+#: the key of the observation noise's streams (``episode_seed(seed, episode, NOISE_STREAM)``)
+NOISE_STREAM = 0x0B5
 
 
 @dataclass
@@ -52,13 +64,20 @@ class WindowDataset:
     config: dict  # scenario config
     train_episodes: int
     feature_names: tuple[str, ...]
+    observation_noise: np.ndarray | None = None  # (F,) the observation noise's standard deviations (None: 0)
+
+    def __post_init__(self):
+        if self.observation_noise is None:
+            self.observation_noise = np.zeros(len(self.feature_names))
+        self.observation_noise = np.asarray(self.observation_noise, dtype=np.float64)
 
     def __len__(self) -> int:
         return len(self.windows)
 
     def subset(self, mask: np.ndarray) -> WindowDataset:
         return WindowDataset(self.windows[mask], self.before[mask], self.theta[mask], self.modes[mask], self.episode[mask],
-                             self.start[mask], self.config, self.train_episodes, self.feature_names)
+                             self.start[mask], self.config, self.train_episodes, self.feature_names,
+                             self.observation_noise)
 
     def split(self) -> tuple[WindowDataset, WindowDataset]:
         """(training, validation) by episode."""
@@ -80,7 +99,8 @@ class WindowDataset:
         np.savez_compressed(
             path, windows=self.windows, before=self.before, theta=self.theta, modes=self.modes, episode=self.episode,
             start=self.start, config=json.dumps(self.config, sort_keys=True), train_episodes=self.train_episodes,
-            feature_names=json.dumps(list(self.feature_names)), format_version=FORMAT_VERSION, **extra,
+            feature_names=json.dumps(list(self.feature_names)), format_version=FORMAT_VERSION,
+            observation_noise=self.observation_noise, **extra,
         )
         return path
 
@@ -97,6 +117,7 @@ class WindowDataset:
             if missing:
                 raise ValueError(f"{path}: not a window dataset: missing field(s) {missing} (found {sorted(f.files)})")
             fields = {k: f[k] for k in _FIELDS}
+            noise = f["observation_noise"] if "observation_noise" in f.files else None
         version = _scalar(path, fields, "format_version", "iu")
         if version != FORMAT_VERSION:
             raise ValueError(f"{path}: dataset format {version}, this version reads {FORMAT_VERSION}")
@@ -136,7 +157,12 @@ class WindowDataset:
             if (modes >= k).any():
                 raise ValueError(f"{path}: field 'modes' must hold labels in 0..{k - 1} for scenario {scenario.name!r}, "
                                  f"found {int(modes.max())}")
-        return WindowDataset(windows, before, theta, modes, episode, start, config, train_episodes, tuple(feature_names))
+        if noise is not None and (noise.shape != (F,) or noise.dtype.kind != "f" or not np.isfinite(noise).all()
+                                  or (noise < 0).any()):
+            raise ValueError(f"{path}: field 'observation_noise' must hold {F} finite standard deviations >= 0 "
+                             f"(one per feature), found {noise!r}")
+        return WindowDataset(windows, before, theta, modes, episode, start, config, train_episodes, tuple(feature_names),
+                             noise)
 
 
 _FIELDS = ("windows", "before", "theta", "modes", "episode", "start", "config", "train_episodes", "feature_names",
@@ -215,9 +241,14 @@ def generate_episodes(scenario: Scenario, episodes: int, seed: int, batch_size: 
 
 
 def slice_windows(scenario: Scenario, states: np.ndarray, theta: np.ndarray, modes: np.ndarray,
-                  train_episodes: int) -> WindowDataset:
-    """All windows (stride 1) of episodes ``states (E, S+1, n)``."""
+                  train_episodes: int, observation_noise=None, seed: int = 0) -> WindowDataset:
+    """All windows (stride 1) of episodes ``states (E, S+1, n)``; with ``observation_noise``,
+    as the robot observes them (see the module docstring; ``seed`` seeds the noise streams)."""
+    std = obs_noise.noise_std(scenario, observation_noise)
     E, S1, _ = states.shape
+    if (std > 0).any():
+        z = obs_noise.draw([episode_seed(seed, e, NOISE_STREAM) for e in range(E)], S1, std)
+        states = obs_noise.add_noise(scenario, states, z, scenario.robot)
     W = scenario.window
     starts = np.arange(S1 - W)
     idx = starts[:, None] + 1 + np.arange(W)[None]  # (K, W) state indices of each window
@@ -226,12 +257,14 @@ def slice_windows(scenario: Scenario, states: np.ndarray, theta: np.ndarray, mod
     before = states[:, starts].reshape(E * len(starts), -1)
     ep = np.repeat(np.arange(E), len(starts))
     return WindowDataset(windows, before, theta[ep], modes[ep], ep, np.tile(starts, E), scenario.config(), train_episodes,
-                         tuple(c.name for c in scenario.observed))
+                         tuple(c.name for c in scenario.observed), std)
 
 
 def generate_dataset(scenario: Scenario, episodes: int | None = None, train_episodes: int | None = None, seed: int = 0,
-                     **kwargs) -> tuple[WindowDataset, dict]:
-    """Generate episodes and slice them; returns the dataset and a summary (timing, fallbacks)."""
+                     observation_noise=None, **kwargs) -> tuple[WindowDataset, dict]:
+    """Generate episodes and slice them (with ``observation_noise``, into noisy windows); returns
+    the dataset and a summary (timing, fallbacks)."""
+    std = obs_noise.noise_std(scenario, observation_noise)  # checked before any episode is played
     d_ep, d_tr = scenario.dataset_episodes
     episodes = d_ep if episodes is None else episodes
     if episodes < 1:
@@ -241,8 +274,9 @@ def generate_dataset(scenario: Scenario, episodes: int | None = None, train_epis
         raise ValueError(f"train_episodes must be in [0, {episodes}], got {train_episodes}")
     t = time.perf_counter()
     states, theta, modes, fallbacks = generate_episodes(scenario, episodes, seed, **kwargs)
-    data = slice_windows(scenario, states, theta, modes, train_episodes)
+    data = slice_windows(scenario, states, theta, modes, train_episodes, std, seed)
     summary = {"scenario": scenario.name, "episodes": episodes, "train_episodes": train_episodes, "windows": len(data),
+               "observation_noise": std.tolist(),
                "seconds": time.perf_counter() - t, "fallback_steps": int(fallbacks.sum()),
                "episodes_with_fallbacks": int((fallbacks > 0).sum()), "seed": seed}
     return data, summary
@@ -263,6 +297,9 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=non_negative_int, default=0)
     ap.add_argument("--batch-size", type=positive_int, default=None, help="episodes simulated in lockstep, >= 1 (default: all)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--observation-noise", type=float, nargs="+", default=None, metavar="STD",
+                    help="standard deviation of the observation noise: one number, or one per observed feature "
+                         "(scenario units; default 0)")
     ap.add_argument("--out", required=True, help="output path (.npz is appended if missing)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
@@ -271,8 +308,13 @@ def main(argv=None) -> None:
         ap.error(f"argument --train-episodes: must be at most --episodes ({episodes}), got {args.train_episodes}")
     torch.manual_seed(args.seed)
     scenario = make_scenario(args.scenario)
-    data, summary = generate_dataset(scenario, args.episodes, args.train_episodes, args.seed, batch_size=args.batch_size,
-                                     progress=not args.quiet, device=args.device)
+    noise = args.observation_noise
+    try:
+        std = obs_noise.noise_std(scenario, noise[0] if noise is not None and len(noise) == 1 else noise)
+    except ValueError as e:
+        ap.error(f"argument --observation-noise: {e}")
+    data, summary = generate_dataset(scenario, args.episodes, args.train_episodes, args.seed, observation_noise=std,
+                                     batch_size=args.batch_size, progress=not args.quiet, device=args.device)
     path = data.save(args.out)
     summary["path"] = str(path)
     print(json.dumps(summary))

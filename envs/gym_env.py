@@ -20,6 +20,7 @@ from .shell import (
     check_reset_bounds,
     episode_ends,
     episode_info,
+    observe,
     reset_options,
     robot_spaces,
 )
@@ -96,7 +97,8 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
 
     def __init__(self, scenario: str = "intersection", render_mode: str | None = None,
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
-                 renderer: str = "matplotlib", oracle: bool = False, terminate_on_contact: bool = True):
+                 renderer: str = "matplotlib", oracle: bool = False, terminate_on_contact: bool = True,
+                 observation_noise=0.0):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.scenario = make_scenario(scenario, **(scenario_kwargs or {}))
@@ -105,14 +107,13 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
         self.oracle = bool(oracle)
         self.terminate_on_contact = bool(terminate_on_contact)
         self._over = True
-        self.sim = BatchedSimulation(self.scenario, 1, solver_options=solver_options)
+        self.sim = BatchedSimulation(self.scenario, 1, solver_options=solver_options, observation_noise=observation_noise)
         self.layout = ObservationLayout.of(self.scenario)
-        self.observation_space, self.action_space = robot_spaces(self.scenario)
+        self.observation_space, self.action_space = robot_spaces(self.scenario, observation_noise=observation_noise)
         self.render_mode = render_mode
 
     def _obs(self) -> np.ndarray:
-        feats, before, valid = self.sim.window()
-        return self.layout.build(self.sim.state, feats, before, valid, self.sim.theta)[0]
+        return observe(self.sim, self.layout, self.observation_space)[0]
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

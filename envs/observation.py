@@ -6,6 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .noise import NOISE_BOUND_SIGMAS, noise_std, state_entries
 from .scenarios.base import Scenario
 
 
@@ -18,6 +19,7 @@ class ObservationLayout:
     state_names: tuple[str, ...] = ()  #: ``"<player>.<state component>"`` per joint state entry
     known_indices: tuple[int, ...] = ()  #: the parameter entries of ``known``
     known_blocks: tuple[tuple[str, int, int], ...] = ()  #: ``(key, start, stop)`` within ``known``
+    player: int | None = None  #: the observer
 
     @staticmethod
     def of(scenario: Scenario, player: int | None = None) -> ObservationLayout:
@@ -36,7 +38,7 @@ class ObservationLayout:
                 blocks.append((key, len(known), len(known) + len(idx)))
                 known += idx
         return ObservationLayout(scenario.state_dim, scenario.window, scenario.feature_dim,
-                                 tuple(c.name for c in scenario.observed), tuple(names), tuple(known), tuple(blocks))
+                                 tuple(c.name for c in scenario.observed), tuple(names), tuple(known), tuple(blocks), p)
 
     @property
     def dim(self) -> int:
@@ -59,18 +61,28 @@ class ObservationLayout:
             out += [f"known/{key}[{j}]" for j in range(b - a)]
         return tuple(out)
 
-    def bounds(self, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    def bounds(self, scenario: Scenario, observation_noise=None) -> tuple[np.ndarray, np.ndarray]:
         """Finite bounds ``(low (dim,), high (dim,))`` of every entry: the states and the window's
         features within what an episode can reach from a reset's ``x0`` (``scenario.state_box``
         of its ``state_box()``: the road's extent and the speed and turn limits over the episode),
         ``valid`` within ``[0, W]`` and the known parameters within the prior's
-        (``scenario.parameter_box``)."""
+        (``scenario.parameter_box``). With ``observation_noise`` (a standard deviation per
+        observed feature), the entries the observer senses with noise are widened by
+        ``NOISE_BOUND_SIGMAS`` standard deviations on both sides."""
         slo, shi = scenario.state_box(scenario.state_box())
         feat = [scenario.game.structure.xoff[c.player] + c.component for c in scenario.observed]
+        widen_state = np.zeros(self.state_dim)
+        widen_feat = np.zeros(self.feature_dim)
+        std = noise_std(scenario, observation_noise)
+        feats, idx = state_entries(scenario, self.player)
+        widen_state[idx] = NOISE_BOUND_SIGMAS * std[feats]
+        widen_feat[feats] = NOISE_BOUND_SIGMAS * std[feats]
         plo, phi = scenario.parameter_box()
         known = list(self.known_indices)
-        lo = np.concatenate([slo, np.tile(slo[feat], self.window), slo, [0.0], plo[known]])
-        hi = np.concatenate([shi, np.tile(shi[feat], self.window), shi, [float(self.window)], phi[known]])
+        flo, fhi = slo[feat] - widen_feat, shi[feat] + widen_feat
+        slo, shi = slo - widen_state, shi + widen_state
+        lo = np.concatenate([slo, np.tile(flo, self.window), slo, [0.0], plo[known]])
+        hi = np.concatenate([shi, np.tile(fhi, self.window), shi, [float(self.window)], phi[known]])
         return lo, hi
 
     @functools.cached_property
@@ -79,12 +91,15 @@ class ObservationLayout:
         return {n: i for i, n in enumerate(self.names)}
 
     def build(self, state: torch.Tensor, window: torch.Tensor, before: torch.Tensor, valid: torch.Tensor,
-              theta: torch.Tensor) -> np.ndarray:
-        """``(B, dim)`` float64 observations from the simulation's current state, window and parameters ``theta (B, p)``."""
+              theta: torch.Tensor, clip: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """``(B, dim)`` float64 observations from the simulation's current state, window and
+        parameters ``theta (B, p)``; ``clip``: bounds ``(low, high)`` the values are clipped to
+        (the observation space's, for noisy observations)."""
         B = state.shape[0]
         known = theta[:, list(self.known_indices)].to(state.dtype)
         parts = (state, window.reshape(B, -1).to(state.dtype), before, valid.reshape(B, 1).to(state.dtype), known)
-        return torch.cat(parts, -1).cpu().numpy().astype(np.float64)
+        out = torch.cat(parts, -1).cpu().numpy().astype(np.float64)
+        return out if clip is None else np.clip(out, clip[0], clip[1])
 
     def split(self, obs) -> dict:
         """The parts of observations ``(..., dim)``: ``state (..., n)``, ``window (..., W, F)``,

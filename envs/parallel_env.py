@@ -31,6 +31,7 @@ from .shell import (
     check_reset_bounds,
     episode_ends,
     episode_info,
+    observe,
     reset_options,
     robot_spaces,
 )
@@ -41,7 +42,8 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
 
     def __init__(self, scenario: str = "intersection", external_humans: bool = False, render_mode: str | None = None,
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
-                 renderer: str = "matplotlib", oracle: bool = False, terminate_on_contact: bool = True):
+                 renderer: str = "matplotlib", oracle: bool = False, terminate_on_contact: bool = True,
+                 observation_noise=0.0):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.scenario = sc = make_scenario(scenario, **(scenario_kwargs or {}))
@@ -53,8 +55,9 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
         external = tuple(range(sc.num_players)) if external_humans else (sc.robot,)
         self.possible_agents = [sc.player_names[p] for p in external]
         self._player = {sc.player_names[p]: p for p in external}
-        self._spaces = {a: robot_spaces(sc, p) for a, p in self._player.items()}
-        self.sim = BatchedSimulation(sc, 1, external=external, solver_options=solver_options)
+        self._spaces = {a: robot_spaces(sc, p, observation_noise) for a, p in self._player.items()}
+        self.sim = BatchedSimulation(sc, 1, external=external, solver_options=solver_options,
+                                     observation_noise=observation_noise)
         self.layout = ObservationLayout.of(sc)  # the robot's
         self._layouts = {a: ObservationLayout.of(sc, p) for a, p in self._player.items()}
         self.render_mode = render_mode
@@ -73,8 +76,7 @@ class BayesInverseParallelEnv(EpisodeRendering, ParallelEnv):
         return self._spaces[agent]
 
     def _observations(self):
-        feats, before, valid = self.sim.window()
-        return {a: self._layouts[a].build(self.sim.state, feats, before, valid, self.sim.theta)[0] for a in self.agents}
+        return {a: observe(self.sim, self._layouts[a], self._spaces[a][0])[0] for a in self.agents}
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None or self._rng is None:

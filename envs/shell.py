@@ -14,12 +14,13 @@ from .observation import ObservationLayout
 RESET_OPTIONS = ("x0", "theta", "modes")
 
 
-def robot_spaces(scenario, player: int | None = None) -> tuple[spaces.Box, spaces.Box]:
-    """Observation and action spaces of one player (default: the robot)."""
+def robot_spaces(scenario, player: int | None = None, observation_noise=None) -> tuple[spaces.Box, spaces.Box]:
+    """Observation and action spaces of one player (default: the robot); with
+    ``observation_noise``, the noisy entries' bounds widened (``ObservationLayout.bounds``)."""
     p = scenario.robot if player is None else player
     layout = ObservationLayout.of(scenario, p)
     dyn = scenario.game.dynamics.subsystems[p]
-    lo, hi = layout.bounds(scenario)
+    lo, hi = layout.bounds(scenario, observation_noise)
     obs = spaces.Box(lo, hi, dtype=np.float64)
     act = spaces.Box(np.array(dyn.control_lower, dtype=np.float32), np.array(dyn.control_upper, dtype=np.float32), dtype=np.float32)
     return obs, act
@@ -56,6 +57,13 @@ def episode_info(sim: BatchedSimulation, i: int, converged=None, iterations=None
             "mode_name": sc.mode_names[int(sim.modes[i])],
         }
     return info
+
+
+def observe(sim: BatchedSimulation, layout: ObservationLayout, space: spaces.Box) -> np.ndarray:
+    """``(B, dim)`` observations of ``layout``'s player (``sim.observation``), noisy ones clipped
+    to ``space``'s bounds."""
+    clip = (space.low, space.high) if sim.noisy else None
+    return layout.build(*sim.observation(layout.player), sim.theta, clip=clip)
 
 
 def episode_ends(sim: BatchedSimulation, terminate_on_contact: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -37,7 +37,7 @@ from .core import BatchedSimulation, as_real_array
 from .observation import ObservationLayout
 from .scenarios import Scenario, make_scenario
 from .scenarios.base import check_renderer
-from .shell import check_reset_bounds, episode_ends, episode_info, episode_success, reset_options, robot_spaces
+from .shell import check_reset_bounds, episode_ends, episode_info, episode_success, observe, reset_options, robot_spaces
 
 
 class BayesInverseVectorEnv(VectorEnv):
@@ -47,7 +47,8 @@ class BayesInverseVectorEnv(VectorEnv):
                  solver_options: SolverOptions | None = None, scenario_kwargs: dict | None = None,
                  device: str = "cpu", max_episode_steps: int | None = None, human_on_failure: str = "brake",
                  warm_start_shift: int = 1, renderer: str = "matplotlib", oracle: bool = False,
-                 terminate_on_contact: bool = True, autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP):
+                 terminate_on_contact: bool = True, autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
+                 observation_noise=0.0):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"the vector environment renders 'rgb_array' only, got {render_mode!r}")
         if isinstance(scenario, Scenario):  # a configured scenario (e.g. an evaluation profile's)
@@ -70,9 +71,10 @@ class BayesInverseVectorEnv(VectorEnv):
             raise ValueError(f"episodes of {self.scenario.name!r} have {self.scenario.episode_steps} steps; got max_episode_steps={max_episode_steps}")
         self.num_envs = num_envs
         self.sim = BatchedSimulation(self.scenario, num_envs, solver_options=solver_options, device=device,
-                                     human_on_failure=human_on_failure, warm_start_shift=warm_start_shift)
+                                     human_on_failure=human_on_failure, warm_start_shift=warm_start_shift,
+                                     observation_noise=observation_noise)
         self.layout = ObservationLayout.of(self.scenario)
-        self.single_observation_space, self.single_action_space = robot_spaces(self.scenario)
+        self.single_observation_space, self.single_action_space = robot_spaces(self.scenario, observation_noise=observation_noise)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.render_mode = render_mode
@@ -81,8 +83,7 @@ class BayesInverseVectorEnv(VectorEnv):
         self._episode_rngs: list[np.random.Generator] | None = None  #: per-episode generators (seeded by a list)
 
     def _obs(self) -> np.ndarray:
-        feats, before, valid = self.sim.window()
-        return self.layout.build(self.sim.state, feats, before, valid, self.sim.theta)
+        return observe(self.sim, self.layout, self.single_observation_space)
 
     def _infos(self, converged=None, iterations=None, ended=None) -> dict:
         per = [episode_info(self.sim, i, converged, iterations, oracle=self.oracle) for i in range(self.num_envs)]

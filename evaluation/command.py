@@ -32,6 +32,11 @@ cannot run on the scenario fails there.
 step at the study's batch sizes by the factor in ``docs/benchmarks.md``, after a compile of a few
 seconds to a minute per game in each process. It is stored in ``config.json``.
 
+``--observation-noise STD [STD ...]`` gives the robot noisy observations of the humans (one
+standard deviation for every observed feature, or one per observed feature, in the scenario's
+units; ``envs/noise.py``), each trial's noise from a stream of its own, so a trial sees the same
+noise under every agent and whatever the chunking. It is stored in ``config.json``.
+
 ``--backend processes`` runs the chunks in worker processes on this machine (``--workers N``,
 default one per core), one torch thread each, and writes the records a local run writes; the
 number of workers is not part of the stored configuration.
@@ -91,6 +96,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="evaluation profile (default: default; 'original': the original code's evaluation settings)")
     ap.add_argument("--compile", action="store_true", default=None,
                     help="run the game solves with the solver's compiled kernels (SolverOptions.compile; needs a C++ compiler)")
+    ap.add_argument("--observation-noise", type=float, nargs="+", default=None, metavar="STD",
+                    help="the robot's observation noise: one standard deviation for every observed feature of the "
+                         "humans, or one per observed feature (scenario units; default: exact observations)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--resume", default=None, help="a run folder to finish (its config.json is reused)")
     ap.add_argument("--quick", action="store_true", help=f"{QUICK_TRIALS} trials per agent: the README's quick run")
@@ -141,6 +149,12 @@ def _agents(ap: argparse.ArgumentParser, names, policies=()) -> tuple[str, ...]:
     return agents
 
 
+def _noise(values) -> tuple[float, ...]:
+    """``--observation-noise`` as stored in ``config.json``: ``()`` for none or all zeros."""
+    values = tuple(float(v) for v in (values or ()))
+    return () if all(v == 0 for v in values) else values
+
+
 def _resume_config(ap: argparse.ArgumentParser, args) -> tuple[EvalConfig, Path]:
     out = Path(args.resume)
     cfg_path = out / "config.json"
@@ -157,7 +171,7 @@ def _resume_config(ap: argparse.ArgumentParser, args) -> tuple[EvalConfig, Path]
         ap.error(f"--resume {out}: unreadable config.json ({e})")
 
     def fmt(v):
-        return (" ".join(v) or "(none)") if isinstance(v, (tuple, list)) else str(v)
+        return (" ".join(str(x) for x in v) or "(none)") if isinstance(v, (tuple, list)) else str(v)
 
     given = {
         "--out": (args.out, str(out)) if args.out is not None and Path(args.out).resolve() != out.resolve() else None,
@@ -172,6 +186,7 @@ def _resume_config(ap: argparse.ArgumentParser, args) -> tuple[EvalConfig, Path]
         "--policy": (_policies(ap, args.policy) if args.policy else None, cfg.policies),
         "--profile": (args.profile, cfg.profile),
         "--compile": (args.compile, cfg.compile),
+        "--observation-noise": (_noise(args.observation_noise) if args.observation_noise else None, cfg.observation_noise),
     }
     for flag, pair in given.items():
         if pair is None or pair[0] is None:
@@ -203,7 +218,8 @@ def main(argv=None) -> None:
         seed = d["seed"] if args.seed is None else args.seed
         given = {k: getattr(args, k) if getattr(args, k) is not None else d[k] for k in ("scenario", "backend", "profile")}
         cfg = EvalConfig(given["scenario"], agents, trials, seed, chunk, given["backend"], not args.no_figures,
-                         tuple(args.plugin), given["profile"], bool(args.compile), policies)
+                         tuple(args.plugin), given["profile"], bool(args.compile), policies,
+                         _noise(args.observation_noise))
         out = Path(args.out) if args.out else Path("runs") / (
             f"{cfg.scenario}__{'-'.join(a.lower() for a in agents) if len(agents) <= 2 else 'agents'}__{cfg.seed}__"
             f"{'' if cfg.profile == 'default' else cfg.profile + '__'}{time.strftime('%Y%m%d-%H%M%S')}")

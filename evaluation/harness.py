@@ -75,6 +75,7 @@ class TrialSpec:
     profile: str = "default"
     compile: bool = False
     policies: tuple = ()  # ("NAME=PATH", ...): policy files registered as agents (``register_policy_file``)
+    observation_noise: tuple = ()  # the robot's observation noise (``spec_noise``); () exact
 
     def __post_init__(self):
         if not isinstance(self.compile, bool):
@@ -97,6 +98,10 @@ class TrialSpec:
     def trial_seed(self, trial: int) -> int:
         """Seed of trial ``trial``'s initial state and hidden parameters."""
         return episode_seed(self.seed, trial)
+
+    def noise_seed(self, trial: int) -> int:
+        """Seed of the generator trial ``trial``'s observation noise stream is drawn from."""
+        return episode_seed(self.seed, trial, 2)
 
     def agent_seed(self, trial: int) -> int:
         """Seed of the agent's random stream in trial ``trial``."""
@@ -146,6 +151,13 @@ def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], 
 TASK_THREADS = 1
 
 
+def spec_noise(noise: tuple):
+    """The environments' ``observation_noise`` of a configuration's tuple: ``()`` exact, one
+    number for every feature, or one per observed feature."""
+    noise = tuple(float(v) for v in noise)
+    return 0.0 if not noise else noise[0] if len(noise) == 1 else noise
+
+
 def run_chunk_task(spec: TrialSpec, k: int, first: int, n: int, threads: int = TASK_THREADS) -> tuple[list[dict], dict]:
     """``run_chunk`` in a worker process, with ``threads`` torch threads."""
     import torch
@@ -161,11 +173,14 @@ def _run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict],
     agent = make(spec.agent, sc, seed=spec.seed, **{**profile.agent_kwargs(spec.scenario), **dict(spec.agent_kwargs)})
     # the truth reaches the agent only if it declares that it reads it (GT, the first-window GT warm-up);
     # the paper's protocol: full-length episodes, contact recorded (min_distance) but not the end
+    noise = spec_noise(spec.observation_noise)
     env = BayesInverseVectorEnv(num_envs=n, scenario=sc, oracle=agent.oracle_use is not None, terminate_on_contact=False,
-                                **profile.env_kwargs())
+                                observation_noise=noise, **profile.env_kwargs())
     t0 = time.perf_counter()
     x0, theta, modes = spec.episodes(sc, first, n)
-    obs, info = env.reset(seed=spec.trial_seed(first), options={"x0": x0, "theta": theta, "modes": modes})
+    # noisy: each trial's noise from its own stream, whatever its batch-mates and chunking
+    seed = [spec.noise_seed(t) for t in range(first, first + n)] if env.sim.noisy else spec.trial_seed(first)
+    obs, info = env.reset(seed=seed, options={"x0": x0, "theta": theta, "modes": modes})
     agent.reset(obs, info, seeds=[spec.agent_seed(t) for t in range(first, first + n)])
     sim = env.sim
     cost = np.zeros(n)

@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 from bayes_inverse.agents import PAPER_AGENTS, available, oracle_use
 from bayes_inverse.envs import SCENARIOS
+from bayes_inverse.envs.noise import noise_std
 from bayes_inverse.evaluation.profiles import PROFILES, get_profile
 
 from . import analysis, figures, tables
-from .harness import BACKENDS, TrialSpec, import_plugins, load_arrays, run_folder_lock, run_trials
+from .harness import BACKENDS, TrialSpec, import_plugins, load_arrays, run_folder_lock, run_trials, spec_noise
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +41,9 @@ class EvalConfig:
             ``solver.compiled_solves``): same results to rounding, a compile (or a trace, with
             inductor's disk cache warm) per game in each process; at chunks of 64 trials it was
             measured slower, not faster (``docs/benchmarks.md``).
+        observation_noise: the robot's observation noise, a standard deviation per observed
+            feature of the scenario (in its units) or one for all (``()``: exact observations;
+            ``envs/noise.py``), each trial's noise from a stream of its own (``harness``).
     """
 
     scenario: str = "intersection"
@@ -53,6 +57,7 @@ class EvalConfig:
     profile: str = "default"
     compile: bool = False
     policies: tuple[str, ...] = ()
+    observation_noise: tuple[float, ...] = ()
 
 
 def check_config(cfg: EvalConfig) -> None:
@@ -74,6 +79,10 @@ def check_config(cfg: EvalConfig) -> None:
     if cfg.profile not in PROFILES:
         raise ValueError(f"unknown profile {cfg.profile!r}; profiles are {sorted(PROFILES)}")
     PROFILES[cfg.profile].check_scenario(cfg.scenario)
+    if not isinstance(cfg.observation_noise, tuple):
+        raise ValueError(f"observation_noise must be a tuple of numbers, got {cfg.observation_noise!r}")
+    if cfg.observation_noise:
+        noise_std(PROFILES[cfg.profile].scenario(cfg.scenario), spec_noise(cfg.observation_noise))
     import_plugins(cfg.plugins, cfg.policies)
     unknown = [a for a in cfg.agents if a not in available()]
     if unknown:
@@ -99,7 +108,8 @@ def preflight(cfg: EvalConfig) -> None:
         try:
             agent = make(name, sc, seed=cfg.seed, **profile.agent_kwargs(cfg.scenario))
             env = BayesInverseVectorEnv(num_envs=1, scenario=sc, oracle=agent.oracle_use is not None,
-                                        terminate_on_contact=False, **profile.env_kwargs())
+                                        terminate_on_contact=False, observation_noise=spec_noise(cfg.observation_noise),
+                                        **profile.env_kwargs())
             obs, info = env.reset(seed=cfg.seed)
             agent.reset(obs, info, seeds=[cfg.seed])
             a = np.asarray(agent.act(obs, info))
@@ -123,7 +133,7 @@ def config_from_json(d: dict) -> EvalConfig:
     if unknown:
         raise ValueError(f"unknown configuration entries {unknown}")
     d = dict(d)
-    for key in ("agents", "plugins", "policies"):
+    for key in ("agents", "plugins", "policies", "observation_noise"):
         if key in d:
             d[key] = tuple(d[key])
     return EvalConfig(**d)
@@ -190,7 +200,8 @@ def _run_study(cfg: EvalConfig, out: Path, progress: bool, workers: int | None =
     records, timing = {}, {}
     for agent in agents:
         spec = TrialSpec(cfg.scenario, agent, cfg.trials, cfg.seed, cfg.chunk_size, plugins=tuple(cfg.plugins),
-                         profile=cfg.profile, compile=cfg.compile, policies=tuple(cfg.policies))
+                         profile=cfg.profile, compile=cfg.compile, policies=tuple(cfg.policies),
+                         observation_noise=tuple(cfg.observation_noise))
         t = time.perf_counter()
         records[agent] = run_trials(spec, out, backend=cfg.backend, progress=progress, workers=workers)
         timing[agent] = time.perf_counter() - t
@@ -308,4 +319,5 @@ def _jsonable(cfg: EvalConfig) -> dict:
     d["agents"] = list(cfg.agents)
     d["plugins"] = list(cfg.plugins)
     d["policies"] = list(cfg.policies)
+    d["observation_noise"] = list(cfg.observation_noise)
     return d

@@ -37,6 +37,27 @@ def test_settings_and_threshold_on_hand_made_trajectories():
     assert "| X | S1 | 1 | 100.00 |" in tables.table_markdown(summary, threshold, "intersection")
 
 
+def test_a_noisy_trial_sees_its_own_noise_whatever_its_chunk(tmp_path):
+    """With observation noise each trial draws from a stream of its own: chunk sizes 2 and 3 give
+    the same records, and the noise reaches the agent (a policy that follows the human's
+    observed speed)."""
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in ("seconds_per_trial", "chunk")} for r in rs]  # noqa: E731
+    register_policy("follow-test", lambda obs: np.clip([0.5 * (obs[3] - obs[1])], -3.0, 3.0))
+    try:
+        noise = (0.0, 1.0)  # robot.v (the robot's own, exact), human.v
+        runs = [run_trials(TrialSpec("highway", "follow-test", trials=3, seed=2, chunk_size=c, observation_noise=n),
+                           tmp_path / str(k), progress=False) for k, (c, n) in enumerate(((2, noise), (3, noise), (3, ())))]
+    finally:
+        unregister("follow-test")
+    a, b, exact = (strip(r) for r in runs)
+    for ra, rb in zip(a, b):
+        for key in ra:
+            if not isinstance(ra[key], str):
+                np.testing.assert_allclose(ra[key], rb[key], atol=1e-6, rtol=0, err_msg=key)
+    assert all(abs(ra["robot_cost"] - re["robot_cost"]) > 1e-3 for ra, re in zip(a, exact))
+    assert [r["initial_state"] for r in a] == [r["initial_state"] for r in exact]
+
+
 def test_collision_threshold_leaves_out_gt_trials_whose_solve_failed():
     recs = [{"min_distance": d, "robot_fallback_steps": f, "human_fallback_steps": h}
             for d, f, h in ((0.30, 0, 0), (0.05, 2, 2), (0.20, 0, 0), (0.10, 0, 1))]

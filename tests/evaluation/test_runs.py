@@ -219,6 +219,7 @@ def _stored(tmp_path, **kw) -> Path:
     (["--backend", "ray"], ["--backend ray", "--backend local"]),
     (["--plugin", "json"], ["--plugin json", "--plugin (none)"]),
     (["--compile"], ["--compile True", "--compile False"]),
+    (["--observation-noise", "0.05"], ["--observation-noise 0.05", "--observation-noise (none)"]),
 ])
 def test_resume_with_a_conflicting_flag_is_an_error(argv, words, cli, tmp_path, capsys):
     run = _stored(tmp_path)
