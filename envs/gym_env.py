@@ -83,7 +83,9 @@ class BayesInverseEnv(EpisodeRendering, gym.Env):
 
     ## Arguments
     ``scenario`` (name), ``oracle`` (put the truth in ``info["oracle"]``; default off),
-    ``terminate_on_contact`` (default on),
+    ``terminate_on_contact`` (default on), ``observation_noise`` (the robot's observation noise:
+    a standard deviation per observed feature, or one for all, in the scenario's units; default
+    0; ``envs/noise.py``),
     ``render_mode`` (``"human"`` or ``"rgb_array"``),
     ``solver_options`` (``SolverOptions`` of the humans' solves), ``scenario_kwargs``,
     ``renderer`` (one of the scenario's ``renderers``: ``"matplotlib"``, and for the highway

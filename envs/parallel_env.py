@@ -10,6 +10,8 @@ stage cost. Versioned names: ``intersection_v0``, ``highway_v0``,
 ``version_module``). Episodes end for every agent together: terminated when the robot touches
 another vehicle (``terminate_on_contact``, default on), else truncated at the scenario's
 length; scenarios with a goal put the robot's ``is_success`` in every agent's final info.
+``observation_noise`` (``envs/noise.py``): every agent observes the other players' observed
+components with noise (the same draw for every observer), its own exactly.
 """
 from __future__ import annotations
 

@@ -23,7 +23,9 @@ batch's generator, or from its own generator where ``reset`` was given a list of
 (e.g. ``get_profile("original").scenario("intersection")``); ``human_on_failure`` and
 ``warm_start_shift`` go to the simulation (``core.BatchedSimulation``). ``oracle=True`` puts
 each episode's truth in ``info["oracle"]`` (``shell.ORACLE_KEYS``); by default the info holds
-diagnostics only.
+diagnostics only. ``observation_noise`` makes the robot's observations of the humans noisy
+(``envs/noise.py``): each episode's noise comes from its own stream, drawn at its (re)start
+from the episode's generator.
 """
 from __future__ import annotations
 
