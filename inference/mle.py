@@ -1,7 +1,9 @@
 """Maximum-likelihood inverse games: the R-MLE and BP-MLE baselines.
 
-The estimate of the hidden parameters minimizes the unweighted squared error between the
-observed window and the window the game predicts from the state before it
+The estimate of the hidden parameters minimizes the squared error between the observed
+window and the window the game predicts from the state before it (unweighted by default; with
+``MLEConfig.feature_weights``, each feature's errors weighted, e.g. by the inverse variance of
+its observation noise, ``noise_feature_weights``)
 (``observation_model.predict_window``), batched over all instances at once, by
 Gauss-Newton (Levenberg-Marquardt) steps whose Jacobian is the solver's forward-mode
 derivative (the default, ``MLEConfig.method``), or by the paper's gradient descent through
@@ -29,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart, solution_jacobian
 
@@ -84,6 +87,9 @@ class MLEConfig:
             the ``original`` profile's), the only method of the other variants.
         gn_steps, gn_damping: Levenberg-Marquardt steps per call and the initial damping
             (relative to the diagonal of ``J^T J``).
+        feature_weights: one weight > 0 per observed feature multiplying its squared errors
+            (``()``: all 1, the unweighted misfit); ``noise_feature_weights`` makes them from
+            the observation noise's standard deviations.
     """
 
     lr: float = 2.1e-2  #: gradient step size
@@ -100,6 +106,7 @@ class MLEConfig:
     method: str = "gauss-newton"
     gn_steps: int = 2
     gn_damping: float = 1e-3
+    feature_weights: tuple = ()
 
     def __post_init__(self):
         if self.observe not in OBSERVATIONS:
@@ -112,9 +119,28 @@ class MLEConfig:
             raise ValueError(f"MLEConfig.method must be one of {METHODS}, got {self.method!r}")
         if self.gn_steps < 1 or self.gn_damping <= 0:
             raise ValueError(f"MLEConfig needs gn_steps >= 1 and gn_damping > 0, got {self.gn_steps}, {self.gn_damping}")
+        w = tuple(self.feature_weights)
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or v == float("inf") for v in w):
+            raise ValueError(f"MLEConfig.feature_weights must be finite numbers > 0 (one per feature), got {self.feature_weights!r}")
+        object.__setattr__(self, "feature_weights", tuple(float(v) for v in w))
         if self.method == "gauss-newton" and not _default_variant(self):
             raise ValueError("MLEConfig.method 'gauss-newton' works with the default variant settings only "
                              "(clamp='after_step', no start-state estimate, early stop, unconverged gradients or step_known)")
+
+
+def noise_feature_weights(noise_std) -> tuple[float, ...]:
+    """MLE feature weights from the observation noise's standard deviations ``(F,)``: the inverse
+    variances, relative to the least noisy noisy feature's, so equal noise on every noisy
+    feature gives the unweighted misfit; exact features (std 0, such as the robot's own) get
+    that feature's weight, 1."""
+    std = np.asarray(noise_std, dtype=np.float64).reshape(-1)
+    if std.size == 0 or not np.isfinite(std).all() or (std < 0).any():
+        raise ValueError(f"noise_feature_weights needs finite standard deviations >= 0, got {std.tolist()}")
+    noisy = std > 0
+    if not noisy.any():
+        return tuple(1.0 for _ in std)
+    ref = std[noisy].min()
+    return tuple(float((ref / s) ** 2) if s > 0 else 1.0 for s in std)
 
 
 class MLEstimator:
@@ -134,6 +160,13 @@ class MLEstimator:
         mask = torch.ones(scenario.state_dim, dtype=torch.float64)
         mask[scenario.state_slice(scenario.robot)] = 0
         self._human_states = mask  # the start-state entries that are estimated
+        self._weights = None  # (F,) the features' weights, None: unweighted
+        if self.config.feature_weights:
+            F = self.observe(torch.zeros(1, scenario.state_dim, dtype=torch.float64)).shape[-1]
+            if len(self.config.feature_weights) != F:
+                raise ValueError(f"MLEConfig.feature_weights must have one weight per observed feature ({F}), "
+                                 f"got {len(self.config.feature_weights)}")
+            self._weights = torch.tensor(self.config.feature_weights, dtype=torch.float64)
 
     def uniform_guess(self, batch: int, generator=None) -> Tensor:
         """R-MLE initial guesses ``(B, h)``: uniform in the box (``generator``: a
@@ -150,7 +183,8 @@ class MLEstimator:
                                    self.prediction_horizon, features=self.observe,
                                    unconverged_gradients=self.config.unconverged_gradients)
         err = pred - torch.as_tensor(windows, dtype=pred.dtype)
-        return (err**2).sum((-1, -2)), sol
+        sq = err**2 if self._weights is None else err**2 * self._weights.to(err)
+        return sq.sum((-1, -2)), sol
 
     def update(self, est: Tensor, windows: Tensor, before: Tensor, theta_known: Tensor, steps: int | None = None,
                warm_start=None, with_known: bool = False):
@@ -191,7 +225,10 @@ class MLEstimator:
             pred, sol = predict_window(self.scenario, est, before, known, warm_start, self.solver_options,
                                        self.prediction_horizon, features=self.observe)
         B, W, F = pred.shape
+        scale = None if self._weights is None else self._weights.to(pred).sqrt().repeat(W)  # (W F,)
         r = (pred - torch.as_tensor(windows, dtype=pred.dtype)).reshape(B, W * F)
+        if scale is not None:
+            r = r * scale
         if not jacobian:
             return r, None, sol, None
         theta = self.scenario.with_hidden(known, est)
@@ -200,6 +237,8 @@ class MLEstimator:
         cols = [torch.func.jvp(self.observe, (window,), (tan.states[:, 1:W + 1, :, j],))[1].reshape(B, W * F)
                 for j in range(tan.states.shape[-1])]
         J = torch.stack(cols, -1)
+        if scale is not None:
+            J = J * scale[:, None]
         J = torch.where(tan.valid[:, None, None], J, torch.zeros_like(J))
         return r, J, sol, tan.unknowns
 
