@@ -110,6 +110,12 @@ class StructuredVAE(LatentPrior, nn.Module):
         if self.config.outlier_share and not self.config.outlier_variance > self.config.likelihood_variance:
             raise ValueError(f"outlier_variance must exceed likelihood_variance ({self.config.likelihood_variance}), "
                              f"got {self.config.outlier_variance!r}")
+        fv = self.config.feature_variances
+        if fv:
+            if len(fv) != Fd or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf for v in fv):
+                raise ValueError(f"feature_variances must be {Fd} finite numbers > 0 (one per observed feature), got {fv!r}")
+            if self.config.outlier_share:
+                raise ValueError("feature_variances apply to the Gaussian observation model; outlier_share must be 0")
         if not isinstance(self.config.encoder_context, bool):
             raise ValueError(f"encoder_context must be True or False, got {self.config.encoder_context!r}")
         C = self.context_dim
@@ -135,12 +141,23 @@ class StructuredVAE(LatentPrior, nn.Module):
     def normalize(self, features: Tensor) -> Tensor:
         return (features - self.feature_mean.to(features)) / self.feature_std.to(features)
 
+    @property
+    def variances(self) -> Tensor:
+        """The observation model's variance per feature ``(F,)``, normalized units
+        (``feature_variances``, or ``likelihood_variance`` for every feature)."""
+        c = self.config
+        v = c.feature_variances or (c.likelihood_variance,) * self.scenario.feature_dim
+        return torch.tensor(v, dtype=torch.float64)
+
     def negative_log_likelihood(self, err: Tensor) -> Tensor:
         """``-log p(y | theta)`` up to the constant of the Gaussian, ``(...)``, from the residuals
         ``err = normalize(y) - normalize(f(theta))`` ``(..., W, F)``: ``||err||^2 / (2 s^2)``, or
         with ``outlier_share = eps > 0`` the mixture's (``VAEConfig.outlier_share``), whose broad
-        component carries ``D / 2 log(s_o^2 / s^2)`` more (``D = W F``) relative to that constant."""
+        component carries ``D / 2 log(s_o^2 / s^2)`` more (``D = W F``) relative to that constant.
+        With ``feature_variances``: ``sum_f ||err_f||^2 / (2 s_f^2)``."""
         c = self.config
+        if c.feature_variances:
+            return (err**2 / self.variances.to(err)).sum((-1, -2)) / 2
         if not c.outlier_share:
             return (err**2).sum((-1, -2)) / (2 * c.likelihood_variance)
         return -torch.logaddexp(*robust_log_components(err, c.likelihood_variance, c.outlier_share, c.outlier_variance))
@@ -152,6 +169,8 @@ class StructuredVAE(LatentPrior, nn.Module):
         share of windows (drawn per window) of variance ``outlier_variance``."""
         c = self.config
         noise = torch.randn(shape, generator=generator, dtype=dtype)
+        if c.feature_variances:
+            return self.variances.to(dtype).sqrt() * noise
         if not c.outlier_share:
             return math.sqrt(c.likelihood_variance) * noise
         broad = torch.rand(shape[:-2], generator=generator, dtype=dtype) < c.outlier_share

@@ -77,6 +77,12 @@ class VAEConfig:
     #: whatever parameters come closest to it; the broad component bounds what one window can say
     outlier_share: float = 0.0
     outlier_variance: float = 1.0  #: s_o^2 of the broad component, normalized units (> likelihood_variance)
+    #: the observation model's variance per observed feature, normalized units (``()``: every
+    #: feature ``likelihood_variance``): where the data's observation noise differs between
+    #: features in z-scored units, ``p(y | theta) = N(y; f(theta), diag(s_f^2))``, the same per
+    #: window step. Gaussian observation model only (no ``outlier_share``); the empirical-Bayes
+    #: fits take the scalar one
+    feature_variances: tuple[float, ...] = ()
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -97,13 +103,33 @@ class VAEConfig:
         unknown = sorted(set(d) - fields)
         if unknown:
             raise ValueError(f"unknown VAEConfig entries {unknown}; known: {sorted(fields)}")
-        for k in ("encoder_hidden", "decoder_hidden"):
+        for k in ("encoder_hidden", "decoder_hidden", "feature_variances"):
             if k in d:
                 d[k] = tuple(d[k])
         if d.get("decoder") == "flow":
             raise ValueError(f"this model uses decoder='flow', a variant removed from the library (the last commit "
                              f"that had it: {REMOVED_IN}; see the docs' research log)")
         return VAEConfig(**d)
+
+
+def noise_feature_variances(noise_std, feature_std) -> tuple[float, ...]:
+    """``VAEConfig.feature_variances`` matching observation noise: the noise's standard
+    deviations ``(F,)`` (scenario units, ``envs.noise``) in a model's z-scored feature units,
+    squared, ``(noise_std / feature_std)^2``. Exact features (std 0, such as the robot's own)
+    get the smallest noisy feature's variance (the least noisy one's weight, as
+    ``mle.noise_feature_weights`` gives them), so that they are not taken as exact."""
+    import numpy as np
+
+    s = np.asarray(noise_std, dtype=np.float64).reshape(-1)
+    f = np.asarray(feature_std, dtype=np.float64).reshape(-1)
+    if s.shape != f.shape or not np.isfinite(s).all() or (s < 0).any() or not (f > 0).all():
+        raise ValueError(f"noise_feature_variances needs standard deviations >= 0 and feature scales > 0 of one "
+                         f"shape, got {s.tolist()} and {f.tolist()}")
+    v = (s / f) ** 2
+    if not (v > 0).any():
+        raise ValueError("noise_feature_variances needs some noisy feature (every standard deviation is 0)")
+    v[v == 0] = v[v > 0].min()
+    return tuple(float(x) for x in v)
 
 
 #: configuration entries of variants that did not pay and were removed, with the value that

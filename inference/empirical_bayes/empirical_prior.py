@@ -263,6 +263,8 @@ def fit_empirical_prior(model: StructuredVAE, data: WindowDataset, config: Empir
     study EM on them without solving again (``load_candidates``)."""
     cfg = config or EmpiricalPriorConfig()
     mc = model.config
+    if mc.feature_variances:
+        raise ValueError("an empirical prior is fitted with the scalar likelihood_variance; this model has feature_variances")
     if mc.decoder != "identity" or mc.latent_prior != "mixture":
         raise ValueError(f"an empirical prior is fitted for decoder 'identity' and latent_prior 'mixture', this model has "
                          f"{mc.decoder!r} and {mc.latent_prior!r}")

@@ -104,6 +104,7 @@ def reference_key(model, dataset: str, seed: int, windows: int, is_windows: int,
             # the open-loop prediction's keys are those of the references cached before it had a name
             **({"prediction": c.prediction} if c.prediction != "open_loop" else {}),
             **({"outlier_share": c.outlier_share, "outlier_variance": c.outlier_variance} if c.outlier_share else {}),
+            **({"feature_variances": list(c.feature_variances)} if c.feature_variances else {}),
             **({"proposal": "modes", "defensive": defensive,
                 "mode_probs_sha256": hashlib.sha256(np.ascontiguousarray(mode_probs, dtype=np.float64).tobytes()).hexdigest()}
                if mode_probs is not None else {})}

@@ -39,7 +39,7 @@ from ..vae import DECODERS, LATENT_PRIORS, StructuredVAE, VAEConfig, default_con
 
 #: the fields of ``VAEConfig`` a training run may set (``TrainConfig.vae``, the command's flags)
 VAE_FIELDS = ("latent_dim", "prediction_horizon", "likelihood_variance", "posterior_components", "preactivation_bound",
-              "decoder", "latent_prior", "prior_components")
+              "decoder", "latent_prior", "prior_components", "feature_variances")
 
 
 @dataclass(frozen=True)
@@ -96,6 +96,7 @@ class TrainConfig:
         unknown = sorted(set(pairs) - set(VAE_FIELDS))
         if unknown:
             raise ValueError(f"TrainConfig.vae: unknown field(s) {unknown}; a run may set {list(VAE_FIELDS)}")
+        pairs = {k: tuple(v) if isinstance(v, list) else v for k, v in pairs.items()}
         object.__setattr__(self, "vae", tuple(sorted(pairs.items())))
         if self.init_encoder and not self.init:
             raise ValueError("init_encoder needs init (the model whose decoder and prior the run starts from)")
@@ -330,6 +331,9 @@ def main(argv=None) -> None:
     vae.add_argument("--latent-dim", type=positive_int, help="latent size (default: the scenario's, 16 or 1; an identity decoder's: the hidden parameters')")
     vae.add_argument("--prediction-horizon", type=non_negative_int, help="horizon of the decoder's game (0: the bare game; default: the scenario's)")
     vae.add_argument("--likelihood-variance", type=positive_float, help="observation model variance, normalized units (default 0.5)")
+    vae.add_argument("--feature-variances", type=positive_float, nargs="+", default=None, metavar="VAR",
+                     help="the observation model's variance per observed feature, normalized units (in place of "
+                          "--likelihood-variance; e.g. the data's observation noise, noise_feature_variances)")
     vae.add_argument("--posterior-components", type=positive_int, help="Gaussian components of the posterior q(z | y) (default 1, the paper's)")
     vae.add_argument("--preactivation-bound", type=non_negative_float,
                      help="penalize the decoder's pre-tanh outputs beyond this bound (default 0: none, the paper's)")
