@@ -38,6 +38,7 @@ bench: setup
 	$(PY) benchmarks/solver.py
 	$(PY) benchmarks/envs.py
 	$(PY) benchmarks/inference.py
+	$(PY) benchmarks/agents.py
 	$(PY) benchmarks/rl.py
 	$(PY) benchmarks/evaluate.py
 

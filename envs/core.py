@@ -35,8 +35,8 @@ observation windows and datasets are cut from.
 
 Observation noise (``observation_noise``, a standard deviation per observed feature; default
 0): each episode draws its noise for the whole episode at its reset from a stream of its own
-(seeded from the episode's generator), and ``observation(observer)`` gives what an observer
-senses, the other players' observed components noisy (``noise.py``). The simulation itself,
+(spawned from the episode's generator, whose own draws it leaves as they are), and
+``observation(observer)`` gives what an observer senses, the other players' observed components noisy (``noise.py``). The simulation itself,
 ``states``, ``window()``, the humans' solves, rewards and contact use the true states.
 """
 from __future__ import annotations
@@ -124,6 +124,7 @@ class BatchedSimulation:
         is. Invalid options raise ``ValueError``.
         """
         B = self.B
+        self._check_noise_rng(rng)
         x0, theta, modes = self._episodes(rng, B, x0, theta, modes)
         self.theta = torch.as_tensor(theta, dtype=torch.float64, device=self.device)
         self.modes = torch.as_tensor(modes, dtype=torch.long, device=self.device)
@@ -147,12 +148,13 @@ class BatchedSimulation:
         """Observations are noisy (some ``noise_std`` > 0)."""
         return bool((self.noise_std > 0).any())
 
-    def _draw_noise(self, rng, n: int) -> Tensor:
-        """Noise ``(n, steps + 1, F)`` of ``n`` episodes, each from a stream seeded from its generator."""
-        if rng is None:
+    def _check_noise_rng(self, rng) -> None:
+        if self.noisy and rng is None:  # before any state changes
             raise ValueError("noisy observations need a generator to draw the noise from; got rng=None")
-        seeds = obs_noise.stream_seeds(rng, n)
-        z = obs_noise.draw(seeds, self.scenario.episode_steps + 1, self.noise_std)
+
+    def _draw_noise(self, rng, n: int) -> Tensor:
+        """Noise ``(n, steps + 1, F)`` of ``n`` episodes, each from a stream spawned from its generator."""
+        z = obs_noise.draw(obs_noise.streams(rng, n), self.scenario.episode_steps + 1, self.noise_std)
         return torch.as_tensor(z, dtype=torch.float64, device=self.device)
 
     def reset_episodes(self, episodes, rng, x0: np.ndarray | None = None, theta: np.ndarray | None = None,
@@ -166,6 +168,7 @@ class BatchedSimulation:
         idx = _episode_indices(episodes, self.B)
         if not len(idx):
             return
+        self._check_noise_rng(rng)
         x0, theta, modes = self._episodes(rng, len(idx), x0, theta, modes)
         dev, i = self.device, torch.as_tensor(idx, dtype=torch.long, device=self.device)
         self.theta[i] = torch.as_tensor(theta, dtype=torch.float64, device=dev)

@@ -89,18 +89,19 @@ class WindowDataset:
         ``extra``: more arrays to keep in the same file under their own names (``load`` ignores
         them; e.g. ``sleep_simulations.save_episode_simulations``'s latents)."""
         extra = extra or {}
-        clash = sorted(set(extra) & set(_FIELDS))
+        clash = sorted(set(extra) & (set(_FIELDS) | {"observation_noise"}))
         if clash:
             raise ValueError(f"extra fields may not replace the dataset's own: {clash}")
         path = Path(path).expanduser()
         if not path.name.endswith(".npz"):
             path = path.with_name(path.name + ".npz")
         path.parent.mkdir(parents=True, exist_ok=True)
+        # kept only where there is noise: a noise-free file is the format it was before
+        noise = {"observation_noise": self.observation_noise} if (self.observation_noise > 0).any() else {}
         np.savez_compressed(
             path, windows=self.windows, before=self.before, theta=self.theta, modes=self.modes, episode=self.episode,
             start=self.start, config=json.dumps(self.config, sort_keys=True), train_episodes=self.train_episodes,
-            feature_names=json.dumps(list(self.feature_names)), format_version=FORMAT_VERSION,
-            observation_noise=self.observation_noise, **extra,
+            feature_names=json.dumps(list(self.feature_names)), format_version=FORMAT_VERSION, **noise, **extra,
         )
         return path
 
@@ -247,7 +248,7 @@ def slice_windows(scenario: Scenario, states: np.ndarray, theta: np.ndarray, mod
     std = obs_noise.noise_std(scenario, observation_noise)
     E, S1, _ = states.shape
     if (std > 0).any():
-        z = obs_noise.draw([episode_seed(seed, e, NOISE_STREAM) for e in range(E)], S1, std)
+        z = obs_noise.draw([np.random.default_rng(episode_seed(seed, e, NOISE_STREAM)) for e in range(E)], S1, std)
         states = obs_noise.add_noise(scenario, states, z, scenario.robot)
     W = scenario.window
     starts = np.arange(S1 - W)

@@ -45,21 +45,22 @@ def noise_std(scenario, noise) -> np.ndarray:
     return arr
 
 
-def stream_seeds(rng, n: int) -> list[int]:
-    """One seed per episode for its noise stream, drawn from ``rng``: a numpy ``Generator`` (the
-    batch's, ``n`` seeds) or ``n`` of them (one each, so an episode's noise depends on its own
-    generator alone)."""
+def streams(rng, n: int) -> list[np.random.Generator]:
+    """One noise stream per episode, spawned from ``rng`` (``Generator.spawn``: child streams of
+    its seed sequence, which leave its own draws, the episodes' states and parameters, as they
+    are): a numpy ``Generator`` (the batch's, ``n`` children) or ``n`` of them (one child each,
+    so an episode's noise depends on its own generator alone)."""
     if isinstance(rng, np.random.Generator):
-        return [int(s) for s in rng.integers(0, 2**63, size=n, dtype=np.int64)]
+        return rng.spawn(n)
     rngs = list(rng)
     if len(rngs) != n:
         raise ValueError(f"{n} episodes need {n} generators for their noise, got {len(rngs)}")
-    return [int(g.integers(0, 2**63, dtype=np.int64)) for g in rngs]
+    return [g.spawn(1)[0] for g in rngs]
 
 
-def draw(seeds: Sequence[int], steps: int, std: np.ndarray) -> np.ndarray:
-    """Noise ``(E, steps, F)`` of episodes seeded by ``seeds``, scaled by ``std (F,)``."""
-    return np.stack([np.random.default_rng(int(s)).standard_normal((steps, len(std))) * std for s in seeds])
+def draw(generators: Sequence[np.random.Generator], steps: int, std: np.ndarray) -> np.ndarray:
+    """Noise ``(E, steps, F)`` of episodes, one stream each, scaled by ``std (F,)``."""
+    return np.stack([g.standard_normal((steps, len(std))) * std for g in generators])
 
 
 def state_entries(scenario, observer: int | None) -> tuple[list[int], list[int]]:

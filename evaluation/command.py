@@ -70,7 +70,7 @@ from bayes_inverse.evaluation.profiles import PROFILES
 
 from bayes_inverse.cli import non_negative_int, positive_int
 
-from .harness import BACKENDS, RunFolderInUse, import_plugins, split_policy
+from .harness import BACKENDS, RunFolderInUse, canonical_noise, import_plugins, split_policy
 from .study import EvalConfig, RunFolderMismatch, check_config, config_from_json, run_study
 
 QUICK_TRIALS = 24
@@ -151,8 +151,7 @@ def _agents(ap: argparse.ArgumentParser, names, policies=()) -> tuple[str, ...]:
 
 def _noise(values) -> tuple[float, ...]:
     """``--observation-noise`` as stored in ``config.json``: ``()`` for none or all zeros."""
-    values = tuple(float(v) for v in (values or ()))
-    return () if all(v == 0 for v in values) else values
+    return canonical_noise(values)
 
 
 def _resume_config(ap: argparse.ArgumentParser, args) -> tuple[EvalConfig, Path]:

@@ -80,6 +80,7 @@ class TrialSpec:
     def __post_init__(self):
         if not isinstance(self.compile, bool):
             raise ValueError(f"TrialSpec.compile must be a bool, got {self.compile!r}")
+        object.__setattr__(self, "observation_noise", canonical_noise(self.observation_noise))
         for name, lo in (("trials", 1), ("chunk_size", 1), ("seed", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -149,6 +150,16 @@ def run_chunk(spec: TrialSpec, k: int, first: int, n: int) -> tuple[list[dict], 
 #: second thread buys nothing for one solver process, and more busy threads than cores slow
 #: every process down many times (``docs/benchmarks.md``)
 TASK_THREADS = 1
+
+
+def canonical_noise(noise) -> tuple[float, ...]:
+    """A configuration's observation noise as stored: a tuple of floats, ``()`` where every entry
+    is 0 (exact observations); ``ValueError`` for anything but numbers."""
+    try:
+        values = tuple(float(v) for v in (noise or ()))
+    except (TypeError, ValueError):
+        raise ValueError(f"observation_noise must be a sequence of numbers, got {noise!r}") from None
+    return () if all(v == 0 for v in values) else values
 
 
 def spec_noise(noise: tuple):

@@ -13,7 +13,16 @@ from bayes_inverse.envs.noise import noise_std
 from bayes_inverse.evaluation.profiles import PROFILES, get_profile
 
 from . import analysis, figures, tables
-from .harness import BACKENDS, TrialSpec, import_plugins, load_arrays, run_folder_lock, run_trials, spec_noise
+from .harness import (
+    BACKENDS,
+    TrialSpec,
+    canonical_noise,
+    import_plugins,
+    load_arrays,
+    run_folder_lock,
+    run_trials,
+    spec_noise,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,8 +88,8 @@ def check_config(cfg: EvalConfig) -> None:
     if cfg.profile not in PROFILES:
         raise ValueError(f"unknown profile {cfg.profile!r}; profiles are {sorted(PROFILES)}")
     PROFILES[cfg.profile].check_scenario(cfg.scenario)
-    if not isinstance(cfg.observation_noise, tuple):
-        raise ValueError(f"observation_noise must be a tuple of numbers, got {cfg.observation_noise!r}")
+    if canonical_noise(cfg.observation_noise) != tuple(cfg.observation_noise):
+        raise ValueError(f"observation_noise must be a tuple of numbers, () for none, got {cfg.observation_noise!r}")
     if cfg.observation_noise:
         noise_std(PROFILES[cfg.profile].scenario(cfg.scenario), spec_noise(cfg.observation_noise))
     import_plugins(cfg.plugins, cfg.policies)
@@ -320,4 +329,6 @@ def _jsonable(cfg: EvalConfig) -> dict:
     d["plugins"] = list(cfg.plugins)
     d["policies"] = list(cfg.policies)
     d["observation_noise"] = list(cfg.observation_noise)
+    if not d["observation_noise"]:  # a run with exact observations keeps the config.json it had
+        del d["observation_noise"]
     return d

@@ -29,6 +29,7 @@ as before these settings existed (``MLEstimator._update``).
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -120,7 +121,7 @@ class MLEConfig:
         if self.gn_steps < 1 or self.gn_damping <= 0:
             raise ValueError(f"MLEConfig needs gn_steps >= 1 and gn_damping > 0, got {self.gn_steps}, {self.gn_damping}")
         w = tuple(self.feature_weights)
-        if any(isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or v == float("inf") for v in w):
+        if any(isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 < v < float("inf") for v in w):
             raise ValueError(f"MLEConfig.feature_weights must be finite numbers > 0 (one per feature), got {self.feature_weights!r}")
         object.__setattr__(self, "feature_weights", tuple(float(v) for v in w))
         if self.method == "gauss-newton" and not _default_variant(self):

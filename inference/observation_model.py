@@ -31,7 +31,7 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
-from bayes_inverse.envs.core import BatchedSimulation
+from bayes_inverse.envs.core import BOUND_TOLERANCE, BatchedSimulation
 from bayes_inverse.solver import GameSolution, SolverOptions, TrajectoryGame, WarmStart, solve
 
 Tensor = torch.Tensor
@@ -137,7 +137,12 @@ def rollout_window(scenario, theta_hidden: Tensor, before: Tensor, theta_known: 
     with torch.no_grad():
         theta = scenario.with_hidden(theta_known.to(torch.float64), theta_hidden.to(torch.float64))
         sim = BatchedSimulation(scenario, before.shape[0], external=(), solver_options=solver_options, device=before.device)
-        sim.reset(None, x0=before, theta=theta)
+        # a noisy observed start state may lie past a speed bound, where the episodes' own states
+        # cannot: such entries start at the bound (within the tolerance nothing changes)
+        lo, hi = (torch.as_tensor(b, dtype=torch.float64, device=before.device) for b in sim.state_bounds)
+        x0 = before.to(torch.float64)
+        x0 = torch.where(x0 > hi + BOUND_TOLERANCE, hi, torch.where(x0 < lo - BOUND_TOLERANCE, lo, x0))
+        sim.reset(None, x0=x0, theta=theta)
         iterations = torch.stack([sim.step({}).solver_iterations for _ in range(W)], -1)
         report = Rollout(sim.fallbacks == 0, sim.fallbacks.clone(), iterations)
         return (features or scenario.observe)(sim.states[:, 1 : W + 1]), report

@@ -196,7 +196,12 @@ def log_likelihood(model: StructuredVAE, theta_h: Tensor, windows: Tensor, befor
         out[sl] = torch.where(ok, ll, torch.full_like(ll, -math.inf))
         if parts is not None:
             sq = torch.stack([(err[..., cols] ** 2).sum((-1, -2)) for cols in feature_blocks], -1)
-            part = -sq / (2 * model.config.likelihood_variance)
+            if model.config.feature_variances:
+                v = model.variances.to(err)
+                sq = torch.stack([(err[..., cols] ** 2 / v[cols]).sum((-1, -2)) for cols in feature_blocks], -1)
+                part = -sq / 2
+            else:
+                part = -sq / (2 * model.config.likelihood_variance)
             parts[sl] = torch.where(ok[..., None] & torch.isfinite(part), part, torch.full_like(part, -math.inf))
     if parts is None:
         return out

@@ -44,6 +44,7 @@ through the ELBO's bound; the encoder is then trained on the ELBO with that prio
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -112,7 +113,7 @@ class StructuredVAE(LatentPrior, nn.Module):
                              f"got {self.config.outlier_variance!r}")
         fv = self.config.feature_variances
         if fv:
-            if len(fv) != Fd or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf for v in fv):
+            if len(fv) != Fd or any(isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 < v < math.inf for v in fv):
                 raise ValueError(f"feature_variances must be {Fd} finite numbers > 0 (one per observed feature), got {fv!r}")
             if self.config.outlier_share:
                 raise ValueError("feature_variances apply to the Gaussian observation model; outlier_share must be 0")

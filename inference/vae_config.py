@@ -85,7 +85,10 @@ class VAEConfig:
     feature_variances: tuple[float, ...] = ()
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        if not d["feature_variances"]:  # the scalar model's files stay as they were
+            del d["feature_variances"]
+        return d
 
     @staticmethod
     def from_dict(d: dict) -> VAEConfig:

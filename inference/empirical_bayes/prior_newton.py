@@ -206,6 +206,8 @@ def model_newton_adapter(model, unit_residuals: Callable[[Tensor], tuple[Tensor,
     (``window_precisions`` of its variance and outlier share) and its log-likelihood summed over
     a unit's windows."""
     c = model.config
+    if c.feature_variances:
+        raise ValueError("the Newton proposals take the scalar likelihood_variance; this model has feature_variances")
     return newton_adapter(unit_residuals, fit,
                           lambda e: window_precisions(e, c.likelihood_variance, c.outlier_share, c.outlier_variance),
                           lambda e: -model.negative_log_likelihood(e).double().sum(1), widen, std_floor, iterations,

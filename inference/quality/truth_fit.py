@@ -41,7 +41,10 @@ def misfit_at_truth(model, truth: Tensor, windows: Tensor, before: Tensor, theta
     if truth.ndim != 2 or truth.shape[0] != windows.shape[0]:
         raise ValueError(f"truth must be (B, h) with one row per window ({windows.shape[0]}), got {tuple(truth.shape)}")
     err, ok = residuals(model, truth[:, None], windows, before, theta_known, batch, solver_options)
-    m = (err[:, 0] ** 2 / model.variances.to(err)).sum((-1, -2))
+    if model.config.feature_variances:
+        m = (err[:, 0] ** 2 / model.variances.to(err)).sum((-1, -2))
+    else:
+        m = (err[:, 0] ** 2).sum((-1, -2)) / model.config.likelihood_variance
     return torch.where(ok[:, 0] & torch.isfinite(m), m, torch.full_like(m, math.inf))
 
 

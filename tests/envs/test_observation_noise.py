@@ -149,3 +149,41 @@ def test_a_noisy_dataset_is_the_clean_one_plus_consistent_noise(tmp_path):
     back = WindowDataset.load(path, sc)
     np.testing.assert_array_equal(back.observation_noise, [STD] * 4)
     assert (WindowDataset.load(clean.save(tmp_path / "clean"), sc).observation_noise == 0).all()
+
+
+def test_noise_leaves_the_episodes_drawn_as_they_are():
+    """The noise streams are spawned, not drawn, from the episodes' generators: later resets and
+    autoresets start the same episodes with noise as without."""
+    envs = {s: gym.make("BayesInverse/Highway-v0", observation_noise=s).unwrapped for s in (0.0, 0.5)}
+    starts = {s: [] for s in envs}
+    for s, env in envs.items():
+        env.reset(seed=11)
+        for _ in range(3):
+            env.reset()
+            starts[s].append(np.concatenate([env.sim.states[0, 0].numpy(), env.sim.theta[0].numpy()]))
+    np.testing.assert_array_equal(np.stack(starts[0.0]), np.stack(starts[0.5]))
+    vec = {s: BayesInverseVectorEnv(num_envs=2, scenario="highway", observation_noise=s) for s in (0.0, 0.5)}
+    for v in vec.values():
+        v.reset(seed=[1, 2])
+        v.sim.reset_episodes([0], v._episode_rngs[:1])
+    np.testing.assert_array_equal(vec[0.0].sim.states[:, 0].numpy(), vec[0.5].sim.states[:, 0].numpy())
+
+
+def test_a_noisy_reset_without_a_generator_fails_before_changing_anything():
+    sim = BayesInverseVectorEnv(num_envs=2, scenario="highway", observation_noise=0.5).sim
+    sim.reset(np.random.default_rng(0))
+    before = sim.states.clone()
+    with pytest.raises(ValueError, match="need a generator"):
+        sim.reset(None, x0=before[:, 0].numpy(), theta=sim.theta.numpy())
+    with pytest.raises(ValueError, match="need a generator"):
+        sim.reset_episodes([1], None, x0=before[1:, 0].numpy(), theta=sim.theta[1:].numpy())
+    assert (sim.states == before).all()
+
+
+def test_a_noise_free_dataset_file_has_no_noise_field(tmp_path):
+    sc = make_scenario("highway")
+    data, _ = generate_dataset(sc, episodes=1, seed=0, progress=False)
+    with np.load(data.save(tmp_path / "d"), allow_pickle=False) as f:
+        assert "observation_noise" not in f.files
+    with pytest.raises(ValueError, match="may not replace"):
+        data.save(tmp_path / "e", extra={"observation_noise": np.zeros(2)})
