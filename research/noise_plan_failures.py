@@ -1,0 +1,55 @@
+"""How often GT's own plans fail on noisy observed states (issue 56).
+
+GT plans with the true parameters from the observation's ``state``; with observation noise
+that state is noisy. For each level S (z-scored units of the scenario's paper VAE, as in
+``noise_pilot.py``) runs ``--episodes`` GT episodes in one batch and prints the share of the
+robot's solves that did not converge, over the episode and over its first 15 steps, with the
+solver statuses.
+
+    .venv/bin/python research/noise_plan_failures.py --levels 0 0.03 0.1 0.3 --episodes 16
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+
+import numpy as np
+import torch
+from bayes_inverse.agents import make
+from bayes_inverse.envs import make_scenario
+from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
+from bayes_inverse.solver.result import Status
+from noise_pilot import noise_of
+
+
+def failures(sc, s: float, episodes: int) -> dict:
+    agent = make("GT", sc, seed=0)
+    env = BayesInverseVectorEnv(num_envs=episodes, scenario=sc, oracle=True, terminate_on_contact=False,
+                                observation_noise=noise_of(sc, s) or 0.0)
+    obs, info = env.reset(seed=list(range(episodes)))
+    agent.reset(obs, info, seeds=list(range(episodes)))
+    statuses, failed = collections.Counter(), np.zeros(sc.episode_steps)
+    for t in range(sc.episode_steps):
+        u = agent.act(obs, info)
+        statuses.update(Status(int(v)).name for v in agent.last_solution.status)
+        failed[t] = float((~agent.last_solution.converged).sum())
+        obs, _, _, _, info = env.step(u)
+    return {"not_converged_share": failed.sum() / (sc.episode_steps * episodes),
+            "first_15_steps_share": failed[:15].sum() / (15 * episodes), "statuses": dict(statuses)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="intersection")
+    ap.add_argument("--levels", type=float, nargs="+", default=[0.0, 0.03, 0.1, 0.3])
+    ap.add_argument("--episodes", type=int, default=16)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    sc = make_scenario(args.scenario)
+    for s in args.levels:
+        print(json.dumps({"level": s, **failures(sc, s, args.episodes)}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
