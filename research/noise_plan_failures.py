@@ -4,9 +4,12 @@ GT plans with the true parameters from the observation's ``state``; with observa
 that state is noisy. For each level S (z-scored units of the scenario's paper VAE, as in
 ``noise_pilot.py``) runs ``--episodes`` GT episodes in one batch and prints the share of the
 robot's solves that did not converge, over the episode and over its first 15 steps, with the
-solver statuses.
+solver statuses. ``--lane-margin M`` (intersection only) tests the cause: before GT plans, the
+human's observed ``px`` is moved back inside its incoming lane's wall, ``px <= -r - M``,
+while the human is still north of the crossing lane (``py > -r``).
 
     .venv/bin/python research/noise_plan_failures.py --levels 0 0.03 0.1 0.3 --episodes 16
+    .venv/bin/python research/noise_plan_failures.py --levels 0.1 0.3 --lane-margin 0.005
 """
 from __future__ import annotations
 
@@ -23,8 +26,20 @@ from bayes_inverse.solver.result import Status
 from noise_pilot import noise_of
 
 
-def failures(sc, s: float, episodes: int) -> dict:
+def lane_clamped(game_states, r: float, margin: float):
+    """``game_states`` with the human's ``px`` (state entry 4) kept inside its incoming lane."""
+    def states(game, x):
+        x = x.clone()
+        north = x[:, 5] > -r
+        x[:, 4] = torch.where(north, x[:, 4].clamp(max=-r - margin), x[:, 4])
+        return game_states(game, x)
+    return states
+
+
+def failures(sc, s: float, episodes: int, lane_margin: float | None = None) -> dict:
     agent = make("GT", sc, seed=0)
+    if lane_margin is not None:
+        agent.game_states = lane_clamped(agent.game_states, 0.08, lane_margin)
     env = BayesInverseVectorEnv(num_envs=episodes, scenario=sc, oracle=True, terminate_on_contact=False,
                                 observation_noise=noise_of(sc, s) or 0.0)
     obs, info = env.reset(seed=list(range(episodes)))
@@ -44,11 +59,13 @@ def main() -> None:
     ap.add_argument("--scenario", default="intersection")
     ap.add_argument("--levels", type=float, nargs="+", default=[0.0, 0.03, 0.1, 0.3])
     ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--lane-margin", type=float, default=None, help="intersection: clamp the human's px inside its lane")
     args = ap.parse_args()
     torch.set_num_threads(1)
     sc = make_scenario(args.scenario)
     for s in args.levels:
-        print(json.dumps({"level": s, **failures(sc, s, args.episodes)}), flush=True)
+        print(json.dumps({"level": s, "lane_margin": args.lane_margin, **failures(sc, s, args.episodes, args.lane_margin)}),
+              flush=True)
 
 
 if __name__ == "__main__":
