@@ -136,7 +136,8 @@ class GamePlanner(Agent):
         """Robot controls ``(B, m)`` of ``game`` (default: ``planning_game``'s) with ``theta`` from
         ``x``, and the fallback mask."""
         game = self.planning_game(False) if game is None else game
-        sol = solve(game, self.game_states(game, x), theta, warm_start=self._warm, options=self.solver_options)
+        start = self.scenario.admissible_states(x, self.scenario.robot) if self.settings.start_state == "admissible" else x
+        sol = solve(game, self.game_states(game, start), theta, warm_start=self._warm, options=self.solver_options)
         self.last_solution = sol
         self._warm = shift_warm_start(game, sol, steps=self.settings.warm_start_shift)
         return self._apply(x, self.robot_controls(game, sol), sol.converged, on_failure)

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 GT_ON_FAILURE = ("brake", "unconverged_plan")
 #: the robot's brake when a plan from an estimate fails (``PlannerSettings.robot_on_failure``)
 ROBOT_ON_FAILURE = ("brake", "max_deceleration")
+#: the state the planners' games start from (``PlannerSettings.start_state``)
+START_STATES = ("observed", "admissible")
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,10 @@ class PlannerSettings:
         mle_solver: overrides of the MLE's inner solver options (``inference.mle.DEFAULT_SOLVER``).
         mle_prediction_horizon: the MLE's prediction game horizon (``None``: the VAE's; 0: the bare
             game). Agents given one explicitly keep theirs.
+        start_state: the state the robot's games start from: ``"observed"`` (the observation's
+            ``state`` as it is, the paper's) or ``"admissible"`` (the other players moved to the
+            nearest state the game admits, ``Scenario.admissible_states``: for noisy
+            observations, where a state across a lane's wall makes the game infeasible).
     """
 
     model: str | None = None
@@ -48,9 +54,11 @@ class PlannerSettings:
     mle: tuple = ()
     mle_solver: tuple = ()
     mle_prediction_horizon: int | None = None
+    start_state: str = "observed"
 
     def __post_init__(self):
-        for field, allowed in (("gt_on_failure", GT_ON_FAILURE), ("robot_on_failure", ROBOT_ON_FAILURE)):
+        for field, allowed in (("gt_on_failure", GT_ON_FAILURE), ("robot_on_failure", ROBOT_ON_FAILURE),
+                               ("start_state", START_STATES)):
             if getattr(self, field) not in allowed:
                 raise ValueError(f"PlannerSettings.{field} must be one of {allowed}, got {getattr(self, field)!r}")
         if self.warm_start_shift not in (0, 1):

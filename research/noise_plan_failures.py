@@ -10,6 +10,10 @@ while the human is still north of the crossing lane (``py > -r``).
 
     .venv/bin/python research/noise_plan_failures.py --levels 0 0.03 0.1 0.3 --episodes 16
     .venv/bin/python research/noise_plan_failures.py --levels 0.1 0.3 --lane-margin 0.005
+    .venv/bin/python research/noise_plan_failures.py --levels 0.03 0.1 0.3 --start-state admissible
+
+``--start-state admissible`` plans with ``PlannerSettings(start_state="admissible")``, the
+library's version of the clamp (``Scenario.admissible_states``).
 """
 from __future__ import annotations
 
@@ -19,7 +23,7 @@ import json
 
 import numpy as np
 import torch
-from bayes_inverse.agents import make
+from bayes_inverse.agents import PlannerSettings, make
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 from bayes_inverse.solver.result import Status
@@ -36,8 +40,8 @@ def lane_clamped(game_states, r: float, margin: float):
     return states
 
 
-def failures(sc, s: float, episodes: int, lane_margin: float | None = None) -> dict:
-    agent = make("GT", sc, seed=0)
+def failures(sc, s: float, episodes: int, lane_margin: float | None = None, start_state: str = "observed") -> dict:
+    agent = make("GT", sc, seed=0, settings=PlannerSettings(start_state=start_state))
     if lane_margin is not None:
         agent.game_states = lane_clamped(agent.game_states, 0.08, lane_margin)
     env = BayesInverseVectorEnv(num_envs=episodes, scenario=sc, oracle=True, terminate_on_contact=False,
@@ -60,12 +64,13 @@ def main() -> None:
     ap.add_argument("--levels", type=float, nargs="+", default=[0.0, 0.03, 0.1, 0.3])
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--lane-margin", type=float, default=None, help="intersection: clamp the human's px inside its lane")
+    ap.add_argument("--start-state", default="observed", choices=["observed", "admissible"])
     args = ap.parse_args()
     torch.set_num_threads(1)
     sc = make_scenario(args.scenario)
     for s in args.levels:
-        print(json.dumps({"level": s, "lane_margin": args.lane_margin, **failures(sc, s, args.episodes, args.lane_margin)}),
-              flush=True)
+        res = failures(sc, s, args.episodes, args.lane_margin, args.start_state)
+        print(json.dumps({"level": s, "lane_margin": args.lane_margin, "start_state": args.start_state, **res}), flush=True)
 
 
 if __name__ == "__main__":

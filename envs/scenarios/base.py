@@ -274,6 +274,23 @@ class Scenario(abc.ABC):
         self._mode_components_cache = (mean, std, log_weight)
         return self._mode_components_cache
 
+    def admissible_states(self, states: torch.Tensor, observer: int, margin: float = 0.005) -> torch.Tensor:
+        """Joint states ``(B, n)`` (torch) with the players other than ``observer`` moved to the
+        nearest state the scenario's game admits from its first stage on: here each within its
+        model's state bounds (a speed a noisy observation put past a bound at the bound).
+        Scenarios with state constraints of their own add them (the intersections: the lanes). For
+        planning from noisy observations (``PlannerSettings.start_state = "admissible"``); an
+        admissible state comes back as it is."""
+        out = states.clone()
+        for i, d in enumerate(self.game.dynamics.subsystems):
+            if i == observer:
+                continue
+            sl = self.state_slice(i)
+            lo = torch.as_tensor(d.state_lower, dtype=states.dtype, device=states.device)
+            hi = torch.as_tensor(d.state_upper, dtype=states.dtype, device=states.device)
+            out[:, sl] = torch.maximum(torch.minimum(out[:, sl], hi), lo)
+        return out
+
     def safe_controls(self, states: torch.Tensor) -> torch.Tensor:
         """Fallback joint controls ``(B, m)``: every player brakes toward standstill, no steering."""
         out = []

@@ -27,6 +27,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from bayes_inverse.solver import (
     CollisionHinge,
     ControlEffort,
@@ -209,6 +210,31 @@ class IntersectionEpisodes:
         within their goal boxes."""
         half = self.settings.game.geometry.road_length / 2
         return np.concatenate([[-half, -half], self.hidden_low]), np.concatenate([[half, half], self.hidden_high])
+
+    def admissible_states(self, states, observer: int, margin: float = 0.005):
+        """``Scenario.admissible_states``, and each human other than ``observer`` inside its lane
+        union (``Approach.lane_union``: its incoming lane or the lane after its left turn, walls
+        shifted in by ``r``): a position that violates the game's smooth union constraint is
+        moved along the normal of the nearer wall to ``margin`` inside it (the nearest point of the
+        union with that margin). A standing human observed across its wall would make the game
+        infeasible: it cannot move back within one step. Positions the constraint admits stay."""
+        out = super().admissible_states(states, observer, margin)
+        cfg = self.settings.game
+        r, kappa = cfg.geometry.vehicle_radius, cfg.union_sharpness
+        for k, approach in enumerate(self.approaches):
+            player = k + 1
+            if player == observer:
+                continue
+            o = self.game.structure.xoff[player]
+            p = out[:, o:o + 2]
+            A = torch.tensor([rotate(a, approach.quarter_turns) for a in ((-1.0, 0.0), (0.0, -1.0))], dtype=p.dtype)
+            lin = p @ A.T - r  # (B, 2): each wall's signed distance (the lane_union's rows)
+            outside = torch.logsumexp(kappa * lin, -1) / kappa < 0  # the game's constraint violated
+            need = margin - lin  # how far each wall's half-plane (with the margin) is
+            j = need.argmin(-1)
+            step = need.gather(1, j[:, None]) * A[j]
+            out[:, o:o + 2] = torch.where(outside[:, None], p + step, p)
+        return out
 
     def _set_episodes(self, g: IntersectionGeometry) -> None:
         self.contact_distance = float(g.vehicle_radius)
