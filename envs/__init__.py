@@ -2,7 +2,8 @@
 
 - ``scenarios``: what each scenario declares (game, hidden parameters and prior, initial
   states, observations, episode length).
-- ``core.BatchedSimulation``: B episodes in lockstep, humans by model-predictive game play.
+- ``core.BatchedSimulation``: B episodes in lockstep, humans by model-predictive game play;
+  ``checks``: the checks of what callers pass it; ``noise``: observation noise.
 - ``gym_env.BayesInverseEnv`` / ``vector_env.BayesInverseVectorEnv``: Gymnasium single-agent
   and native vector environments (registered as ``BayesInverse/Intersection-v0`` & co.).
 - ``parallel_env.BayesInverseParallelEnv``: PettingZoo parallel environments

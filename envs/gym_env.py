@@ -10,7 +10,8 @@ import gymnasium as gym
 import numpy as np
 from bayes_inverse.solver import SolverOptions
 
-from .core import BatchedSimulation, as_real_array
+from .checks import as_real_array
+from .core import BatchedSimulation
 from .observation import ObservationLayout
 from .scenarios import make_scenario
 from .scenarios.base import check_renderer

@@ -23,7 +23,8 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from .core import BatchedSimulation, as_real_array
+from .checks import as_real_array
+from .core import BatchedSimulation
 from .observation import ObservationLayout
 from .scenarios import make_scenario
 from .scenarios.base import check_renderer

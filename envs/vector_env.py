@@ -35,7 +35,8 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .core import BatchedSimulation, as_real_array
+from .checks import as_real_array
+from .core import BatchedSimulation
 from .observation import ObservationLayout
 from .scenarios import Scenario, make_scenario
 from .scenarios.base import check_renderer

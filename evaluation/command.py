@@ -149,11 +149,6 @@ def _agents(ap: argparse.ArgumentParser, names, policies=()) -> tuple[str, ...]:
     return agents
 
 
-def _noise(values) -> tuple[float, ...]:
-    """``--observation-noise`` as stored in ``config.json``: ``()`` for none or all zeros."""
-    return canonical_noise(values)
-
-
 def _resume_config(ap: argparse.ArgumentParser, args) -> tuple[EvalConfig, Path]:
     out = Path(args.resume)
     cfg_path = out / "config.json"
@@ -185,7 +180,7 @@ def _resume_config(ap: argparse.ArgumentParser, args) -> tuple[EvalConfig, Path]
         "--policy": (_policies(ap, args.policy) if args.policy else None, cfg.policies),
         "--profile": (args.profile, cfg.profile),
         "--compile": (args.compile, cfg.compile),
-        "--observation-noise": (_noise(args.observation_noise) if args.observation_noise else None, cfg.observation_noise),
+        "--observation-noise": (canonical_noise(args.observation_noise) if args.observation_noise else None, cfg.observation_noise),
     }
     for flag, pair in given.items():
         if pair is None or pair[0] is None:
@@ -218,7 +213,7 @@ def main(argv=None) -> None:
         given = {k: getattr(args, k) if getattr(args, k) is not None else d[k] for k in ("scenario", "backend", "profile")}
         cfg = EvalConfig(given["scenario"], agents, trials, seed, chunk, given["backend"], not args.no_figures,
                          tuple(args.plugin), given["profile"], bool(args.compile), policies,
-                         _noise(args.observation_noise))
+                         canonical_noise(args.observation_noise))
         out = Path(args.out) if args.out else Path("runs") / (
             f"{cfg.scenario}__{'-'.join(a.lower() for a in agents) if len(agents) <= 2 else 'agents'}__{cfg.seed}__"
             f"{'' if cfg.profile == 'default' else cfg.profile + '__'}{time.strftime('%Y%m%d-%H%M%S')}")

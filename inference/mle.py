@@ -39,6 +39,7 @@ from bayes_inverse.solver import GameSolution, SolverOptions, WarmStart, solutio
 from bayes_inverse import seeding
 
 from .observation_model import OBSERVATIONS, observation_features, predict_window, prediction_game
+from .vae_config import noise_feature_variances
 
 Tensor = torch.Tensor
 
@@ -137,11 +138,10 @@ def noise_feature_weights(noise_std) -> tuple[float, ...]:
     std = np.asarray(noise_std, dtype=np.float64).reshape(-1)
     if std.size == 0 or not np.isfinite(std).all() or (std < 0).any():
         raise ValueError(f"noise_feature_weights needs finite standard deviations >= 0, got {std.tolist()}")
-    noisy = std > 0
-    if not noisy.any():
+    if not (std > 0).any():
         return tuple(1.0 for _ in std)
-    ref = std[noisy].min()
-    return tuple(float((ref / s) ** 2) if s > 0 else 1.0 for s in std)
+    v = noise_feature_variances(std, np.ones_like(std))  # in the features' own units, exact ones at the least
+    return tuple(float(min(v) / x) for x in v)
 
 
 class MLEstimator:

@@ -220,17 +220,16 @@ class IntersectionEpisodes:
         infeasible: it cannot move back within one step. Positions the constraint admits stay."""
         out = super().admissible_states(states, observer, margin)
         cfg = self.settings.game
-        r, kappa = cfg.geometry.vehicle_radius, cfg.union_sharpness
         for k, approach in enumerate(self.approaches):
             player = k + 1
             if player == observer:
                 continue
             o = self.game.structure.xoff[player]
             p = out[:, o:o + 2]
-            A = torch.tensor([rotate(a, approach.quarter_turns) for a in ((-1.0, 0.0), (0.0, -1.0))], dtype=p.dtype)
-            lin = p @ A.T - r  # (B, 2): each wall's signed distance (the lane_union's rows)
-            outside = torch.logsumexp(kappa * lin, -1) / kappa < 0  # the game's constraint violated
-            need = margin - lin  # how far each wall's half-plane (with the margin) is
+            union = approach.lane_union(cfg.geometry, player, cfg.union_sharpness)  # the game's own constraint
+            outside = union.evaluate(p, None)[0][:, 0] < 0
+            A = torch.tensor(union.A, dtype=p.dtype, device=p.device)
+            need = margin - (p @ A.T + torch.tensor(union.b, dtype=p.dtype, device=p.device))  # to each wall's half-plane
             j = need.argmin(-1)
             step = need.gather(1, j[:, None]) * A[j]
             out[:, o:o + 2] = torch.where(outside[:, None], p + step, p)

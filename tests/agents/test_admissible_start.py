@@ -11,13 +11,9 @@ from bayes_inverse.envs.vector_env import BayesInverseVectorEnv
 
 def _union(sc, x, k):
     """The game's smooth lane-union constraint of human ``k`` (player k + 1) at joint states ``x``."""
-    from bayes_inverse.envs.scenarios.intersection_game import rotate
-
-    a = sc.approaches[k]
+    cfg = sc.settings.game
     o = sc.game.structure.xoff[k + 1]
-    A = torch.tensor([rotate(v, a.quarter_turns) for v in ((-1.0, 0.0), (0.0, -1.0))], dtype=x.dtype)
-    r, kappa = sc.settings.game.geometry.vehicle_radius, sc.settings.game.union_sharpness
-    return torch.logsumexp(kappa * (x[:, o:o + 2] @ A.T - r), -1) / kappa
+    return sc.approaches[k].lane_union(cfg.geometry, k + 1, cfg.union_sharpness).evaluate(x[:, o:o + 2], None)[0][:, 0]
 
 
 def test_a_human_across_its_wall_is_moved_inside_and_admissible_states_stay():

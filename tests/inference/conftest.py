@@ -68,3 +68,22 @@ def eb_vae(highway, highway_data, eb_prior):
     model = StructuredVAE(highway, cfg, *feature_statistics(highway_data.windows))
     model.set_latent_prior(*eb_prior)
     return model
+
+
+@pytest.fixture(scope="session")
+def prediction_windows():
+    """``prediction_windows(scenario, batch, seed)``: noise-free windows ``(B, W, F)`` of the
+    scenario's game solved at true parameters drawn from its prior, with their initial states
+    ``(B, n)`` and parameters ``(B, p)`` (the MLE's exact minimizer is the truth)."""
+    import numpy as np
+    from bayes_inverse.solver import solve
+
+    def make(sc, batch, seed):
+        rng = np.random.default_rng(seed)
+        x0 = torch.as_tensor(sc.sample_initial_states(rng, batch))
+        theta = torch.as_tensor(sc.sample_parameters(rng, batch)[0])
+        sol = solve(sc.game, x0, theta)
+        assert sol.converged.all()
+        return sc.observe(sol.states[:, 1:sc.window + 1]).detach(), x0, theta
+
+    return make

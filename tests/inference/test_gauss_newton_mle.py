@@ -1,29 +1,17 @@
 """The Gauss-Newton (Levenberg-Marquardt) MLE: the exact minimizer where it is known, a misfit
 no worse than the gradient MLE's on the same windows, the box, batch independence, settings."""
-import numpy as np
 import pytest
 import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.inference.mle import MLEConfig, MLEstimator
-from bayes_inverse.solver import solve
 
 GN = MLEConfig(method="gauss-newton")
 
 
-def _windows(sc, batch, seed):
-    """Noise-free windows of the MLE's own prediction game at the true parameters."""
-    rng = np.random.default_rng(seed)
-    x0 = torch.as_tensor(sc.sample_initial_states(rng, batch))
-    theta = torch.as_tensor(sc.sample_parameters(rng, batch)[0])
-    sol = solve(sc.game, x0, theta)
-    assert sol.converged.all()
-    return sc.observe(sol.states[:, 1:sc.window + 1]).detach(), x0, theta
-
-
 @pytest.mark.parametrize("name", ["intersection", "highway"])
-def test_a_noise_free_window_gives_back_the_true_parameters(name):
+def test_a_noise_free_window_gives_back_the_true_parameters(name, prediction_windows):
     sc = make_scenario(name)
-    windows, x0, theta = _windows(sc, 6, seed=3)
+    windows, x0, theta = prediction_windows(sc, 6, seed=3)
     truth = sc.hidden(theta)
     span = torch.as_tensor(sc.hidden_high - sc.hidden_low, dtype=torch.float64)
     start = MLEstimator(sc).clamp(truth + 0.03 * span * torch.tensor([1.0, -1.0][:truth.shape[1]]))
@@ -37,9 +25,9 @@ def test_a_noise_free_window_gives_back_the_true_parameters(name):
     torch.testing.assert_close(est0, truth, atol=5e-4 * float(span.max()), rtol=0)
 
 
-def test_the_misfit_is_no_worse_than_the_gradient_mles_on_the_same_windows():
+def test_the_misfit_is_no_worse_than_the_gradient_mles_on_the_same_windows(prediction_windows):
     sc = make_scenario("intersection")
-    windows, x0, theta = _windows(sc, 12, seed=0)
+    windows, x0, theta = prediction_windows(sc, 12, seed=0)
     grad = MLEstimator(sc, MLEConfig(method="gradient"))
     guess = grad.uniform_guess(12, torch.Generator().manual_seed(1))
     _, loss_grad, _ = grad.update(guess, windows, x0, theta)
@@ -51,9 +39,9 @@ def test_the_misfit_is_no_worse_than_the_gradient_mles_on_the_same_windows():
     assert (est >= torch.as_tensor(sc.hidden_low)).all() and (est <= torch.as_tensor(sc.hidden_high)).all()
 
 
-def test_an_instance_gets_the_same_estimate_alone_and_batched():
+def test_an_instance_gets_the_same_estimate_alone_and_batched(prediction_windows):
     sc = make_scenario("intersection")
-    windows, x0, theta = _windows(sc, 5, seed=7)
+    windows, x0, theta = prediction_windows(sc, 5, seed=7)
     mle = MLEstimator(sc, GN)
     guess = mle.uniform_guess(5, torch.Generator().manual_seed(2))
     est, loss, _ = mle.update(guess, windows, x0, theta)
@@ -62,9 +50,9 @@ def test_an_instance_gets_the_same_estimate_alone_and_batched():
     torch.testing.assert_close(one[0], est[i], atol=1e-9, rtol=0)
 
 
-def test_the_jacobian_of_the_residual_matches_finite_differences():
+def test_the_jacobian_of_the_residual_matches_finite_differences(prediction_windows):
     sc = make_scenario("intersection")
-    windows, x0, theta = _windows(sc, 3, seed=4)
+    windows, x0, theta = prediction_windows(sc, 3, seed=4)
     mle = MLEstimator(sc, GN, solver_options=MLEstimator(sc).solver_options.replace(tol=1e-11, max_iter=60, retry=True))
     est = sc.hidden(theta) + 0.02
     r, J, sol = mle.residual_jacobian(est, windows, x0, theta)

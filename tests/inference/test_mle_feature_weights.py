@@ -5,16 +5,6 @@ import pytest
 import torch
 from bayes_inverse.envs import make_scenario
 from bayes_inverse.inference.mle import MLEConfig, MLEstimator, noise_feature_weights
-from bayes_inverse.solver import solve
-
-
-def _windows(sc, batch, seed):
-    rng = np.random.default_rng(seed)
-    x0 = torch.as_tensor(sc.sample_initial_states(rng, batch))
-    theta = torch.as_tensor(sc.sample_parameters(rng, batch)[0])
-    sol = solve(sc.game, x0, theta)
-    assert sol.converged.all()
-    return sc.observe(sol.states[:, 1:sc.window + 1]).detach(), x0, theta
 
 
 def test_weights_from_noise():
@@ -25,9 +15,9 @@ def test_weights_from_noise():
         noise_feature_weights([0.1, -1.0])
 
 
-def test_the_weighted_misfit_is_the_weighted_sum_of_the_features_misfits():
+def test_the_weighted_misfit_is_the_weighted_sum_of_the_features_misfits(prediction_windows):
     sc = make_scenario("intersection")
-    windows, x0, theta = _windows(sc, 4, seed=1)
+    windows, x0, theta = prediction_windows(sc, 4, seed=1)
     est = MLEstimator(sc).uniform_guess(4, torch.Generator().manual_seed(0))
     per = []
     for k in range(4):
@@ -49,9 +39,9 @@ def test_the_weighted_misfit_is_the_weighted_sum_of_the_features_misfits():
     torch.testing.assert_close((rw**2).sum(-1), loss, rtol=1e-9, atol=1e-12)
 
 
-def test_weighting_by_the_noise_helps_where_one_feature_is_much_noisier():
+def test_weighting_by_the_noise_helps_where_one_feature_is_much_noisier(prediction_windows):
     sc = make_scenario("intersection")
-    windows, x0, theta = _windows(sc, 16, seed=4)
+    windows, x0, theta = prediction_windows(sc, 16, seed=4)
     std = torch.tensor([0.0, 0.004, 0.004, 0.3], dtype=torch.float64)  # robot.py, human px, py, heading
     noisy = windows + std * torch.randn(windows.shape, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
     truth = sc.hidden(theta)
